@@ -1,0 +1,1 @@
+"""Simulation: MJCF assets, MuJoCo/MJX scenes, CPU rendering, correspondences."""
