@@ -528,6 +528,17 @@ class EvidenceStore:
         """
         if mode not in ("full", "chain"):
             raise ValueError(f"mode must be 'full' or 'chain', got {mode!r}")
+        # One read transaction: a consistent snapshot even while others append (WAL).
+        own_tx = not self._conn.in_transaction
+        if own_tx:
+            self._conn.execute("BEGIN")
+        try:
+            return self._verify(mode, expected_head, max_problems)
+        finally:
+            if own_tx:
+                self._conn.execute("COMMIT")
+
+    def _verify(self, mode: str, expected_head: str | None, max_problems: int) -> VerifyReport:
         problems: list[Problem] = []
         warnings: list[str] = []
 

@@ -1,0 +1,98 @@
+"""The four stores (paper appendix "Representations and Model-Facing Contracts").
+
+- ``evidence``: E, append-only, content-addressed, hash-chained (SQLite WAL + blobs).
+- ``state``: M_t, the episode's working state with selective staleness.
+- ``knowledge``: K, rules and their eligibility-before-relevance check.
+- ``registry``: versioned bodies B = (C, G, R, D, V), episode pins, publication
+  at episode boundaries.
+- ``facade``: the directory layout (``Store``) and CLI helpers.
+
+No jax import here: the stores are plain Python with I/O.
+"""
+
+from knowbody_jax.store.blobs import BlobCorrupt, BlobMissing, BlobRef, BlobStore
+from knowbody_jax.store.canonical import (
+    CanonicalJSONError,
+    canonical_json,
+    content_hash,
+    decode_array,
+    encode_array,
+    normalize,
+    sha256_hex,
+)
+from knowbody_jax.store.evidence import (
+    GENESIS_HASH,
+    KNOWN_KINDS,
+    EvidenceError,
+    EvidenceStore,
+    MissingSource,
+    Problem,
+    Record,
+    RecordNotFound,
+    TamperedEvidence,
+    VerifyReport,
+)
+from knowbody_jax.store.facade import Store, StoreReport, list_records, show_record, verify_store
+from knowbody_jax.store.knowledge import (
+    Applicability,
+    Knowledge,
+    Rule,
+    RuleStatus,
+    Selection,
+    applicable,
+    changed_components,
+    evaluate_interval_condition,
+    interval_evaluator,
+)
+from knowbody_jax.store.registry import (
+    COMPONENTS,
+    PROVENANCE_KINDS,
+    Body,
+    BodyComponent,
+    BoundaryReport,
+    ConfigurationMismatch,
+    EpisodeOpen,
+    EpisodePin,
+    NoPublishedBody,
+    Provenance,
+    Registry,
+    RegistryError,
+    blob_field,
+    config_id_of,
+    decode_field,
+)
+from knowbody_jax.store.state import (
+    DEPENDENCY_KINDS,
+    Attachment,
+    AttachmentStatus,
+    Counterevidence,
+    Dependency,
+    EpistemicStatus,
+    Hypothesis,
+    PendingTest,
+    ProgressItem,
+    SceneClaim,
+    StaleDependency,
+    WorkingState,
+)
+
+__all__ = [
+    # canonical / blobs
+    "CanonicalJSONError", "canonical_json", "content_hash", "decode_array", "encode_array", "normalize",
+    "sha256_hex", "BlobCorrupt", "BlobMissing", "BlobRef", "BlobStore",
+    # evidence
+    "GENESIS_HASH", "KNOWN_KINDS", "EvidenceError", "EvidenceStore", "MissingSource", "Problem", "Record",
+    "RecordNotFound", "TamperedEvidence", "VerifyReport",
+    # facade
+    "Store", "StoreReport", "list_records", "show_record", "verify_store",
+    # knowledge
+    "Applicability", "Knowledge", "Rule", "RuleStatus", "Selection", "applicable", "changed_components",
+    "evaluate_interval_condition", "interval_evaluator",
+    # registry
+    "COMPONENTS", "PROVENANCE_KINDS", "Body", "BodyComponent", "BoundaryReport", "ConfigurationMismatch",
+    "EpisodeOpen", "EpisodePin", "NoPublishedBody", "Provenance", "Registry", "RegistryError", "blob_field",
+    "config_id_of", "decode_field",
+    # state
+    "DEPENDENCY_KINDS", "Attachment", "AttachmentStatus", "Counterevidence", "Dependency", "EpistemicStatus",
+    "Hypothesis", "PendingTest", "ProgressItem", "SceneClaim", "StaleDependency", "WorkingState",
+]
