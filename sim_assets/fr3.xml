@@ -33,7 +33,7 @@
     0.15 m from the flange (the closed fingertip centre); the true fingertip
     point depends on the opening (sites `left_tip`, `right_tip`).
   * Wrist camera `wrist`: ZED Mini-like, 16:9, fovy 60 deg (about 90 x 60),
-    rigidly on the gripper, looking along the gripper axis tilted 10 deg in.
+    rigidly on the gripper, looking along the gripper axis tilted 4 deg in.
 -->
 <mujoco model="fr3">
   <compiler angle="radian" autolimits="true"/>
@@ -119,10 +119,10 @@
                       <geom name="knuckles" class="grip_visual" type="box" size="0.015 0.045 0.012"
                             pos="0 0 0.09"/>
                       <site name="tcp" pos="0 0 0.144" size="0.006" rgba="0 1 0 1" group="4"/>
-                      <camera name="wrist" pos="0 -0.075 0.02" fovy="60"
-                              xyaxes="1 0 0 0 -0.984807753 0.173648178"/>
+                      <camera name="wrist" pos="0 -0.085 0.035" fovy="60"
+                              xyaxes="1 0 0 0 -0.997564050 0.069756474"/>
                       <geom name="wrist_cam_body" class="grip_visual" type="box" size="0.045 0.012 0.012"
-                            pos="0 -0.075 0.008" rgba="0.1 0.1 0.1 1"/>
+                            pos="0 -0.085 0.023" rgba="0.1 0.1 0.1 1"/>
                       <!-- Left finger: opens toward +y. Slide axis tilted so that
                            0.044747 m of travel = 42.5 mm out, 14 mm back. -->
                       <body name="left_finger" gravcomp="1" pos="0 0.0 0.0">

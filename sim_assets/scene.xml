@@ -37,10 +37,10 @@
     <geom name="floor" type="plane" size="3 3 0.05" pos="0 0 -0.75" material="floor_mat"/>
     <geom name="table" type="box" size="0.65 0.7 0.02" pos="0.45 0 -0.02" material="table_mat"
           friction="0.8 0.01 0.001"/>
-    <camera name="left" pos="1.25 0.85 0.75" fovy="70"
-            xyaxes="-0.728200 0.685365 0 -0.352485 -0.374515 0.857609"/>
-    <camera name="right" pos="1.25 -0.85 0.75" fovy="70"
-            xyaxes="0.728200 0.685365 0 -0.352485 0.374515 0.857609"/>
+    <camera name="left" pos="1.05 0.75 0.7" fovy="70"
+            xyaxes="-0.755689 0.654931 0.000000 -0.317457 -0.366296 0.874671"/>
+    <camera name="right" pos="1.05 -0.75 0.7" fovy="70"
+            xyaxes="0.755689 0.654931 -0.000000 -0.317457 0.366296 0.874671"/>
     <geom name="landmark00" class="landmark" type="box" size="0.015 0.015 0.002" pos="0.570 0.302 0.002" euler="0 0 0.236" rgba="0.9 0.1 0.1 1"/>
     <geom name="landmark01" class="landmark" type="box" size="0.019 0.019 0.002" pos="0.654 -0.209 0.002" euler="0 0 0.596" rgba="0.1 0.7 0.2 1"/>
     <geom name="landmark02" class="landmark" type="sphere" size="0.014" pos="0.388 0.284 0.014" rgba="0.1 0.3 0.9 1"/>

@@ -1,0 +1,107 @@
+"""CPU offscreen rendering of RGB and depth for the scene's cameras.
+
+``mujoco.Renderer`` on EGL (or OSMesa; chosen in ``knowbody_jax._gl``).
+Depth is metric optical depth Z along the camera's viewing axis (m).
+Intrinsics follow MuJoCo's pinhole: ``fovy`` is the vertical field of view,
+square pixels, principal point at the image centre, pixel centre = index+0.5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+CAMERAS = ("wrist", "left", "right")
+
+
+@dataclasses.dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels for an image of ``width`` x ``height``."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @classmethod
+    def from_model(cls, model, camera: str, width: int, height: int) -> "Intrinsics":
+        import mujoco
+
+        cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cid < 0:
+            raise KeyError(f"camera {camera!r} not in model")
+        fovy = np.deg2rad(model.cam_fovy[cid])
+        f = 0.5 * height / np.tan(0.5 * fovy)
+        return cls(fx=f, fy=f, cx=0.5 * width, cy=0.5 * height, width=width, height=height)
+
+    def as_matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+class Renderer:
+    """RGB + depth for named cameras. Use as a context manager or ``close()``."""
+
+    def __init__(self, model, width: int = 320, height: int = 180):
+        import mujoco
+
+        self.model = model
+        self.width, self.height = width, height
+        try:
+            self._rgb = mujoco.Renderer(model, height=height, width=width)
+            self._depth = mujoco.Renderer(model, height=height, width=width)
+        except Exception as exc:  # no GL context could be made
+            raise RuntimeError(
+                "offscreen rendering is unavailable: install Debian libegl1 + libgl1-mesa-dri "
+                "(EGL) or libosmesa6 (OSMesa), or set MUJOCO_GL; " + str(exc)
+            ) from exc
+        self._depth.enable_depth_rendering()
+
+    def rgb(self, data, camera: str) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        self._rgb.update_scene(data, camera=camera)
+        return self._rgb.render().copy()
+
+    def depth(self, data, camera: str) -> np.ndarray:
+        """(H, W) float32 metric depth Z (m)."""
+        self._depth.update_scene(data, camera=camera)
+        return self._depth.render().astype(np.float32)
+
+    def intrinsics(self, camera: str) -> Intrinsics:
+        return Intrinsics.from_model(self.model, camera, self.width, self.height)
+
+    def views(self, data, cameras=CAMERAS) -> dict[str, np.ndarray]:
+        return {c: self.rgb(data, c) for c in cameras}
+
+    def close(self):
+        for r in (self._rgb, self._depth):
+            r.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def camera_pose(model, data, camera: str) -> tuple[np.ndarray, np.ndarray]:
+    """World rotation (3, 3) (columns = camera x right, y up, z backward) and
+    position (3,) of a camera, after ``mj_kinematics``/``mj_forward``."""
+    import mujoco
+
+    cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    return data.cam_xmat[cid].reshape(3, 3).copy(), data.cam_xpos[cid].copy()
+
+
+def project(points_world, R_world_cam, p_world_cam, K: Intrinsics):
+    """Project world points (N, 3) to pixels (N, 2) and depth Z (N,).
+
+    Camera frame point = (P - c) @ R; depth Z = -z; pixel u = cx + fx x/Z,
+    v = cy - fy y/Z (image v grows downward)."""
+    pc = (np.asarray(points_world) - p_world_cam) @ R_world_cam
+    Z = -pc[:, 2]
+    u = K.cx + K.fx * pc[:, 0] / Z
+    v = K.cy - K.fy * pc[:, 1] / Z
+    return np.stack([u, v], axis=1), Z
