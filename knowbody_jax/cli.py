@@ -105,6 +105,18 @@ def cmd_robot(args) -> int:
     return 0
 
 
+def cmd_evidence_verify(args) -> int:
+    from knowbody_jax.store.cli_support import evidence_verify
+
+    return evidence_verify(args.dir)
+
+
+def cmd_evidence_show(args) -> int:
+    from knowbody_jax.store.cli_support import evidence_show
+
+    return evidence_show(args.dir, args.id)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="knowbody",
@@ -117,6 +129,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--width", type=int, default=640)
     r.add_argument("--height", type=int, default=360)
     r.set_defaults(func=cmd_robot)
+    ev = sub.add_parser("evidence", help="inspect an evidence store")
+    evs = ev.add_subparsers(dest="sub", metavar="NAME")
+    v = evs.add_parser("verify", help="check every record's hashes and the hash chain (exit 0 when intact)")
+    v.add_argument("dir", help="store directory (made by `knowbody body init --store DIR`)")
+    v.set_defaults(func=cmd_evidence_verify)
+    sh = evs.add_parser("show", help="list records, or print one")
+    sh.add_argument("dir", help="store directory")
+    sh.add_argument("id", nargs="?", default=None, help="record id (ev_...); omit to list")
+    sh.set_defaults(func=cmd_evidence_show)
     groups: dict[str, argparse._SubParsersAction] = {}
     for (name, subname), (module, help_) in STUDIES.items():
         if subname is None:
