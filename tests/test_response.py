@@ -30,6 +30,7 @@ fit = _fast(R.fit_response)
 fit_masks = _fast(R.fit_response_with_masks)
 query = _fast(R.direction_query)
 tresp = _fast(R.translation_response)
+synth = _fast(synthetic_transitions, ("n_transitions", "n_landmarks", "image_size"))
 
 
 def _K(centered=False, dtype=jnp.float64):
@@ -40,7 +41,7 @@ def _K(centered=False, dtype=jnp.float64):
 
 def _data(key, R_cam, K_n, E=None, noise=0.0, out=0.0):
     E = jnp.eye(3) if E is None else E
-    return synthetic_transitions(key, R_cam, K_n, E, noise, out, 0.0, n_transitions=T,
+    return synth(key, R_cam, K_n, E, noise, out, 0.0, n_transitions=T,
                                  n_landmarks=N, image_size=IMG)
 
 
@@ -267,7 +268,7 @@ def test_robust_fit_20pct_outliers_1px_noise_direction_error_below_1deg(getkey):
     for _ in range(3):
         R_cam = random_rotation(getkey(), np.radians(10.0))
         K_n = _K()
-        tr = synthetic_transitions(getkey(), R_cam, K_n, jnp.eye(3), 1.0, 0.2, 0.0, n_transitions=30,
+        tr = synth(getkey(), R_cam, K_n, jnp.eye(3), 1.0, 0.2, 0.0, n_transitions=30,
                                    n_landmarks=64, image_size=IMG)
         m = fit(tr, CFG)
         assert int(m.status) == Status.SUPPORTED
