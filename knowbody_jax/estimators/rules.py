@@ -193,18 +193,26 @@ class ValidationConfig:
     """Group-bootstrap settings (static; part of the registered plan).
 
     n_resamples: B bootstrap resamples of groups (with replacement).
-    level: one-sided confidence level of the percentile lower bound; the
-      registered alpha is ``1 - level``.
+    level: nominal one-sided level of the percentile lower bound.
     expanded: widen the percentile interval for few groups (Hesterberg's
       "expanded percentile": the lower percentile is taken at
-      ``alpha'(m) = Phi(sqrt(m / (m - 1)) * t_{alpha, m - 1})`` for m scored
-      groups), which corrects most of the plain percentile bootstrap's
-      narrowness with 5-30 groups (see ``studies.calibration_sweep``);
-      False gives the plain percentile bound of ``scipy.stats.bootstrap``.
+      ``alpha'(m) = Phi(sqrt(m / (m - 1)) * t_{1 - level, m - 1})`` for m
+      scored groups); False gives the plain percentile bound of
+      ``scipy.stats.bootstrap(method='percentile')``.
+
+    Calibration (``studies.calibration_sweep``, boundary null = true
+    improvement equal to the margin, 20 000 blocks per cell, 3 slots/group):
+    the plain percentile bound at level 0.95 over-rejects with few groups
+    (about 17 % at 4 groups, 11 % at 5, 8 % at 8-16, 5 % from 20 on), the
+    expanded one at 0.95 still reaches about 6 % at 12-16 groups. The
+    defaults (expanded, level 0.97, with ``register_block(min_groups=8)``)
+    keep the boundary-null rate at or below a registered alpha of 0.05 from 8
+    groups on in the tested cases; the feature-independent null publishes
+    well below alpha. Below about 8 groups no setting here is calibrated.
     """
 
     n_resamples: int = 1000
-    level: float = 0.95
+    level: float = 0.97
     expanded: bool = True
 
     def __post_init__(self):
@@ -212,7 +220,7 @@ class ValidationConfig:
             raise ValueError("n_resamples >= 2 and 0 < level < 1 required")
 
     @property
-    def alpha(self) -> float:
+    def nominal_alpha(self) -> float:
         return 1.0 - self.level
 
 
@@ -649,7 +657,9 @@ def bootstrap_count_table(u):
     b when m groups are scored (from the same uniforms as the gather path, so
     both give the same resample means). Build once and share it across a
     batch of blocks registered with the same seed (common random numbers):
-    the bootstrap becomes a matrix product.
+    the bootstrap becomes a matrix product. Build it in its own call and pass
+    it into the jitted batch as an argument: built inside the same program it
+    ran 2x slower on the CPU (XLA recomputation / constant handling).
     """
     B, G = u.shape
     ms = jnp.arange(1, G + 1, dtype=jnp.int32)
@@ -752,7 +762,7 @@ def register_block(
     n_groups: int,
     slots_per_group: int,
     margin: float = 0.0,
-    min_groups: int = 5,
+    min_groups: int = 8,
     min_per_branch: int = 2,
     min_coverage: float = 0.5,
     seed: int = 0,

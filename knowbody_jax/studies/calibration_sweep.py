@@ -7,10 +7,11 @@ vmapped in one jitted call and sharded over every JAX device present
 
 * **null publication rate**: outcomes independent of the feature; the share
   of discovered candidates that pass validation, with Clopper-Pearson and
-  Wilson intervals, against the registered alpha = 1 - level;
+  Wilson intervals, against the registered alpha (default 0.05);
 * **boundary null**: the group bootstrap alone on group aggregates whose true
-  mean equals the margin (the least favourable null), plain vs expanded
-  percentile, versus the number of groups - where the percentile bootstrap
+  mean equals the margin (the least favourable null), plain and expanded
+  percentile at 1 - alpha and the configured bound (expanded, default level
+  0.97), versus the number of groups - where the plain percentile bootstrap
   over-rejects with few groups;
 * **power** versus effect size (difference in outcome probability across the
   true threshold) and number of groups (PNG);
@@ -157,12 +158,17 @@ def simulate_candidate(idx, effect, seed, table, sim: SimConfig, rule_cfg: R.Rul
     )
 
 
+@functools.partial(jax.jit, static_argnames=("n_resamples", "n_groups"))
+def sweep_table(block_seed, n_resamples: int, n_groups: int):
+    """Shared bootstrap count table of the sweep's registered block seed."""
+    u = R.bootstrap_uniforms(jax.random.key(block_seed), n_resamples, n_groups, jnp.float32)
+    return R.bootstrap_count_table(u)
+
+
 @functools.partial(jax.jit, static_argnames=("sim", "rule_cfg", "val_cfg"))
-def simulate_batch(idx, effect, seed, sim: SimConfig, rule_cfg: R.RuleConfig, val_cfg: R.ValidationConfig):
-    """vmapped :func:`simulate_candidate` over (N,) indices and effects; the
-    bootstrap count table is built once from the registered block seed."""
-    u = R.bootstrap_uniforms(jax.random.key(sim.block_seed), val_cfg.n_resamples, sim.n_val_groups, jnp.float32)
-    table = R.bootstrap_count_table(u)
+def simulate_batch(idx, effect, seed, table, sim: SimConfig, rule_cfg: R.RuleConfig, val_cfg: R.ValidationConfig):
+    """vmapped :func:`simulate_candidate` over (N,) indices and effects, all
+    blocks sharing the registered count ``table`` (:func:`sweep_table`)."""
     f = lambda i, e: simulate_candidate(i, e, seed, table, sim, rule_cfg, val_cfg)  # noqa: E731
     return jax.vmap(f)(idx, effect)
 
@@ -173,6 +179,9 @@ def run_batches(n, effect, seed, sim, rule_cfg, val_cfg, batch=4096, mesh=None, 
     mesh = sharding.batch_mesh() if mesh is None else mesh
     batch = int(math.ceil(min(batch, n) / mesh.size) * mesh.size)
     eff_all = np.broadcast_to(np.asarray(effect, np.float32), (n,))
+    table = jax.device_put(
+        sweep_table(jnp.uint32(sim.block_seed), val_cfg.n_resamples, sim.n_val_groups), sharding.replicated(mesh)
+    )
     outs = []
     done = 0
     while done < n:
@@ -180,7 +189,7 @@ def run_batches(n, effect, seed, sim, rule_cfg, val_cfg, batch=4096, mesh=None, 
         idx = np.arange(start + done, start + done + batch, dtype=np.int32)  # tail rows discarded
         eff = np.concatenate([eff_all[done : done + m], np.repeat(eff_all[done + m - 1 : done + m], batch - m)])
         (idx_s, eff_s), _, _ = sharding.shard_batch((idx, eff), mesh)
-        out = simulate_batch(idx_s, eff_s, jnp.uint32(seed), sim, rule_cfg, val_cfg)
+        out = simulate_batch(idx_s, eff_s, jnp.uint32(seed), table, sim, rule_cfg, val_cfg)
         outs.append(sharding.unpad(out, m))
         done += m
         if progress is not None and task is not None:
@@ -245,27 +254,40 @@ def wilson(k: int, n: int, conf: float = 0.95):
 # --------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("m_max", "n", "slots", "B", "level"))
-def boundary_null_bounds(key, m, m_max: int, n: int, slots: int, B: int, level: float):
-    """Plain and expanded bounds for n blocks of m (<= m_max) groups whose
-    true mean improvement is exactly 0 (the least favourable null).
+# Boundary-null scenarios: rule and base predictions (p_r, p_b) on every slot
+# and group outcome rates p_g = centre + U(-spread, spread) with the centre at
+# (p_r + p_b) / 2, where E[(p_b - y)^2 - (p_r - y)^2] = 0 exactly.
+BOUNDARY_SCENARIOS = {
+    "common": (0.3, 0.5, 0.15),  # outcome rate 0.4: aggregates skewed to the left
+    "rare": (0.2, 0.1, 0.10),  # outcome rate 0.15: skewed to the right
+}
 
-    Rule p_r = 0.3 and base p_b = 0.5 on every slot; group outcome rates
-    p_g = 0.4 + U(-0.15, 0.15), so E[(p_b - y)^2 - (p_r - y)^2] = 0.16 - 0.4
-    E[p_g] = 0 (skewed, discrete group aggregates). Returns (plain (n,),
-    expanded (n,)).
+
+@functools.partial(jax.jit, static_argnames=("scenario", "m_max", "n", "slots", "B", "alpha", "level"))
+def boundary_null_bounds(key, m, scenario: str, m_max: int, n: int, slots: int, B: int, alpha: float, level: float):
+    """Bounds for n blocks of m (<= m_max) groups whose true mean Brier
+    improvement is exactly 0 (the least favourable null; the bound is
+    shift-equivariant, so this is "true improvement = margin" for any margin).
+
+    Returns dict of (n,) bounds: ``plain`` (percentile at 1 - alpha),
+    ``expanded`` (expanded percentile at 1 - alpha) and ``configured``
+    (expanded percentile at ``level``).
     """
+    pr, pb, spread = BOUNDARY_SCENARIOS[scenario]
+    centre = 0.5 * (pr + pb)
     k1, k2, k3 = jax.random.split(key, 3)
-    pg = 0.4 + jax.random.uniform(k1, (n, m_max, 1), jnp.float32, -0.15, 0.15)
+    pg = centre + jax.random.uniform(k1, (n, m_max, 1), jnp.float32, -spread, spread)
     y = jax.random.bernoulli(k2, pg, (n, m_max, slots)).astype(jnp.float32)
-    D = jnp.mean(0.16 - 0.4 * y, axis=-1)
+    D = jnp.mean((pb - y) ** 2 - (pr - y) ** 2, axis=-1)
     table = R.bootstrap_count_table(R.bootstrap_uniforms(k3, B, m_max))
     mask = jnp.arange(m_max) < m
 
     def f(v):
-        plain = R.group_bootstrap(v, mask, level, table=table, expanded=False)[0]
-        expd = R.group_bootstrap(v, mask, level, table=table, expanded=True)[0]
-        return plain, expd
+        return dict(
+            plain=R.group_bootstrap(v, mask, 1.0 - alpha, table=table, expanded=False)[0],
+            expanded=R.group_bootstrap(v, mask, 1.0 - alpha, table=table, expanded=True)[0],
+            configured=R.group_bootstrap(v, mask, level, table=table, expanded=True)[0],
+        )
 
     return jax.vmap(f)(D)
 
@@ -287,10 +309,13 @@ def throughput(D, gmask, val_cfg: R.ValidationConfig, n_scipy: int, seed: int = 
     mesh = sharding.batch_mesh()
     (Ds, Ms), _, _ = sharding.shard_batch((jnp.asarray(D, jnp.float32), jnp.asarray(gmask)), mesh)
 
+    table = jax.device_put(sweep_table(jnp.uint32(seed), B, G), sharding.replicated(mesh))
+
     @jax.jit
-    def jax_table(Dv, Mv):
-        table = R.bootstrap_count_table(R.bootstrap_uniforms(jax.random.key(seed), B, G))
-        return jax.vmap(lambda v, mk: R.group_bootstrap(v, mk, level, table=table, expanded=ex)[0])(Dv, Mv)
+    def _jax_table(Dv, Mv, tb):
+        return jax.vmap(lambda v, mk: R.group_bootstrap(v, mk, level, table=tb, expanded=ex)[0])(Dv, Mv)
+
+    jax_table = functools.partial(_jax_table, tb=table)
 
     @jax.jit
     def jax_keys(Dv, Mv):
@@ -372,12 +397,15 @@ def _parser():
     p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default out/%(prog)s)")
     p.add_argument("--n-candidates", type=int, help="null candidates reaching validation (default 10000; quick 1000)")
     p.add_argument("--resamples", type=int, help="bootstrap resamples B (default 1000; quick 500)")
-    p.add_argument("--level", type=float, default=0.95, help="one-sided level; alpha = 1 - level (default 0.95)")
+    p.add_argument("--alpha", type=float, default=0.05, help="registered false-publication rate (default 0.05)")
+    p.add_argument("--level", type=float, default=R.ValidationConfig().level,
+                   help="nominal one-sided level of the bootstrap bound (default %(default)s, calibrated)")
     p.add_argument("--margin", type=float, default=0.0, help="registered Brier-improvement margin (default 0)")
     p.add_argument("--plain", action="store_true", help="plain percentile bound (no small-sample expansion)")
     p.add_argument("--groups", type=int, default=12, help="discovery and validation groups (default 12)")
     p.add_argument("--slots", type=int, default=3, help="slots per validation group (default 3)")
     p.add_argument("--min-groups", type=int, default=8, help="registered minimum of scored groups (default 8)")
+    p.add_argument("--boundary-groups", type=int, nargs="+", help="group counts of the boundary null")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=4096, help="candidates per jitted call")
     p.add_argument("--power-per-cell", type=int, help="datasets per power cell (default 400; quick 100)")
@@ -412,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     rule_cfg = R.RuleConfig()
     val_cfg = R.ValidationConfig(n_resamples=B, level=args.level, expanded=not args.plain)
-    alpha = val_cfg.alpha
+    alpha = args.alpha
     mesh = sharding.batch_mesh()
     device = _device_line()
     con.print(f"[bold]{NAME}[/] on {device}; mesh {mesh.size} device(s)")
@@ -442,29 +470,47 @@ def main(argv: list[str] | None = None) -> int:
         null_sweep_s=t_null,
     )
     ci = fig["null_publication_ci"]
-    verdict = "within" if ci[0] <= alpha else "ABOVE"
+    verdict = "below alpha" if ci[1] <= alpha else ("ABOVE alpha" if ci[0] > alpha else "consistent with alpha")
     con.print(
         f"null: {k}/{n} candidates published = {rate:.4f} (95% CP [{ci[0]:.4f}, {ci[1]:.4f}]) vs alpha {alpha:.3f}:"
-        f" {verdict}; {cand.size} datasets, {t_null:.1f} s"
+        f" {verdict}; {cand.size} datasets, {t_null:.1f} s (level {args.level}, expanded {val_cfg.expanded})"
     )
     if args.save_arrays:
         np.savez(args.save_arrays, **{kk: v for kk, v in null.items()})
 
     if not args.skip_boundary:
-        ms = [5, 8, 12] if q else [4, 5, 6, 8, 12, 16, 20, 30]
+        ms = args.boundary_groups or ([5, 8, 12] if q else [4, 5, 6, 8, 12, 16, 20, 30])
         rows = []
-        for i, m in enumerate(ms):
-            row = {"m": m}
-            bs = boundary_null_bounds(jax.random.key(1000 + i), m, max(ms), nb, args.slots, B, args.level)
-            for name, b in zip(("plain", "expanded"), bs):
-                kk = int((np.asarray(b) > 0.0).sum())  # bound is shift-equivariant: any margin
-                row[name] = {"rate": kk / nb, "ci": list(clopper_pearson(kk, nb))}
-            rows.append(row)
-            con.print(
-                f"boundary null m={m:2d}: plain {row['plain']['rate']:.4f}  expanded {row['expanded']['rate']:.4f}"
-                f"  (alpha {alpha:.3f}, n={nb})"
-            )
+        with Progress(console=con, transient=True) as prog:
+            task = prog.add_task("boundary null", total=len(ms) * len(BOUNDARY_SCENARIOS))
+            for si, scen in enumerate(BOUNDARY_SCENARIOS):
+                for i, m in enumerate(ms):
+                    key = jax.random.key(1000 + 100 * si + i)
+                    bs = boundary_null_bounds(key, m, scen, max(ms), nb, args.slots, B, alpha, args.level)
+                    row = {"scenario": scen, "m": m, "n": nb}
+                    for name, b in bs.items():
+                        kk = int((np.asarray(b) > 0.0).sum())
+                        row[name] = {"rate": kk / nb, "ci": list(clopper_pearson(kk, nb))}
+                    rows.append(row)
+                    prog.update(task, advance=1)
         fig["boundary_null"] = rows
+        con.print(f"boundary null (true gain = margin), rate of bound > margin, n={nb} blocks per cell, alpha {alpha}:")
+        for r in rows:
+            con.print(
+                f"  {r['scenario']:6s} m={r['m']:2d}: plain@{1 - alpha:.2f} {r['plain']['rate']:.4f}  "
+                f"expanded@{1 - alpha:.2f} {r['expanded']['rate']:.4f}  "
+                f"configured (expanded@{args.level:.3f}) {r['configured']['rate']:.4f}"
+            )
+        ok = [r for r in rows if r["m"] >= sim.min_groups]
+        worst = max(ok, key=lambda r: r["configured"]["rate"]) if ok else None
+        if worst is not None:
+            fig["boundary_null_worst_configured"] = {"scenario": worst["scenario"], "m": worst["m"],
+                                                     **worst["configured"]}
+            con.print(
+                f"  worst configured rate for m >= min_groups {sim.min_groups}: {worst['configured']['rate']:.4f}"
+                f" (CP {worst['configured']['ci'][0]:.4f}-{worst['configured']['ci'][1]:.4f}) at "
+                f"{worst['scenario']} m={worst['m']}"
+            )
 
     if not args.skip_power:
         gs = [6, 12] if q else [6, 10, 16, 24]
@@ -554,21 +600,23 @@ def _plot(fig, out, alpha):
         plt.close(f)
     if "boundary_null" in fig:
         bn = fig["boundary_null"]
-        f, ax = plt.subplots(figsize=(5, 4))
-        ms = [r["m"] for r in bn]
-        for kind in ("plain", "expanded"):
-            rt = np.array([r[kind]["rate"] for r in bn])
-            ci = np.array([r[kind]["ci"] for r in bn]).T
-            ax.errorbar(ms, rt, yerr=np.abs(ci - rt), marker="o", capsize=2, label=f"{kind} percentile")
-        ax.axhline(alpha, color="k", ls=":", lw=1, label=f"alpha {alpha:.2f}")
-        ax.set_xlabel("groups m")
-        ax.set_ylabel("P(bound > margin | true gain = margin)")
-        ax.set_title("Group bootstrap at the boundary null")
-        ax.legend()
+        scens = sorted({r["scenario"] for r in bn})
+        f, axes = plt.subplots(1, len(scens), figsize=(5 * len(scens), 4), squeeze=False)
+        for ax, sc in zip(axes[0], scens):
+            rows = [r for r in bn if r["scenario"] == sc]
+            ms = [r["m"] for r in rows]
+            for kind in ("plain", "expanded", "configured"):
+                rt = np.array([r[kind]["rate"] for r in rows])
+                ci = np.array([r[kind]["ci"] for r in rows]).T
+                ax.errorbar(ms, rt, yerr=np.abs(ci - rt), marker="o", capsize=2, label=kind)
+            ax.axhline(alpha, color="k", ls=":", lw=1, label=f"alpha {alpha:.2f}")
+            ax.set_xlabel("groups m")
+            ax.set_ylabel("P(bound > margin | true gain = margin)")
+            ax.set_title(f"boundary null: {sc} outcome")
+            ax.legend()
         f.tight_layout()
         f.savefig(os.path.join(out, "boundary_null.png"), dpi=120)
         plt.close(f)
-
 
 if __name__ == "__main__":
     raise SystemExit(main())
