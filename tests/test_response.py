@@ -339,3 +339,22 @@ def test_float32_agrees_with_float64(cam, getkey):
     assert q32.d_base.dtype == jnp.float32
     cosang = float(jnp.dot(q64.d_base, q32.d_base.astype(jnp.float64)))
     assert np.degrees(np.arccos(min(cosang, 1.0))) < 0.05
+
+
+def test_numpy_port_used_as_benchmark_baseline_agrees(cam, getkey):
+    """The NumPy baseline of studies/bench_response is an independent port of
+    the same algorithm: same fit on the same noisy, outlier-laden data."""
+    from knowbody_jax.studies.bench_response import numpy_fit
+
+    R_cam, K_n = cam
+    for out in (0.0, 0.2):
+        tr = _data(getkey(), R_cam, K_n, noise=1.0, out=out)
+        m = fit(tr, CFG)
+        ep = {k: np.asarray(getattr(tr, k)) for k in ("xi", "xi_next", "depth_next", "corr_valid", "d_ee",
+                                                        "rotvec_ee", "valid")}
+        ref = numpy_fit(ep, CFG)
+        assert ref["rank"] == int(m.rank) == 3
+        np.testing.assert_allclose(np.stack([m.a, m.b, m.c]), ref["abc"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(m.stats.holdout_residual_px, ref["holdout_residual_px"], rtol=1e-7)
+        np.testing.assert_allclose(m.stats.holdout_direction_error_deg, ref["holdout_direction_error_deg"],
+                                   rtol=1e-7)

@@ -28,6 +28,7 @@ from knowbody_jax.estimators.synthetic import (  # noqa: F401
 )
 from knowbody_jax.estimators.offsets import (  # noqa: F401
     PoolConfig,
+    Reason as PoolReason,
     PooledOffset,
     pool_offsets,
 )
@@ -36,6 +37,7 @@ from knowbody_jax.estimators.functional import (  # noqa: F401
     Offset,
     PartOffsetTable,
     PartPoint,
+    Reason as FunctionalReason,
     Relations,
     functional_inverse,
     functional_point,
