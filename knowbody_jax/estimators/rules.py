@@ -201,14 +201,16 @@ class ValidationConfig:
       ``scipy.stats.bootstrap(method='percentile')``.
 
     Calibration (``studies.calibration_sweep``, boundary null = true
-    improvement equal to the margin, 20 000 blocks per cell, 3 slots/group):
-    the plain percentile bound at level 0.95 over-rejects with few groups
-    (about 17 % at 4 groups, 11 % at 5, 8 % at 8-16, 5 % from 20 on), the
-    expanded one at 0.95 still reaches about 6 % at 12-16 groups. The
-    defaults (expanded, level 0.97, with ``register_block(min_groups=8)``)
-    keep the boundary-null rate at or below a registered alpha of 0.05 from 8
-    groups on in the tested cases; the feature-independent null publishes
-    well below alpha. Below about 8 groups no setting here is calibrated.
+    improvement equal to the margin, 20 000 blocks per cell, 3 slots per
+    group, discrete Brier aggregates): the plain percentile bound at level
+    0.95 over-rejects with few groups - 18 % at 4 groups, 15 % at 5, 8-12 %
+    at 6-16 and still 7-8 % at 20-30 when the outcome is common; the
+    expanded one at 0.95 reaches 5-6.5 % from 8 groups on. The defaults
+    (expanded, level 0.97, with ``register_block(min_groups=8)``) kept every
+    tested cell with 8-30 groups at or below 4.2 % for a registered alpha of
+    0.05 (7 % at 6 groups, 11 % at 5, 17 % at 4: not calibrated below 8);
+    the feature-independent end-to-end null published 1.3 % (CP 1.1-1.5 %)
+    of 10 000 candidates.
     """
 
     n_resamples: int = 1000
