@@ -1,0 +1,925 @@
+"""Endpoint reachability and sampled-path feasibility of proposed tip motions.
+
+The paper's third body relation (sec:interaction, paragraph "Expose full-arm
+feasibility"; fig:pipeline (c); no equation label): a valid
+endpoint does not certify the path to it. For every proposed path this module
+
+1. solves the final waypoint by damped least squares / Levenberg-Marquardt
+   from several seeds (the measured joints q0 first, then deterministic Halton
+   restarts) -> ``endpoint_reachable``;
+2. samples each segment (start -> waypoint 0 -> waypoint 1 ...) with positions
+   linear and orientations by slerp, at most ``max_translation`` m and
+   ``max_rotation`` rad apart, solves each sample from the previous sample's
+   joint solution, and checks convergence, joint limits, workspace, capsule
+   self-collision and joint-step continuity -> ``path_feasible`` and the first
+   failed stage (segment, sample, ``Stage``).
+
+Where the sequential solve fails (IK or joint limit) but a cold multi-seed
+solve of the same sample pose succeeds, the pose is reachable only on another
+IK branch: the failure is reported as ``Stage.DISCONTINUITY`` (a branch flip),
+like a converged sample whose joint step exceeds ``max_joint_step``.
+
+Joint limits are respected inside the solver by saturating each step (the
+step is scaled so q stays in [q_min + m, q_max - m]; joints pinned at a bound
+whose last step pushed outward are removed from the Jacobian), never by
+clamping a solution after the fact.
+
+Scene clearance is never measured here: ``scene_clearance_status`` is always
+``Status.UNKNOWN``. ``attachment_clearance_status`` is ``UNKNOWN`` unless the
+caller asserts ``attachment_known`` (the held tool, if any, is covered by the
+chain's capsules), and never reported clear for an invalid path.
+
+Everything is pure and jitted; ``check_paths_core`` is vmapped over paths and
+one compile serves every batch of the same padded shape. ``check_paths`` pads
+the batch to buckets (paths to a power of two, min 8; waypoints to a power of
+two) so that common calls do not recompile.
+
+Shapes: P paths, W waypoints, S = ``config.max_samples`` samples per segment,
+nq joints. Frames: every pose is in the base (= world) frame; the tip frame is
+the flange site composed with the attachment (R_flange_tip, p_flange_tip).
+Units m, rad; quaternions wxyz.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from knowbody_jax import geometry as geo
+from knowbody_jax import kinematics as kin
+from knowbody_jax._pytree import pytree_dataclass, static_field
+from knowbody_jax.status import Status, describe
+
+HIGHEST = jax.lax.Precision.HIGHEST
+
+
+class Stage(enum.IntEnum):
+    """First failed stage of a path (``NONE`` = feasible)."""
+
+    NONE = 0
+    IK = 1
+    JOINT_LIMIT = 2
+    WORKSPACE = 3
+    SELF_COLLISION = 4
+    DISCONTINUITY = 5
+    INVALID_INPUT = 6
+
+
+class Reason(enum.IntEnum):
+    """Per-path reason code. 1-2 accompany a SUPPORTED verdict; >= 3 INVALID."""
+
+    OK = 0
+    PATH_INFEASIBLE = 1
+    ENDPOINT_UNREACHABLE = 2
+    NONFINITE_INPUT = 3
+    NON_UNIT_QUATERNION = 4
+    EMPTY_MASK = 5
+    TOO_MANY_SAMPLES = 6
+    BAD_ATTACHMENT = 7
+    START_OUT_OF_LIMITS = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class FeasibilityConfig:
+    """Static settings (hashable; a jit static argument).
+
+    max_translation (m) / max_rotation (rad): spacing of path samples.
+    max_samples: samples per segment cap S (static padding); a segment that
+      needs more is reported invalid (``TOO_MANY_SAMPLES``), never
+      under-sampled.
+    tol_pos (m) / tol_rot (rad): IK convergence tolerances.
+    ik_iterations: LM iterations per seed of a cold (endpoint) solve.
+    path_iterations: LM iterations per path sample (warm-started).
+    damping: LM damping floor lambda_0; the damping is lambda_0 + |e|^2 / 2
+      (error-scaled, Sugihara's choice), so far seeds take cautious steps.
+    max_iteration_step (rad): trust region, max |dq| of one LM iteration.
+    n_seeds: cold-solve seeds (q0 + n_seeds - 1 Halton restarts).
+    max_joint_step (rad): continuity bound on max |dq| between samples.
+    workspace_lo / workspace_hi (m): box the tip position must stay in.
+    collision_margin (m): smallest allowed capsule surface distance.
+    joint_limit_margin (rad): the solver keeps q in [q_min + m, q_max - m].
+    quat_tol: allowed | |quat| - 1 | of an input quaternion.
+    classify_flips: run a cold solve at the first failed sample to tell a
+      branch flip (DISCONTINUITY) from an unreachable pose.
+    site: chain site the attachment is relative to.
+    """
+
+    max_translation: float = 0.02
+    max_rotation: float = 0.1
+    max_samples: int = 32
+    tol_pos: float = 1e-3
+    tol_rot: float = 1e-2
+    ik_iterations: int = 32
+    path_iterations: int = 4
+    damping: float = 1e-4
+    max_iteration_step: float = 0.5
+    n_seeds: int = 8
+    max_joint_step: float = 0.3
+    workspace_lo: tuple = (-1.0, -1.0, 0.0)
+    workspace_hi: tuple = (1.0, 1.0, 1.3)
+    collision_margin: float = 0.01
+    joint_limit_margin: float = 0.02
+    quat_tol: float = 1e-3
+    classify_flips: bool = True
+    site: str = "flange"
+
+    def __post_init__(self):
+        for name in ("max_translation", "max_rotation", "tol_pos", "tol_rot", "damping",
+                     "max_iteration_step", "max_joint_step", "quat_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"FeasibilityConfig.{name} must be a finite positive number, got {v!r}")
+        for name in ("max_samples", "ik_iterations", "path_iterations", "n_seeds"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"FeasibilityConfig.{name} must be an int >= 1, got {v!r}")
+        for name in ("workspace_lo", "workspace_hi"):
+            v = getattr(self, name)
+            if not (isinstance(v, tuple) and len(v) == 3 and all(isinstance(x, (int, float)) for x in v)):
+                raise ValueError(f"FeasibilityConfig.{name} must be a tuple of 3 numbers, got {v!r}")
+        if not all(a < b for a, b in zip(self.workspace_lo, self.workspace_hi)):
+            raise ValueError("FeasibilityConfig.workspace_lo must be below workspace_hi on every axis")
+        if self.joint_limit_margin < 0 or self.collision_margin < -1:
+            raise ValueError("joint_limit_margin must be >= 0")
+
+
+@pytree_dataclass
+class FeasibilityResult:
+    """Per-path verdicts (leading axis P; unbatched functions drop it).
+
+    status, reason (P,) int32: ``Status`` and ``Reason``; INVALID paths carry
+      no verdict (both booleans False, stage INVALID_INPUT).
+    endpoint_reachable, path_feasible (P,) bool.
+    stage (P,) int32 ``Stage``; fail_segment, fail_sample (P,) int32: first
+      failed segment (0 = start -> waypoint 0) and sample within it (0-based;
+      sample s sits at t = (s + 1) / n); -1 where none. For invalid input
+      fail_segment is the offending waypoint where one is identifiable.
+    q_path (P, W*S, nq): joint solution of every sample; path_mask (P, W*S):
+      samples actually checked (valid, up to and including the first failure).
+    n_samples (P,) int32: samples the path needs.
+    q_end (P, nq), end_pos_err (P,) m, end_rot_err (P,) rad: best cold
+      endpoint solution (the tracked path's last sample where that is valid).
+    worst_pos_err, worst_rot_err (P,): largest residual over checked samples.
+    min_collision_distance (P,) m: smallest capsule distance over checked
+      samples; max_joint_step (P,) rad: largest |dq| between samples. These
+      four (and end_*_err) are NaN for an invalid path, never a number.
+    scene_clearance_status, attachment_clearance_status (P,) int32 ``Status``.
+    """
+
+    status: jax.Array
+    reason: jax.Array
+    endpoint_reachable: jax.Array
+    path_feasible: jax.Array
+    stage: jax.Array
+    fail_segment: jax.Array
+    fail_sample: jax.Array
+    q_path: jax.Array
+    path_mask: jax.Array
+    n_samples: jax.Array
+    q_end: jax.Array
+    end_pos_err: jax.Array
+    end_rot_err: jax.Array
+    worst_pos_err: jax.Array
+    worst_rot_err: jax.Array
+    min_collision_distance: jax.Array
+    max_joint_step: jax.Array
+    scene_clearance_status: jax.Array
+    attachment_clearance_status: jax.Array
+
+    def explain(self, i: int | None = None) -> list[dict] | dict:
+        """Words for path ``i`` (or all paths): status, reason, stage."""
+        if i is None:
+            return [self.explain(k) for k in range(int(np.asarray(self.status).shape[0]))]
+        g = lambda x: np.asarray(x)[i]  # noqa: E731
+        return {
+            "status": Status(int(g(self.status))).word,
+            "reason": describe(Reason, g(self.reason)),
+            "endpoint_reachable": bool(g(self.endpoint_reachable)),
+            "path_feasible": bool(g(self.path_feasible)),
+            "stage": describe(Stage, g(self.stage)),
+            "fail_segment": int(g(self.fail_segment)),
+            "fail_sample": int(g(self.fail_sample)),
+            "scene_clearance": Status(int(g(self.scene_clearance_status))).word,
+            "attachment_clearance": Status(int(g(self.attachment_clearance_status))).word,
+        }
+
+
+# ------------------------------------------------------------ arm kinematics
+def tip_pose(chain: kin.Chain, q, R_flange_tip, p_flange_tip, site: str = "flange"):
+    """Tip pose (R (3,3), p (3,)) in the base frame: site pose composed with
+    the attachment (R_flange_tip (3,3), p_flange_tip (3,)). Reference
+    implementation through ``kinematics.fk_site``."""
+    R_f, p_f = kin.fk_site(chain, q, site)
+    return (jnp.matmul(R_f, R_flange_tip, precision=HIGHEST),
+            p_f + jnp.matmul(R_f, p_flange_tip, precision=HIGHEST))
+
+
+def _mm(A, B):
+    return jnp.matmul(A, B, precision=HIGHEST)
+
+
+def _mv(A, x):
+    return jnp.matmul(A, x, precision=HIGHEST)
+
+
+@pytree_dataclass
+class Arm:
+    """The chain C with the attachment folded in, in joint frames: what the
+    solver's inner loop needs, built once per call (``arm_from_chain``).
+
+    Frame 0 is the world; frame f >= 1 is the f-th jointed body after its
+    joint rotation. Leaves: R_loc (nj, 3, 3), p_loc (nj, 3): pose of jointed
+    body f before its joint, in its parent frame; axis, anchor (nj, 3): joint
+    axis and anchor in that body; R_tip (3, 3), p_tip (3,): tip (site composed
+    with the attachment) in frame ``tip_frame``; cap_c0, cap_c1 (nc, 3):
+    capsule segments in frame ``cap_frame``; cap_radius (nc,); q_min, q_max.
+    Static: parent_frame, q_index (joint of each frame), tip_frame,
+    tip_ancestors (frames whose joints move the tip), cap_frame, pair_i, pair_j.
+    """
+
+    R_loc: jax.Array
+    p_loc: jax.Array
+    axis: jax.Array
+    anchor: jax.Array
+    R_tip: jax.Array
+    p_tip: jax.Array
+    cap_c0: jax.Array
+    cap_c1: jax.Array
+    cap_radius: jax.Array
+    q_min: jax.Array
+    q_max: jax.Array
+    parent_frame: tuple = static_field()
+    q_index: tuple = static_field()
+    tip_frame: int = static_field()
+    tip_ancestors: tuple = static_field()
+    cap_frame: tuple = static_field()
+    pair_i: tuple = static_field()
+    pair_j: tuple = static_field()
+
+    @property
+    def nq(self) -> int:
+        return len(self.q_index)
+
+
+def arm_from_chain(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flange") -> Arm:
+    """Fold fixed bodies, the site and the attachment into per-joint frames."""
+    dt = chain.dtype
+    eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
+    frame_of, fixed = [], []  # per body: frame index, pose in that frame
+    parent_frame, q_index, R_loc, p_loc, axis, anchor = [], [], [], [], [], []
+    for k, par in enumerate(chain.body_parent):
+        Rl, pl = geo.quat_to_mat(chain.body_quat[k]), chain.body_pos[k]
+        if par < 0:
+            fp, Rp, pp = 0, eye, zero
+        else:
+            fp, (Rp, pp) = frame_of[par], fixed[par]
+        Rk, pk = _mm(Rp, Rl), pp + _mv(Rp, pl)
+        if chain.body_q[k] >= 0:
+            parent_frame.append(fp)
+            q_index.append(chain.body_q[k])
+            R_loc.append(Rk)
+            p_loc.append(pk)
+            axis.append(chain.jnt_axis[k])
+            anchor.append(chain.jnt_pos[k])
+            frame_of.append(len(q_index))
+            fixed.append((eye, zero))
+        else:
+            frame_of.append(fp)
+            fixed.append((Rk, pk))
+    s = chain.site_index(site)
+    b = chain.site_body[s]
+    Rb, pb = fixed[b]
+    R_site, p_site = _mm(Rb, geo.quat_to_mat(chain.site_quat[s])), pb + _mv(Rb, chain.site_pos[s])
+    tip_frame = frame_of[b]
+    anc, f = [], tip_frame
+    while f > 0:
+        anc.append(f)
+        f = parent_frame[f - 1]
+    caps_f = tuple(frame_of[cb] for cb in chain.cap_body)
+    c0 = jnp.stack([fixed[cb][1] + _mv(fixed[cb][0], chain.cap_p0[i]) for i, cb in enumerate(chain.cap_body)])
+    c1 = jnp.stack([fixed[cb][1] + _mv(fixed[cb][0], chain.cap_p1[i]) for i, cb in enumerate(chain.cap_body)])
+    return Arm(
+        R_loc=jnp.stack(R_loc), p_loc=jnp.stack(p_loc), axis=jnp.stack(axis), anchor=jnp.stack(anchor),
+        R_tip=_mm(R_site, R_flange_tip), p_tip=p_site + _mv(R_site, p_flange_tip),
+        cap_c0=c0, cap_c1=c1, cap_radius=chain.cap_radius, q_min=chain.q_min, q_max=chain.q_max,
+        parent_frame=tuple(parent_frame), q_index=tuple(q_index), tip_frame=tip_frame,
+        tip_ancestors=tuple(sorted(anc)), cap_frame=caps_f, pair_i=chain.pair_i, pair_j=chain.pair_j,
+    )
+
+
+def _rodrigues(a, c, s):
+    C = 1.0 - c
+    x, y, z = a[0], a[1], a[2]
+    return jnp.stack([
+        jnp.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s]),
+        jnp.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s]),
+        jnp.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C]),
+    ])
+
+
+def _frames(arm: Arm, q):
+    """World poses of all frames, (nf, 3, 3) and (nf, 3), plus the world joint
+    axes z (nj, 3) and anchors o (nj, 3)."""
+    dt = q.dtype
+    Rs, ps, zs, os_ = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dt)], [], []
+    cq, sq = jnp.cos(q), jnp.sin(q)
+    for f in range(arm.nq):
+        pf, qi = arm.parent_frame[f], arm.q_index[f]
+        R_pre = _mm(Rs[pf], arm.R_loc[f])
+        p_pre = ps[pf] + _mv(Rs[pf], arm.p_loc[f])
+        Rj = _rodrigues(arm.axis[f], cq[qi], sq[qi])
+        o = p_pre + _mv(R_pre, arm.anchor[f])
+        Rs.append(_mm(R_pre, Rj))
+        ps.append(o - _mv(Rs[-1], arm.anchor[f]))
+        zs.append(_mv(R_pre, arm.axis[f]))
+        os_.append(o)
+    return jnp.stack(Rs), jnp.stack(ps), zs, os_
+
+
+def arm_tip(arm: Arm, q):
+    """Tip pose (R (3,3), p (3,)) from the arm frames."""
+    Rs, ps, _, _ = _frames(arm, q)
+    return _mm(Rs[arm.tip_frame], arm.R_tip), ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
+
+
+def arm_tip_jacobian(arm: Arm, q):
+    """Tip pose and geometric Jacobian (6, nq), rows linear then angular, world
+    frame (the ``kinematics.site_jacobian`` convention, composed with the
+    attachment: column = [z x (p_tip - o); z])."""
+    Rs, ps, zs, os_ = _frames(arm, q)
+    R = _mm(Rs[arm.tip_frame], arm.R_tip)
+    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
+    zero = jnp.zeros(6, q.dtype)
+    cols = [zero] * arm.nq
+    for f in arm.tip_ancestors:
+        z, o = zs[f - 1], os_[f - 1]
+        cols[arm.q_index[f - 1]] = jnp.concatenate([jnp.cross(z, p - o), z])
+    return R, p, jnp.stack(cols, axis=1)
+
+
+def arm_collision_distances(arm: Arm, q, Rs=None, ps=None):
+    """Signed capsule surface distances (npairs,) of the checked pairs."""
+    if Rs is None:
+        Rs, ps, _, _ = _frames(arm, q)
+    idx = np.asarray(arm.cap_frame, dtype=np.int32)
+    w0 = ps[idx] + jnp.einsum("cij,cj->ci", Rs[idx], arm.cap_c0, precision=HIGHEST)
+    w1 = ps[idx] + jnp.einsum("cij,cj->ci", Rs[idx], arm.cap_c1, precision=HIGHEST)
+    i = np.asarray(arm.pair_i, dtype=np.int32)
+    j = np.asarray(arm.pair_j, dtype=np.int32)
+    d = jax.vmap(kin.segment_distance)(w0[i], w1[i], w0[j], w1[j])
+    return d - arm.cap_radius[i] - arm.cap_radius[j]
+
+
+def _tip_and_distance(arm: Arm, q):
+    """Tip pose and smallest capsule distance from one frame pass."""
+    Rs, ps, _, _ = _frames(arm, q)
+    R = _mm(Rs[arm.tip_frame], arm.R_tip)
+    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
+    return R, p, jnp.min(arm_collision_distances(arm, q, Rs, ps))
+
+
+def _pose_error(R_t, p_t, R, p):
+    """6D error (position, world-frame rotation vector so3_log(R_t R^T))."""
+    e_r = geo.so3_log(jnp.matmul(R_t, R.T, precision=HIGHEST))
+    return jnp.concatenate([p_t - p, e_r])
+
+
+def _spd_solve(A, b):
+    """Solve A x = b for a small SPD A (n, n) by an unrolled Cholesky
+    factorisation: elementwise ops only, so it vectorises under vmap on CPU
+    and GPU (small batched LAPACK calls are slow on both)."""
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    inv = [None] * n
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        d = jnp.sqrt(jnp.maximum(s, jnp.finfo(A.dtype).tiny))
+        L[j][j], inv[j] = d, 1.0 / d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i][j] = s * inv[j]
+    y = [None] * n
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y[i] = s * inv[i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k][i] * x[k]
+        x[i] = s * inv[i]
+    return jnp.stack(x)
+
+
+def _bound_eps(dtype) -> float:
+    return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+
+
+def _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg: FeasibilityConfig):
+    """One saturated LM step. Returns (q_new, outward_new).
+
+    Joints at a bound whose previous step pushed outward are pinned (their
+    Jacobian column removed); the step is capped to ``max_iteration_step``
+    and then scaled by the largest alpha in [0, 1] keeping q in [lo, hi].
+    """
+    eps = _bound_eps(q.dtype)
+    e = _pose_error(R_t, p_t, R, p)
+    g = jnp.matmul(J.T, e, precision=HIGHEST)  # steepest-descent direction
+    pinned = outward
+    Jm = jnp.where(pinned[None, :], jnp.zeros_like(J), J)
+    lam = cfg.damping + 0.5 * jnp.sum(e * e)
+    A = jnp.matmul(Jm, Jm.T, precision=HIGHEST) + lam * jnp.eye(6, dtype=q.dtype)
+    dq = jnp.matmul(Jm.T, _spd_solve(A, e), precision=HIGHEST)
+    big = jnp.max(jnp.abs(dq))
+    dq = dq * jnp.minimum(1.0, cfg.max_iteration_step / jnp.maximum(big, 1e-30))
+    # saturation: largest alpha in [0, 1] with lo <= q + alpha dq <= hi
+    room = jnp.where(dq > 0, hi - q, lo - q)
+    moving = jnp.abs(dq) > 0
+    ratio = jnp.where(moving, room / jnp.where(moving, dq, jnp.ones_like(dq)), jnp.full_like(dq, jnp.inf))
+    alpha = jnp.clip(jnp.min(ratio), 0.0, 1.0)
+    # the clip only absorbs the rounding of q + alpha dq (alpha already saturates)
+    q_new = jnp.clip(q + alpha * dq, lo, hi)
+    # pin for the next step: at a bound and pushing out (by this step, or,
+    # for a pinned joint, by the descent direction)
+    at_hi, at_lo = q_new >= hi - eps, q_new <= lo + eps
+    out_hi = (dq > 0) | (pinned & (g > 0))
+    out_lo = (dq < 0) | (pinned & (g < 0))
+    return q_new, (at_hi & out_hi) | (at_lo & out_lo)
+
+
+def _lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg: FeasibilityConfig):
+    """``iters`` saturated LM iterations from q_init (kinematics evaluated at
+    the top of each iteration, so the loop body holds one copy); returns q."""
+
+    def body(_, c):
+        q, outward = c
+        R, p, J = arm_tip_jacobian(arm, q)
+        return _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg)
+
+    q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)))
+    return q
+
+
+def _residual(R_t, p_t, R, p):
+    return geo.safe_norm(p_t - p), geo.rotation_angle(R, R_t)
+
+
+def halton(n: int, dim: int) -> np.ndarray:
+    """First ``n`` points (index 1..n) of the Halton sequence in [0, 1)^dim
+    (radical inverse in the first ``dim`` primes); deterministic."""
+    primes, c = [], 2
+    while len(primes) < dim:
+        if all(c % p for p in primes):
+            primes.append(c)
+        c += 1
+    out = np.zeros((n, dim))
+    for d, b in enumerate(primes):
+        for i in range(n):
+            f, r, k = 1.0, 0.0, i + 1
+            while k > 0:
+                f /= b
+                r += f * (k % b)
+                k //= b
+            out[i, d] = r
+    return out
+
+
+def _seeds(q0, lo, hi, n_seeds: int):
+    """(n_seeds, nq): q0 (saturated into [lo, hi]) then Halton restarts."""
+    h = jnp.asarray(halton(n_seeds - 1, q0.shape[0]), q0.dtype).reshape(n_seeds - 1, q0.shape[0])
+    rest = lo[None, :] + h * (hi - lo)[None, :]
+    return jnp.concatenate([jnp.clip(q0, lo, hi)[None, :], rest], axis=0)
+
+
+def _sample_checks(arm: Arm, q, R_t, p_t, lo, hi, cfg):
+    """Checks at a solved sample: (converged, at_bound, in_limits, in_ws,
+    min capsule distance, pos_err, rot_err)."""
+    eps = _bound_eps(q.dtype)
+    R, p, dist = _tip_and_distance(arm, q)
+    pe, re = _residual(R_t, p_t, R, p)
+    conv = (pe <= cfg.tol_pos) & (re <= cfg.tol_rot)
+    at_bound = jnp.any((q >= hi - 10 * eps) | (q <= lo + 10 * eps))
+    in_lim = jnp.all((q >= lo - 10 * eps) & (q <= hi + 10 * eps))
+    wlo = jnp.asarray(cfg.workspace_lo, q.dtype)
+    whi = jnp.asarray(cfg.workspace_hi, q.dtype)
+    in_ws = jnp.all((p >= wlo) & (p <= whi))
+    return conv, at_bound, in_lim, in_ws, dist, pe, re
+
+
+def cold_solve(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+    """Multi-seed IK of one tip target (R_t (3,3), p_t (3,)).
+
+    Seeds: q0 first, then Halton restarts; each runs ``ik_iterations`` LM
+    iterations; a seed is valid when converged, inside the margin limits, in
+    the workspace and collision-free (>= collision_margin). Returns (valid,
+    q (nq,), pos_err, rot_err) of the best seed: valid ones first, then the
+    smallest normalised residual max(pos/tol_pos, rot/tol_rot).
+    """
+    m = cfg.joint_limit_margin
+    lo, hi = arm.q_min + m, arm.q_max - m
+    seeds = _seeds(q0, lo, hi, cfg.n_seeds)
+
+    def one(qs):
+        q = _lm_iterations(arm, qs, R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
+        conv, _, in_lim, in_ws, dist, pe, re = _sample_checks(arm, q, R_t, p_t, lo, hi, cfg)
+        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
+        return ok, q, pe, re
+
+    ok, q, pe, re = jax.vmap(one)(seeds)
+    score = jnp.maximum(pe / cfg.tol_pos, re / cfg.tol_rot)
+    score = jnp.where(jnp.isfinite(score), score, jnp.full_like(score, jnp.inf))
+    score = jnp.where(ok, score, score + jnp.asarray(1e6, score.dtype))
+    k = jnp.argmin(score)
+    return ok[k], q[k], pe[k], re[k]
+
+
+# --------------------------------------------------------------- path inputs
+def _quat_angle(qa, qb):
+    """Shortest-arc angle (rad) between unit quaternions: 2 atan2(|v|, |w|) of
+    conj(qa) qb."""
+    d = geo.quat_mul(geo.quat_conj(qa), qb)
+    return 2.0 * jnp.arctan2(geo.safe_norm(d[1:]), jnp.abs(d[0]))
+
+
+def _path_samples(p_start, quat_start, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """Sample targets of one path.
+
+    Segment w runs from the last valid waypoint before w (or the start) to
+    waypoint w; it needs n_w = ceil(max(dist / max_translation, angle /
+    max_rotation)) samples (>= 1; 0 for a masked waypoint), at t = (s+1)/n_w.
+    Returns p (W*S, 3), quat (W*S, 4), valid (W*S,), n (W,).
+    """
+    W, S = p_wp.shape[0], cfg.max_samples
+    idx = jnp.arange(W)
+    last = jax.lax.cummax(jnp.where(mask, idx, -1))
+    prev = jnp.concatenate([jnp.full((1,), -1, last.dtype), last[:-1]])
+    has_prev = prev >= 0
+    pc = jnp.clip(prev, 0, W - 1)
+    p_a = jnp.where(has_prev[:, None], p_wp[pc], p_start[None, :])
+    q_a = jnp.where(has_prev[:, None], quat_wp[pc], quat_start[None, :])
+    dist = geo.safe_norm(p_wp - p_a)
+    ang = jax.vmap(_quat_angle)(q_a, quat_wp)
+    need = jnp.maximum(dist / cfg.max_translation, ang / cfg.max_rotation)
+    # a few ulps of slack so that an exact multiple is not rounded up
+    n = jnp.maximum(jnp.ceil(need * (1.0 - 1e-6)), 1.0)
+    n = jnp.where(mask, n, jnp.zeros_like(n))
+    n_cap = jnp.minimum(n, float(S))
+    s = jnp.arange(S, dtype=p_wp.dtype)
+    t = jnp.clip((s[None, :] + 1.0) / jnp.maximum(n_cap, 1.0)[:, None], 0.0, 1.0)  # (W, S)
+    valid = s[None, :] < n_cap[:, None]
+    p = p_a[:, None, :] + t[:, :, None] * (p_wp - p_a)[:, None, :]
+    slerp_w = jax.vmap(jax.vmap(geo.slerp, in_axes=(None, None, 0)), in_axes=(0, 0, 0))
+    qs = slerp_w(q_a, quat_wp, t)
+    return p.reshape(W * S, 3), qs.reshape(W * S, 4), valid.reshape(W * S), n
+
+
+# ------------------------------------------------------------------ the core
+_TRACES = {"check_path": 0}
+
+
+def trace_count() -> int:
+    """How many times the path core has been traced (compiled) in this process."""
+    return _TRACES["check_path"]
+
+
+def _check_shapes(chain, q0, R_ft, p_ft, p_wp, quat_wp, mask, batched: bool):
+    nq = chain.nq
+    lead = ("P",) if batched else ()
+    W = p_wp.shape[-2] if p_wp.ndim >= 2 else None
+    want = {
+        "p_base": (p_wp, (*lead, "W", 3)),
+        "quat_base": (quat_wp, (*lead, "W", 4)),
+        "mask": (mask, (*lead, "W")),
+        "R_flange_tip": (R_ft, (3, 3)),
+        "p_flange_tip": (p_ft, (3,)),
+    }
+    dims = {}
+    for name, (x, shape) in want.items():
+        ok = x.ndim == len(shape)
+        if ok:
+            for d, s in zip(x.shape, shape):
+                if isinstance(s, str):
+                    ok &= dims.setdefault(s, d) == d
+                else:
+                    ok &= d == s
+        if not ok:
+            raise ValueError(
+                f"{name} must have shape {tuple(shape)} (P paths, W waypoints), got {tuple(x.shape)}"
+                + (f"; W = {W}" if W is not None else "")
+            )
+    q_ok = q0.shape == (nq,) or (batched and q0.shape == (dims.get("P", -1), nq))
+    if not q_ok:
+        exp = f"({nq},) or (P, {nq})" if batched else f"({nq},)"
+        raise ValueError(f"q0 must have shape {exp} for joints {chain.joint_names}, got {tuple(q0.shape)}")
+    if dims.get("W", 1) < 1:
+        raise ValueError("paths need at least one waypoint slot (W >= 1)")
+
+
+def _attachment_ok(R_ft, p_ft):
+    """Finite, orthonormal, right-handed attachment rotation."""
+    eye = jnp.eye(3, dtype=R_ft.dtype)
+    fin = jnp.all(jnp.isfinite(R_ft)) & jnp.all(jnp.isfinite(p_ft))
+    R_s = jnp.where(fin, R_ft, eye)
+    orth = jnp.max(jnp.abs(_mm(R_s.T, R_s) - eye)) <= 1e-3
+    return fin, fin & orth & (jnp.linalg.det(R_s) > 0)
+
+
+def _check_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """One path; see ``check_path`` for the contract (arm built by the caller
+    from the sanitised attachment; att_fin / att_ok flag the raw one)."""
+    dt = arm.R_loc.dtype
+    nq, W, S = arm.nq, p_wp.shape[0], cfg.max_samples
+    m = cfg.joint_limit_margin
+    lo, hi = arm.q_min + m, arm.q_max - m
+
+    # ---- input validity (no exceptions: codes)
+    fin_wp = jnp.all(jnp.isfinite(p_wp), axis=-1) & jnp.all(jnp.isfinite(quat_wp), axis=-1)
+    qn = geo.safe_norm(jnp.where(jnp.isfinite(quat_wp), quat_wp, jnp.zeros_like(quat_wp)))
+    unit_wp = jnp.abs(qn - 1.0) <= cfg.quat_tol
+    bad_fin_wp = mask & ~fin_wp
+    bad_unit_wp = mask & fin_wp & ~unit_wp
+    fin_q0 = jnp.all(jnp.isfinite(q0))
+    q0_in = jnp.all((q0 >= arm.q_min - 1e-4) & (q0 <= arm.q_max + 1e-4))
+
+    # sanitised inputs so that invalid paths never poison the arithmetic
+    safe_mask = mask & fin_wp & unit_wp
+    p_wp_s = jnp.where(fin_wp[:, None], p_wp, jnp.zeros_like(p_wp))
+    quat_id = jnp.zeros_like(quat_wp).at[:, 0].set(1.0)
+    quat_wp_s = jnp.where((fin_wp & unit_wp)[:, None], quat_wp / jnp.maximum(qn, 1e-12)[:, None], quat_id)
+    q0_s = jnp.where(fin_q0, q0, 0.5 * (lo + hi))
+
+    R0, p0 = arm_tip(arm, q0_s)
+    quat0 = geo.mat_to_quat(R0)
+    p_s, quat_s, valid, n_seg = _path_samples(p0, quat0, p_wp_s, quat_wp_s, safe_mask, cfg)
+    too_many = safe_mask & (n_seg > S)
+    R_s = jax.vmap(geo.quat_to_mat)(quat_s)
+
+    widx = jnp.arange(W, dtype=jnp.int32)
+    first_w = lambda b: jnp.min(jnp.where(b, widx, jnp.int32(W)))  # noqa: E731
+    any_valid = jnp.any(mask)
+    reason_invalid = jnp.int32(0)
+    conds = [
+        (~(fin_q0 & att_fin), Reason.NONFINITE_INPUT),
+        (jnp.any(bad_fin_wp), Reason.NONFINITE_INPUT),
+        (~any_valid, Reason.EMPTY_MASK),
+        (jnp.any(bad_unit_wp), Reason.NON_UNIT_QUATERNION),
+        (~att_ok, Reason.BAD_ATTACHMENT),
+        (~q0_in, Reason.START_OUT_OF_LIMITS),
+        (jnp.any(too_many), Reason.TOO_MANY_SAMPLES),
+    ]
+    for cond, code in reversed(conds):
+        reason_invalid = jnp.where(cond, jnp.int32(code), reason_invalid)
+    invalid = reason_invalid != 0
+    bad_w = jnp.where(
+        (reason_invalid == Reason.NONFINITE_INPUT) & jnp.any(bad_fin_wp), first_w(bad_fin_wp),
+        jnp.where(reason_invalid == Reason.NON_UNIT_QUATERNION, first_w(bad_unit_wp),
+                  jnp.where(reason_invalid == Reason.TOO_MANY_SAMPLES, first_w(too_many), jnp.int32(W))))
+    bad_w = jnp.where(bad_w < W, bad_w, jnp.int32(-1))
+
+    # ---- sequential path solve (scan over W*S samples)
+    q_start = jnp.clip(q0_s, lo, hi)
+
+    def step(carry, x):
+        q, q_prev = carry
+        R_t, p_t, v = x
+        qn_ = _lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg)
+        conv, at_bound, in_lim, in_ws, dist, pe, re = _sample_checks(arm, qn_, R_t, p_t, lo, hi, cfg)
+        dq = jnp.max(jnp.abs(qn_ - q_prev))
+        code = jnp.where(
+            ~conv,
+            jnp.where(at_bound, jnp.int32(Stage.JOINT_LIMIT), jnp.int32(Stage.IK)),
+            jnp.where(~in_lim, jnp.int32(Stage.JOINT_LIMIT),
+            jnp.where(~in_ws, jnp.int32(Stage.WORKSPACE),
+            jnp.where(dist < cfg.collision_margin, jnp.int32(Stage.SELF_COLLISION),
+            jnp.where(dq > cfg.max_joint_step, jnp.int32(Stage.DISCONTINUITY), jnp.int32(Stage.NONE))))))
+        code = jnp.where(v, code, jnp.int32(Stage.NONE))
+        q_keep = jnp.where(v, qn_, q)
+        return (q_keep, jnp.where(v, qn_, q_prev)), (qn_, code, pe, re, dist, dq)
+
+    _, (q_path, codes, pes, res, dists, dqs) = jax.lax.scan(step, (q_start, q0_s), (R_s, p_s, valid))
+
+    L = W * S
+    kidx = jnp.arange(L, dtype=jnp.int32)
+    failed = valid & (codes != Stage.NONE)
+    any_fail = jnp.any(failed)
+    k_fail = jnp.min(jnp.where(failed, kidx, jnp.int32(L)))
+    k_c = jnp.clip(k_fail, 0, L - 1)
+    stage = jnp.where(any_fail, codes[k_c], jnp.int32(Stage.NONE))
+    checked = valid & (kidx <= k_fail)
+
+    # ---- cold solves: endpoint, and the first failed sample (branch flips)
+    k_end = jnp.max(jnp.where(valid, kidx, jnp.int32(-1)))
+    k_end = jnp.clip(k_end, 0, L - 1)
+    if cfg.classify_flips:
+        tgt_R = jnp.stack([R_s[k_end], R_s[k_c]])
+        tgt_p = jnp.stack([p_s[k_end], p_s[k_c]])
+    else:
+        tgt_R, tgt_p = R_s[k_end][None], p_s[k_end][None]
+    ok_c, q_c, pe_c, re_c = jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None))(arm, q0_s, tgt_R, tgt_p, cfg)
+    if cfg.classify_flips:
+        flip = ok_c[1] & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
+        stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
+
+    path_ok = ~invalid & ~any_fail
+    # the tracked path's last sample is itself a valid endpoint solution
+    use_path = path_ok
+    q_end = jnp.where(use_path, q_path[k_end], q_c[0])
+    end_pe = jnp.where(use_path, pes[k_end], pe_c[0])
+    end_re = jnp.where(use_path, res[k_end], re_c[0])
+    endpoint_ok = ~invalid & (ok_c[0] | path_ok)
+
+    chk = checked & ~invalid
+    f_seg = jnp.where(any_fail, k_fail // S, jnp.int32(-1))
+    f_smp = jnp.where(any_fail, k_fail % S, jnp.int32(-1))
+    neg = jnp.asarray(-jnp.inf, dt)
+    nan = jnp.asarray(jnp.nan, dt)
+    none_checked = invalid | ~jnp.any(chk)
+    reason_ok = jnp.where(~endpoint_ok, jnp.int32(Reason.ENDPOINT_UNREACHABLE),
+                          jnp.where(~path_ok, jnp.int32(Reason.PATH_INFEASIBLE), jnp.int32(Reason.OK)))
+    status = jnp.where(invalid, jnp.int32(Status.INVALID), jnp.int32(Status.SUPPORTED))
+    unknown = jnp.int32(Status.UNKNOWN)
+    att_status = jnp.where(invalid, jnp.int32(Status.INVALID),
+                           jnp.where(attachment_known & path_ok, jnp.int32(Status.SUPPORTED), unknown))
+    n_total = jnp.sum(jnp.where(safe_mask, n_seg, jnp.zeros_like(n_seg))).astype(jnp.int32)
+    return FeasibilityResult(
+        status=status,
+        reason=jnp.where(invalid, reason_invalid, reason_ok),
+        endpoint_reachable=endpoint_ok,
+        path_feasible=path_ok,
+        stage=jnp.where(invalid, jnp.int32(Stage.INVALID_INPUT), stage),
+        fail_segment=jnp.where(invalid, bad_w, f_seg),
+        fail_sample=jnp.where(invalid, jnp.int32(-1), f_smp),
+        q_path=q_path,
+        path_mask=chk,
+        n_samples=n_total,
+        q_end=q_end,
+        end_pos_err=jnp.where(invalid, nan, end_pe),
+        end_rot_err=jnp.where(invalid, nan, end_re),
+        worst_pos_err=jnp.where(none_checked, nan, jnp.max(jnp.where(chk, pes, neg))),
+        worst_rot_err=jnp.where(none_checked, nan, jnp.max(jnp.where(chk, res, neg))),
+        min_collision_distance=jnp.where(none_checked, nan, jnp.min(jnp.where(chk, dists, -neg))),
+        max_joint_step=jnp.where(none_checked, nan, jnp.max(jnp.where(chk, dqs, neg))),
+        scene_clearance_status=jnp.where(invalid, jnp.int32(Status.INVALID), unknown),
+        attachment_clearance_status=att_status,
+    )
+
+
+def _prepare(chain, q0, R_ft, p_ft, attachment_known, p_wp, quat_wp, mask, batched):
+    dt = chain.dtype
+    q0, R_ft, p_ft = (jnp.asarray(x, dt) for x in (q0, R_ft, p_ft))
+    p_wp, quat_wp = jnp.asarray(p_wp, dt), jnp.asarray(quat_wp, dt)
+    mask = jnp.asarray(mask, bool)
+    _check_shapes(chain, q0, R_ft, p_ft, p_wp, quat_wp, mask, batched)
+    return q0, R_ft, p_ft, jnp.asarray(attachment_known, bool), p_wp, quat_wp, mask
+
+
+def _arm_and_attachment(chain, R_ft, p_ft, site):
+    att_fin, att_ok = _attachment_ok(R_ft, p_ft)
+    R_s = jnp.where(att_ok, R_ft, jnp.eye(3, dtype=R_ft.dtype))
+    p_s = jnp.where(att_ok, p_ft, jnp.zeros_like(p_ft))
+    return arm_from_chain(chain, R_s, p_s, site), att_fin, att_ok
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def check_paths_core(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_known,
+                     p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+    """Jitted, vmapped path feasibility (sec:interaction, "Expose full-arm
+    feasibility"; fig:pipeline (c)).
+
+    chain: the pinned chain C; q0 (nq,) or (P, nq) measured joints;
+    R_flange_tip (3, 3), p_flange_tip (3,): attachment (identity / zero when
+    none); attachment_known: bool scalar; p_base (P, W, 3) tip positions,
+    quat_base (P, W, 4) unit wxyz tip orientations, mask (P, W) valid
+    waypoints. One compile per (P, W, dtype, config). Wrong static shapes
+    raise ValueError at trace time; bad values give INVALID with a reason.
+    """
+    _TRACES["check_path"] += 1
+    q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
+        chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, True)
+    arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
+    q_axis = 0 if q0.ndim == 2 else None
+    f = jax.vmap(_check_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None))
+    return f(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_known,
+               p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+    """One path, unbatched: q0 (nq,), p_base (W, 3), quat_base (W, 4),
+    mask (W,); result fields without the leading P axis."""
+    q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
+        chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, False)
+    arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
+    return _check_one(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def solve_ik_batch(chain: kin.Chain, q0, R_t, p_t, R_flange_tip, p_flange_tip,
+                   config: FeasibilityConfig = FeasibilityConfig()):
+    """Cold multi-seed IK of a batch of tip targets: q0 (nq,) or (B, nq),
+    R_t (B, 3, 3), p_t (B, 3). Returns (valid (B,), q (B, nq), pos_err (B,),
+    rot_err (B,)); valid = converged, in limits, in workspace, collision-free."""
+    arm = arm_from_chain(chain, jnp.asarray(R_flange_tip, chain.dtype), jnp.asarray(p_flange_tip, chain.dtype),
+                         config.site)
+    q_axis = 0 if jnp.ndim(q0) == 2 else None
+    return jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None))(arm, q0, R_t, p_t, config)
+
+
+# ------------------------------------------------------------ Python entry
+def _next_pow2(n: int, lo: int = 1) -> int:
+    return max(lo, 1 << max(0, int(n) - 1).bit_length())
+
+
+def bucket_shape(P: int, W: int) -> tuple[int, int]:
+    """Padded (P, W): P to the next power of two (min 8), W to the next power
+    of two (min 1)."""
+    return _next_pow2(P, 8), _next_pow2(W, 1)
+
+
+def check_paths(chain: kin.Chain, q0, p_base, quat_base, mask=None, *, R_flange_tip=None,
+                p_flange_tip=None, attachment_known: bool = False,
+                config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+    """Check a batch of proposed tip paths; pads to bucketed shapes so that
+    common calls reuse one compile, and slices the result back.
+
+    q0 (nq,) or (P, nq); p_base (P, W, 3) or (W, 3); quat_base (P, W, 4) or
+    (W, 4); mask (P, W) / (W,) (default all valid). A single unbatched path
+    gives a result with P = 1. Shapes are validated here (ValueError naming
+    the expected shape) before any padding.
+    """
+    dt = chain.dtype
+    p_base = np.asarray(p_base, dtype=np.dtype(dt))
+    quat_base = np.asarray(quat_base, dtype=np.dtype(dt))
+    if p_base.ndim == 2:
+        p_base = p_base[None]
+    if quat_base.ndim == 2:
+        quat_base = quat_base[None]
+    if mask is None:
+        mask = np.ones(p_base.shape[:2], bool)
+    mask = np.asarray(mask, bool)
+    if mask.ndim == 1:
+        mask = mask[None]
+    q0 = np.asarray(q0, dtype=np.dtype(dt))
+    R_ft = np.eye(3, dtype=np.dtype(dt)) if R_flange_tip is None else np.asarray(R_flange_tip, np.dtype(dt))
+    p_ft = np.zeros(3, np.dtype(dt)) if p_flange_tip is None else np.asarray(p_flange_tip, np.dtype(dt))
+    _check_shapes(chain, q0, R_ft, p_ft, p_base, quat_base, mask, True)
+    P, W = p_base.shape[:2]
+    Pb, Wb = bucket_shape(P, W)
+    pp = np.zeros((Pb, Wb, 3), p_base.dtype)
+    qq = np.zeros((Pb, Wb, 4), p_base.dtype)
+    qq[..., 0] = 1.0
+    mm = np.zeros((Pb, Wb), bool)
+    pp[:P, :W], qq[:P, :W], mm[:P, :W] = p_base, quat_base, mask
+    # q0 always travels as (Pb, nq), so per-path and shared q0 share a compile
+    q0p = np.empty((Pb, chain.nq), q0.dtype)
+    q0p[:] = np.asarray(0.5 * (chain.q_min + chain.q_max), q0.dtype)
+    q0p[:P] = q0
+    q0 = q0p
+    res = check_paths_core(chain, q0, R_ft, p_ft, bool(attachment_known), pp, qq, mm, config=config)
+    S = config.max_samples
+
+    def cut(x):
+        x = x[:P]
+        if x.ndim >= 2 and x.shape[1] == Wb * S:
+            x = x[:, : W * S]
+        return x
+
+    return jax.tree_util.tree_map(cut, res)
+
+
+def deltas_to_waypoints(R_base_tip, p_base_tip, deltas_ee):
+    """End-effector-frame deltas -> base-frame tip waypoints.
+
+    R_base_tip (3, 3), p_base_tip (3,): current tip pose. deltas_ee (W, 6) or
+    (P, W, 6): [dx, dy, dz, rx, ry, rz], each expressed in the frame of the
+    previous waypoint (cumulative): p_k = p_{k-1} + R_{k-1} d_k, R_k = R_{k-1}
+    exp(r_k). Returns p_base (..., W, 3), quat_base (..., W, 4) wxyz.
+    """
+    deltas_ee = jnp.asarray(deltas_ee)
+    if deltas_ee.ndim == 3:
+        return jax.vmap(deltas_to_waypoints, in_axes=(None, None, 0))(R_base_tip, p_base_tip, deltas_ee)
+    if deltas_ee.ndim != 2 or deltas_ee.shape[-1] != 6:
+        raise ValueError(f"deltas_ee must have shape (W, 6) or (P, W, 6), got {tuple(deltas_ee.shape)}")
+    R0 = jnp.asarray(R_base_tip, deltas_ee.dtype)
+    p0 = jnp.asarray(p_base_tip, deltas_ee.dtype)
+
+    def step(c, d):
+        R, p = c
+        p = p + jnp.matmul(R, d[:3], precision=HIGHEST)
+        R = jnp.matmul(R, geo.so3_exp(d[3:]), precision=HIGHEST)
+        return (R, p), (p, geo.mat_to_quat(R))
+
+    _, (ps, qs) = jax.lax.scan(step, (R0, p0), deltas_ee)
+    return ps, qs
