@@ -363,6 +363,27 @@ def arm_tip_jacobian(arm: Arm, q):
     return R, p, jnp.stack(cols, axis=1)
 
 
+def _segment_distances(P0, P1, Q0, Q1):
+    """Distances between segments [P0, P1] and [Q0, Q1], given component-major
+    as (3, n) arrays (vectorised along the n pairs): the clamped
+    closest-point parameters of ``kinematics.segment_distance`` (Ericson 5.1.9),
+    with one reciprocal per denominator."""
+    d1, d2, r = P1 - P0, Q1 - Q0, P0 - Q0
+    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
+    a, e, b, c, f = dot(d1, d1), dot(d2, d2), dot(d1, d2), dot(d1, r), dot(d2, r)
+    tiny = 1e-12
+    denom = a * e - b * b
+    inv_a, inv_e = 1.0 / jnp.maximum(a, tiny), 1.0 / jnp.maximum(e, tiny)
+    s = jnp.where(denom > tiny * (a * e + tiny), (b * f - c * e) / jnp.maximum(denom, tiny), 0.0)
+    s = jnp.clip(s, 0.0, 1.0)
+    t = (b * s + f) * inv_e
+    s = jnp.where(t < 0, jnp.clip(-c * inv_a, 0.0, 1.0), s)
+    s = jnp.where(t > 1, jnp.clip((b - c) * inv_a, 0.0, 1.0), s)
+    t = jnp.clip(t, 0.0, 1.0)
+    dv = (P0 + d1 * s[None, :]) - (Q0 + d2 * t[None, :])
+    return jnp.sqrt(jnp.maximum(dot(dv, dv), 0.0))
+
+
 def arm_collision_distances(arm: Arm, q, Rs=None, ps=None):
     """Signed capsule surface distances (npairs,) of the checked pairs."""
     if Rs is None:
@@ -372,7 +393,7 @@ def arm_collision_distances(arm: Arm, q, Rs=None, ps=None):
     w1 = ps[idx] + jnp.einsum("cij,cj->ci", Rs[idx], arm.cap_c1, precision=HIGHEST)
     i = np.asarray(arm.pair_i, dtype=np.int32)
     j = np.asarray(arm.pair_j, dtype=np.int32)
-    d = jax.vmap(kin.segment_distance)(w0[i], w1[i], w0[j], w1[j])
+    d = _segment_distances(w0[i].T, w1[i].T, w0[j].T, w1[j].T)
     return d - arm.cap_radius[i] - arm.cap_radius[j]
 
 
@@ -390,21 +411,23 @@ def _pose_error(R_t, p_t, R, p):
     return jnp.concatenate([p_t - p, e_r])
 
 
-def _spd_solve(A, b):
-    """Solve A x = b for a small SPD A (n, n) by an unrolled Cholesky
-    factorisation: elementwise ops only, so it vectorises under vmap on CPU
-    and GPU (small batched LAPACK calls are slow on both)."""
-    n = A.shape[-1]
+def _cholesky_solve(A, b):
+    """Solve A x = b for a small SPD A given as nested lists of scalars
+    (A[i][j], b[i]), by an unrolled Cholesky factorisation. Scalar form: under
+    vmap every entry is one contiguous batch vector, so XLA emits flat
+    vectorised loops (small batched dots and LAPACK calls are slow on CPU and
+    GPU alike). Returns a list of scalars."""
+    n = len(b)
     L = [[None] * n for _ in range(n)]
     inv = [None] * n
     for j in range(n):
-        s = A[j, j]
+        s = A[j][j]
         for k in range(j):
             s = s - L[j][k] * L[j][k]
-        d = jnp.sqrt(jnp.maximum(s, jnp.finfo(A.dtype).tiny))
+        d = jnp.sqrt(jnp.maximum(s, jnp.finfo(s.dtype).tiny))
         L[j][j], inv[j] = d, 1.0 / d
         for i in range(j + 1, n):
-            s = A[i, j]
+            s = A[i][j]
             for k in range(j):
                 s = s - L[i][k] * L[j][k]
             L[i][j] = s * inv[j]
@@ -420,7 +443,7 @@ def _spd_solve(A, b):
         for k in range(i + 1, n):
             s = s - L[k][i] * x[k]
         x[i] = s * inv[i]
-    return jnp.stack(x)
+    return x
 
 
 def _bound_eps(dtype) -> float:
@@ -440,8 +463,9 @@ def _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg: FeasibilityConfig):
     pinned = outward
     Jm = jnp.where(pinned[None, :], jnp.zeros_like(J), J)
     lam = cfg.damping + 0.5 * jnp.sum(e * e)
-    A = jnp.matmul(Jm, Jm.T, precision=HIGHEST) + lam * jnp.eye(6, dtype=q.dtype)
-    dq = jnp.matmul(Jm.T, _spd_solve(A, e), precision=HIGHEST)
+    A = _mm(Jm, Jm.T) + lam * jnp.eye(6, dtype=q.dtype)
+    dq = _mv(Jm.T, jnp.stack(_cholesky_solve([[A[i, j] for j in range(6)] for i in range(6)],
+                                             [e[i] for i in range(6)])))
     big = jnp.max(jnp.abs(dq))
     dq = dq * jnp.minimum(1.0, cfg.max_iteration_step / jnp.maximum(big, 1e-30))
     # saturation: largest alpha in [0, 1] with lo <= q + alpha dq <= hi

@@ -1,0 +1,440 @@
+"""Throughput of endpoint IK and sampled-path feasibility (knowbody_jax.feasibility).
+
+Cold IK: random reachable tip targets (flange poses of uniform in-limit,
+collision-free configurations whose tip lies in the workspace box), solved
+from the ready pose by ``solve_ik_batch`` (q0 + Halton seeds, saturated LM).
+Success = <= tol_pos (1 mm) and <= tol_rot (0.01 rad), inside the margin
+joint limits, in the workspace, capsule self-collision >= margin, all
+checked after the solve. Compile time is reported apart; the timed pass is
+the second call.
+
+Path feasibility: smooth joint paths (FK of smooth in-limit joint random
+walks; 8 waypoints placed so each segment needs <= 25 samples at 5 mm /
+0.03 rad, about 200 samples a path; padded to 8 x 32 sample slots);
+``check_paths_core`` over the whole batch: every sample solved from the
+previous one (``path_iterations`` LM steps) and checked for convergence,
+limits, workspace, self-collision and continuity, plus the multi-seed
+endpoint solve and the flip classification. warm_sample_solves_per_s counts
+the samples the paths need (not the padding); paths_per_s counts paths.
+
+Baseline (same run, same machine): a per-path Python loop over the same
+jitted single-path function ``check_path`` -> baseline_ratio = batched paths/s
+over looped paths/s. For cold IK a second baseline: the same algorithm
+(same seeds, iterations, damping, saturation) one target at a time with
+MuJoCo's C kinematics (mj_kinematics + mj_jacSite) and NumPy
+(cold_baseline_ratio).
+
+PyRoki's published figure is printed for scale only: it was measured on a
+different GPU (RTX 4090) with a different recipe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import knowbody_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NAME = "bench_feasibility"
+# FACTS.md, "Peers' figures": for context only (other GPU, other recipe)
+PYROKI_FIGURE = ("PyRoki batched IK, Franka, RTX 4090: about 67 000 solves/s at batch 2000 "
+                 "(64 seeds x 6 LM steps, then the best 4 x 10 more); cuRobo about 40 000/s")
+
+
+def _device_line():
+    devs = jax.devices()
+    return (f"{platform.processor() or platform.machine()} | jax {jax.__version__} "
+            f"{jax.default_backend()} x{len(devs)}: {devs[0].device_kind}")
+
+
+def _block(x):
+    return jax.block_until_ready(x)
+
+
+# --------------------------------------------------------------------- data
+def reachable_targets(chain, arm, n, seed, cfg):
+    """n flange targets (R (n,3,3), p (n,3)) of in-limit, collision-free
+    configurations with the tip inside the workspace box."""
+    from knowbody_jax import feasibility as F
+    from knowbody_jax import kinematics as kin
+
+    @jax.jit
+    def cand(key):
+        qs = kin.random_configurations(key, chain, 4 * n, cfg.joint_limit_margin + 0.01)
+        R, p, d = jax.vmap(lambda q: F._tip_and_distance(arm, q))(qs)
+        return R, p, d
+
+    R, p, d = (np.asarray(x) for x in cand(jax.random.key(seed)))
+    lo, hi = np.array(cfg.workspace_lo), np.array(cfg.workspace_hi)
+    ok = (d >= cfg.collision_margin + 0.005) & np.all((p >= lo + 0.01) & (p <= hi - 0.01), axis=1)
+    idx = np.flatnonzero(ok)[:n]
+    if len(idx) < n:  # pragma: no cover - 4x oversampling keeps ~3x
+        idx = np.resize(idx, n)
+    return R[idx], p[idx]
+
+
+def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640):
+    """n paths of W waypoints on smooth in-limit joint random walks (FK),
+    with the waypoints placed so that every straight segment needs at most
+    ``per_segment`` samples at the config's spacing (about W * per_segment
+    samples a path: the chord is a little shorter than the walked arc)."""
+    from knowbody_jax import feasibility as F
+    from knowbody_jax import geometry as geo
+    from knowbody_jax import kinematics as kin
+
+    rng = np.random.default_rng(seed)
+    m = 2 * n
+    lo, hi = np.asarray(chain.q_min) + 0.15, np.asarray(chain.q_max) - 0.15
+    q = np.asarray(kin.random_configurations(jax.random.key(seed), chain, m, 0.4)).astype(float)
+    v = rng.normal(size=(m, chain.nq)) * 0.01
+    dense = np.empty((m, n_dense, chain.nq))
+    for k in range(n_dense):  # smooth walk: low-pass velocity, reflected at the limits
+        v = 0.9 * v + 0.1 * rng.normal(size=v.shape) * 0.02
+        q = q + v
+        flip = (q < lo) | (q > hi)
+        v = np.where(flip, -v, v)
+        q = np.clip(q, lo, hi)
+        dense[:, k] = q
+
+    @jax.jit
+    def fk(qs):
+        R, p, d = jax.vmap(lambda x: F._tip_and_distance(arm, x))(qs)
+        return jax.vmap(geo.mat_to_quat)(R), p, d
+
+    quat, p, d = (np.asarray(x) for x in fk(jnp.asarray(dense.reshape(-1, chain.nq), chain.dtype)))
+    quat, p, d = quat.reshape(m, n_dense, 4), p.reshape(m, n_dense, 3), d.reshape(m, n_dense)
+    # knots: the first dense point whose straight chord from the previous knot
+    # needs >= per_segment - 0.5 samples (dense steps are ~0.1 sample apart)
+    knots = np.full((m, W), n_dense - 1)
+    count = np.zeros(m, int)
+    last_p, last_q = p[:, 0].copy(), quat[:, 0].copy()
+    rows = np.arange(m)
+    for k in range(1, n_dense):
+        dpk = np.linalg.norm(p[:, k] - last_p, axis=-1)
+        ang = 2 * np.arccos(np.clip(np.abs(np.sum(quat[:, k] * last_q, -1)), 0, 1))
+        hit = (np.maximum(dpk / cfg.max_translation, ang / cfg.max_rotation) >= per_segment - 0.5) & (count < W)
+        knots[rows[hit], count[hit]] = k
+        last_p[hit], last_q[hit] = p[hit, k], quat[hit, k]
+        count += hit
+    ok = count == W  # the walk was long enough for W segments
+    wlo, whi = np.array(cfg.workspace_lo) + 0.02, np.array(cfg.workspace_hi) - 0.02
+    ok &= np.all(d >= cfg.collision_margin + 0.02, axis=1) & np.all((p >= wlo) & (p <= whi), axis=(1, 2))
+    idx = np.flatnonzero(ok)[:n]
+    if len(idx) < n:  # pragma: no cover
+        idx = np.resize(idx, n)
+    take = knots[idx]
+    rows = np.arange(len(idx))[:, None]
+    return dense[idx, 0], p[idx][rows, take], quat[idx][rows, take]
+
+
+# ------------------------------------------------------------ NumPy baseline
+class MujocoDLS:
+    """The cold solve of ``feasibility.cold_solve`` one target at a time with
+    MuJoCo's C kinematics and NumPy: same seeds (q0 + Halton), iterations,
+    damping (lambda_0 + |e|^2 / 2), trust region, saturated steps with pinned
+    joints, and the same post-solve checks (NumPy capsule distances)."""
+
+    def __init__(self, chain, cfg):
+        import mujoco
+
+        from knowbody_jax import feasibility as F
+        from knowbody_jax.sim.assets import cached_model
+
+        self.mj = mujoco
+        self.model = cached_model()
+        self.data = mujoco.MjData(self.model)
+        self.cfg = cfg
+        self.site = self.model.site(cfg.site).id
+        self.jnt_adr = [self.model.jnt_qposadr[self.model.joint(n).id] for n in chain.joint_names]
+        self.dof_adr = [self.model.jnt_dofadr[self.model.joint(n).id] for n in chain.joint_names]
+        m = cfg.joint_limit_margin
+        self.lo, self.hi = np.asarray(chain.q_min, float) + m, np.asarray(chain.q_max, float) - m
+        self.halton = F.halton(cfg.n_seeds - 1, chain.nq)
+        self.body = [self.model.body(n).id for n in chain.body_names]
+        self.cap_body = np.array([self.body[b] for b in chain.cap_body])
+        self.c0, self.c1 = np.asarray(chain.cap_p0, float), np.asarray(chain.cap_p1, float)
+        self.rad = np.asarray(chain.cap_radius, float)
+        self.pi, self.pj = np.asarray(chain.pair_i), np.asarray(chain.pair_j)
+        self.jacp = np.zeros((3, self.model.nv))
+        self.jacr = np.zeros((3, self.model.nv))
+
+    def _fk(self, q):
+        d = self.data
+        d.qpos[self.jnt_adr] = q
+        self.mj.mj_kinematics(self.model, d)
+        return d.site_xmat[self.site].reshape(3, 3).copy(), d.site_xpos[self.site].copy()
+
+    def _jac(self):
+        self.mj.mj_comPos(self.model, self.data)
+        self.mj.mj_jacSite(self.model, self.data, self.jacp, self.jacr, self.site)
+        return np.vstack([self.jacp[:, self.dof_adr], self.jacr[:, self.dof_adr]])
+
+    @staticmethod
+    def _log(R):
+        c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+        th = np.arccos(c)
+        v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        if th < 1e-6:
+            return 0.5 * v
+        if np.pi - th < 1e-4:  # near pi: axis from the symmetric part
+            A = (R + np.eye(3)) / 2
+            ax = A[np.argmax(np.diag(A))]
+            ax = ax / np.linalg.norm(ax)
+            return th * ax * (np.sign(ax @ v) or 1.0)
+        return th / (2 * np.sin(th)) * v
+
+    def _min_distance(self):
+        d = self.data
+        R = d.xmat[self.cap_body].reshape(-1, 3, 3)
+        p = d.xpos[self.cap_body]
+        w0 = p + np.einsum("cij,cj->ci", R, self.c0)
+        w1 = p + np.einsum("cij,cj->ci", R, self.c1)
+        out = np.inf
+        for i, j in zip(self.pi, self.pj):
+            p0, p1, q0, q1 = w0[i], w1[i], w0[j], w1[j]
+            d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+            a, e, b, c, f = d1 @ d1, d2 @ d2, d1 @ d2, d1 @ r, d2 @ r
+            den = a * e - b * b
+            s = np.clip((b * f - c * e) / den, 0, 1) if den > 1e-12 * (a * e + 1e-12) else 0.0
+            t = (b * s + f) / max(e, 1e-12)
+            if t < 0:
+                s, t = np.clip(-c / max(a, 1e-12), 0, 1), 0.0
+            elif t > 1:
+                s, t = np.clip((b - c) / max(a, 1e-12), 0, 1), 1.0
+            out = min(out, np.linalg.norm(p0 + d1 * s - q0 - d2 * t) - self.rad[i] - self.rad[j])
+        return out
+
+    def solve(self, q0, R_t, p_t):
+        cfg, lo, hi = self.cfg, self.lo, self.hi
+        seeds = np.vstack([np.clip(q0, lo, hi), lo + self.halton * (hi - lo)])
+        best = (False, np.inf, None)
+        for q in seeds:
+            q, out = q.copy(), np.zeros(len(q), bool)
+            for _ in range(cfg.ik_iterations):
+                R, p = self._fk(q)
+                J = self._jac()
+                e = np.r_[p_t - p, self._log(R_t @ R.T)]
+                g = J.T @ e
+                Jm = np.where(out[None, :], 0.0, J)
+                lam = cfg.damping + 0.5 * e @ e
+                dq = Jm.T @ np.linalg.solve(Jm @ Jm.T + lam * np.eye(6), e)
+                dq *= min(1.0, cfg.max_iteration_step / max(np.abs(dq).max(), 1e-30))
+                room = np.where(dq > 0, hi - q, lo - q)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.where(dq != 0, room / dq, np.inf)
+                q_new = np.clip(q + np.clip(ratio.min(), 0, 1) * dq, lo, hi)
+                at_hi, at_lo = q_new >= hi - 1e-9, q_new <= lo + 1e-9
+                out = (at_hi & ((dq > 0) | (out & (g > 0)))) | (at_lo & ((dq < 0) | (out & (g < 0))))
+                q = q_new
+            R, p = self._fk(q)
+            pe, re = np.linalg.norm(p_t - p), np.linalg.norm(self._log(R_t @ R.T))
+            in_ws = np.all((p >= cfg.workspace_lo) & (p <= cfg.workspace_hi))
+            ok = pe <= cfg.tol_pos and re <= cfg.tol_rot and in_ws and self._min_distance() >= cfg.collision_margin
+            score = max(pe / cfg.tol_pos, re / cfg.tol_rot) + (0.0 if ok else 1e6)
+            if score < best[1]:
+                best = (ok, score, q)
+        return best[0], best[2]
+
+
+# ---------------------------------------------------------------------- main
+def _parser():
+    p = argparse.ArgumentParser(
+        prog=NAME,
+        description="Endpoint IK solves/s and sampled-path checks/s, batched (jit + vmap) vs a per-path "
+                    "Python loop over the same jitted single-path function (and MuJoCo + NumPy for cold IK).",
+    )
+    p.add_argument("--quick", action="store_true", help="batch 64 only, 8 baseline problems (< 1 min on 2 CPU cores)")
+    p.add_argument("--cold-sizes", type=int, nargs="+", help="cold IK batch sizes (default 1024 10240 102400 on an "
+                   "accelerator, 1024 10240 on the CPU; quick 64)")
+    p.add_argument("--path-sizes", type=int, nargs="+", help="path batch sizes (default 1024 10240; CPU 1024; quick 64)")
+    p.add_argument("--baseline-n", type=int, help="problems in each baseline loop (default 32; quick 8)")
+    p.add_argument("--seeds", type=int, default=8, help="cold IK seeds (q0 + Halton; default %(default)s)")
+    p.add_argument("--ik-iterations", type=int, default=32, help="LM iterations per seed (default %(default)s)")
+    p.add_argument("--path-iterations", type=int, default=3, help="LM iterations per path sample (default %(default)s)")
+    p.add_argument("--waypoints", type=int, default=8, help="waypoints per path (default %(default)s)")
+    p.add_argument("--per-segment", type=int, default=25,
+                   help="samples a segment needs at most (default %(default)s: about 200 a path)")
+    p.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default %(default)s)")
+    p.add_argument("--no-plot", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    from knowbody_jax import feasibility as F
+    from knowbody_jax import kinematics as kin
+    from knowbody_jax.sim.assets import default_chain
+
+    con = Console()
+    accel = jax.default_backend() != "cpu"
+    cold_sizes = args.cold_sizes or ([64] if args.quick else ([1024, 10240, 102400] if accel else [1024, 10240]))
+    path_sizes = args.path_sizes or ([64] if args.quick else ([1024, 10240] if accel else [1024]))
+    nb = args.baseline_n or (8 if args.quick else 32)
+    dtype_name = "float64" if args.float64 else "float32"
+    chain = default_chain(dtype_name=dtype_name)
+    dt = chain.dtype
+    device = _device_line()
+    con.print(f"[bold]{NAME}[/] on {device}  ({dtype_name})")
+
+    cold_cfg = F.FeasibilityConfig(n_seeds=args.seeds, ik_iterations=args.ik_iterations)
+    path_cfg = F.FeasibilityConfig(n_seeds=args.seeds, ik_iterations=args.ik_iterations,
+                                   path_iterations=args.path_iterations, max_translation=0.005,
+                                   max_rotation=0.03, max_samples=32)
+    eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
+    arm = F.arm_from_chain(chain, eye, zero)
+    q_ready = jnp.asarray(kin.FR3_READY, dt)
+    figures: dict = {"device": device, "dtype": dtype_name, "cold": [], "paths": []}
+
+    # ------------------------------------------------------------ cold IK
+    table = Table(title="cold IK (q0 + Halton seeds, saturated LM)")
+    for col in ("batch", "compile s", "solves/s", "success", "p50 pos mm", "p99 pos mm", "p99 rot mrad"):
+        table.add_column(col, justify="right")
+    for B in cold_sizes:
+        R_t, p_t = reachable_targets(chain, arm, B, args.seed + B, cold_cfg)
+        R_t, p_t = jnp.asarray(R_t, dt), jnp.asarray(p_t, dt)
+        t0 = time.perf_counter()
+        comp = F.solve_ik_batch.lower(chain, q_ready, R_t, p_t, eye, zero, config=cold_cfg).compile()
+        t_compile = time.perf_counter() - t0
+        _block(comp(chain, q_ready, R_t, p_t, eye, zero))
+        t0 = time.perf_counter()
+        ok, q, pe, re = _block(comp(chain, q_ready, R_t, p_t, eye, zero))
+        dt_run = time.perf_counter() - t0
+        ok, pe, re = np.asarray(ok), np.asarray(pe), np.asarray(re)
+        row = {"batch": B, "compile_s": t_compile, "solves_per_s": B / dt_run, "success_rate": float(ok.mean()),
+               "pos_err_p50_m": float(np.percentile(pe, 50)), "pos_err_p99_m": float(np.percentile(pe, 99)),
+               "rot_err_p50_rad": float(np.percentile(re, 50)), "rot_err_p99_rad": float(np.percentile(re, 99))}
+        figures["cold"].append(row)
+        table.add_row(str(B), f"{t_compile:.1f}", f"{row['solves_per_s']:.3g}", f"{row['success_rate']:.4f}",
+                      f"{1e3 * row['pos_err_p50_m']:.3g}", f"{1e3 * row['pos_err_p99_m']:.3g}",
+                      f"{1e3 * row['rot_err_p99_rad']:.3g}")
+    con.print(table)
+
+    # MuJoCo + NumPy baseline, same algorithm
+    base = MujocoDLS(chain, cold_cfg)
+    R_b, p_b = reachable_targets(chain, arm, nb, args.seed + 7, cold_cfg)
+    okb = []
+    with Progress(console=con, transient=True) as prog:
+        task = prog.add_task("cold IK baseline (MuJoCo C + NumPy)", total=nb)
+        t0 = time.perf_counter()
+        for i in range(nb):
+            okb.append(base.solve(np.asarray(kin.FR3_READY), R_b[i].astype(float), p_b[i].astype(float))[0])
+            prog.advance(task)
+        t_base = time.perf_counter() - t0
+    cold_base = nb / t_base
+    best_cold = max(r["solves_per_s"] for r in figures["cold"])
+    con.print(f"cold baseline: {cold_base:.3g} solves/s, success {np.mean(okb):.3f} on {nb} targets; "
+              f"batched/baseline = {best_cold / cold_base:.3g}x")
+
+    # ------------------------------------------------------------ paths
+    table = Table(title=f"path feasibility ({args.waypoints} waypoints, 5 mm / 0.03 rad samples, "
+                        f"{args.path_iterations} LM steps a sample)")
+    for col in ("batch", "compile s", "samples/path", "sample-solves/s", "paths/s", "feasible"):
+        table.add_column(col, justify="right")
+    for B in path_sizes:
+        q0, p, quat = smooth_paths(chain, arm, B, args.seed + 3 * B, args.waypoints, args.per_segment, path_cfg)
+        cargs = (chain, jnp.asarray(q0, dt), eye, zero, False, jnp.asarray(p, dt), jnp.asarray(quat, dt),
+                 jnp.ones(p.shape[:2], bool))
+        t0 = time.perf_counter()
+        comp = F.check_paths_core.lower(*cargs, config=path_cfg).compile()
+        t_compile = time.perf_counter() - t0
+        _block(comp(*cargs))
+        t0 = time.perf_counter()
+        res = _block(comp(*cargs))
+        dt_run = time.perf_counter() - t0
+        ns = np.asarray(res.n_samples)
+        valid = np.asarray(res.status) != 2
+        row = {"batch": B, "compile_s": t_compile, "samples_per_path": float(ns[valid].mean()),
+               "sample_solves_per_s": float(ns[valid].sum() / dt_run), "paths_per_s": B / dt_run,
+               "padded_slots_per_s": B * args.waypoints * path_cfg.max_samples / dt_run,
+               "feasible_rate": float(np.asarray(res.path_feasible).mean()), "invalid_rate": float(1 - valid.mean())}
+        figures["paths"].append(row)
+        table.add_row(str(B), f"{t_compile:.1f}", f"{row['samples_per_path']:.0f}",
+                      f"{row['sample_solves_per_s']:.3g}", f"{row['paths_per_s']:.3g}", f"{row['feasible_rate']:.3f}")
+    con.print(table)
+
+    # per-path loop over the same jitted single-path function
+    q0, p, quat = smooth_paths(chain, arm, nb, args.seed + 11, args.waypoints, args.per_segment, path_cfg)
+    one = lambda i: F.check_path(chain, jnp.asarray(q0[i], dt), eye, zero, False, jnp.asarray(p[i], dt),  # noqa: E731
+                                 jnp.asarray(quat[i], dt), jnp.ones(p.shape[1], bool), config=path_cfg)
+    _block(one(0))
+    with Progress(console=con, transient=True) as prog:
+        task = prog.add_task("path baseline (loop over jitted check_path)", total=nb)
+        t0 = time.perf_counter()
+        for i in range(nb):
+            _block(one(i))
+            prog.advance(task)
+        t_loop = time.perf_counter() - t0
+    loop_paths = nb / t_loop
+    best_paths = max(r["paths_per_s"] for r in figures["paths"])
+    ratio = best_paths / loop_paths
+    con.print(f"path baseline: {loop_paths:.3g} paths/s (Python loop over jitted check_path, {nb} paths); "
+              f"batched/looped = {ratio:.3g}x")
+    con.print(f"[dim]for scale only (another GPU, another recipe): {PYROKI_FIGURE}[/]")
+
+    best_cold_row = max(figures["cold"], key=lambda r: r["solves_per_s"])
+    best_path_row = max(figures["paths"], key=lambda r: r["paths_per_s"])
+    figures.update({
+        "ik_solves_per_s": best_cold_row["solves_per_s"],
+        "cold_solves_per_s": best_cold_row["solves_per_s"],
+        "cold_success_rate": best_cold_row["success_rate"],
+        "path_checks_per_s": best_path_row["paths_per_s"],
+        "paths_per_s": best_path_row["paths_per_s"],
+        "warm_sample_solves_per_s": best_path_row["sample_solves_per_s"],
+        "baseline": "per-path Python loop over the jitted single-path check_path (same config, same machine)",
+        "baseline_paths_per_s": loop_paths,
+        "baseline_ratio": ratio,
+        "cold_baseline": "MuJoCo C kinematics + NumPy DLS, one target at a time, same seeds/iterations/saturation",
+        "cold_baseline_solves_per_s": cold_base,
+        "cold_baseline_success_rate": float(np.mean(okb)),
+        "cold_baseline_ratio": best_cold / cold_base,
+        "config": {"seeds": args.seeds, "ik_iterations": args.ik_iterations, "path_iterations": args.path_iterations,
+                   "waypoints": args.waypoints},
+        "pyroki_context": PYROKI_FIGURE,
+    })
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(figures, fh, indent=2)
+        con.print(f"wrote {args.json}")
+    if not args.no_plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        os.makedirs(args.out, exist_ok=True)
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+        ax[0].loglog([r["batch"] for r in figures["cold"]], [r["solves_per_s"] for r in figures["cold"]], "o-",
+                     label="batched")
+        ax[0].axhline(cold_base, color="gray", ls="--", label="MuJoCo + NumPy loop")
+        ax[0].set(xlabel="batch", ylabel="cold solves/s", title="cold IK")
+        ax[1].loglog([r["batch"] for r in figures["paths"]], [r["sample_solves_per_s"] for r in figures["paths"]],
+                     "o-", label="batched")
+        ax[1].axhline(loop_paths * best_path_row["samples_per_path"], color="gray", ls="--", label="per-path loop")
+        ax[1].set(xlabel="batch", ylabel="sample-solves/s", title="path feasibility")
+        for a in ax:
+            a.legend()
+        fig.suptitle(device, fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(args.out, "throughput.png"), dpi=120)
+        con.print(f"wrote {os.path.join(args.out, 'throughput.png')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
