@@ -108,6 +108,9 @@ class FeasibilityConfig:
     classify_flips: run a cold solve at the first failed sample to tell a
       branch flip (DISCONTINUITY) from an unreachable pose.
     site: chain site the attachment is relative to.
+    unroll_path_iterations: unroll the per-sample LM loop inside the path
+      scan (None = on accelerators only: it removes a device-side loop per
+      sample there, while on the CPU it only lengthens the compile).
     """
 
     max_translation: float = 0.02
@@ -115,11 +118,11 @@ class FeasibilityConfig:
     max_samples: int = 32
     tol_pos: float = 1e-3
     tol_rot: float = 1e-2
-    ik_iterations: int = 32
+    ik_iterations: int = 16
     path_iterations: int = 4
     damping: float = 1e-4
     max_iteration_step: float = 0.5
-    n_seeds: int = 8
+    n_seeds: int = 16
     max_joint_step: float = 0.3
     workspace_lo: tuple = (-1.0, -1.0, 0.0)
     workspace_hi: tuple = (1.0, 1.0, 1.3)
@@ -128,6 +131,7 @@ class FeasibilityConfig:
     quat_tol: float = 1e-3
     classify_flips: bool = True
     site: str = "flange"
+    unroll_path_iterations: bool | None = None
 
     def __post_init__(self):
         for name in ("max_translation", "max_rotation", "tol_pos", "tol_rot", "damping",
@@ -483,7 +487,7 @@ def _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg: FeasibilityConfig):
     return q_new, (at_hi & out_hi) | (at_lo & out_lo)
 
 
-def _lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg: FeasibilityConfig):
+def _lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg: FeasibilityConfig, unroll: bool = False):
     """``iters`` saturated LM iterations from q_init (kinematics evaluated at
     the top of each iteration, so the loop body holds one copy); returns q."""
 
@@ -492,7 +496,7 @@ def _lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg: Feasibil
         R, p, J = arm_tip_jacobian(arm, q)
         return _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg)
 
-    q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)))
+    q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)), unroll=bool(unroll))
     return q
 
 
@@ -660,9 +664,10 @@ def _attachment_ok(R_ft, p_ft):
     return fin, fin & orth & (jnp.linalg.det(R_s) > 0)
 
 
-def _check_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
-    """One path; see ``check_path`` for the contract (arm built by the caller
-    from the sanitised attachment; att_fin / att_ok flag the raw one)."""
+def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """Validity and the sequential solve of one path; returns what the cold
+    solves and ``_finish_one`` need (arm built by the caller from the
+    sanitised attachment; att_fin / att_ok flag the raw one)."""
     dt = arm.R_loc.dtype
     nq, W, S = arm.nq, p_wp.shape[0], cfg.max_samples
     m = cfg.joint_limit_margin
@@ -715,10 +720,14 @@ def _check_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, m
     # ---- sequential path solve (scan over W*S samples)
     q_start = jnp.clip(q0_s, lo, hi)
 
+    unroll = cfg.unroll_path_iterations
+    if unroll is None:
+        unroll = jax.default_backend() != "cpu"
+
     def step(carry, x):
         q, q_prev = carry
         R_t, p_t, v = x
-        qn_ = _lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg)
+        qn_ = _lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
         conv, at_bound, in_lim, in_ws, dist, pe, re = _sample_checks(arm, qn_, R_t, p_t, lo, hi, cfg)
         dq = jnp.max(jnp.abs(qn_ - q_prev))
         code = jnp.where(
@@ -743,7 +752,9 @@ def _check_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, m
     stage = jnp.where(any_fail, codes[k_c], jnp.int32(Stage.NONE))
     checked = valid & (kidx <= k_fail)
 
-    # ---- cold solves: endpoint, and the first failed sample (branch flips)
+    n_total = jnp.sum(jnp.where(safe_mask, n_seg, jnp.zeros_like(n_seg))).astype(jnp.int32)
+
+    # ---- targets of the cold solves: endpoint, first failed sample (flips)
     k_end = jnp.max(jnp.where(valid, kidx, jnp.int32(-1)))
     k_end = jnp.clip(k_end, 0, L - 1)
     if cfg.classify_flips:
@@ -751,7 +762,22 @@ def _check_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, m
         tgt_p = jnp.stack([p_s[k_end], p_s[k_c]])
     else:
         tgt_R, tgt_p = R_s[k_end][None], p_s[k_end][None]
-    ok_c, q_c, pe_c, re_c = jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None))(arm, q0_s, tgt_R, tgt_p, cfg)
+    inter = dict(
+        tgt_R=tgt_R, tgt_p=tgt_p, q0_s=q0_s, invalid=invalid, any_fail=any_fail, stage=stage, q_path=q_path,
+        pes=pes, res=res, dists=dists, dqs=dqs, k_end=k_end, k_fail=k_fail, checked=checked,
+        reason_invalid=reason_invalid, bad_w=bad_w, n_total=n_total, known=attachment_known,
+    )
+    return inter
+
+
+def _finish_one(d, ok_c, q_c, pe_c, re_c, cfg: FeasibilityConfig) -> FeasibilityResult:
+    """Verdicts of one path from its scan (``d``) and its cold solves."""
+    S = cfg.max_samples
+    invalid, any_fail, stage, q_path = d["invalid"], d["any_fail"], d["stage"], d["q_path"]
+    pes, res, dists, dqs = d["pes"], d["res"], d["dists"], d["dqs"]
+    k_end, k_fail, checked = d["k_end"], d["k_fail"], d["checked"]
+    reason_invalid, bad_w, n_total, attachment_known = d["reason_invalid"], d["bad_w"], d["n_total"], d["known"]
+    dt = q_path.dtype
     if cfg.classify_flips:
         flip = ok_c[1] & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
         stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
@@ -776,7 +802,6 @@ def _check_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, m
     unknown = jnp.int32(Status.UNKNOWN)
     att_status = jnp.where(invalid, jnp.int32(Status.INVALID),
                            jnp.where(attachment_known & path_ok, jnp.int32(Status.SUPPORTED), unknown))
-    n_total = jnp.sum(jnp.where(safe_mask, n_seg, jnp.zeros_like(n_seg))).astype(jnp.int32)
     return FeasibilityResult(
         status=status,
         reason=jnp.where(invalid, reason_invalid, reason_ok),
@@ -798,6 +823,30 @@ def _check_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, m
         scene_clearance_status=jnp.where(invalid, jnp.int32(Status.INVALID), unknown),
         attachment_clearance_status=att_status,
     )
+
+
+def _check_batch(arm: Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """All paths: vmapped scans, then the cold solves (endpoint and flip
+    classification) only where some path of the batch needs them: a path that
+    is feasible already has its endpoint solution, and an invalid one gets no
+    verdict. The branch is taken once for the whole batch (``lax.cond``
+    outside the vmap), so an all-feasible batch skips the cold solves."""
+    q_axis = 0 if q0.ndim == 2 else None
+    inter = jax.vmap(_scan_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None))(
+        arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg)
+    need = ~inter["invalid"] & inter["any_fail"]
+    cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None)), in_axes=(None, 0, 0, 0, None))
+
+    def run(_):
+        return cold_b(arm, inter["q0_s"], inter["tgt_R"], inter["tgt_p"], cfg)
+
+    def skip(_):
+        K = inter["tgt_p"].shape[:2]
+        z = jnp.zeros(K, inter["pes"].dtype)
+        return jnp.zeros(K, bool), jnp.zeros((*K, arm.nq), z.dtype), z, z
+
+    ok_c, q_c, pe_c, re_c = jax.lax.cond(jnp.any(need), run, skip, None)
+    return jax.vmap(_finish_one, in_axes=(0, 0, 0, 0, 0, None))(inter, ok_c, q_c, pe_c, re_c, cfg)
 
 
 def _prepare(chain, q0, R_ft, p_ft, attachment_known, p_wp, quat_wp, mask, batched):
@@ -833,9 +882,7 @@ def check_paths_core(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachmen
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, True)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
-    q_axis = 0 if q0.ndim == 2 else None
-    f = jax.vmap(_check_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None))
-    return f(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+    return _check_batch(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -846,7 +893,8 @@ def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_know
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, False)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
-    return _check_one(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+    res = _check_batch(arm, att_fin, att_ok, q0, known, p_wp[None], quat_wp[None], mask[None], config)
+    return jax.tree_util.tree_map(lambda x: x[0], res)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

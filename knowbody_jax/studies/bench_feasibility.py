@@ -254,13 +254,16 @@ def _parser():
                    "accelerator, 1024 10240 on the CPU; quick 64)")
     p.add_argument("--path-sizes", type=int, nargs="+", help="path batch sizes (default 1024 10240; CPU 1024; quick 64)")
     p.add_argument("--baseline-n", type=int, help="problems in each baseline loop (default 32; quick 8)")
-    p.add_argument("--seeds", type=int, default=8, help="cold IK seeds (q0 + Halton; default %(default)s)")
-    p.add_argument("--ik-iterations", type=int, default=32, help="LM iterations per seed (default %(default)s)")
+    p.add_argument("--seeds", type=int, default=16, help="cold IK seeds (q0 + Halton; default %(default)s)")
+    p.add_argument("--ik-iterations", type=int, default=16, help="LM iterations per seed (default %(default)s)")
     p.add_argument("--path-iterations", type=int, default=3, help="LM iterations per path sample (default %(default)s)")
     p.add_argument("--waypoints", type=int, default=8, help="waypoints per path (default %(default)s)")
     p.add_argument("--per-segment", type=int, default=25,
                    help="samples a segment needs at most (default %(default)s: about 200 a path)")
+    p.add_argument("--unroll", choices=("auto", "on", "off"), default="auto",
+                   help="unroll the per-sample LM loop in the path scan (default auto: on accelerators)")
     p.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
+    p.add_argument("--only", choices=("cold", "paths"), help="run one half only (its baseline too)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default %(default)s)")
@@ -284,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     accel = jax.default_backend() != "cpu"
     cold_sizes = args.cold_sizes or ([64] if args.quick else ([1024, 10240, 102400] if accel else [1024, 10240]))
     path_sizes = args.path_sizes or ([64] if args.quick else ([1024, 10240] if accel else [1024]))
+    cold_sizes = [] if args.only == "paths" else cold_sizes
+    path_sizes = [] if args.only == "cold" else path_sizes
     nb = args.baseline_n or (8 if args.quick else 32)
     dtype_name = "float64" if args.float64 else "float32"
     chain = default_chain(dtype_name=dtype_name)
@@ -294,116 +299,127 @@ def main(argv: list[str] | None = None) -> int:
     cold_cfg = F.FeasibilityConfig(n_seeds=args.seeds, ik_iterations=args.ik_iterations)
     path_cfg = F.FeasibilityConfig(n_seeds=args.seeds, ik_iterations=args.ik_iterations,
                                    path_iterations=args.path_iterations, max_translation=0.005,
-                                   max_rotation=0.03, max_samples=32)
+                                   max_rotation=0.03, max_samples=32,
+                                   unroll_path_iterations={"auto": None, "on": True, "off": False}[args.unroll])
     eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
     arm = F.arm_from_chain(chain, eye, zero)
     q_ready = jnp.asarray(kin.FR3_READY, dt)
     figures: dict = {"device": device, "dtype": dtype_name, "cold": [], "paths": []}
 
-    # ------------------------------------------------------------ cold IK
-    table = Table(title="cold IK (q0 + Halton seeds, saturated LM)")
-    for col in ("batch", "compile s", "solves/s", "success", "p50 pos mm", "p99 pos mm", "p99 rot mrad"):
-        table.add_column(col, justify="right")
-    for B in cold_sizes:
-        R_t, p_t = reachable_targets(chain, arm, B, args.seed + B, cold_cfg)
-        R_t, p_t = jnp.asarray(R_t, dt), jnp.asarray(p_t, dt)
-        t0 = time.perf_counter()
-        comp = F.solve_ik_batch.lower(chain, q_ready, R_t, p_t, eye, zero, config=cold_cfg).compile()
-        t_compile = time.perf_counter() - t0
-        _block(comp(chain, q_ready, R_t, p_t, eye, zero))
-        t0 = time.perf_counter()
-        ok, q, pe, re = _block(comp(chain, q_ready, R_t, p_t, eye, zero))
-        dt_run = time.perf_counter() - t0
-        ok, pe, re = np.asarray(ok), np.asarray(pe), np.asarray(re)
-        row = {"batch": B, "compile_s": t_compile, "solves_per_s": B / dt_run, "success_rate": float(ok.mean()),
-               "pos_err_p50_m": float(np.percentile(pe, 50)), "pos_err_p99_m": float(np.percentile(pe, 99)),
-               "rot_err_p50_rad": float(np.percentile(re, 50)), "rot_err_p99_rad": float(np.percentile(re, 99))}
-        figures["cold"].append(row)
-        table.add_row(str(B), f"{t_compile:.1f}", f"{row['solves_per_s']:.3g}", f"{row['success_rate']:.4f}",
-                      f"{1e3 * row['pos_err_p50_m']:.3g}", f"{1e3 * row['pos_err_p99_m']:.3g}",
-                      f"{1e3 * row['rot_err_p99_rad']:.3g}")
-    con.print(table)
+    cold_base = best_cold = None
+    if cold_sizes:
+        # ------------------------------------------------------------ cold IK
+        table = Table(title="cold IK (q0 + Halton seeds, saturated LM)")
+        for col in ("batch", "compile s", "solves/s", "success", "p50 pos mm", "p99 pos mm", "p99 rot mrad"):
+            table.add_column(col, justify="right")
+        for B in cold_sizes:
+            R_t, p_t = reachable_targets(chain, arm, B, args.seed + B, cold_cfg)
+            R_t, p_t = jnp.asarray(R_t, dt), jnp.asarray(p_t, dt)
+            t0 = time.perf_counter()
+            comp = F.solve_ik_batch.lower(chain, q_ready, R_t, p_t, eye, zero, config=cold_cfg).compile()
+            t_compile = time.perf_counter() - t0
+            _block(comp(chain, q_ready, R_t, p_t, eye, zero))
+            t0 = time.perf_counter()
+            ok, q, pe, re = _block(comp(chain, q_ready, R_t, p_t, eye, zero))
+            dt_run = time.perf_counter() - t0
+            ok, pe, re = np.asarray(ok), np.asarray(pe), np.asarray(re)
+            row = {"batch": B, "compile_s": t_compile, "solves_per_s": B / dt_run, "success_rate": float(ok.mean()),
+                   "pos_err_p50_m": float(np.percentile(pe, 50)), "pos_err_p99_m": float(np.percentile(pe, 99)),
+                   "rot_err_p50_rad": float(np.percentile(re, 50)), "rot_err_p99_rad": float(np.percentile(re, 99))}
+            figures["cold"].append(row)
+            table.add_row(str(B), f"{t_compile:.1f}", f"{row['solves_per_s']:.3g}", f"{row['success_rate']:.4f}",
+                          f"{1e3 * row['pos_err_p50_m']:.3g}", f"{1e3 * row['pos_err_p99_m']:.3g}",
+                          f"{1e3 * row['rot_err_p99_rad']:.3g}")
+        con.print(table)
 
-    # MuJoCo + NumPy baseline, same algorithm
-    base = MujocoDLS(chain, cold_cfg)
-    R_b, p_b = reachable_targets(chain, arm, nb, args.seed + 7, cold_cfg)
-    okb = []
-    with Progress(console=con, transient=True) as prog:
-        task = prog.add_task("cold IK baseline (MuJoCo C + NumPy)", total=nb)
-        t0 = time.perf_counter()
-        for i in range(nb):
-            okb.append(base.solve(np.asarray(kin.FR3_READY), R_b[i].astype(float), p_b[i].astype(float))[0])
-            prog.advance(task)
-        t_base = time.perf_counter() - t0
-    cold_base = nb / t_base
-    best_cold = max(r["solves_per_s"] for r in figures["cold"])
-    con.print(f"cold baseline: {cold_base:.3g} solves/s, success {np.mean(okb):.3f} on {nb} targets; "
-              f"batched/baseline = {best_cold / cold_base:.3g}x")
+        # MuJoCo + NumPy baseline, same algorithm
+        base = MujocoDLS(chain, cold_cfg)
+        R_b, p_b = reachable_targets(chain, arm, nb, args.seed + 7, cold_cfg)
+        okb = []
+        with Progress(console=con, transient=True) as prog:
+            task = prog.add_task("cold IK baseline (MuJoCo C + NumPy)", total=nb)
+            t0 = time.perf_counter()
+            for i in range(nb):
+                okb.append(base.solve(np.asarray(kin.FR3_READY), R_b[i].astype(float), p_b[i].astype(float))[0])
+                prog.advance(task)
+            t_base = time.perf_counter() - t0
+        cold_base = nb / t_base
+        best_cold = max(r["solves_per_s"] for r in figures["cold"])
+        con.print(f"cold baseline: {cold_base:.3g} solves/s, success {np.mean(okb):.3f} on {nb} targets; "
+                  f"batched/baseline = {best_cold / cold_base:.3g}x")
 
-    # ------------------------------------------------------------ paths
-    table = Table(title=f"path feasibility ({args.waypoints} waypoints, 5 mm / 0.03 rad samples, "
-                        f"{args.path_iterations} LM steps a sample)")
-    for col in ("batch", "compile s", "samples/path", "sample-solves/s", "paths/s", "feasible"):
-        table.add_column(col, justify="right")
-    for B in path_sizes:
-        q0, p, quat = smooth_paths(chain, arm, B, args.seed + 3 * B, args.waypoints, args.per_segment, path_cfg)
-        cargs = (chain, jnp.asarray(q0, dt), eye, zero, False, jnp.asarray(p, dt), jnp.asarray(quat, dt),
-                 jnp.ones(p.shape[:2], bool))
-        t0 = time.perf_counter()
-        comp = F.check_paths_core.lower(*cargs, config=path_cfg).compile()
-        t_compile = time.perf_counter() - t0
-        _block(comp(*cargs))
-        t0 = time.perf_counter()
-        res = _block(comp(*cargs))
-        dt_run = time.perf_counter() - t0
-        ns = np.asarray(res.n_samples)
-        valid = np.asarray(res.status) != 2
-        row = {"batch": B, "compile_s": t_compile, "samples_per_path": float(ns[valid].mean()),
-               "sample_solves_per_s": float(ns[valid].sum() / dt_run), "paths_per_s": B / dt_run,
-               "padded_slots_per_s": B * args.waypoints * path_cfg.max_samples / dt_run,
-               "feasible_rate": float(np.asarray(res.path_feasible).mean()), "invalid_rate": float(1 - valid.mean())}
-        figures["paths"].append(row)
-        table.add_row(str(B), f"{t_compile:.1f}", f"{row['samples_per_path']:.0f}",
-                      f"{row['sample_solves_per_s']:.3g}", f"{row['paths_per_s']:.3g}", f"{row['feasible_rate']:.3f}")
-    con.print(table)
+    loop_paths = ratio = None
+    if path_sizes:
+        # ------------------------------------------------------------ paths
+        table = Table(title=f"path feasibility ({args.waypoints} waypoints, 5 mm / 0.03 rad samples, "
+                            f"{args.path_iterations} LM steps a sample)")
+        for col in ("batch", "compile s", "samples/path", "sample-solves/s", "paths/s", "feasible"):
+            table.add_column(col, justify="right")
+        for B in path_sizes:
+            q0, p, quat = smooth_paths(chain, arm, B, args.seed + 3 * B, args.waypoints, args.per_segment, path_cfg)
+            cargs = (chain, jnp.asarray(q0, dt), eye, zero, False, jnp.asarray(p, dt), jnp.asarray(quat, dt),
+                     jnp.ones(p.shape[:2], bool))
+            t0 = time.perf_counter()
+            comp = F.check_paths_core.lower(*cargs, config=path_cfg).compile()
+            t_compile = time.perf_counter() - t0
+            _block(comp(*cargs))
+            t0 = time.perf_counter()
+            res = _block(comp(*cargs))
+            dt_run = time.perf_counter() - t0
+            ns = np.asarray(res.n_samples)
+            valid = np.asarray(res.status) != 2
+            row = {"batch": B, "compile_s": t_compile, "samples_per_path": float(ns[valid].mean()),
+                   "sample_solves_per_s": float(ns[valid].sum() / dt_run), "paths_per_s": B / dt_run,
+                   "padded_slots_per_s": B * args.waypoints * path_cfg.max_samples / dt_run,
+                   "feasible_rate": float(np.asarray(res.path_feasible).mean()), "invalid_rate": float(1 - valid.mean())}
+            figures["paths"].append(row)
+            table.add_row(str(B), f"{t_compile:.1f}", f"{row['samples_per_path']:.0f}",
+                          f"{row['sample_solves_per_s']:.3g}", f"{row['paths_per_s']:.3g}", f"{row['feasible_rate']:.3f}")
+        con.print(table)
 
-    # per-path loop over the same jitted single-path function
-    q0, p, quat = smooth_paths(chain, arm, nb, args.seed + 11, args.waypoints, args.per_segment, path_cfg)
-    one = lambda i: F.check_path(chain, jnp.asarray(q0[i], dt), eye, zero, False, jnp.asarray(p[i], dt),  # noqa: E731
-                                 jnp.asarray(quat[i], dt), jnp.ones(p.shape[1], bool), config=path_cfg)
-    _block(one(0))
-    with Progress(console=con, transient=True) as prog:
-        task = prog.add_task("path baseline (loop over jitted check_path)", total=nb)
-        t0 = time.perf_counter()
-        for i in range(nb):
-            _block(one(i))
-            prog.advance(task)
-        t_loop = time.perf_counter() - t0
-    loop_paths = nb / t_loop
-    best_paths = max(r["paths_per_s"] for r in figures["paths"])
-    ratio = best_paths / loop_paths
-    con.print(f"path baseline: {loop_paths:.3g} paths/s (Python loop over jitted check_path, {nb} paths); "
-              f"batched/looped = {ratio:.3g}x")
+        # per-path loop over the same jitted single-path function
+        q0, p, quat = smooth_paths(chain, arm, nb, args.seed + 11, args.waypoints, args.per_segment, path_cfg)
+        one = lambda i: F.check_path(chain, jnp.asarray(q0[i], dt), eye, zero, False, jnp.asarray(p[i], dt),  # noqa: E731
+                                     jnp.asarray(quat[i], dt), jnp.ones(p.shape[1], bool), config=path_cfg)
+        _block(one(0))
+        with Progress(console=con, transient=True) as prog:
+            task = prog.add_task("path baseline (loop over jitted check_path)", total=nb)
+            t0 = time.perf_counter()
+            for i in range(nb):
+                _block(one(i))
+                prog.advance(task)
+            t_loop = time.perf_counter() - t0
+        loop_paths = nb / t_loop
+        best_paths = max(r["paths_per_s"] for r in figures["paths"])
+        ratio = best_paths / loop_paths
+        con.print(f"path baseline: {loop_paths:.3g} paths/s (Python loop over jitted check_path, {nb} paths); "
+                  f"batched/looped = {ratio:.3g}x")
     con.print(f"[dim]for scale only (another GPU, another recipe): {PYROKI_FIGURE}[/]")
 
-    best_cold_row = max(figures["cold"], key=lambda r: r["solves_per_s"])
-    best_path_row = max(figures["paths"], key=lambda r: r["paths_per_s"])
+    if cold_sizes:
+        best_cold_row = max(figures["cold"], key=lambda r: r["solves_per_s"])
+        figures.update({
+            "ik_solves_per_s": best_cold_row["solves_per_s"],
+            "cold_solves_per_s": best_cold_row["solves_per_s"],
+            "cold_success_rate": best_cold_row["success_rate"],
+            "cold_baseline": "MuJoCo C kinematics + NumPy DLS, one target at a time, same seeds/iterations/saturation",
+            "cold_baseline_solves_per_s": cold_base,
+            "cold_baseline_success_rate": float(np.mean(okb)),
+            "cold_baseline_ratio": best_cold / cold_base,
+        })
+    if path_sizes:
+        best_path_row = max(figures["paths"], key=lambda r: r["paths_per_s"])
+        figures.update({
+            "path_checks_per_s": best_path_row["paths_per_s"],
+            "paths_per_s": best_path_row["paths_per_s"],
+            "warm_sample_solves_per_s": best_path_row["sample_solves_per_s"],
+            "baseline": "per-path Python loop over the jitted single-path check_path (same config, same machine)",
+            "baseline_paths_per_s": loop_paths,
+            "baseline_ratio": ratio,
+        })
     figures.update({
-        "ik_solves_per_s": best_cold_row["solves_per_s"],
-        "cold_solves_per_s": best_cold_row["solves_per_s"],
-        "cold_success_rate": best_cold_row["success_rate"],
-        "path_checks_per_s": best_path_row["paths_per_s"],
-        "paths_per_s": best_path_row["paths_per_s"],
-        "warm_sample_solves_per_s": best_path_row["sample_solves_per_s"],
-        "baseline": "per-path Python loop over the jitted single-path check_path (same config, same machine)",
-        "baseline_paths_per_s": loop_paths,
-        "baseline_ratio": ratio,
-        "cold_baseline": "MuJoCo C kinematics + NumPy DLS, one target at a time, same seeds/iterations/saturation",
-        "cold_baseline_solves_per_s": cold_base,
-        "cold_baseline_success_rate": float(np.mean(okb)),
-        "cold_baseline_ratio": best_cold / cold_base,
         "config": {"seeds": args.seeds, "ik_iterations": args.ik_iterations, "path_iterations": args.path_iterations,
-                   "waypoints": args.waypoints},
+                   "waypoints": args.waypoints, "unroll": args.unroll},
         "pyroki_context": PYROKI_FIGURE,
     })
     if args.json:
@@ -411,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as fh:
             json.dump(figures, fh, indent=2)
         con.print(f"wrote {args.json}")
-    if not args.no_plot:
+    if not args.no_plot and cold_sizes and path_sizes:
         import matplotlib
 
         matplotlib.use("Agg")
