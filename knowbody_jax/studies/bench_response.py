@@ -292,13 +292,13 @@ def _parser():
         prog=NAME,
         description="Response-fit throughput: jit(vmap(fit_response)) vs a NumPy per-episode lstsq loop.",
     )
-    p.add_argument("--quick", action="store_true", help="E=256 episodes, 64 baseline episodes (< 1 min on 2 CPU cores)")
+    p.add_argument("--quick", action="store_true", help="E=256 episodes, 32 baseline episodes (< 1 min on 2 CPU cores)")
     p.add_argument("--episodes", "-E", type=int, help="episodes (default 4096; quick 256)")
     p.add_argument("--transitions", "-T", type=int, default=30, help="transitions per episode (default 30)")
     p.add_argument("--landmarks", "-N", type=int, default=64, help="landmarks per transition (default 64)")
     p.add_argument("--batch", type=int, help="episodes per jitted call (default min(E, 512) on CPU, E elsewhere)")
-    p.add_argument("--baseline-episodes", type=int, help="episodes in the NumPy loop (default 256; quick 64)")
-    p.add_argument("--repeats", type=int, default=3, help="timed repeats of the JAX pass, best kept (default 3)")
+    p.add_argument("--baseline-episodes", type=int, help="episodes in the NumPy loop (default 256; quick 32)")
+    p.add_argument("--repeats", type=int, help="timed repeats of the JAX pass, best kept (default 3; quick 2)")
     p.add_argument("--noise-px", type=float, default=1.0)
     p.add_argument("--outliers", type=float, default=0.2)
     p.add_argument("--holdout-folds", type=int, default=5)
@@ -317,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
 
     con = Console()
     E = args.episodes or (256 if args.quick else 4096)
-    nb = min(E, args.baseline_episodes or (64 if args.quick else 256))
+    nb = min(E, args.baseline_episodes or (32 if args.quick else 256))
+    repeats = args.repeats or (2 if args.quick else 3)
     T, N = args.transitions, args.landmarks
     backend = jax.default_backend()
     batch = args.batch or (min(E, 512) if backend == "cpu" else E)
@@ -347,8 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     best = np.inf
     models = None
     with Progress(console=con, transient=True) as prog:
-        task = prog.add_task("jax fits", total=args.repeats * len(chunks))
-        for _ in range(args.repeats):
+        task = prog.add_task("jax fits", total=repeats * len(chunks))
+        for _ in range(repeats):
             t0 = time.perf_counter()
             out = []
             for tr, _ in chunks:
