@@ -1,0 +1,1214 @@
+"""Body queries: ``image_direction``, ``active_part_relation``, ``motion_feasibility``.
+
+Paper: appendix "Representations and Model-Facing Contracts", section "Body
+Queries" (listing ``lst:body_query``, the common body-query response);
+eq:motion_query, eq:functional_point, eq:relations, eq:functional_inverse;
+section "Body-Conditioned Interaction" ("Expose full-arm feasibility").
+
+A query is bound to the current observation and the episode pin. Each
+function takes a ``QueryContext`` (one store, one episode) and a request
+mapping (the JSON a planner's tool call carries, plus ``observation_id`` and
+``body_id``) and returns the common response as a plain JSON dict::
+
+    status            "supported" | "unknown" | "invalid"
+    query_type        the query name
+    observation_id    as requested (the observation the answer is bound to)
+    body_id           as requested (must be the episode's pin)
+    bundle_id         the pinned knowledge snapshot id (the bundle of the pin)
+    result            object | null   (null unless supported)
+    frame, unit       of the numbers in ``result``
+    error             object | "unknown"
+    component_versions  {C, G, R, D, V: version} of the components used
+    source_ids        evidence ids (the observation record, the fit / pooling records)
+    support           the recorded domain the answer is valid in
+    limitations       strings; the first one is the reason when not supported
+    executed: false, safety_checked: false   (read-only; the executor re-checks)
+
+Every response is validated against ``RESPONSE_SCHEMA`` (JSON Schema
+2020-12) before it is returned and serialises with ``allow_nan=False``. The
+functions never raise on bad input: a malformed request (wrong shape, NaN,
+missing field, unknown field, bad id) is ``invalid`` with the schema errors;
+an observation id that is not the latest observation of the episode in E is
+``invalid`` ("stale"); a body id that is not the episode's pin is
+``invalid``; a well-formed request outside the recorded support (image point
+outside the fitted region, opening outside the measured table, unknown
+functional part, camera without a response, unsupported model component) is
+``unknown``.
+
+Request contracts (``REQUEST_SCHEMAS``)
+--------------------------------------
+``image_direction``: ``direction_image`` [du, dv] desired wrist-image
+direction in pixels (u right, v down; only the direction matters);
+``point_image`` [u, v] optional pixel (continuous coordinates, pixel centres
+at index + 0.5; default the image centre); ``camera_role`` optional
+(default "wrist"). Result: the unit base-frame translation direction
+``direction_base`` (eq:motion_query with the measured R_t of the
+observation), ``direction_ee`` (flange frame), 1-sigma angular uncertainty.
+
+``active_part_relation``: ``functional_part`` (G's parts, e.g.
+``fingertip_center``, or the ``functional_part`` of an attached tool in M);
+``target`` null or {frame "base" | "camera", camera_role, point_m [3],
+error_m [3] optional} or ``target_evidence_id`` (an E record whose content
+has point_m / frame / error_m); ``approach_base`` [3] optional (default the
+tool axis, tcp z, in the base frame); ``gripper_opening_m`` optional (the
+opening g* of the control target; default the measured one). Result: x_j
+(eq:functional_point) and, with a target, gap h and lateral offset e_perp
+(eq:relations) with intervals, and the control target p* placing the part on
+the target at the current orientation (eq:functional_inverse).
+
+``motion_feasibility``: ``segments`` (1..16), the planner's segment shape:
+``frame`` "base" (the flange origin, base axes), "ee" (relative to the
+segment-start flange frame) or "tip" (the functional tip - fingertip centre
+at the opening in effect, or the attached tool's tip - whose pose maps to
+the flange by eq:functional_inverse); ``target`` {kind "pose", position_m,
+orientation} or {kind "displacement", translation_m, rotation}, orientation
+{quaternion_wxyz} or {rotation_vector_rad} or null (keep); optional
+``gripper`` {opening_m} (acts at the segment's end), phase,
+expected_effect, observe_after, functional_contract (not used). A segment
+longer than the feasibility sample cap is split into collinear pieces (the
+same straight-line / slerp path), so length alone never makes it invalid.
+Result: endpoint reachability apart from path feasibility, the first failed
+stage and its segment, errors and clearances (scene clearance always
+unknown). Orientations: a base-frame rotation acts about the flange origin
+(base axes), an ee-frame one about the flange axes, a tip-frame one about
+the tip point.
+
+Observation contract
+--------------------
+The latest ``observation`` record of the episode carries the measured
+telemetry in its content: ``q`` (7,), ``opening`` (m), ``R_t`` (3, 3) and
+``p_t`` (3,) (flange pose in the base frame) - what
+``sim.control.observe`` returns (``init_body`` stores exactly that). A
+missing field makes the queries that need it ``unknown``.
+
+Numerical cores
+---------------
+``image_direction_core``, ``active_part_core`` are module-level jits (static
+configs, fixed shapes: part tables padded to ``PART_TABLE_SIZE`` entries), so
+one compile per process and dtype serves every query; motion feasibility
+goes through ``feasibility.check_paths`` (bucketed shapes). ``trace_counts``
+reports how often each core was traced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+import knowbody_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+from jsonschema import Draft202012Validator
+
+from knowbody_jax import feasibility as feas
+from knowbody_jax.estimators import functional as fn
+from knowbody_jax.estimators import response as rsp
+from knowbody_jax.status import Status, describe
+
+__all__ = [
+    "QUERY_TYPES",
+    "RESPONSE_SCHEMA",
+    "REQUEST_SCHEMAS",
+    "PART_TABLE_SIZE",
+    "BodyView",
+    "QueryContext",
+    "decode_body",
+    "image_direction",
+    "active_part_relation",
+    "motion_feasibility",
+    "query",
+    "response",
+    "validate_response",
+    "image_direction_core",
+    "active_part_core",
+    "unpack_direction",
+    "unpack_active_part",
+    "trace_counts",
+]
+
+QUERY_TYPES = ("image_direction", "active_part_relation", "motion_feasibility")
+STATUSES = ("supported", "unknown", "invalid")
+PART_TABLE_SIZE = 8
+_ID = r"^[A-Za-z0-9_.:-]{1,128}$"
+_TRACES = {"image_direction": 0, "active_part": 0}
+READ_ONLY = ("read-only: nothing was executed; the executor re-checks IK, joint limits, workspace, "
+             "modeled self-collision and retiming against fresh telemetry before any dispatch")
+
+
+def trace_counts() -> dict[str, int]:
+    """How many times each jitted core was traced (compiled) in this process."""
+    return dict(_TRACES)
+
+
+# ------------------------------------------------------------------ schemas
+def _vec(n: int) -> dict:
+    return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
+
+
+_STR_MAP = {"type": "object", "additionalProperties": {"type": "string"}}
+
+_RESULT_SCHEMAS = {
+    "image_direction": {
+        "type": "object",
+        "required": ["direction_base", "direction_ee", "uncertainty_deg", "point_image_px", "direction_image_px"],
+        "properties": {"direction_base": _vec(3), "direction_ee": _vec(3), "uncertainty_deg": {"type": "number"},
+                       "point_image_px": _vec(2), "direction_image_px": _vec(2)},
+    },
+    "active_part_relation": {
+        "type": "object",
+        "required": ["functional_part", "functional_point_base", "opening_m", "offset_ee"],
+        "properties": {"functional_point_base": _vec(3), "offset_ee": _vec(3), "opening_m": {"type": "number"},
+                       "gap_m": {"type": ["number", "null"]},
+                       "lateral_offset_m": {"type": ["number", "null"]},
+                       "control_target_base": {"oneOf": [_vec(3), {"type": "null"}]}},
+    },
+    "motion_feasibility": {
+        "type": "object",
+        "required": ["endpoint_reachable", "path_feasible", "first_failed_stage", "scene_clearance"],
+        "properties": {"endpoint_reachable": {"type": "boolean"}, "path_feasible": {"type": "boolean"},
+                       "first_failed_stage": {"type": "string"}, "scene_clearance": {"const": "unknown"}},
+    },
+}
+
+RESPONSE_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "$id": "knowbody:body_query_response",
+    "title": "Common body-query response (paper listing lst:body_query)",
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["status", "query_type", "observation_id", "body_id", "bundle_id", "result", "frame", "unit",
+                 "error", "component_versions", "source_ids", "support", "limitations", "executed",
+                 "safety_checked"],
+    "properties": {
+        "status": {"enum": list(STATUSES)},
+        "query_type": {"type": "string", "minLength": 1},
+        "observation_id": {"type": "string"},
+        "body_id": {"type": "string"},
+        "bundle_id": {"type": "string"},
+        "result": {"type": ["object", "null"]},
+        "frame": {"type": "string"},
+        "unit": {"type": "string"},
+        "error": {"oneOf": [{"type": "object"}, {"const": "unknown"}]},
+        "component_versions": _STR_MAP,
+        "source_ids": {"type": "array", "items": {"type": "string"}},
+        "support": {"type": "object"},
+        "limitations": {"type": "array", "items": {"type": "string"}},
+        "executed": {"const": False},
+        "safety_checked": {"const": False},
+    },
+    "allOf": [
+        # not supported: no numbers, and a reason first
+        {"if": {"properties": {"status": {"enum": ["unknown", "invalid"]}}},
+         "then": {"properties": {"result": {"type": "null"}, "limitations": {"minItems": 1}}}},
+    ] + [
+        {"if": {"properties": {"status": {"const": "supported"}, "query_type": {"const": q}}},
+         "then": {"properties": {"result": _RESULT_SCHEMAS[q]}}}
+        for q in QUERY_TYPES
+    ],
+}
+
+_BIND = {"observation_id": {"type": "string", "pattern": _ID}, "body_id": {"type": "string", "pattern": _ID}}
+_ORIENT = {"oneOf": [
+    {"type": "object", "required": ["quaternion_wxyz"], "additionalProperties": False,
+     "properties": {"quaternion_wxyz": _vec(4)}},
+    {"type": "object", "required": ["rotation_vector_rad"], "additionalProperties": False,
+     "properties": {"rotation_vector_rad": _vec(3)}},
+]}
+_NULLABLE_ORIENT = {"oneOf": [_ORIENT, {"type": "null"}]}
+_SEGMENT = {
+    "type": "object", "required": ["frame", "target"], "additionalProperties": False,
+    "properties": {
+        "frame": {"enum": ["base", "ee", "tip"]},
+        "target": {"oneOf": [
+            {"type": "object", "required": ["kind", "position_m"], "additionalProperties": False,
+             "properties": {"kind": {"const": "pose"}, "position_m": _vec(3), "orientation": _NULLABLE_ORIENT}},
+            {"type": "object", "required": ["kind", "translation_m"], "additionalProperties": False,
+             "properties": {"kind": {"const": "displacement"}, "translation_m": _vec(3),
+                            "rotation": _NULLABLE_ORIENT}},
+        ]},
+        "gripper": {"oneOf": [{"type": "null"}, {
+            "type": "object", "required": ["opening_m"], "additionalProperties": False,
+            "properties": {"opening_m": {"type": "number", "minimum": 0}}}]},
+        "phase": {"type": "string"}, "expected_effect": {"type": "string"}, "observe_after": {"type": "boolean"},
+        "functional_contract": {"type": ["object", "null"]},
+    },
+}
+
+
+def _req(props: dict, required: Sequence[str]) -> dict:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "type": "object",
+            "properties": {**_BIND, **props}, "required": ["observation_id", "body_id", *required],
+            "additionalProperties": False}
+
+
+REQUEST_SCHEMAS: dict[str, dict] = {
+    "image_direction": _req({
+        "direction_image": _vec(2), "point_image": _vec(2),
+        "camera_role": {"type": "string", "minLength": 1, "maxLength": 64}}, ["direction_image"]),
+    "active_part_relation": _req({
+        "functional_part": {"type": "string", "minLength": 1, "maxLength": 128},
+        "target": {"oneOf": [{"type": "null"}, {
+            "type": "object", "required": ["frame", "point_m"], "additionalProperties": False,
+            "properties": {"frame": {"enum": ["base", "camera"]},
+                           "camera_role": {"type": "string", "minLength": 1, "maxLength": 64},
+                           "point_m": _vec(3), "error_m": _vec(3)}}]},
+        "target_evidence_id": {"oneOf": [{"type": "null"}, {"type": "string", "pattern": _ID}]},
+        "approach_base": _vec(3),
+        "gripper_opening_m": {"type": "number", "minimum": 0}}, ["functional_part"]),
+    "motion_feasibility": _req({
+        "segments": {"type": "array", "items": _SEGMENT, "minItems": 1, "maxItems": 16}}, ["segments"]),
+}
+
+for _s in (RESPONSE_SCHEMA, *REQUEST_SCHEMAS.values()):
+    Draft202012Validator.check_schema(_s)
+_RESPONSE_VALIDATOR = Draft202012Validator(RESPONSE_SCHEMA)
+_REQUEST_VALIDATORS = {k: Draft202012Validator(v) for k, v in REQUEST_SCHEMAS.items()}
+
+
+def validate_response(resp: Any) -> list[str]:
+    """Schema errors of a response (empty when valid), plus a JSON check."""
+    errs = [f"{'/'.join(map(str, e.absolute_path)) or '$'}: {e.message}"
+            for e in _RESPONSE_VALIDATOR.iter_errors(resp)]
+    try:
+        json.dumps(resp, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        errs.append(f"not strict JSON: {e}")
+    return errs
+
+
+import re as _re
+
+_ID_RE = _re.compile(_ID)
+_TOP_KEYS = frozenset(RESPONSE_SCHEMA["required"])
+
+
+def _num(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _vecn(x, n: int) -> bool:
+    return type(x) is list and len(x) == n and all(_num(v) for v in x)
+
+
+def _sid(x) -> bool:
+    return isinstance(x, str) and _ID_RE.search(x) is not None
+
+
+def _short(x, hi: int) -> bool:
+    return isinstance(x, str) and 1 <= len(x) <= hi
+
+
+def _fast_request_ok(qtype: str, r: Mapping) -> bool:
+    """A conservative structural check: True only for requests the JSON
+    Schema accepts (anything else goes to jsonschema for the verdict and the
+    error messages). Motion feasibility always goes to jsonschema."""
+    if not (_sid(r.get("observation_id")) and _sid(r.get("body_id"))):
+        return False
+    keys = set(r)
+    if qtype == "image_direction":
+        return (keys <= {"observation_id", "body_id", "direction_image", "point_image", "camera_role"}
+                and _vecn(r.get("direction_image"), 2)
+                and ("point_image" not in r or _vecn(r["point_image"], 2))
+                and ("camera_role" not in r or _short(r["camera_role"], 64)))
+    if qtype == "active_part_relation":
+        if not (keys <= {"observation_id", "body_id", "functional_part", "target", "target_evidence_id",
+                         "approach_base", "gripper_opening_m"} and _short(r.get("functional_part"), 128)):
+            return False
+        t = r.get("target")
+        if t is not None:
+            if not (type(t) is dict and set(t) <= {"frame", "camera_role", "point_m", "error_m"}
+                    and t.get("frame") in ("base", "camera") and _vecn(t.get("point_m"), 3)
+                    and ("camera_role" not in t or _short(t["camera_role"], 64))
+                    and ("error_m" not in t or _vecn(t["error_m"], 3))):
+                return False
+        e = r.get("target_evidence_id")
+        if e is not None and not _sid(e):
+            return False
+        if "approach_base" in r and not _vecn(r["approach_base"], 3):
+            return False
+        g = r.get("gripper_opening_m", 0.0)
+        return _num(g) and g >= 0
+    return False
+
+
+_RESULT_REQUIRED = {q: (s["required"], s["properties"]) for q, s in _RESULT_SCHEMAS.items()}
+
+
+def _fast_response_errors(resp: Any) -> list[str]:
+    """The response schema's constraints checked directly (the same ones
+    ``RESPONSE_SCHEMA`` states; the tests check both agree), plus strict JSON."""
+    if type(resp) is not dict or set(resp) != _TOP_KEYS:
+        return ["response keys differ from the common body-query response"]
+    errs = []
+    st = resp["status"]
+    if st not in STATUSES:
+        errs.append(f"status {st!r}")
+    for k in ("query_type",):
+        if not _short(resp[k], 10 ** 9):
+            errs.append(f"{k} must be a non-empty string")
+    for k in ("observation_id", "body_id", "bundle_id", "frame", "unit"):
+        if not isinstance(resp[k], str):
+            errs.append(f"{k} must be a string")
+    if resp["executed"] is not False or resp["safety_checked"] is not False:
+        errs.append("executed and safety_checked must be false")
+    e = resp["error"]
+    if not (type(e) is dict or e == "unknown"):
+        errs.append("error must be an object or 'unknown'")
+    cv = resp["component_versions"]
+    if type(cv) is not dict or not all(isinstance(v, str) for v in cv.values()):
+        errs.append("component_versions must map to strings")
+    for k in ("source_ids", "limitations"):
+        if type(resp[k]) is not list or not all(isinstance(v, str) for v in resp[k]):
+            errs.append(f"{k} must be a list of strings")
+    if type(resp["support"]) is not dict:
+        errs.append("support must be an object")
+    res = resp["result"]
+    if st != "supported":
+        if res is not None:
+            errs.append("an unsupported answer carries no result")
+        if not resp["limitations"]:
+            errs.append("an unsupported answer states its reason")
+    else:
+        if type(res) is not dict:
+            errs.append("a supported answer has a result object")
+        elif resp["query_type"] in _RESULT_REQUIRED:
+            req, props = _RESULT_REQUIRED[resp["query_type"]]
+            if not all(k in res for k in req):
+                errs.append(f"result lacks {[k for k in req if k not in res]}")
+            for k, sch in props.items():
+                if k in res and sch.get("type") == "array" and not _vecn(res[k], sch["minItems"]):
+                    errs.append(f"result.{k} must be {sch['minItems']} finite numbers")
+    try:
+        json.dumps(resp, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        errs.append(f"not strict JSON: {exc}")
+    return errs
+
+
+def response(query_type: str, status: str, *, observation_id: str = "", body_id: str = "", bundle_id: str = "",
+             result: Mapping | None = None, frame: str = "", unit: str = "", error: Any = "unknown",
+             component_versions: Mapping[str, str] | None = None, source_ids: Sequence[str] = (),
+             support: Mapping | None = None, limitations: Sequence[str] = ()) -> dict:
+    """The common body-query response (listing lst:body_query)."""
+    if status not in STATUSES:
+        raise ValueError(f"status must be one of {STATUSES}")
+    return {"status": status, "query_type": query_type, "observation_id": observation_id, "body_id": body_id,
+            "bundle_id": bundle_id, "result": None if status != "supported" else dict(result or {}),
+            "frame": frame, "unit": unit, "error": error if status == "supported" else "unknown",
+            "component_versions": dict(component_versions or {}), "source_ids": list(source_ids),
+            "support": dict(support or {}), "limitations": list(limitations), "executed": False,
+            "safety_checked": False}
+
+
+# ------------------------------------------------------------- numeric body
+@dataclasses.dataclass(frozen=True)
+class BodyView:
+    """The numeric view of a body snapshot used by the cores (cached per id).
+
+    response: ResponseModel (R) or None; response_config: its static config;
+    image_size: (W, H) of the wrist camera mode; parts: name ->
+    PartOffsetTable padded to PART_TABLE_SIZE; part_range: name -> (g_min,
+    g_max); chain: kinematics.Chain (C); R_ee_cam / p_ee_cam: wrist mounting
+    (OpenCV axes, flange frame); cameras: C's camera models; R_ee_tcp:
+    declared tool axis frame; source ids of the R fit and G pooling records.
+    """
+
+    body: Any
+    body_id: str
+    config_id: str
+    versions: Mapping[str, str]
+    response: Any
+    response_config: Any
+    image_size: tuple[int, int]
+    parts: Mapping[str, Any]
+    part_range: Mapping[str, tuple[float, float]]
+    chain: Any
+    R_ee_cam: np.ndarray
+    p_ee_cam: np.ndarray
+    cameras: Mapping[str, Any]
+    R_ee_tcp: np.ndarray
+    response_source_ids: tuple[str, ...]
+    geometry_source_ids: tuple[str, ...]
+    support: Mapping[str, Any]
+    dtype: Any
+    support_box: np.ndarray = dataclasses.field(default_factory=lambda: np.full(4, np.nan))
+    motion_range: np.ndarray = dataclasses.field(default_factory=lambda: np.full(2, np.nan))
+    excitation_rank: int = 0
+
+
+def _dec(v):
+    from knowbody_jax.store.canonical import decode_array, is_encoded_array
+
+    return decode_array(v) if is_encoded_array(v) else v
+
+
+def _float_dtype():
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
+def _response_from_data(R: Mapping, dtype) -> Any:
+    st = R["stats"]
+    fields = {}
+    for f in dataclasses.fields(rsp.ResponseStats):
+        v = st.get(f.name)
+        if f.name.startswith("n_"):
+            fields[f.name] = jnp.asarray(0 if v is None else v, jnp.int32)
+        elif isinstance(v, list):
+            fields[f.name] = jnp.asarray([np.nan if x is None else x for x in v], dtype)
+        else:
+            fields[f.name] = jnp.asarray(np.nan if v is None else v, dtype)
+    f = lambda k: jnp.asarray(_dec(R[k]), dtype)  # noqa: E731
+    return rsp.ResponseModel(a=f("a"), b=f("b"), c=f("c"), U=f("U"),
+                             rank=jnp.asarray(_dec(R["rank"]), jnp.int32), cov_abc=f("cov_abc"),
+                             support_box=f("support_box"), motion_range=f("motion_range"),
+                             stats=rsp.ResponseStats(**fields),
+                             status=jnp.asarray(_dec(R["status"]), jnp.int32),
+                             reason=jnp.asarray(_dec(R["reason"]), jnp.int32))
+
+
+def _pad_table(openings, r, env, valid, dtype) -> fn.PartOffsetTable:
+    n = len(openings)
+    if n > PART_TABLE_SIZE:
+        raise ValueError(f"a part table has {n} entries > PART_TABLE_SIZE={PART_TABLE_SIZE}")
+    o = np.zeros(PART_TABLE_SIZE)
+    rr = np.zeros((PART_TABLE_SIZE, 3))
+    ee = np.zeros((PART_TABLE_SIZE, 3))
+    vv = np.zeros(PART_TABLE_SIZE, bool)
+    o[:n], rr[:n], ee[:n], vv[:n] = openings, r, env, valid
+    return fn.PartOffsetTable(openings=jnp.asarray(o, dtype), r_ee=jnp.asarray(rr, dtype),
+                              envelope=jnp.asarray(ee, dtype), valid=jnp.asarray(vv))
+
+
+def decode_body(body, dtype=None) -> BodyView:
+    """Decode a ``store.Body`` into the arrays the query cores take."""
+    from knowbody_jax.init_body import chain_from_component
+    from knowbody_jax.estimators.response import ResponseConfig
+
+    dt = _float_dtype() if dtype is None else dtype
+    C, G, R, D = body.C.data, body.G.data, body.R.data, body.D.data
+    model = _response_from_data(R, dt) if "a" in R else None
+    cfg_d = dict(R.get("config", {}))
+    if "image_size" in cfg_d:
+        cfg_d["image_size"] = tuple(cfg_d["image_size"])
+    rcfg = ResponseConfig(**cfg_d) if cfg_d else ResponseConfig()
+    wrist = C["cameras"]["wrist"]
+    parts, ranges = {}, {}
+    for name, p in G.get("parts", {}).items():
+        o = np.asarray(_dec(p["openings"]), float)
+        valid = np.asarray(_dec(p["valid"]), bool)
+        parts[name] = _pad_table(o, np.asarray(_dec(p["r_ee"]), float), np.asarray(_dec(p["envelope"]), float),
+                                 valid, dt)
+        ranges[name] = (float(o[valid].min()), float(o[valid].max())) if valid.any() else (math.nan, math.nan)
+    return BodyView(
+        body=body, body_id=body.body_id, config_id=body.config_id, versions=body.component_versions,
+        response=model, response_config=rcfg, image_size=tuple(rcfg.image_size), parts=parts, part_range=ranges,
+        chain=chain_from_component(body.C, dt), R_ee_cam=np.asarray(_dec(wrist["R_ee_cam"]), float),
+        p_ee_cam=np.asarray(_dec(wrist["p_ee_cam"]), float), cameras=C["cameras"],
+        R_ee_tcp=np.asarray(_dec(C["tcp"]["R_ee_tcp"]), float),
+        response_source_ids=tuple(body.R.provenance.source_ids[:1]),
+        geometry_source_ids=tuple(body.G.provenance.source_ids[:1]), support=D, dtype=dt,
+        support_box=np.asarray(model.support_box, float) if model is not None else np.full(4, np.nan),
+        motion_range=np.asarray(model.motion_range, float) if model is not None else np.full(2, np.nan),
+        excitation_rank=int(model.rank) if model is not None else 0)
+
+
+# ------------------------------------------------------------------- cores
+@functools.partial(jax.jit, static_argnames=("config",))
+def image_direction_core(model, point_px, direction_px, R_t, config: rsp.ResponseConfig):
+    """eq:motion_query at a pixel point: (W, H)-normalize the point and the
+    desired pixel direction, then ``response.direction_query``. Shapes:
+    point_px (2,), direction_px (2,), R_t (3, 3) base_from_ee. Returns
+    packed (floats (8,), ints (3,)); ``unpack_direction`` names them."""
+    _TRACES["image_direction"] += 1
+    dtype = model.a.dtype
+    scale = jnp.asarray(config.image_size, dtype)
+    xi = jnp.asarray(point_px, dtype) / scale
+    s = jnp.asarray(direction_px, dtype) / scale
+    r = rsp.direction_query(model, xi, s, jnp.asarray(R_t, dtype), config)
+    # packed so the host reads two arrays, not seven (each read costs ~30 us)
+    return (jnp.concatenate([r.d_base, r.d_ee, r.uncertainty_deg[None], r.reach_error_deg[None]]),
+            jnp.stack([r.status, r.reason, r.image_rank]))
+
+
+def unpack_direction(packed) -> dict:
+    """``image_direction_core``'s packed output as numpy fields."""
+    f, i = (np.asarray(x) for x in packed)
+    return {"d_base": f[0:3], "d_ee": f[3:6], "uncertainty_deg": f[6], "reach_error_deg": f[7],
+            "status": int(i[0]), "reason": int(i[1]), "image_rank": int(i[2])}
+
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def active_part_core(table: fn.PartOffsetTable, g, g_star, p_t, R_t, x_o, x_o_err, n, p_err, rot_err,
+                     config: fn.FunctionalConfig = fn.FunctionalConfig()):
+    """eq:functional_point, eq:relations, eq:functional_inverse in one call.
+
+    table: padded PartOffsetTable; g, g_star: measured / target opening (m);
+    p_t (3,), R_t (3, 3): measured flange pose; x_o (3,), x_o_err (3,):
+    target and half-widths (base frame); n (3,): approach direction; p_err
+    (3,), rot_err: pose error bounds. Returns packed (floats (23,), ints
+    (8,)) of r_j(g), x_j, p* at (x_o, R_t, g_star) and the relations;
+    ``unpack_active_part`` names them.
+    """
+    _TRACES["active_part"] += 1
+    dtype = table.r_ee.dtype
+    c = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    off = fn.offset_at(table, c(g), config)
+    pt = fn.functional_point(c(p_t), c(R_t), table, c(g), c(p_err), c(rot_err), config)
+    rel = fn.relations(c(x_o), c(x_o_err), pt.x, pt.err, c(n))
+    inv = fn.functional_inverse(c(x_o), c(R_t), table, c(g_star), c(x_o_err), c(rot_err), config)
+    floats = jnp.concatenate([off.r_ee, off.envelope, pt.x, pt.err, inv.x, inv.err,
+                              jnp.stack([rel.h, rel.h_err, rel.e_perp, rel.e_perp_lo, rel.e_perp_hi])])
+    ints = jnp.stack([off.status, off.reason, pt.status, pt.reason, rel.status, rel.reason, inv.status, inv.reason])
+    return floats, ints
+
+
+def unpack_active_part(packed) -> dict:
+    """``active_part_core``'s packed output as numpy fields."""
+    f, i = (np.asarray(x) for x in packed)
+    names = ("r_ee", "envelope", "x", "err", "p_star", "p_star_err")
+    out = {k: f[3 * j:3 * j + 3] for j, k in enumerate(names)}
+    out.update(h=f[18], h_err=f[19], e_perp=f[20], e_perp_lo=f[21], e_perp_hi=f[22])
+    for j, k in enumerate(("offset", "point", "relations", "inverse")):
+        out[f"{k}_status"], out[f"{k}_reason"] = int(i[2 * j]), int(i[2 * j + 1])
+    return out
+
+
+# ------------------------------------------------------------ small helpers
+def _finite_tree(x, path: str = "$") -> list[str]:
+    """Paths of non-finite numbers (and non-JSON leaves) in a request."""
+    bad = []
+    if isinstance(x, bool) or x is None or isinstance(x, str):
+        return bad
+    if isinstance(x, (int, float)):
+        if isinstance(x, float) and not math.isfinite(x):
+            bad.append(path)
+        return bad
+    if isinstance(x, Mapping):
+        for k, v in x.items():
+            bad += _finite_tree(v, f"{path}.{k}")
+        return bad
+    if isinstance(x, (list, tuple)):
+        for i, v in enumerate(x):
+            bad += _finite_tree(v, f"{path}[{i}]")
+        return bad
+    bad.append(f"{path} ({type(x).__name__})")
+    return bad
+
+
+def _lst(a, nd: int = 6) -> list:
+    return [round(float(v), nd) for v in np.asarray(a, float).reshape(-1)]
+
+
+def _f(x, nd: int = 6) -> float:
+    return round(float(x), nd)
+
+
+def _quat_to_mat(q) -> np.ndarray:
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _mat_to_quat(R) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return q if q[0] >= 0 else -q
+
+
+def _rotvec_to_mat(r) -> np.ndarray:
+    r = np.asarray(r, float)
+    th = float(np.linalg.norm(r))
+    if th < 1e-12:
+        return np.eye(3)
+    k = r / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * (K @ K)
+
+
+_QUAT_TOL = 1e-3
+
+
+def _orientation(o) -> tuple[np.ndarray | None, str | None]:
+    """Rotation matrix of an orientation object (None = keep), or an error."""
+    if o is None:
+        return None, None
+    if "quaternion_wxyz" in o:
+        q = np.asarray(o["quaternion_wxyz"], float)
+        if abs(float(np.linalg.norm(q)) - 1.0) > _QUAT_TOL:
+            return None, f"quaternion {q.tolist()} is not unit (|q| = {np.linalg.norm(q):.6f})"
+        return _quat_to_mat(q), None
+    return _rotvec_to_mat(o["rotation_vector_rad"]), None
+
+
+# ------------------------------------------------------------------ context
+class QueryContext:
+    """Queries bound to one episode of a store (its pin, its latest observation).
+
+    ``store``: an open ``knowbody_jax.store.Store``; ``episode_id``: an
+    episode begun in its registry (``Registry.begin_episode``); ``state``:
+    the episode's working state M (attachments), optional. The pinned body is
+    decoded once (cached per body id for the process). The latest observation
+    is found by an indexed scan of E for new ``observation`` records of the
+    episode since the previous call.
+
+    Also a harness ``ToolBox`` (``has_evidence`` / ``call``), so a planner's
+    read-only tool calls can be served directly.
+
+    ``validate_output``: True checks every response against the response
+    schema's constraints with a direct structural check (fast);
+    ``"jsonschema"`` validates with ``jsonschema`` against
+    ``RESPONSE_SCHEMA`` (about a millisecond per response); False skips it.
+    A response that fails becomes ``invalid``.
+    """
+
+    def __init__(self, store, episode_id: str, state=None, *,
+                 feasibility_config: feas.FeasibilityConfig = feas.FeasibilityConfig(),
+                 functional_config: fn.FunctionalConfig = fn.FunctionalConfig(),
+                 validate_output: bool | str = True):
+        self.store = store
+        self.episode_id = episode_id
+        self.pin = store.registry.pin(episode_id)
+        self.view = _cached_view(store.registry, self.pin.body_id)
+        self.state = state
+        self.feasibility_config = feasibility_config
+        self.functional_config = functional_config
+        self.validate_output = validate_output
+        self._seq = 0
+        self._latest = None
+
+    @property
+    def body_id(self) -> str:
+        return self.pin.body_id
+
+    @property
+    def bundle_id(self) -> str:
+        return self.pin.knowledge_id
+
+    def set_state(self, state) -> None:
+        """Replace the working state M (e.g. after an attachment revision)."""
+        self.state = state
+
+    def latest_observation(self):
+        """The episode's latest ``observation`` record in E, or None."""
+        new = self.store.evidence.find(kind="observation", episode=self.episode_id, after_seq=self._seq)
+        if new:
+            self._latest = new[-1]
+            self._seq = new[-1].seq
+        return self._latest
+
+    # -- harness ToolBox protocol ------------------------------------------
+    def has_evidence(self, evidence_id: str) -> bool:
+        return isinstance(evidence_id, str) and evidence_id in self.store.evidence
+
+    def call(self, name: str, arguments: Mapping[str, Any], *, observation_id: str, body_id: str) -> dict:
+        req = dict(arguments) if isinstance(arguments, Mapping) else {"_": arguments}
+        req["observation_id"], req["body_id"] = observation_id, body_id
+        return query(self, name, req)
+
+    # -- queries -----------------------------------------------------------
+    def image_direction(self, request) -> dict:
+        return image_direction(self, request)
+
+    def active_part_relation(self, request) -> dict:
+        return active_part_relation(self, request)
+
+    def motion_feasibility(self, request) -> dict:
+        return motion_feasibility(self, request)
+
+
+_VIEWS: dict[tuple[str, str], BodyView] = {}
+
+
+def _cached_view(registry, body_id: str) -> BodyView:
+    key = (body_id, str(np.dtype(_float_dtype())))
+    v = _VIEWS.get(key)
+    if v is None:
+        v = decode_body(registry.get_body(body_id))
+        if len(_VIEWS) > 32:
+            _VIEWS.clear()
+        _VIEWS[key] = v
+    return v
+
+
+@dataclasses.dataclass
+class _Bound:
+    """A request that passed the binding checks."""
+
+    qtype: str
+    req: dict
+    obs: Any  # evidence Record
+    view: BodyView
+    ctx: QueryContext
+
+    def out(self, status: str, **kw) -> dict:
+        kw.setdefault("component_versions", {})
+        srcs = [self.obs.record_id] + list(kw.pop("source_ids", ()))
+        return response(self.qtype, status, observation_id=self.req["observation_id"], body_id=self.req["body_id"],
+                        bundle_id=self.ctx.bundle_id, source_ids=srcs, **kw)
+
+    def telemetry(self, *names) -> tuple[dict | None, str | None]:
+        c = self.obs.content if isinstance(self.obs.content, Mapping) else {}
+        missing = [n for n in names if c.get(n) is None]
+        if missing:
+            return None, (f"observation {self.obs.observation_id} carries no measured {', '.join(missing)}: the "
+                          "relation needs the measured state")
+        try:
+            vals = {n: np.asarray(c[n], float) for n in names}
+        except (TypeError, ValueError):
+            return None, f"observation {self.obs.observation_id} telemetry is malformed"
+        shapes = {"q": (7,), "R_t": (3, 3), "p_t": (3,), "opening": ()}
+        for n, v in vals.items():
+            if n in shapes and v.shape != shapes[n] or not np.all(np.isfinite(v)):
+                return None, f"observation {self.obs.observation_id} telemetry {n} is malformed or non-finite"
+        return vals, None
+
+
+def _invalid(ctx: QueryContext | None, qtype: str, req: Any, reason: str) -> dict:
+    def sid(k):
+        v = req.get(k) if isinstance(req, Mapping) else None
+        return v if isinstance(v, str) else ""
+
+    return response(qtype, "invalid", observation_id=sid("observation_id"), body_id=sid("body_id"),
+                    bundle_id="" if ctx is None else ctx.bundle_id, limitations=[reason])
+
+
+def _bind(ctx: QueryContext, qtype: str, request: Any) -> tuple[_Bound | None, dict | None]:
+    if not isinstance(request, Mapping):
+        return None, _invalid(ctx, qtype, request, f"malformed request: a JSON object is required, got "
+                              f"{type(request).__name__}")
+    if not all(isinstance(k, str) for k in request):
+        return None, _invalid(ctx, qtype, request, "malformed request: keys must be strings")
+    bad = _finite_tree(dict(request))
+    if bad:
+        return None, _invalid(ctx, qtype, request, "non-finite or non-JSON values at " + ", ".join(bad[:6]))
+    errs = [] if _fast_request_ok(qtype, request) else sorted(
+        _REQUEST_VALIDATORS[qtype].iter_errors(dict(request)), key=lambda e: list(e.absolute_path))
+    if errs:
+        msgs = [f"{'/'.join(map(str, e.absolute_path)) or '$'}: {e.message[:200]}" for e in errs[:4]]
+        return None, _invalid(ctx, qtype, request, "malformed request: " + "; ".join(msgs))
+    req = dict(request)
+    latest = ctx.latest_observation()
+    if latest is None:
+        return None, _invalid(ctx, qtype, req, f"stale observation id {req['observation_id']!r}: episode "
+                              f"{ctx.episode_id!r} has no observation in E")
+    if req["observation_id"] != latest.observation_id:
+        return None, _invalid(ctx, qtype, req, f"stale observation id {req['observation_id']!r}: the latest "
+                              f"observation of episode {ctx.episode_id!r} is {latest.observation_id!r}")
+    if req["body_id"] != ctx.pin.body_id:
+        return None, _invalid(ctx, qtype, req, f"body id {req['body_id']!r} is not the pin of episode "
+                              f"{ctx.episode_id!r} ({ctx.pin.body_id!r})")
+    return _Bound(qtype, req, latest, ctx.view, ctx), None
+
+
+def _guard(qtype: str):
+    """Bind, run, validate; never raise (an internal failure is invalid)."""
+
+    def deco(handler):
+        @functools.wraps(handler)
+        def run(ctx: QueryContext, request: Any) -> dict:
+            try:
+                b, err = _bind(ctx, qtype, request)
+                out = err if err is not None else handler(b)
+            except Exception as exc:  # never raise at the boundary
+                out = _invalid(ctx, qtype, request, f"internal error: {type(exc).__name__}: {exc}"[:500])
+            if ctx.validate_output:
+                errs = validate_response(out) if ctx.validate_output == "jsonschema" else _fast_response_errors(out)
+                if errs:
+                    out = _invalid(ctx, qtype, request, "internal error: response failed its schema: "
+                                   + "; ".join(errs[:3]))
+            return out
+
+        return run
+
+    return deco
+
+
+def query(ctx: QueryContext, query_type: str, request: Any) -> dict:
+    """Dispatch by name; an unknown name is invalid."""
+    h = _HANDLERS.get(query_type) if isinstance(query_type, str) else None
+    if h is None:
+        return _invalid(ctx, query_type if isinstance(query_type, str) and query_type else "unknown_query",
+                        request, f"no body query named {query_type!r}; queries: {', '.join(QUERY_TYPES)}")
+    return h(ctx, request)
+
+
+# ------------------------------------------------------------ image_direction
+@_guard("image_direction")
+def image_direction(b: _Bound) -> dict:
+    """eq:motion_query: the unit base-frame translation that moves the wrist
+    image content at ``point_image`` along ``direction_image``."""
+    v, req = b.view, b.req
+    cv = {k: v.versions[k] for k in ("C", "R", "D")}
+    W, H = v.image_size
+    cam = req.get("camera_role", "wrist")
+    common = dict(component_versions=cv, source_ids=v.response_source_ids, frame="base", unit="1")
+    if cam != "wrist":
+        return b.out("unknown", limitations=[f"no supported response for camera {cam!r}: the pinned R relates "
+                                             "wrist-image motion only"], **common)
+    px = np.asarray(req.get("point_image", [0.5 * W, 0.5 * H]), float)
+    s = np.asarray(req["direction_image"], float)
+    if not (0.0 <= px[0] <= W and 0.0 <= px[1] <= H):
+        return _invalid(b.ctx, b.qtype, req, f"point_image {px.tolist()} is outside the {W}x{H} wrist image")
+    if not float(np.hypot(*s)) > 0:
+        return _invalid(b.ctx, b.qtype, req, "direction_image must be a non-zero direction")
+    size = b.obs.content.get("image_size") if isinstance(b.obs.content, Mapping) else None
+    if size is not None and tuple(size) != (W, H):
+        return b.out("unknown", limitations=[f"camera mode mismatch: observation image {tuple(size)} vs the pinned "
+                                             f"response's {W}x{H} (a new camera mode is a new configuration)"],
+                     **common)
+    tel, why = b.telemetry("R_t")
+    if why:
+        return b.out("unknown", limitations=[why], **common)
+    if v.response is None:
+        return b.out("unknown", limitations=["the pinned body has no response component R"], **common)
+    res = unpack_direction(image_direction_core(v.response, px, s, tel["R_t"], v.response_config))
+    st, rs = res["status"], res["reason"]
+    box = v.support_box
+    support = {"camera": "wrist", "image_size_px": [W, H],
+               "image_box_px": _lst(box * np.array([W, H, W, H], float), 2),
+               "excitation_rank": v.excitation_rank,
+               "motion_range_m": _lst(v.motion_range, 4),
+               "image_rank": res["image_rank"], "reach_error_deg": _f(res["reach_error_deg"], 3)}
+    if st != Status.SUPPORTED:
+        word = Status(st).word
+        lim = [f"{describe(rsp.Reason, rs)} (response reason {rs})"]
+        if rs == rsp.Reason.OUTSIDE_SUPPORT:
+            lim[0] += f": point {px.tolist()} px is outside the fitted image region {support['image_box_px']} px"
+        if word == "invalid":
+            return _invalid(b.ctx, b.qtype, req, lim[0])
+        return b.out("unknown", support=support, limitations=lim, **common)
+    result = {"direction_base": _lst(res["d_base"]), "direction_ee": _lst(res["d_ee"]),
+              "ee_frame": "flange", "uncertainty_deg": _f(res["uncertainty_deg"], 4),
+              "point_image_px": _lst(px, 3), "direction_image_px": _lst(s / np.linalg.norm(s)),
+              "reach_error_deg": _f(res["reach_error_deg"], 4), "image_rank": res["image_rank"]}
+    return b.out("supported", result=result, error={"angular_1sigma_deg": _f(res["uncertainty_deg"], 4)},
+                 support=support, limitations=[
+                     "a direction only: travel distance and orientation are chosen by the planner",
+                     "pure translation within the excited subspace; rotation is not modelled", READ_ONLY],
+                 **common)
+
+
+# ------------------------------------------------------- active_part_relation
+def _part_table(b: _Bound, part: str, g: float):
+    """(table, description, component versions, error or None) of a part."""
+    st = b.ctx.state
+    if st is not None:
+        for a in getattr(st, "attachments", ()):
+            if a.functional_part != part:
+                continue
+            status = getattr(a.status, "value", a.status)
+            if status == "released":
+                continue
+            if status != "attached":
+                return None, None, f"attachment {a.revision_id} of {part!r} is {status}: re-observe the grasp"
+            if a.r_tip_ee is None:
+                return None, None, f"attachment {a.revision_id}: the grip-to-tip offset of {part!r} is not measured"
+            env = a.envelope if a.envelope is not None else (0.0, 0.0, 0.0)
+            t = _pad_table([g], [list(a.r_tip_ee)], [list(env)], [True], b.view.dtype)
+            return t, {"source": "attachment", "attachment": a.revision_id,
+                       "envelope_stated": a.envelope is not None}, None
+    if part in b.view.parts:
+        return b.view.parts[part], {"source": "G", "part": part}, None
+    known = sorted(b.view.parts) + sorted({a.functional_part for a in getattr(st, "attachments", ())
+                                           if getattr(a.status, "value", a.status) == "attached"})
+    return None, None, f"no supported geometry for functional part {part!r} (known: {', '.join(known) or 'none'})"
+
+
+def _target(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | None, str | None, list[str], list[str]]:
+    """(x_o, x_o_err, error message, limitations, source ids) in the base frame."""
+    req, v = b.req, b.view
+    lim, srcs = [], []
+    t = req.get("target")
+    if req.get("target_evidence_id"):
+        eid = req["target_evidence_id"]
+        try:
+            rec = b.ctx.store.evidence.get(eid)
+        except Exception:
+            return None, None, f"unknown evidence id {eid!r}: no such record in E", lim, srcs
+        c = rec.content if isinstance(rec.content, Mapping) else {}
+        t = {k: c[k] for k in ("frame", "camera_role", "point_m", "error_m") if k in c}
+        errs = list(_REQUEST_VALIDATORS["active_part_relation"].iter_errors(
+            {"observation_id": "x", "body_id": "x", "functional_part": "x", "target": t}))
+        if errs or _finite_tree(t):
+            return None, None, f"evidence {eid} does not hold a target measurement (point_m, frame)", lim, srcs
+        if rec.observation_id not in (None, b.obs.observation_id) and t["frame"] == "camera":
+            return None, None, (f"evidence {eid} is a camera-frame point of observation {rec.observation_id}, not "
+                                f"the current {b.obs.observation_id}: re-measure"), lim, srcs
+        srcs.append(eid)
+    if t is None:
+        return None, None, None, lim, srcs
+    p = np.asarray(t["point_m"], float)
+    e = np.asarray(t.get("error_m", [0.0, 0.0, 0.0]), float)
+    if "error_m" not in t:
+        lim.append("target error not stated: treated as exact")
+    if np.any(e < 0):
+        return None, None, "target error_m must be >= 0", lim, srcs
+    if t["frame"] == "base":
+        return p, e, None, lim, srcs
+    cam = t.get("camera_role", "wrist")
+    cams = v.cameras
+    if cam not in cams:
+        return None, None, f"no camera {cam!r} in the pinned configuration", lim, srcs
+    if cam == "wrist":
+        R_bc = tel["R_t"] @ v.R_ee_cam
+        p_bc = tel["p_t"] + tel["R_t"] @ v.p_ee_cam
+    else:
+        R_bc = np.asarray(_dec(cams[cam]["R_base_cam"]), float)
+        p_bc = np.asarray(_dec(cams[cam]["p_base_cam"]), float)
+    lim.append(f"camera-frame target ({cam}, OpenCV axes) mapped to the base frame with the pinned mounting")
+    return p_bc + R_bc @ p, np.abs(R_bc) @ e, None, lim, srcs
+
+
+@_guard("active_part_relation")
+def active_part_relation(b: _Bound) -> dict:
+    """eq:functional_point, eq:relations, eq:functional_inverse for the
+    functional part through the current attachment."""
+    v, req = b.view, b.req
+    part = req["functional_part"]
+    tel, why = b.telemetry("R_t", "p_t", "opening")
+    cv = {k: v.versions[k] for k in ("C", "G", "D")}
+    common = dict(frame="base", unit="m", source_ids=v.geometry_source_ids)
+    if why:
+        return b.out("unknown", component_versions=cv, limitations=[why], **common)
+    g = float(tel["opening"])
+    table, desc, why = _part_table(b, part, g)
+    if why:
+        return b.out("unknown", component_versions=cv, limitations=[why], **common)
+    if desc["source"] == "attachment":
+        cv = {"C": v.versions["C"]}
+    x_o, x_err, why, lim, tsrc = _target(b, tel)
+    if why:
+        return _invalid(b.ctx, b.qtype, req, why)
+    n = np.asarray(req["approach_base"], float) if "approach_base" in req else tel["R_t"] @ v.R_ee_tcp[:, 2]
+    if not float(np.linalg.norm(n)) > 0:
+        return _invalid(b.ctx, b.qtype, req, "approach_base must be non-zero")
+    g_star = float(req.get("gripper_opening_m", g))
+    has_t = x_o is not None
+    xo = x_o if has_t else tel["p_t"]
+    xe = x_err if has_t else np.zeros(3)
+    r = unpack_active_part(active_part_core(table, g, g_star, tel["p_t"], tel["R_t"], xo, xe, n,
+                                            np.zeros(3), 0.0, b.ctx.functional_config))
+    rng = v.part_range.get(part) if desc["source"] == "G" else (g, g)
+    support = {"functional_part": part, "offset_source": desc, "opening_m": _f(g, 5),
+               "measured_openings_m": [_f(rng[0], 5), _f(rng[1], 5)] if rng and math.isfinite(rng[0]) else None,
+               "opening_tolerance_m": b.ctx.functional_config.opening_tol, "ee_frame": "flange"}
+    if r["point_status"] != Status.SUPPORTED:
+        reason = describe(fn.Reason, r["point_reason"])
+        if r["point_status"] == Status.INVALID:
+            return _invalid(b.ctx, b.qtype, req, f"{reason}")
+        return b.out("unknown", component_versions=cv, support=support,
+                     limitations=[f"{reason}: opening {g:.4f} m outside the measured openings "
+                                  f"{support['measured_openings_m']} m of {part!r}"], **common)
+    result = {"functional_part": part, "opening_m": _f(g, 5), "offset_ee": _lst(r["r_ee"]),
+              "offset_envelope_ee": _lst(r["envelope"]), "functional_point_base": _lst(r["x"]),
+              "approach_base": _lst(n / np.linalg.norm(n)), "target_base": None, "gap_m": None,
+              "lateral_offset_m": None, "control_target_base": None}
+    error = {"functional_point_half_width_m": _lst(r["err"])}
+    if has_t:
+        if r["relations_status"] != Status.SUPPORTED:
+            return _invalid(b.ctx, b.qtype, req, describe(fn.Reason, r["relations_reason"]))
+        result.update(target_base=_lst(x_o), gap_m=_f(r["h"]), lateral_offset_m=_f(r["e_perp"]))
+        error.update(gap_half_width_m=_f(r["h_err"]), lateral_offset_interval_m=[_f(r["e_perp_lo"]),
+                                                                                _f(r["e_perp_hi"])],
+                     target_half_width_m=_lst(x_err))
+        if r["inverse_status"] == Status.SUPPORTED:
+            result.update(control_target_base=_lst(r["p_star"]), control_target_opening_m=_f(g_star, 5))
+            error["control_target_half_width_m"] = _lst(r["p_star_err"])
+        else:
+            lim.append(f"control target unknown: {describe(fn.Reason, r['inverse_reason'])} at opening "
+                       f"{g_star:.4f} m")
+    else:
+        lim.append("no target: only the functional point is reported")
+    lim += ["unmeasured scene or attachment clearance is not part of this relation", READ_ONLY]
+    return b.out("supported", result=result, error=error, component_versions=cv, support=support,
+                 limitations=lim, **{**common, "source_ids": list(v.geometry_source_ids) + tsrc})
+
+
+# --------------------------------------------------------- motion_feasibility
+def _waypoints(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | None, str | None, bool, list[str]]:
+    """Flange waypoints (W, 3), (W, 4) wxyz from the segments, or an error.
+    Returns (p, quat, error, uses_tip, limitations)."""
+    v = b.view
+    R, p = tel["R_t"].copy(), tel["p_t"].copy()
+    g = float(tel["opening"])
+    ps, qs, lim = [], [], []
+    uses_tip = False
+    for k, seg in enumerate(b.req["segments"]):
+        tgt = seg["target"]
+        rot_key = "orientation" if tgt["kind"] == "pose" else "rotation"
+        Rq, err = _orientation(tgt.get(rot_key))
+        if err:
+            return None, None, f"segments[{k}]: {err}", uses_tip, lim
+        frame = seg["frame"]
+        if frame == "base":
+            if tgt["kind"] == "pose":
+                p = np.asarray(tgt["position_m"], float)
+                R = R if Rq is None else Rq
+            else:
+                p = p + np.asarray(tgt["translation_m"], float)
+                R = R if Rq is None else Rq @ R
+        elif frame == "ee":
+            t = np.asarray(tgt["position_m" if tgt["kind"] == "pose" else "translation_m"], float)
+            p = p + R @ t
+            R = R if Rq is None else R @ Rq
+        else:  # tip: eq:functional_inverse
+            uses_tip = True
+            table, desc, why = _part_table(b, _tip_part(b), g)
+            if why:
+                return None, None, f"segments[{k}] uses the tip frame: {why}", uses_tip, lim
+            off = np.asarray(fn.offset_at(table, jnp.asarray(g, v.dtype), b.ctx.functional_config).r_ee, float)
+            lim.append(f"segments[{k}]: tip offset {_lst(off, 4)} m ({desc['source']}) at opening {g:.4f} m")
+            if not np.all(np.isfinite(off)):
+                return None, None, (f"segments[{k}] uses the tip frame but the tip offset is unknown at opening "
+                                    f"{g:.4f} m"), uses_tip, lim
+            x = p + R @ off
+            if tgt["kind"] == "pose":
+                x = np.asarray(tgt["position_m"], float)
+                R = R if Rq is None else Rq
+            else:
+                x = x + np.asarray(tgt["translation_m"], float)
+                R = R if Rq is None else Rq @ R
+            p = x - R @ off
+        ps.append(p.copy())
+        qs.append(_mat_to_quat(R))
+        if seg.get("gripper") is not None:
+            g = float(seg["gripper"]["opening_m"])
+    return np.stack(ps), np.stack(qs), None, uses_tip, lim
+
+
+def _slerp(q0, q1, t: float) -> np.ndarray:
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    if q0 @ q1 < 0:
+        q1 = -q1
+    c = float(np.clip(q0 @ q1, -1.0, 1.0))
+    th = math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
+    if th < 1e-9:
+        q = q0 + t * (q1 - q0)
+    else:
+        q = (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
+    return q / np.linalg.norm(q)
+
+
+def _subdivide(p0, q0, P, Q, config: feas.FeasibilityConfig):
+    """Split segments longer than the sample cap into collinear pieces (linear
+    position, slerp orientation: the same path), so a long segment is
+    checked, never rejected for its length. Returns (P', Q', segment index of
+    each piece)."""
+    max_t = 0.95 * config.max_samples * config.max_translation
+    max_r = 0.95 * config.max_samples * config.max_rotation
+    ps, qs, owner = [], [], []
+    pa, qa = np.asarray(p0, float), np.asarray(q0, float)
+    for k, (pb, qb) in enumerate(zip(P, Q)):
+        dist = float(np.linalg.norm(pb - pa))
+        c = abs(float(np.clip(qa @ qb, -1.0, 1.0)))
+        ang = 2.0 * math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
+        n = max(1, int(math.ceil(dist / max_t)), int(math.ceil(ang / max_r)))
+        for j in range(1, n + 1):
+            t = j / n
+            ps.append(pa + t * (pb - pa))
+            qs.append(_slerp(qa, qb, t))
+            owner.append(k)
+        pa, qa = np.asarray(pb, float), np.asarray(qb, float)
+    return np.stack(ps), np.stack(qs), owner
+
+
+MAX_PATH_PIECES = 64
+
+
+def _check_one_path(v: BodyView, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig):
+    """``feasibility.check_path`` (one path, jitted) with the waypoint count
+    padded to ``feasibility.bucket_shape``'s power-of-two bucket, so each
+    bucket compiles once; the result is cut back to the real waypoints."""
+    W = P.shape[0]
+    Wb = feas.bucket_shape(1, W)[1]
+    dt = np.dtype(v.dtype)
+    pp = np.zeros((Wb, 3), dt)
+    qq = np.zeros((Wb, 4), dt)
+    qq[:, 0] = 1.0
+    mm = np.zeros(Wb, bool)
+    pp[:W], qq[:W], mm[:W] = P, Q, True
+    res = feas.check_path(v.chain, np.asarray(q0, dt), np.eye(3, dtype=dt), np.zeros(3, dt), bool(attachment_known),
+                          pp, qq, mm, config=config)
+    return jax.device_get(res)
+
+
+def _tip_part(b: _Bound) -> str:
+    st = b.ctx.state
+    for a in getattr(st, "attachments", ()) if st is not None else ():
+        if getattr(a.status, "value", a.status) == "attached":
+            return a.functional_part
+    return "fingertip_center"
+
+
+@_guard("motion_feasibility")
+def motion_feasibility(b: _Bound) -> dict:
+    """Endpoint reachability and sampled-path feasibility of the segments
+    with the pinned chain, the measured joints and the attachment revision."""
+    v = b.view
+    cv = {k: v.versions[k] for k in ("C", "D")}
+    common = dict(frame="base", unit="m, rad")
+    tel, why = b.telemetry("q", "R_t", "p_t", "opening")
+    if why:
+        return b.out("unknown", component_versions=cv, limitations=[why], **common)
+    P, Q, why, uses_tip, lim = _waypoints(b, tel)
+    if why:
+        if "quaternion" in why:
+            return _invalid(b.ctx, b.qtype, b.req, why)
+        return b.out("unknown", component_versions=cv, limitations=[why], **common)
+    if uses_tip:
+        cv["G"] = v.versions["G"]
+    st = b.ctx.state
+    attached = [a for a in (getattr(st, "attachments", ()) if st is not None else ())
+                if getattr(a.status, "value", a.status) != "released"]
+    P2, Q2, owner = _subdivide(tel["p_t"], _mat_to_quat(tel["R_t"]), P, Q, b.ctx.feasibility_config)
+    if len(owner) > MAX_PATH_PIECES:
+        return b.out("unknown", component_versions=cv, limitations=[
+            f"the path needs {len(owner)} sampled pieces (> {MAX_PATH_PIECES}): propose shorter segments"], **common)
+    res = _check_one_path(v, tel["q"], P2, Q2, not attached, b.ctx.feasibility_config)
+    g = lambda x: np.asarray(x)  # noqa: E731
+    status, reason = int(g(res.status)), int(g(res.reason))
+    cfg = b.ctx.feasibility_config
+    support = {"chain": v.versions["C"], "joint_state_observation": b.obs.observation_id,
+               "attachment_revisions": [a.revision_id for a in attached],
+               "workspace_box_m": [list(cfg.workspace_lo), list(cfg.workspace_hi)],
+               "sample_spacing": {"translation_m": cfg.max_translation, "rotation_rad": cfg.max_rotation}}
+    if status == Status.INVALID:
+        return _invalid(b.ctx, b.qtype, b.req, f"{describe(feas.Reason, reason)} (feasibility reason {reason})")
+    if status != Status.SUPPORTED:
+        return b.out("unknown", component_versions=cv, support=support,
+                     limitations=[describe(feas.Reason, reason)], **common)
+    fin = lambda x: None if not np.isfinite(float(x)) else _f(x)  # noqa: E731
+    result = {"endpoint_reachable": bool(g(res.endpoint_reachable)), "path_feasible": bool(g(res.path_feasible)),
+              "first_failed_stage": describe(feas.Stage, int(g(res.stage))),
+              "fail_segment": owner[int(g(res.fail_segment))] if int(g(res.fail_segment)) >= 0 else -1,
+              "fail_piece": int(g(res.fail_segment)), "fail_sample": int(g(res.fail_sample)),
+              "n_pieces": len(owner), "n_samples": int(g(res.n_samples)),
+              "scene_clearance": "unknown",
+              "attachment_clearance": Status(int(g(res.attachment_clearance_status))).word,
+              "min_collision_distance_m": fin(g(res.min_collision_distance)),
+              "max_joint_step_rad": fin(g(res.max_joint_step)), "q_end": _lst(g(res.q_end)),
+              "waypoints_flange_base": [{"position_m": _lst(pp), "quaternion_wxyz": _lst(qq)} for pp, qq in zip(P, Q)]}
+    error = {"end_position_error_m": fin(g(res.end_pos_err)), "end_rotation_error_rad": fin(g(res.end_rot_err)),
+             "worst_position_error_m": fin(g(res.worst_pos_err)), "worst_rotation_error_rad": fin(g(res.worst_rot_err))}
+    lim += ["scene clearance is not measured (unknown)"]
+    if attached:
+        lim.append("attachment clearance unknown: the held tool is not covered by the chain's capsules")
+    lim.append(READ_ONLY)
+    return b.out("supported", result=result, error=error, component_versions=cv, support=support,
+                 limitations=lim, **common)
+
+
+_HANDLERS = {"image_direction": image_direction, "active_part_relation": active_part_relation,
+             "motion_feasibility": motion_feasibility}
