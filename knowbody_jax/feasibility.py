@@ -29,6 +29,10 @@ Scene clearance is never measured here: ``scene_clearance_status`` is always
 caller asserts ``attachment_known`` (the held tool, if any, is covered by the
 chain's capsules), and never reported clear for an invalid path.
 
+The cold solves (endpoint, flip classification) run after the path scans,
+behind one ``lax.cond`` for the whole batch: a batch whose paths are all
+feasible (the executor's usual single check) or invalid skips them.
+
 Everything is pure and jitted; ``check_paths_core`` is vmapped over paths and
 one compile serves every batch of the same padded shape. ``check_paths`` pads
 the batch to buckets (paths to a power of two, min 8; waypoints to a power of

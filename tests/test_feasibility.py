@@ -181,10 +181,10 @@ def reference(chain):
 
     def call(qs):
         qs = np.asarray(qs)
-        pad = np.tile(READY, (64 - len(qs) % 64 if len(qs) % 64 else 0, 1))
-        out = [np.concatenate(x) for x in zip(*[
-            [np.asarray(y) for y in f(jnp.asarray(b))] for b in np.split(np.concatenate([qs, pad]), max(1, (len(qs) + len(pad)) // 64))])]
-        return [x[: len(qs)] for x in out]
+        n = len(qs)
+        padded = np.concatenate([qs, np.tile(READY, (-n % 64, 1))])
+        chunks = [[np.asarray(y) for y in f(jnp.asarray(b))] for b in np.split(padded, len(padded) // 64)]
+        return [np.concatenate(x)[:n] for x in zip(*chunks)]
 
     return call
 

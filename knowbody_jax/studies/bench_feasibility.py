@@ -88,6 +88,10 @@ def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640):
     from knowbody_jax import geometry as geo
     from knowbody_jax import kinematics as kin
 
+    if n > 8192:  # big batches repeat 8192 distinct paths (the work per lane is the same)
+        q0, p, quat = smooth_paths(chain, arm, 8192, seed, W, per_segment, cfg, n_dense)
+        reps = -(-n // 8192)
+        return tuple(np.concatenate([x] * reps)[:n] for x in (q0, p, quat))
     rng = np.random.default_rng(seed)
     m = 2 * n
     lo, hi = np.asarray(chain.q_min) + 0.15, np.asarray(chain.q_max) - 0.15
@@ -252,7 +256,8 @@ def _parser():
     p.add_argument("--quick", action="store_true", help="batch 64 only, 8 baseline problems (< 1 min on 2 CPU cores)")
     p.add_argument("--cold-sizes", type=int, nargs="+", help="cold IK batch sizes (default 1024 10240 102400 on an "
                    "accelerator, 1024 10240 on the CPU; quick 64)")
-    p.add_argument("--path-sizes", type=int, nargs="+", help="path batch sizes (default 1024 10240; CPU 1024; quick 64)")
+    p.add_argument("--path-sizes", type=int, nargs="+",
+                   help="path batch sizes (default 1024 10240; CPU 1024; quick 64)")
     p.add_argument("--baseline-n", type=int, help="problems in each baseline loop (default 32; quick 8)")
     p.add_argument("--seeds", type=int, default=16, help="cold IK seeds (q0 + Halton; default %(default)s)")
     p.add_argument("--ik-iterations", type=int, default=16, help="LM iterations per seed (default %(default)s)")
@@ -263,6 +268,9 @@ def _parser():
     p.add_argument("--unroll", choices=("auto", "on", "off"), default="auto",
                    help="unroll the per-sample LM loop in the path scan (default auto: on accelerators)")
     p.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
+    p.add_argument("--feasible-only", action="store_true",
+                   help="time path batches made only of paths found feasible in a first pass (so the batch-level "
+                        "cond skips the cold solves: isolates the sequential path solve)")
     p.add_argument("--only", choices=("cold", "paths"), help="run one half only (its baseline too)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
@@ -362,7 +370,12 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             comp = F.check_paths_core.lower(*cargs, config=path_cfg).compile()
             t_compile = time.perf_counter() - t0
-            _block(comp(*cargs))
+            res = _block(comp(*cargs))
+            if args.feasible_only:
+                keep = np.flatnonzero(np.asarray(res.path_feasible))
+                take = np.resize(keep, B)
+                cargs = (chain, cargs[1][take], eye, zero, False, cargs[5][take], cargs[6][take], cargs[7])
+                _block(comp(*cargs))
             t0 = time.perf_counter()
             res = _block(comp(*cargs))
             dt_run = time.perf_counter() - t0
@@ -371,16 +384,20 @@ def main(argv: list[str] | None = None) -> int:
             row = {"batch": B, "compile_s": t_compile, "samples_per_path": float(ns[valid].mean()),
                    "sample_solves_per_s": float(ns[valid].sum() / dt_run), "paths_per_s": B / dt_run,
                    "padded_slots_per_s": B * args.waypoints * path_cfg.max_samples / dt_run,
-                   "feasible_rate": float(np.asarray(res.path_feasible).mean()), "invalid_rate": float(1 - valid.mean())}
+                   "feasible_rate": float(np.asarray(res.path_feasible).mean()),
+                   "invalid_rate": float(1 - valid.mean())}
             figures["paths"].append(row)
             table.add_row(str(B), f"{t_compile:.1f}", f"{row['samples_per_path']:.0f}",
-                          f"{row['sample_solves_per_s']:.3g}", f"{row['paths_per_s']:.3g}", f"{row['feasible_rate']:.3f}")
+                          f"{row['sample_solves_per_s']:.3g}", f"{row['paths_per_s']:.3g}",
+                          f"{row['feasible_rate']:.3f}")
         con.print(table)
 
         # per-path loop over the same jitted single-path function
         q0, p, quat = smooth_paths(chain, arm, nb, args.seed + 11, args.waypoints, args.per_segment, path_cfg)
-        one = lambda i: F.check_path(chain, jnp.asarray(q0[i], dt), eye, zero, False, jnp.asarray(p[i], dt),  # noqa: E731
-                                     jnp.asarray(quat[i], dt), jnp.ones(p.shape[1], bool), config=path_cfg)
+        def one(i):
+            return F.check_path(chain, jnp.asarray(q0[i], dt), eye, zero, False, jnp.asarray(p[i], dt),
+                                jnp.asarray(quat[i], dt), jnp.ones(p.shape[1], bool), config=path_cfg)
+
         _block(one(0))
         with Progress(console=con, transient=True) as prog:
             task = prog.add_task("path baseline (loop over jitted check_path)", total=nb)
@@ -419,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
         })
     figures.update({
         "config": {"seeds": args.seeds, "ik_iterations": args.ik_iterations, "path_iterations": args.path_iterations,
-                   "waypoints": args.waypoints, "unroll": args.unroll},
+                   "waypoints": args.waypoints, "unroll": args.unroll, "feasible_only": args.feasible_only},
         "pyroki_context": PYROKI_FIGURE,
     })
     if args.json:
