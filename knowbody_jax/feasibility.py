@@ -113,8 +113,9 @@ class FeasibilityConfig:
       branch flip (DISCONTINUITY) from an unreachable pose.
     site: chain site the attachment is relative to.
     unroll_path_iterations: unroll the per-sample LM loop inside the path
-      scan (None = on accelerators only: it removes a device-side loop per
-      sample there, while on the CPU it only lengthens the compile).
+      scan (None = on accelerators only). Default False: on one H100 the
+      unrolled scan was not faster (1.08e7 vs 1.18e7 sample-solves/s at
+      10240 paths), and on the CPU it only lengthens the compile.
     """
 
     max_translation: float = 0.02
@@ -135,7 +136,7 @@ class FeasibilityConfig:
     quat_tol: float = 1e-3
     classify_flips: bool = True
     site: str = "flange"
-    unroll_path_iterations: bool | None = None
+    unroll_path_iterations: bool | None = False
 
     def __post_init__(self):
         for name in ("max_translation", "max_rotation", "tol_pos", "tol_rot", "damping",

@@ -265,8 +265,8 @@ def _parser():
     p.add_argument("--waypoints", type=int, default=8, help="waypoints per path (default %(default)s)")
     p.add_argument("--per-segment", type=int, default=25,
                    help="samples a segment needs at most (default %(default)s: about 200 a path)")
-    p.add_argument("--unroll", choices=("auto", "on", "off"), default="auto",
-                   help="unroll the per-sample LM loop in the path scan (default auto: on accelerators)")
+    p.add_argument("--unroll", choices=("auto", "on", "off"), default="off",
+                   help="unroll the per-sample LM loop in the path scan (auto: on accelerators; default off)")
     p.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
     p.add_argument("--feasible-only", action="store_true",
                    help="time path batches made only of paths found feasible in a first pass (so the batch-level "
