@@ -89,6 +89,7 @@ __all__ = [
     "chain_from_component",
     "encode_chain",
     "build_transitions",
+    "declared_body",
     "observation_content",
     "record_observation",
     "main",
@@ -675,6 +676,64 @@ def _encode_response(model, config) -> dict:
     out["camera"] = "wrist"
     out["parameterization"] = "J_B(u, v) = [[-a + u c], [-b + v c]], (u, v) = (px / W, py / H)"
     return out
+
+
+# ------------------------------------------------------ declared-only body
+def declared_body(model=None, width: int = 320, height: int = 180, *, envelope_m: float = 0.002,
+                  support_box=(0.1, 0.1, 0.9, 0.9)):
+    """A body from declared hardware H alone (no trajectory): R is the exact
+    pinhole response of the declared wrist camera (``[a; b; c] = K_n
+    R_cam_ee``, rank 3, negligible covariance, support ``support_box`` in
+    normalized coordinates), G the datasheet fingertip at the closed and
+    open ends of the stroke with ``envelope_m``. Every component's provenance
+    is ``declared_hardware``. For tests, benchmarks and as a reference; B0
+    from ``initialize_body`` is what the harness pins."""
+    import jax.numpy as jnp
+
+    from knowbody_jax.estimators import response as rsp
+    from knowbody_jax.sim import control
+    from knowbody_jax.sim.tasks import TASKS
+    from knowbody_jax.store import Body, BodyComponent, Provenance, config_id_of
+
+    model = TASKS["bread_basket"].load_model() if model is None else model
+    chain = control.chain_for(model)
+    C = BodyComponent("C", declared_configuration(model, chain, width, height),
+                      Provenance("declared_hardware", (), "declared chain, tcp, gripper and camera models"))
+    cfg = config_id_of(C)
+    cam = C.data["cameras"]["wrist"]
+    intr = cam["intrinsics"]
+    import jax
+
+    dt = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    Kn = rsp.normalized_intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, dt)
+    a, b, c = rsp.response_from_camera(jnp.asarray(_arr(_decode(cam["R_ee_cam"])).T, dt), Kn)
+    i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    f = lambda v: jnp.asarray(v, dt)  # noqa: E731
+    stats = rsp.ResponseStats(
+        singular_values=f([1.0, 1.0, 1.0]), excitation_condition=f(1.0), design_condition=f(1.0), sigma_px=f(0.0),
+        inlier_fraction=f(1.0), n_transitions_input=i32(0), n_transitions_used=i32(0), n_groups_used=i32(0),
+        n_rotation_excluded=i32(0), n_static_excluded=i32(0), n_nonfinite_motion=i32(0), n_inconsistent=i32(0),
+        n_corr_valid=i32(0), n_corr_inliers=i32(0), n_masked_nonfinite=i32(0), n_nonpositive_depth=i32(0),
+        holdout_residual_px=f(np.nan), holdout_direction_error_deg=f(np.nan), n_holdout_transitions=i32(0))
+    model_R = rsp.ResponseModel(a=a, b=b, c=c, U=jnp.eye(3, dtype=dt), rank=i32(3),
+                                cov_abc=1e-12 * jnp.eye(9, dtype=dt),
+                                support_box=f(support_box), motion_range=f([0.0, 0.1]), stats=stats, status=i32(0),
+                                reason=i32(0))
+    rcfg = response_config_for(width, height)
+    R = BodyComponent("R", _encode_response(model_R, rcfg), Provenance(
+        "declared_hardware", (), "pinhole response of the declared wrist camera model"), bound_config=cfg)
+    o = np.array([0.0, 0.085])
+    r = np.stack([declared_fingertip(C.data, g) for g in o])
+    G = BodyComponent("G", {"ee_frame": EE_FRAME, "unit": "m", "parts": {FINGERTIP_PART: {
+        "openings": o, "r_ee": r, "envelope": np.full((2, 3), envelope_m), "valid": np.ones(2, bool),
+        "n_sources": np.array([1, 1])}}}, Provenance("declared_hardware", (), "datasheet fingertip"))
+    D = BodyComponent("D", {"camera": "wrist", "camera_mode": cam["mode"],
+                            "image_box_normalized": np.asarray(support_box, float), "excitation_rank": 3,
+                            "fingertip_openings_m": [0.0, 0.085]},
+                      Provenance("declared_hardware", (), "declared support"), bound_config=cfg)
+    V = BodyComponent("V", {"initialization": "declared hardware only", "independent_validation": "none"},
+                      Provenance("declared_hardware", (), "no measurement"), bound_config=cfg)
+    return Body(C, G, R, D, V)
 
 
 # ------------------------------------------------------------------ CLI

@@ -307,7 +307,7 @@ def _short(x, hi: int) -> bool:
 def _fast_request_ok(qtype: str, r: Mapping) -> bool:
     """A conservative structural check: True only for requests the JSON
     Schema accepts (anything else goes to jsonschema for the verdict and the
-    error messages). Motion feasibility always goes to jsonschema."""
+    error messages)."""
     if not (_sid(r.get("observation_id")) and _sid(r.get("body_id"))):
         return False
     keys = set(r)
@@ -334,7 +334,52 @@ def _fast_request_ok(qtype: str, r: Mapping) -> bool:
             return False
         g = r.get("gripper_opening_m", 0.0)
         return _num(g) and g >= 0
+    if qtype == "motion_feasibility":
+        segs = r.get("segments")
+        return (keys <= {"observation_id", "body_id", "segments"} and type(segs) is list
+                and 1 <= len(segs) <= 16 and all(_fast_segment_ok(x) for x in segs))
     return False
+
+
+_SEG_KEYS = frozenset(_SEGMENT["properties"])
+
+
+def _fast_orientation_ok(o) -> bool:
+    if o is None:
+        return True
+    if type(o) is not dict or len(o) != 1:
+        return False
+    if "quaternion_wxyz" in o:
+        return _vecn(o["quaternion_wxyz"], 4)
+    return "rotation_vector_rad" in o and _vecn(o["rotation_vector_rad"], 3)
+
+
+def _fast_segment_ok(x) -> bool:
+    if type(x) is not dict or not set(x) <= _SEG_KEYS or x.get("frame") not in ("base", "ee", "tip"):
+        return False
+    t = x.get("target")
+    if type(t) is not dict:
+        return False
+    if t.get("kind") == "pose":
+        ok = set(t) <= {"kind", "position_m", "orientation"} and _vecn(t.get("position_m"), 3) \
+            and _fast_orientation_ok(t.get("orientation"))
+    elif t.get("kind") == "displacement":
+        ok = set(t) <= {"kind", "translation_m", "rotation"} and _vecn(t.get("translation_m"), 3) \
+            and _fast_orientation_ok(t.get("rotation"))
+    else:
+        return False
+    g = x.get("gripper")
+    if g is not None and not (type(g) is dict and set(g) == {"opening_m"} and _num(g["opening_m"])
+                              and g["opening_m"] >= 0):
+        return False
+    for k, typ in (("phase", str), ("expected_effect", str)):
+        if k in x and not isinstance(x[k], typ):
+            return False
+    if "observe_after" in x and not isinstance(x["observe_after"], bool):
+        return False
+    if "functional_contract" in x and not (x["functional_contract"] is None or type(x["functional_contract"]) is dict):
+        return False
+    return ok
 
 
 _RESULT_REQUIRED = {q: (s["required"], s["properties"]) for q, s in _RESULT_SCHEMAS.items()}
@@ -620,10 +665,21 @@ def _quat_to_mat(q) -> np.ndarray:
 
 
 def _mat_to_quat(R) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    q = np.array([w, x, y, z])
+    """Rotation matrix -> unit quaternion wxyz (w >= 0), Shepperd's method."""
+    R = np.asarray(R, float)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    c = [1 + tr, 1 + R[0, 0] - R[1, 1] - R[2, 2], 1 - R[0, 0] + R[1, 1] - R[2, 2], 1 - R[0, 0] - R[1, 1] + R[2, 2]]
+    k = int(np.argmax(c))
+    if k == 0:
+        q = [c[0], R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]
+    elif k == 1:
+        q = [R[2, 1] - R[1, 2], c[1], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]
+    elif k == 2:
+        q = [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], c[2], R[1, 2] + R[2, 1]]
+    else:
+        q = [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], c[3]]
+    q = np.asarray(q) / (2.0 * math.sqrt(c[k]))
+    q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
 
 
@@ -713,8 +769,16 @@ class QueryContext:
         return isinstance(evidence_id, str) and evidence_id in self.store.evidence
 
     def call(self, name: str, arguments: Mapping[str, Any], *, observation_id: str, body_id: str) -> dict:
+        """A planner's read-only tool call: the three body queries, plus
+        ``read_evidence`` (one E record by id) and ``measure_depth`` (the
+        camera-frame point of a pixel of the latest wrist depth image; a
+        measurement, not a body component). Never raises."""
         req = dict(arguments) if isinstance(arguments, Mapping) else {"_": arguments}
         req["observation_id"], req["body_id"] = observation_id, body_id
+        if name == "read_evidence":
+            return _read_evidence(self, req)
+        if name == "measure_depth":
+            return _measure_depth(self, req)
         return query(self, name, req)
 
     # -- queries -----------------------------------------------------------
@@ -1139,9 +1203,41 @@ def _check_one_path(v: BodyView, q0, P, Q, attachment_known: bool, config: feas.
     qq[:, 0] = 1.0
     mm = np.zeros(Wb, bool)
     pp[:W], qq[:W], mm[:W] = P, Q, True
-    res = feas.check_path(v.chain, np.asarray(q0, dt), np.eye(3, dtype=dt), np.zeros(3, dt), bool(attachment_known),
-                          pp, qq, mm, config=config)
-    return jax.device_get(res)
+    f, i = _feasibility_packed(v.chain, np.asarray(q0, dt), np.eye(3, dtype=dt), np.zeros(3, dt),
+                               bool(attachment_known), pp, qq, mm, config=config)
+    return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq)
+
+
+_FEAS_INTS = ("status", "reason", "endpoint_reachable", "path_feasible", "stage", "fail_segment", "fail_sample",
+              "n_samples", "scene_clearance_status", "attachment_clearance_status")
+_FEAS_FLOATS = ("end_pos_err", "end_rot_err", "worst_pos_err", "worst_rot_err", "min_collision_distance",
+                "max_joint_step")
+
+
+class _FeasibilityOut:
+    """Named view of ``_feasibility_packed``'s two arrays (FeasibilityResult names)."""
+
+    def __init__(self, f: np.ndarray, i: np.ndarray, nq: int):
+        for k, name in enumerate(_FEAS_INTS):
+            setattr(self, name, i[k])
+        for k, name in enumerate(_FEAS_FLOATS):
+            setattr(self, name, f[k])
+        self.q_end = f[len(_FEAS_FLOATS):len(_FEAS_FLOATS) + nq]
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _feasibility_packed(chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask,
+                        config: feas.FeasibilityConfig):
+    """``feasibility.check_path`` (inlined) with the verdict packed into one
+    float and one int array: reading 19 result leaves to the host costs
+    about a millisecond, two cost ~60 us."""
+    r = feas.check_path(chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask,
+                        config=config)
+    ints = jnp.stack([jnp.asarray(getattr(r, k), jnp.int32) for k in _FEAS_INTS])
+    dt = r.end_pos_err.dtype
+    floats = jnp.concatenate([jnp.stack([jnp.asarray(getattr(r, k), dt) for k in _FEAS_FLOATS]),
+                              jnp.asarray(r.q_end, dt)])
+    return floats, ints
 
 
 def _tip_part(b: _Bound) -> str:
@@ -1208,6 +1304,64 @@ def motion_feasibility(b: _Bound) -> dict:
     lim.append(READ_ONLY)
     return b.out("supported", result=result, error=error, component_versions=cv, support=support,
                  limitations=lim, **common)
+
+
+def _read_evidence(ctx: QueryContext, req: dict) -> dict:
+    eid = req.get("evidence_id")
+    base = dict(observation_id=req["observation_id"], body_id=req["body_id"], bundle_id=ctx.bundle_id)
+    try:
+        rec = ctx.store.evidence.get(eid) if isinstance(eid, str) else None
+    except Exception:
+        rec = None
+    if rec is None:
+        return response("read_evidence", "invalid", limitations=[f"unknown evidence id {eid!r}: no such record in E"],
+                        **base)
+    return response("read_evidence", "supported", result=rec.to_json(), error={}, source_ids=[rec.record_id],
+                    limitations=["a stored record: historical context, not the current observation"], **base)
+
+
+def _measure_depth(ctx: QueryContext, req: dict) -> dict:
+    """Camera-frame (OpenCV axes) and base-frame point of a wrist pixel."""
+    qt = "measure_depth"
+    base = dict(observation_id=req["observation_id"], body_id=req["body_id"], bundle_id=ctx.bundle_id)
+    try:
+        latest = ctx.latest_observation()
+        if latest is None or req["observation_id"] != latest.observation_id:
+            return response(qt, "invalid", limitations=[f"stale observation id {req['observation_id']!r}"], **base)
+        if req["body_id"] != ctx.body_id:
+            return response(qt, "invalid", limitations=[f"body id {req['body_id']!r} is not the pin"], **base)
+        cam, uv = req.get("camera_role", "wrist"), req.get("pixel_uv")
+        if cam != "wrist" or "wrist_depth" not in latest.blobs:
+            return response(qt, "unknown", limitations=[f"no depth image from camera {cam!r} in the current "
+                                                       "observation"], **base)
+        if not _vecn(uv, 2):
+            return response(qt, "invalid", limitations=["pixel_uv must be two finite numbers"], **base)
+        depth = ctx.store.evidence.load_blob(latest, "wrist_depth")
+        H, W = depth.shape
+        u, v = float(uv[0]), float(uv[1])
+        c, r = int(math.floor(u)), int(math.floor(v))
+        if not (0 <= c < W and 0 <= r < H):
+            return response(qt, "invalid", limitations=[f"pixel {uv} is outside the {W}x{H} image"], **base)
+        Z = float(depth[r, c])
+        nb = depth[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2]
+        if not (math.isfinite(Z) and Z > 0) or float(np.ptp(nb)) > 0.02 * Z:
+            return response(qt, "unknown", limitations=["no reliable depth at this pixel (missing or a depth "
+                                                        "discontinuity)"], **base)
+        intr = ctx.view.cameras["wrist"]["intrinsics"]
+        sx, sy = W / float(intr["width"]), H / float(intr["height"])
+        X = (u - intr["cx"] * sx) / (intr["fx"] * sx) * Z
+        Y = (v - intr["cy"] * sy) / (intr["fy"] * sy) * Z
+        p_cam = np.array([X, Y, Z])
+        c_ = latest.content
+        R_t, p_t = np.asarray(c_["R_t"], float), np.asarray(c_["p_t"], float)
+        p_base = p_t + R_t @ (ctx.view.p_ee_cam + ctx.view.R_ee_cam @ p_cam)
+        return response(qt, "supported", result={"point_camera_m": _lst(p_cam), "point_base_m": _lst(p_base),
+                                                 "camera_role": "wrist", "axes": "opencv", "pixel_uv": [u, v]},
+                        frame="camera", unit="m", error={"depth_span_3x3_m": _f(float(np.ptp(nb)))},
+                        component_versions={"C": ctx.view.versions["C"]}, source_ids=[latest.record_id],
+                        limitations=["a measurement from the current depth image; not a body component"], **base)
+    except Exception as exc:  # never raise at the boundary
+        return response(qt, "invalid", limitations=[f"internal error: {type(exc).__name__}: {exc}"[:400]], **base)
 
 
 _HANDLERS = {"image_direction": image_direction, "active_part_relation": active_part_relation,

@@ -47,7 +47,6 @@ import dataclasses
 import functools
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import numpy as np
 
@@ -292,8 +291,6 @@ def discover_rule(store, event_ids: Sequence[str], body, *, rule_id: str, featur
     publish it only after it passed validation) or None when discovery found
     no improving threshold; ``candidate`` is the ``rules.RuleCandidate``.
     """
-    from knowbody_jax.store import Rule
-
     if feature not in FEATURES:
         raise ValueError(f"feature must be one of {sorted(FEATURES)}")
     fid, deps = FEATURES[feature]
@@ -492,7 +489,8 @@ def _revise_one(store, episode_id, rule, B_e, B_next, changed_mask, hit, rule_co
     refit = rl.revise_rule(cand, events, records_g, table, jnp.int32(changed_mask),
                            feature_fn=_FEATURE_FNS[feature], config=rule_config)
     n = len(event_ids)
-    old_branch = [None if x_old[i] is None else bool(float(x_old[i]) >= float(cand.threshold)) for i in range(min(n, len(x_old)))]
+    old_branch = [None if x_old[i] is None else bool(float(x_old[i]) >= float(cand.threshold))
+                  for i in range(min(n, len(x_old)))]
     new_branch = [bool(x_new[i] >= float(refit.threshold)) if (fok[i] and math.isfinite(float(refit.threshold)))
                   else None for i in range(n)]
     interp = ev.interpret(event_ids, {
@@ -569,7 +567,8 @@ def validate_withheld_rule(store, rule_id: str, block_event_ids: Sequence[Sequen
     ids = [e if e is not None else "" for e in flat]
     records_g, y, _, _, _, ok = load_events(ev, ids, n_pad=_bucket(len(ids)))
     body = reg.published_body()
-    x, x_err, fok = feature_values(body, records_g, rule.payload["feature"], rule.payload.get("part", "fingertip_center"))
+    x, x_err, fok = feature_values(body, records_g, rule.payload["feature"],
+                                   rule.payload.get("part", "fingertip_center"))
     m = len(ids)
     dt = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     good = ok[:m] & fok[:m]

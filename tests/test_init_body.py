@@ -47,6 +47,34 @@ def test_cli_init_refuses_a_store_that_has_a_body(b0, capsys):
         "V": "seed_trajectory"}
 
 
+def test_correspondences_recover_a_known_image_shift():
+    """LK tracks on rendered pixels: a known 3 px / -2 px image shift comes
+    back within 0.05 px, coordinates are (px / W, py / H) with pixel centres
+    at index + 0.5, near (gripper) pixels are never tracked, padding is N."""
+    model = TASKS["bread_basket"].load_model()
+    data = mujoco.MjData(model)
+    TASKS["bread_basket"].reset(model, data, 2)
+    with Renderer(model, 320, 180) as rend:
+        o = control.observe(model, data, rend)
+    rgb, depth = o["rgb"], o["depth"]
+    shifted = np.roll(np.roll(rgb, 3, axis=1), -2, axis=0)
+    dshift = np.roll(np.roll(depth, 3, axis=1), -2, axis=0)
+    cfg = TrackConfig(n_max=64)
+    c = track(rgb, shifted, dshift, depth, cfg)
+    assert c.xi.shape == (64, 2) and c.valid.shape == (64,) and 20 <= c.valid.sum() <= 64
+    k = c.valid
+    np.testing.assert_allclose(c.px_next[k] - c.px[k], np.tile([3.0, -2.0], (k.sum(), 1)), atol=0.05)
+    np.testing.assert_allclose(c.xi[k], c.px[k] / [320, 180])
+    assert np.all(c.xi[~k] == 0) and np.all(c.fb_error_px[k] <= cfg.fb_max_px)
+    r, col = np.floor(c.px[k][:, 1]).astype(int), np.floor(c.px[k][:, 0]).astype(int)
+    assert np.all(depth[r, col] >= cfg.min_depth_m)  # nothing on the gripper or the held object
+    np.testing.assert_allclose(c.depth_next[k], dshift[np.floor(c.px_next[k][:, 1] + 1e-9).astype(int),
+                                                      np.floor(c.px_next[k][:, 0] + 1e-9).astype(int)], rtol=0.03)
+    blank = np.zeros_like(rgb)
+    e = track(blank, blank, depth, depth, cfg)
+    assert e.n_detected == 0 and not e.valid.any()
+
+
 def test_b0_evidence_and_provenance(b0):
     store, res = b0["store"], b0["res"]
     body = store.registry.published_body()
@@ -285,6 +313,10 @@ def test_revision_withholds_the_dependent_rule_and_keeps_the_independent_one(b0,
             rev.revise_between_episodes(store, "e1", cand, {"passed": True})
         reg.end_episode("e1")
         before = {i: store.evidence.get(i).content for i in gap_ids}
+        head0 = reg.head()
+        rep0 = rev.revise_between_episodes(store, "e1", cand, {"passed": False})  # a failed candidate changes nothing
+        assert not rep0.body_published and rep0.changed_components == () and reg.head() == head0
+        assert set(rep0.retained) == {"gap-no-translation", "opening-detach"} and rep0.notes
         rep = rev.revise_between_episodes(store, "e1", cand, {"passed": True, "note": "independent G check"})
         assert rep.body_published and rep.changed_components == ("G",) and rep.body_id == cand.body_id
         assert rep.retained == ("opening-detach",)

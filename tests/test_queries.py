@@ -3,7 +3,6 @@ response schema, malformed input, compile-once, and the numbers against the
 analytic relations they wrap (eq:motion_query, eq:functional_point,
 eq:relations, eq:functional_inverse)."""
 
-import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -17,44 +16,9 @@ from knowbody_jax import init_body, queries as Q
 from knowbody_jax.estimators import response as rsp
 from knowbody_jax.sim import control
 from knowbody_jax.sim.tasks import TASKS
-from knowbody_jax.store import Body, BodyComponent, Knowledge, Provenance, Store, WorkingState, config_id_of
-from knowbody_jax.store.canonical import decode_array
+from knowbody_jax.store import Knowledge, Store, WorkingState
 
 W, H = 320, 180
-
-
-def _synthetic_body(model, chain) -> Body:
-    """A body whose R is the exact pinhole response of the declared wrist
-    camera (K_n R_cam_ee) and whose G is the declared fingertip table."""
-    C_data = init_body.declared_configuration(model, chain, W, H)
-    C = BodyComponent("C", C_data, Provenance("declared_hardware", (), "test"))
-    cfg = config_id_of(C)
-    cam = C.data["cameras"]["wrist"]
-    intr = cam["intrinsics"]
-    R_cam_ee = decode_array(cam["R_ee_cam"]).T
-    Kn = rsp.normalized_intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], W, H, jnp.float64)
-    a, b, c = rsp.response_from_camera(jnp.asarray(R_cam_ee), Kn)
-    z = lambda: jnp.zeros(())  # noqa: E731
-    i0 = lambda v=10: jnp.asarray(v, jnp.int32)  # noqa: E731
-    stats = rsp.ResponseStats(
-        singular_values=jnp.ones(3), excitation_condition=z() + 1, design_condition=z() + 1, sigma_px=z() + 1,
-        inlier_fraction=z() + 1, n_transitions_input=i0(), n_transitions_used=i0(), n_groups_used=i0(1),
-        n_rotation_excluded=i0(0), n_static_excluded=i0(0), n_nonfinite_motion=i0(0), n_inconsistent=i0(0),
-        n_corr_valid=i0(100), n_corr_inliers=i0(100), n_masked_nonfinite=i0(0), n_nonpositive_depth=i0(0),
-        holdout_residual_px=z() + jnp.nan, holdout_direction_error_deg=z() + 0.5, n_holdout_transitions=i0())
-    model_R = rsp.ResponseModel(a=a, b=b, c=c, U=jnp.eye(3), rank=i0(3), cov_abc=1e-10 * jnp.eye(9),
-                                support_box=jnp.asarray([0.1, 0.1, 0.9, 0.9]), motion_range=jnp.asarray([0.01, 0.05]),
-                                stats=stats, status=i0(0), reason=i0(0))
-    R = BodyComponent("R", init_body._encode_response(model_R, rsp.ResponseConfig(image_size=(W, H))),
-                      Provenance("seed_trajectory", (), "analytic test response"), bound_config=cfg)
-    o = np.array([0.0, 0.085])
-    r = np.stack([init_body.declared_fingertip(C.data, g) for g in o])
-    G = BodyComponent("G", {"ee_frame": "flange", "unit": "m", "parts": {init_body.FINGERTIP_PART: {
-        "openings": o, "r_ee": r, "envelope": np.full((2, 3), 0.002), "valid": np.ones(2, bool),
-        "n_sources": np.array([3, 3])}}}, Provenance("declared_hardware", (), "test"))
-    D = BodyComponent("D", {"camera": "wrist"}, Provenance("seed_trajectory", ()), bound_config=cfg)
-    V = BodyComponent("V", {"note": "test"}, Provenance("seed_trajectory", ()), bound_config=cfg)
-    return Body(C, G, R, D, V)
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +27,7 @@ def world(tmp_path_factory):
     chain = control.chain_for(model)
     data = mujoco.MjData(model)
     TASKS["bread_basket"].reset(model, data, 0)
-    body = _synthetic_body(model, chain)
+    body = init_body.declared_body(model, W, H)
     store = Store.open(tmp_path_factory.mktemp("qstore"), create=True)
     store.registry.publish(body, Knowledge(), note="test body")
     pin = store.registry.begin_episode("qep1")
@@ -114,7 +78,7 @@ def test_image_direction_supported_moves_the_point_along_s(world, ctx):
             flow_px = (J @ d_ee) * np.array([W, H])
             assert _angle_deg(flow_px, s) < 1e-3
             assert set(r["component_versions"]) == {"C", "R", "D"}
-            assert r["source_ids"][0] == world["rec"].record_id or r["source_ids"][0] == ctx.latest_observation().record_id
+            assert r["source_ids"][0] == ctx.latest_observation().record_id
 
 
 def test_image_direction_outside_support_is_unknown(ctx):
@@ -267,6 +231,29 @@ def test_toolbox_protocol_serves_harness_calls(world, ctx):
     r = _check(ctx.call("image_direction", {"direction_image": [0.0, 1.0]}, observation_id=_latest(ctx),
                         body_id=ctx.body_id))
     assert r["status"] == "supported" and r["bundle_id"] == world["pin"].knowledge_id
+    r = _check(ctx.call("read_evidence", {"evidence_id": world["rec"].record_id}, observation_id=_latest(ctx),
+                        body_id=ctx.body_id))
+    assert r["status"] == "supported" and r["result"]["evidence_id"] == world["rec"].record_id
+    r = _check(ctx.call("read_evidence", {"evidence_id": "ev_missing"}, observation_id=_latest(ctx),
+                        body_id=ctx.body_id))
+    assert r["status"] == "invalid"
+    # measure_depth: a rendered wrist depth image; the back-projected point reprojects to the pixel
+    from knowbody_jax.sim.render import Renderer
+
+    with Renderer(world["model"], W, H) as rend:
+        o = control.observe(world["model"], world["data"], rend)
+    oid = _latest(ctx) + ".d"
+    init_body.record_observation(world["store"].evidence, "qep1", o, oid)
+    r = _check(ctx.call("measure_depth", {"camera_role": "wrist", "pixel_uv": [100.5, 40.5]}, observation_id=oid,
+                        body_id=ctx.body_id))
+    assert r["status"] == "supported", r["limitations"]
+    X, Y, Z = r["result"]["point_camera_m"]
+    K = o["K"]
+    assert abs(K[0, 0] * X / Z + K[0, 2] - 100.5) < 1e-3 and abs(K[1, 1] * Y / Z + K[1, 2] - 40.5) < 1e-3  # um rounding
+    assert Z == pytest.approx(float(o["depth"][40, 100]), rel=1e-6)
+    # the base-frame point lies on the ray from the measured camera centre
+    Rc, pc = o["R_cam"] @ np.diag([1.0, -1.0, -1.0]), o["p_cam"]
+    np.testing.assert_allclose(r["result"]["point_base_m"], pc + Rc @ np.array([X, Y, Z]), atol=2e-6)
 
 
 # ----------------------------------------------------- malformed requests
@@ -351,9 +338,17 @@ def test_fast_checks_agree_with_the_json_schemas(ctx):
                     {**base, "target": {"frame": "camera", "point_m": [0, 0, 1], "error_m": [0, 0]}},
                     {**base, "gripper_opening_m": -1}, {**base, "approach_base": [0, 0, True]},
                     {**base, "observation_id": "bad id"}]
+        if q == "motion_feasibility":
+            s0 = base["segments"][0]
+            variants += [{**base, "segments": [{**s0, "gripper": {"opening_m": 0.02}, "observe_after": True}]},
+                         {**base, "segments": [{**s0, "observe_after": 1}]},
+                         {**base, "segments": [{**s0, "target": {"kind": "pose", "position_m": [0, 0, 1],
+                                                                 "orientation": {"quaternion_wxyz": [1, 0, 0]}}}]},
+                         {**base, "segments": [{**s0, "gripper": {"opening_m": -0.1}}]},
+                         {**base, "segments": [s0] * 17}]
         for v in variants:
-            if Q._fast_request_ok(q, v):
-                assert val.is_valid(v), v
+            assert Q._fast_request_ok(q, v) <= val.is_valid(v), v  # fast-accept implies schema-valid
+        assert Q._fast_request_ok(q, base) and val.is_valid(base)
         r = Q.query(ctx, q, base)
         assert Q._fast_response_errors(r) == [] and Q.validate_response(r) == []
         broken = [dict(r, executed=True), dict(r, status="maybe"), {k: v for k, v in r.items() if k != "unit"},

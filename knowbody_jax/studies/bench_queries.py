@@ -1,0 +1,220 @@
+"""Warm latency of the three body queries, per query type, vs an eager baseline.
+
+For ``image_direction``, ``active_part_relation`` and ``motion_feasibility``
+(``knowbody_jax.queries``) this measures, after one warm-up call:
+
+* ``full``: the whole query as a planner tool call sees it - request checks,
+  binding to the latest observation in E and the episode pin, the jitted
+  core, the response assembly and its schema check (the default fast
+  structural check; ``--jsonschema`` uses jsonschema on every response);
+* ``core``: the jitted numerical core alone, host arrays in, host arrays out
+  (``queries.image_direction_core`` / ``active_part_core`` /
+  ``feasibility.check_path`` through the query's padding);
+* ``eager``: the baseline - the same core computation un-jitted
+  (``jax.disable_jit()``), measured in the same run on the same inputs.
+
+Figures: median and p95 in microseconds, and the ratio eager / core. The
+body is the published one of ``--store DIR`` when given (e.g. B0 from
+``knowbody body init``), else ``init_body.declared_body`` (declared hardware
+only) in a temporary store. The feasibility eager baseline takes about a
+minute per call on 2 CPU cores; ``--quick`` skips it (reported as null).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+
+import knowbody_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import numpy as np
+
+NAME = "bench_queries"
+
+
+def _device_line() -> str:
+    devs = jax.devices()
+    return (f"{platform.processor() or platform.machine()} | jax {jax.__version__} "
+            f"{jax.default_backend()} x{len(devs)}: {devs[0].device_kind}")
+
+
+def _time(fn, n: int, warm: int = 1) -> np.ndarray:
+    for _ in range(warm):
+        fn()
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts[i] = time.perf_counter() - t0
+    return ts * 1e6
+
+
+def _stats(us: np.ndarray | None) -> dict | None:
+    if us is None:
+        return None
+    return {"median_us": float(np.median(us)), "p95_us": float(np.percentile(us, 95)), "n": int(us.size)}
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog=NAME, description=(
+        "Warm latency (median, p95 in us) of image_direction, active_part_relation and motion_feasibility: the "
+        "full query, the jitted core, and the same core eager (jax.disable_jit) as the baseline."))
+    p.add_argument("--quick", action="store_true",
+                   help="fewer repetitions, no eager feasibility baseline (< 1 min on 2 CPU cores)")
+    p.add_argument("--reps", type=int, help="timed calls per query (default 500; quick 100); feasibility / 10")
+    p.add_argument("--baseline-reps", type=int, help="timed eager calls (default 20; quick 5); feasibility 1")
+    p.add_argument("--store", metavar="DIR", help="benchmark the published body of this store (default: a "
+                                                  "declared-hardware body in a temporary store)")
+    p.add_argument("--jsonschema", action="store_true", help="validate every response with jsonschema")
+    p.add_argument("--float64", action="store_true", help="enable jax x64 (default float32)")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default %(default)s)")
+    p.add_argument("--no-plot", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    import mujoco
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    from knowbody_jax import init_body
+    from knowbody_jax import queries as Q
+    from knowbody_jax.sim import control
+    from knowbody_jax.sim.tasks import TASKS
+    from knowbody_jax.store import Knowledge, Store
+
+    import sys
+
+    con = Console(width=None if sys.stdout.isatty() else 120)
+    reps = args.reps or (100 if args.quick else 500)
+    breps = args.baseline_reps or (5 if args.quick else 20)
+    device = _device_line()
+    con.print(f"[bold]{NAME}[/] on {device}; {'float64' if args.float64 else 'float32'}")
+
+    model = TASKS["bread_basket"].load_model()
+    data = mujoco.MjData(model)
+    TASKS["bread_basket"].reset(model, data, 0)
+    tmp = None
+    if args.store:
+        store = Store.open(args.store)
+        body_src = "published body of " + args.store
+    else:
+        tmp = tempfile.TemporaryDirectory()
+        store = Store.open(tmp.name, create=True)
+        store.registry.publish(init_body.declared_body(model), Knowledge())
+        body_src = "declared-hardware body"
+    ep = f"bench-{os.getpid()}-{int(time.time())}"
+    store.registry.begin_episode(ep)
+    obs = control.observe(model, data, None)
+    oid = f"{ep}:o0"
+    init_body.record_observation(store.evidence, ep, obs, oid)
+    ctx = Q.QueryContext(store, ep, validate_output="jsonschema" if args.jsonschema else True)
+    v = ctx.view
+    bid = ctx.body_id
+    R_t, p_t, q = obs["R_t"], obs["p_t"], obs["q"]
+    W, H = v.image_size
+    x_o = p_t + R_t @ np.array([0.01, -0.02, 0.2])
+    seg = {"frame": "base", "target": {"kind": "displacement", "translation_m": [0.0, 0.0, 0.03], "rotation": None}}
+    reqs = {
+        "image_direction": {"observation_id": oid, "body_id": bid, "direction_image": [1.0, 0.3],
+                            "point_image": [0.5 * W, 0.45 * H]},
+        "active_part_relation": {"observation_id": oid, "body_id": bid, "functional_part": "fingertip_center",
+                                 "target": {"frame": "base", "point_m": x_o.tolist(), "error_m": [0.002] * 3}},
+        "motion_feasibility": {"observation_id": oid, "body_id": bid, "segments": [seg]},
+    }
+    tab = v.parts["fingertip_center"]
+    z3 = np.zeros(3)
+    n_app = R_t @ v.R_ee_tcp[:, 2]
+    P = (p_t + np.array([0.0, 0.0, 0.03]))[None]
+    Qt = Q._mat_to_quat(R_t)[None]
+    cores = {
+        "image_direction": lambda: Q.unpack_direction(Q.image_direction_core(
+            v.response, np.array([0.5 * W, 0.45 * H]), np.array([1.0, 0.3]), R_t, v.response_config)),
+        "active_part_relation": lambda: Q.unpack_active_part(Q.active_part_core(
+            tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0,
+            ctx.functional_config)),
+        "motion_feasibility": lambda: Q._check_one_path(v, q, P, Qt, True, ctx.feasibility_config),
+    }
+    fig: dict = {"device": device, "backend": jax.default_backend(), "float64": bool(args.float64),
+                 "body": body_src, "body_id": bid, "validation": "jsonschema" if args.jsonschema else "fast",
+                 "queries": {}}
+    with Progress(console=con, transient=True) as prog:
+        task = prog.add_task("queries", total=3)
+        for name, req in reqs.items():
+            n = reps if name != "motion_feasibility" else max(5, reps // 10)
+            t0 = time.perf_counter()
+            first = Q.query(ctx, name, req)
+            compile_s = time.perf_counter() - t0
+            if first["status"] != "supported":
+                con.print(f"[red]{name} is {first['status']}: {first['limitations'][:1]}[/red]")
+            full = _time(lambda: Q.query(ctx, name, req), n)
+            core = _time(cores[name], n)
+            eager = None
+            if name != "motion_feasibility" or not args.quick:
+                with jax.disable_jit():
+                    eager = _time(cores[name], breps if name != "motion_feasibility" else 1,
+                                  warm=1 if name != "motion_feasibility" else 0)
+            fs, cs, es = _stats(full), _stats(core), _stats(eager)
+            fig["queries"][name] = {"status": first["status"], "first_call_s": compile_s, "full": fs, "core": cs,
+                                    "eager_baseline": es,
+                                    "eager_over_core": None if es is None else es["median_us"] / cs["median_us"],
+                                    "eager_over_full": None if es is None else es["median_us"] / fs["median_us"]}
+            prog.advance(task)
+    store.registry.end_episode(ep)
+    store.close()
+    if tmp is not None:
+        tmp.cleanup()
+
+    t = Table(title=f"warm latency (us) - {device}")
+    for col in ("query", "full median", "full p95", "core median", "core p95", "eager median", "eager/core",
+                "first call s"):
+        t.add_column(col, justify="right" if col != "query" else "left")
+    for name, r in fig["queries"].items():
+        e = r["eager_baseline"]
+        t.add_row(name, f"{r['full']['median_us']:.0f}", f"{r['full']['p95_us']:.0f}", f"{r['core']['median_us']:.0f}",
+                  f"{r['core']['p95_us']:.0f}", "-" if e is None else f"{e['median_us']:.0f}",
+                  "-" if e is None else f"{r['eager_over_core']:.0f}x", f"{r['first_call_s']:.1f}")
+    con.print(t)
+    con.print(f"baseline: the same core, eager (jax.disable_jit), same inputs, same run; body: {body_src}")
+    if not args.no_plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        os.makedirs(args.out, exist_ok=True)
+        names = list(fig["queries"])
+        f, ax = plt.subplots(figsize=(6, 3.4))
+        xs = np.arange(len(names))
+        for k, (lab, key, col) in enumerate((("full query", "full", "tab:blue"), ("jitted core", "core", "tab:green"),
+                                             ("eager core", "eager_baseline", "tab:gray"))):
+            vals = [(fig["queries"][nm][key] or {}).get("median_us", np.nan) for nm in names]
+            ax.bar(xs + (k - 1) * 0.27, vals, 0.27, label=lab, color=col)
+        ax.set_xticks(xs, [nm.replace("_", "\n") for nm in names], fontsize=8)
+        ax.set_yscale("log")
+        ax.set_ylabel("median latency (us)")
+        ax.legend(fontsize=7)
+        ax.set_title(device, fontsize=7)
+        f.tight_layout()
+        f.savefig(os.path.join(args.out, "latency.png"), dpi=120)
+        plt.close(f)
+        con.print(f"plot -> {args.out}/latency.png")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(fig, fh, indent=2)
+        con.print(f"figures -> {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
