@@ -3,7 +3,13 @@ rank promotion raises, full-precision matmuls, and a PRNG key fixture."""
 
 import os
 
-import knowbody_jax  # noqa: F401  (sets the MJX CPU XLA flags before jax loads)
+# XLA's default optimisation level costs 10-15 s per compile on a 2-core CPU;
+# -O0 compiles ~4x faster and gives the same numbers at test sizes. Studies and
+# benchmarks keep the default. A user's own XLA_FLAGS setting wins.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import knowbody_jax  # noqa: E402,F401  (sets the MJX CPU XLA flags before jax loads)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
