@@ -750,7 +750,8 @@ def _print_result(res: InitResult, console) -> None:
         t.add_row(name, comp.version, p.kind, str(len(p.source_ids)), p.note)
     console.print(t)
     s = res.response_stats
-    console.print(f"R: {s['n_transitions_used']} transitions used, rank {len(s['singular_values'])}, "
+    rank = int(np.asarray(_decode(res.body.R.data["rank"])))
+    console.print(f"R: {s['n_transitions_used']} transitions used, excitation rank {rank}, "
                   f"holdout residual {s['holdout_residual_px']} px, holdout direction error "
                   f"{s['holdout_direction_error_deg']} deg, inlier fraction {s['inlier_fraction']}")
     for g, v in res.fingertip.items():
@@ -782,7 +783,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-images", action="store_true", help="do not store wrist images as blobs")
     p.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
     a = p.parse_args(argv)
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 120)
     from knowbody_jax.store import Store
 
     try:

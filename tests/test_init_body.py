@@ -140,13 +140,17 @@ def test_b0_fingertip_geometry_covers_the_simulator(b0):
 def _heldout_errors(store, body_id, n_moves=8, seed=3):
     """Query image_direction at a tracked corner, execute a 2 cm translation
     along the answer, track the corner in the after image; return the angle
-    (deg) between the measured pixel motion and the requested direction s."""
+    (deg) between the measured pixel motion and the requested direction s.
+
+    The corner is taken in the upper image (v < 0.45 H), away from the
+    gripper, whose silhouette would occlude points below it after a move;
+    moves whose corner fails the forward-backward check are not scored."""
     model = TASKS["bread_basket"].load_model()
     data = mujoco.MjData(model)
     TASKS["bread_basket"].reset(model, data, seed)
     chain = control.chain_for(model)
     reg = store.registry
-    ep = "heldout-dir"
+    ep = f"heldout-dir-{seed}"
     reg.begin_episode(ep)
     ctx = Q.QueryContext(store, ep)
     assert ctx.body_id == body_id
@@ -161,9 +165,8 @@ def _heldout_errors(store, body_id, n_moves=8, seed=3):
             oid = f"{ep}:o{k}"
             init_body.record_observation(store.evidence, ep, o, oid)
             c = track(o["rgb"], o["rgb"], o["depth"], o["depth"], cfg)  # corners with valid depth
-            px = c.px[c.valid]
-            near = px[np.argsort(np.linalg.norm(px - np.array([160.0, 90.0]), axis=1))[:6]]
-            pt = near[0]
+            px = c.px[c.valid & (c.px[:, 1] < 0.45 * 180)]
+            pt = px[np.argmin(np.linalg.norm(px - np.array([160.0, 55.0]), axis=1))]
             ang = rng.uniform(0, 2 * math.pi)
             s = np.array([math.cos(ang), math.sin(ang)])
             r = ctx.image_direction({"observation_id": oid, "body_id": body_id, "direction_image": s.tolist(),
@@ -173,31 +176,19 @@ def _heldout_errors(store, body_id, n_moves=8, seed=3):
             res = control.move_tip_to(model, data, chain, o["p_ee"] + 0.02 * d, o["R_ee"])
             assert res.ok
             o1 = control.observe(model, data, rend)
-            # the landmark and its neighbours: the first one tracked forward-backward consistently
             tr = track(o["rgb"], o1["rgb"], o1["depth"], None, dataclasses.replace(cfg, depth_edge_rel=1.0),
-                       points_px=near)
-            assert tr.valid.any()
-            j = int(np.argmin(np.where(tr.valid, np.linalg.norm(tr.px - pt, axis=1), np.inf)))
-            flow = tr.px_next[j] - tr.px[j]
-            s_here = s
-            if np.linalg.norm(tr.px[j] - pt) > 1e-6:  # a neighbour: ask the body at that point
-                r = ctx.image_direction({"observation_id": oid, "body_id": body_id, "direction_image": s.tolist(),
-                                         "point_image": tr.px[j].tolist()})
-                assert r["status"] == "supported"
-                Rt = o["R_t"]
-                d_ee = Rt.T @ d
-                xi = tr.px[j] / np.array([320.0, 180.0])
-                J = np.asarray(rsp.jacobian_at(*(np.asarray(getattr(ctx.view.response, a)) for a in "abc"),
-                                               xi))
-                s_here = (J @ d_ee) * np.array([320.0, 180.0])  # the body's prediction at the neighbour
-            s = s_here
+                       points_px=pt[None])
+            if not tr.valid[0]:
+                continue
+            flow = tr.px_next[0] - tr.px[0]
             errs.append(math.degrees(math.atan2(abs(flow[0] * s[1] - flow[1] * s[0]), float(flow @ s))))
     reg.end_episode(ep)
     return np.array(errs)
 
 
 def test_b0_answers_heldout_image_directions_within_3_degrees(b0):
-    errs = _heldout_errors(b0["store"], b0["res"]["body_id"])
+    errs = _heldout_errors(b0["store"], b0["res"]["body_id"], n_moves=10)
+    assert errs.size >= 7, errs  # scored moves (the landmark tracked forward-backward)
     assert np.median(errs) < 3.0, errs
     assert np.max(errs) < 8.0, errs
 

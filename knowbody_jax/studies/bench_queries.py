@@ -15,8 +15,9 @@ For ``image_direction``, ``active_part_relation`` and ``motion_feasibility``
 
 Figures: median and p95 in microseconds, and the ratio eager / core. The
 body is the published one of ``--store DIR`` when given (e.g. B0 from
-``knowbody body init``), else ``init_body.declared_body`` (declared hardware
-only) in a temporary store. The feasibility eager baseline takes about a
+``knowbody body init``; the store is only read), else
+``init_body.declared_body`` (declared hardware only); either is published
+into a scratch store for the run. The feasibility eager baseline takes about a
 minute per call on 2 CPU cores; ``--quick`` skips it (reported as null).
 """
 
@@ -103,15 +104,16 @@ def main(argv: list[str] | None = None) -> int:
     model = TASKS["bread_basket"].load_model()
     data = mujoco.MjData(model)
     TASKS["bread_basket"].reset(model, data, 0)
-    tmp = None
-    if args.store:
-        store = Store.open(args.store)
+    if args.store:  # the store is only read: its body is published into a scratch store
+        with Store.open(args.store) as src:
+            body = src.registry.published_body()
         body_src = "published body of " + args.store
     else:
-        tmp = tempfile.TemporaryDirectory()
-        store = Store.open(tmp.name, create=True)
-        store.registry.publish(init_body.declared_body(model), Knowledge())
+        body = init_body.declared_body(model)
         body_src = "declared-hardware body"
+    tmp = tempfile.TemporaryDirectory()
+    store = Store.open(tmp.name, create=True)
+    store.registry.publish(body, Knowledge())
     ep = f"bench-{os.getpid()}-{int(time.time())}"
     store.registry.begin_episode(ep)
     obs = control.observe(model, data, None)
@@ -169,10 +171,8 @@ def main(argv: list[str] | None = None) -> int:
                                     "eager_over_core": None if es is None else es["median_us"] / cs["median_us"],
                                     "eager_over_full": None if es is None else es["median_us"] / fs["median_us"]}
             prog.advance(task)
-    store.registry.end_episode(ep)
     store.close()
-    if tmp is not None:
-        tmp.cleanup()
+    tmp.cleanup()
 
     t = Table(title=f"warm latency (us) - {device}")
     for col in ("query", "full median", "full p95", "core median", "core p95", "eager median", "eager/core",
