@@ -85,9 +85,19 @@ Numerical cores
 ---------------
 ``image_direction_core``, ``active_part_core`` are module-level jits (static
 configs, fixed shapes: part tables padded to ``PART_TABLE_SIZE`` entries), so
-one compile per process and dtype serves every query; motion feasibility
-goes through ``feasibility.check_paths`` (bucketed shapes). ``trace_counts``
-reports how often each core was traced.
+one compile per process and dtype serves every query; motion feasibility is
+``feasibility.check_path`` (one path) inlined in a module-level jit with the
+waypoints padded to ``feasibility.bucket_shape``'s power-of-two buckets (one
+compile per bucket). Every core returns its outputs packed into one float
+and one int array (reading many small result leaves to the host costs ~30 us
+each). ``trace_counts`` reports how often the two small cores were traced.
+
+Response checking: every response passes ``_fast_response_errors`` (the
+response schema's constraints checked directly, ~20 us); with
+``validate_output="jsonschema"`` it is validated by jsonschema against
+``RESPONSE_SCHEMA`` instead (~1 ms). Requests pass a conservative fast
+structural check or, failing it, jsonschema against ``REQUEST_SCHEMAS``
+(which produces the error messages). The tests check both agree.
 """
 
 from __future__ import annotations
