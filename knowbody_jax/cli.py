@@ -20,6 +20,8 @@ STUDIES = {
     ("sweep", None): ("knowbody_jax.studies.calibration_sweep", "rule-validation calibration/power sweep"),
     ("bench", "response"): ("knowbody_jax.studies.bench_response", "response-fit throughput"),
     ("bench", "feasibility"): ("knowbody_jax.studies.bench_feasibility", "path-feasibility throughput"),
+    ("bench", "queries"): ("knowbody_jax.studies.bench_queries", "warm body-query latency"),
+    ("body", "init"): ("knowbody_jax.init_body", "record the off-task trajectory and publish B0 into --store DIR"),
 }
 
 
