@@ -1,0 +1,960 @@
+"""MJX randomized response study: direction error, unknown rate, camera
+rotation, pooled offsets, mount calibration and throughput.
+
+Paper: eq:method_projection, eq:response_parameterization (appendix "Body
+Estimation"), eq:motion_query; functional-geometry pooling (appendix "Body
+Estimation", *Permanent functional geometry*); mount calibration is beyond
+the paper (``estimators.calibration``).
+
+Simulation (MJX kinematics only; no physics)
+--------------------------------------------
+Each episode gets its own batched MJX model: the ``wrist`` camera's mount
+rotation (uniform axis, angle uniform up to ``max_mount_deg``) and offset
+(uniform in a ball of ``max_mount_offset_m``) and its ``cam_fovy`` (focal
+scale uniform in ``focal_range``) are written into ``cam_quat`` /
+``cam_pos`` / ``cam_fovy`` of a model whose other fields are shared, and the
+episode function is vmapped with ``in_axes`` 0 on exactly those fields (as
+mujoco_playground randomizes). Per episode:
+
+* home configuration: the ``ready`` keyframe plus N(0, home_joint_sigma) rad;
+* landmarks: ``n_landmarks`` static points on or above the table (height
+  uniform in ``landmark_height``), placed on the rays of uniform image
+  points of the home view (``image_margin`` from the border);
+* off-task trajectory of ``n_transitions`` small flange translations:
+  direction ``E g / |E g|`` (g ~ N(0, I), ee frame) with E the excitation:
+  full 3D (I), planar (I - n n^T, random n) or single axis (e e^T, random
+  e); length uniform in ``step_range``; the sign is flipped when the step
+  would move away from home (a bounded trajectory); each step also asks for
+  a small rotation (rotation leakage, uniform axis, angle uniform up to
+  ``max_leak_deg``). Joint configurations by damped least squares IK on the
+  declared chain (``sim.control.dls_ik``, JAX, batched), one solve per step
+  seeded by the previous one;
+* ``n_calib_views`` extra views for the mount calibration: the home flange
+  pose rotated about a random axis by 0.3-1 x ``calib_rot_deg`` and moved
+  up to ``calib_trans_m`` (IK from home);
+* fingertip truth for pooling: the midpoint of ``left_tip`` / ``right_tip``
+  at a random finger opening, in the flange frame.
+
+All poses (flange site, wrist camera) come from ``mjx.kinematics`` +
+``mjx.camlight`` on the episode's batched model (camera-frame point
+``(P - c) @ R``, Z = -z). Measured motion: ``d_ee = R_t^T (p_{t+1} - p_t)``,
+``rotvec_ee = log(R_t^T R_{t+1})`` of the MJX flange poses. Landmarks are
+projected (normalized u = px / W, v = py / H) before and after each
+transition; the after-depth is Z' (with ``depth_noise_rel`` relative noise).
+Truth: ``[a; b; c] = K_n R_cam_ee`` with ``R_cam_ee`` from the MJX camera
+and flange rotations and ``K_n`` from the episode's fovy.
+
+Conditions and reports
+----------------------
+Pixel noise (N(0, sigma) px on xi and xi') and outliers (xi' replaced by a
+uniform image point) are applied per condition on the same simulated
+episodes: a noise x outlier grid with full excitation, plus planar and
+single-axis excitation at the headline condition (1 px, 20 %). The fit
+(``fit_response``) runs vmapped over every episode of a condition.
+
+* direction error: per episode ``n_queries`` direction queries (a visible
+  landmark of the home view, a uniform image direction s); the returned base
+  direction is executed *in the simulation* - the episode's camera is moved
+  by 1 cm along it - and the landmark's true image motion is compared with s
+  (angle in pixels). Median / p95 over supported queries, per condition.
+* holdout residual (px) and holdout direction error (deg) of the fit.
+* unknown rate for out-of-support requests: planar - translation responses
+  for directions >= 30 deg out of the excited plane; single axis - the same
+  for directions >= 30 deg off the axis, and direction queries for image
+  directions >= 30 deg off the axis's true image direction. All must be
+  unknown. The in-support counterparts (in-plane / on-axis) are reported as
+  the supported rate, so that a broken fit cannot pass by being unknown.
+* camera rotation error: ``calibration.rotation_from_response`` (normalized
+  rows of [a; b; c], principal point known) vs the true R_cam_ee.
+* pooled offsets: 3-5 independent noisy fingertip measurements per episode
+  (sigma 0.5-3 mm per source, stated half-width 2 sigma, 5 % of sources
+  grossly wrong by 1-3 cm with an unchanged stated error), ``pool_offsets``;
+  coverage = the envelope covers the truth in all three components.
+* mount calibration (``calibrate_mount``) on the rotating views (1 px
+  noise, ``calib_outliers`` mistracks): rotation, focal-scale and lever-arm
+  errors, reprojection RMS, and the angle between its rotation and the
+  response fit's at the headline condition (tolerance ``agree_tol_deg``).
+* throughput: ``jit(vmap(fit_response))`` fits/s on
+  ``--throughput-episodes`` episodes (headline condition; beyond the
+  simulated episodes the set is repeated with fresh noise) vs the NumPy
+  per-episode ``lstsq`` port ``bench_response.numpy_fit`` on the first
+  ``--baseline-episodes`` of the same data, in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+
+import knowbody_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from knowbody_jax import geometry as geo
+from knowbody_jax.estimators import calibration as CAL
+from knowbody_jax.estimators import offsets as OFF
+from knowbody_jax.estimators import response as R
+from knowbody_jax.estimators.synthetic import random_rotation
+from knowbody_jax.sim.mjx_util import mjx_traced
+
+NAME = "response_study"
+DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "knowbody_jax", "xla")
+EXCITATIONS = ("full", "planar", "single")
+_HI = jax.lax.Precision.HIGHEST
+_FLIP = (1.0, -1.0, -1.0)  # OpenCV camera axes from MuJoCo's (x right, y up, z back)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static sizes and randomization ranges of the simulated episodes."""
+
+    n_transitions: int = 30
+    n_landmarks: int = 64
+    n_calib_views: int = 12
+    n_queries: int = 8
+    image_size: tuple = (1280, 720)
+    step_range: tuple = (0.01, 0.03)  # m per transition
+    max_mount_deg: float = 10.0
+    max_mount_offset_m: float = 0.01
+    focal_range: tuple = (0.9, 1.1)
+    max_leak_deg: float = 0.2
+    home_joint_sigma: float = 0.05  # rad
+    landmark_height: tuple = (0.0, 0.15)  # m above the table top (z = 0)
+    image_margin: float = 0.08
+    ik_iters: int = 20  # DLS iterations per solve (trajectory step or calibration view)
+    calib_rot_deg: float = 12.0
+    calib_trans_m: float = 0.04
+    depth_noise_rel: float = 0.005
+    min_depth_m: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Indices and nominal values read from the C MuJoCo model (hashable)."""
+
+    cam: int
+    flange: int
+    left_tip: int
+    right_tip: int
+    q_ready: tuple
+    finger_adr: tuple
+    finger_max: float
+    nq: int
+
+
+def scene_info(model) -> Scene:
+    import mujoco
+
+    def sid(name):
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+        if i < 0:
+            raise KeyError(f"site {name!r} missing")
+        return int(i)
+
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "wrist")
+    fingers = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ("finger_left", "finger_right")]
+    return Scene(
+        cam=int(cam), flange=sid("flange"), left_tip=sid("left_tip"), right_tip=sid("right_tip"),
+        q_ready=tuple(float(x) for x in model.key_qpos[0]),
+        finger_adr=tuple(int(model.jnt_qposadr[j]) for j in fingers),
+        finger_max=float(model.jnt_range[fingers[0]][1]), nq=int(model.nq),
+    )
+
+
+def nominal_mount(model, dtype):
+    """Nominal (R_flange_cam OpenCV, p_flange_cam) of the unperturbed model at ready."""
+    import mujoco
+
+    d = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, d, 0)
+    mujoco.mj_forward(model, d)
+    sc = scene_info(model)
+    a = [jnp.asarray(x, dtype) for x in (d.site_xmat[sc.flange].reshape(3, 3), d.site_xpos[sc.flange],
+                                         d.cam_xmat[sc.cam].reshape(3, 3), d.cam_xpos[sc.cam])]
+    return CAL.mount_from_poses(*a)
+
+
+# --------------------------------------------------------------------------
+# simulation
+
+
+def _unit(x):
+    return x / geo.safe_norm(x, axis=-1, keepdims=True)
+
+
+def _randomize_camera(key, mx, scene: Scene, cfg: SimConfig, dtype):
+    """Per-episode cam_pos (ncam, 3), cam_quat (ncam, 4), cam_fovy (ncam,) and truth."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    Rp = random_rotation(k1, math.radians(cfg.max_mount_deg), dtype)
+    q0 = jnp.asarray(mx.cam_quat[scene.cam], dtype)
+    quat = geo.quat_mul(q0, geo.mat_to_quat(Rp))
+    off = _unit(jax.random.normal(k2, (3,), dtype)) * (
+        cfg.max_mount_offset_m * jax.random.uniform(k3, (), dtype) ** (1.0 / 3.0))
+    pos = jnp.asarray(mx.cam_pos[scene.cam], dtype) + off
+    s = jax.random.uniform(k4, (), dtype, cfg.focal_range[0], cfg.focal_range[1])
+    fovy0 = jnp.deg2rad(jnp.asarray(mx.cam_fovy[scene.cam], dtype))
+    fovy = jnp.rad2deg(2 * jnp.arctan(jnp.tan(0.5 * fovy0) / s))
+    cast = lambda x, ref: jnp.asarray(x, ref.dtype)  # noqa: E731
+    cam_pos = mx.cam_pos.at[scene.cam].set(cast(pos, mx.cam_pos))
+    cam_quat = mx.cam_quat.at[scene.cam].set(cast(quat, mx.cam_quat))
+    cam_fovy = mx.cam_fovy.at[scene.cam].set(cast(fovy, mx.cam_fovy))
+    truth = {"mount_rot_deg": jnp.rad2deg(geo.rotation_angle(Rp, jnp.eye(3, dtype=dtype))), "focal_scale": s,
+             "cam_pos": pos, "cam_quat": quat, "cam_fovy": fovy}
+    return cam_pos, cam_quat, cam_fovy, truth
+
+
+@mjx_traced
+def _mjx_poses(mx, scene: Scene, qpos):
+    """MJX kinematics + camlight of one full qpos (nq,): flange R, p; camera R_mj, c."""
+    from mujoco import mjx
+
+    dx = mjx.make_data(mx)
+    dx = dx.replace(qpos=jnp.asarray(qpos, dx.qpos.dtype))
+    dx = mjx.kinematics(mx, dx)
+    dx = mjx.camlight(mx, dx)
+    return (dx.site_xmat[scene.flange], dx.site_xpos[scene.flange], dx.cam_xmat[scene.cam], dx.cam_xpos[scene.cam],
+            dx.site_xpos[scene.left_tip], dx.site_xpos[scene.right_tip])
+
+
+def _project(X, R_mj, c, f, image_size):
+    """Normalized (u, v) (N, 2) and optical depth Z (N,) of world points."""
+    W, H = image_size
+    pc = jnp.matmul(X - c[None, :], R_mj, precision=_HI)
+    Z = -pc[:, 2]
+    Zs = jnp.where(jnp.abs(Z) > 1e-9, Z, jnp.ones_like(Z))
+    u = (f * pc[:, 0] / Zs + 0.5 * W) / W
+    v = (0.5 * H - f * pc[:, 1] / Zs) / H
+    return jnp.stack([u, v], -1), Z
+
+
+def _in_view(xi, Z, cfg):
+    return (Z > cfg.min_depth_m) & jnp.all((xi >= 0) & (xi <= 1), -1)
+
+
+def _excitation(key, code, dtype):
+    """E (3, 3) and its defining unit vector (plane normal / axis; e_x for full)."""
+    n = _unit(jax.random.normal(key, (3,), dtype))
+    eye = jnp.eye(3, dtype=dtype)
+    planar = eye - n[:, None] * n[None, :]
+    single = n[:, None] * n[None, :]
+    E = jnp.where(code == 0, eye, jnp.where(code == 1, planar, single))
+    return E, n
+
+
+def simulate_episode(mx, chain, key, code, scene: Scene, cfg: SimConfig, dtype):
+    """One episode (module docstring). ``mx`` holds this episode's camera
+    fields; ``code`` 0 full, 1 planar, 2 single axis. Returns a dict of arrays."""
+    from knowbody_jax.sim.control import dls_ik
+    from knowbody_jax import kinematics as kin
+
+    T, N, V = cfg.n_transitions, cfg.n_landmarks, cfg.n_calib_views
+    W, H = cfg.image_size
+    ks = jax.random.split(key, 12)
+    q_full0 = jnp.asarray(scene.q_ready, dtype)
+    q_home = q_full0[:7] + cfg.home_joint_sigma * jax.random.normal(ks[0], (7,), dtype)
+    q_home = jnp.clip(q_home, chain.q_min + 0.05, chain.q_max - 0.05)
+    fovy = jnp.deg2rad(jnp.asarray(mx.cam_fovy[scene.cam], dtype))
+    f = 0.5 * H / jnp.tan(0.5 * fovy)
+
+    def full(q7, finger=None):
+        qf = q_full0.at[:7].set(q7)
+        if finger is not None:
+            qf = qf.at[scene.finger_adr[0]].set(finger).at[scene.finger_adr[1]].set(finger)
+        return qf
+
+    def poses(qs_full):
+        out = jax.vmap(lambda qq: _mjx_poses(mx, scene, qq))(qs_full)
+        return tuple(jnp.asarray(o, dtype) for o in out)
+
+    # off-task trajectory (sequential IK) and calibration views (IK from
+    # home), solved by one vmapped dls_ik per scan step
+    Rf0, pf0 = kin.fk_site(chain, q_home, "flange")
+    E, axis = _excitation(ks[3], code, dtype)
+    zero3 = jnp.zeros((3,), dtype)
+    damping = jnp.asarray(0.01, dtype)
+    leak = math.radians(cfg.max_leak_deg)
+    L = max(T, V - 1)
+
+    def calib_target(k):
+        ka, kb, kc = jax.random.split(k, 3)
+        ax = _unit(jax.random.normal(ka, (3,), dtype))
+        ang = math.radians(cfg.calib_rot_deg) * jax.random.uniform(kb, (), dtype, 0.3, 1.0)
+        dp = cfg.calib_trans_m * jax.random.uniform(kc, (3,), dtype, -1.0, 1.0)
+        return jnp.matmul(Rf0, geo.so3_exp(ax * ang), precision=_HI), pf0 + dp
+
+    R_cal_t, p_cal_t = jax.vmap(calib_target)(jax.random.split(ks[5], L))
+
+    def step(q, inp):
+        k, R_c, p_c = inp
+        ka, kb, kc, kd = jax.random.split(k, 4)
+        Rt, pt = kin.fk_site(chain, q, "flange")
+        g = jax.random.normal(ka, (3,), dtype)
+        dirn = _unit(jnp.matmul(E, g, precision=_HI))
+        mag = jax.random.uniform(kb, (), dtype, cfg.step_range[0], cfg.step_range[1])
+        d = dirn * mag
+        away = jnp.dot(jnp.matmul(Rt, d, precision=_HI), pt - pf0) > 0
+        d = jnp.where(away, -d, d)
+        w = _unit(jax.random.normal(kc, (3,), dtype)) * (leak * jax.random.uniform(kd, (), dtype))
+        q1, e1, _ = dls_ik(chain, q, jnp.matmul(Rt, geo.so3_exp(w), precision=_HI),
+                           pt + jnp.matmul(Rt, d, precision=_HI), zero3, damping, site="flange", iters=cfg.ik_iters)
+        q2, e2, _ = dls_ik(chain, q_home, R_c, p_c, zero3, damping, site="flange", iters=cfg.ik_iters)
+        return q1, (jnp.stack([q1, q2]), jnp.stack([e1, e2]))
+
+    _, (q_out, ik_err) = jax.lax.scan(step, q_home, (jax.random.split(ks[4], L), R_cal_t, p_cal_t))
+    q_traj = jnp.concatenate([q_home[None], q_out[:T, 0]], 0)  # (T + 1, 7)
+    q_cal = jnp.concatenate([q_home[None], q_out[:V - 1, 1]], 0)  # (V, 7), first = home
+    finger = jax.random.uniform(ks[6], (), dtype, 0.0, scene.finger_max)
+
+    # MJX poses of every configuration (one batched kinematics + camlight)
+    qs = jnp.concatenate([jax.vmap(full)(q_traj), jax.vmap(full)(q_cal), full(q_home, finger)[None]], 0)
+    Rf, pf, Rc, cc, lt, rt = poses(qs)
+    Rf_t, pf_t, Rc_t, c_t = Rf[:T + 1], pf[:T + 1], Rc[:T + 1], cc[:T + 1]
+    Rc0, c0 = Rc[0], cc[0]
+    Rf0, pf0 = Rf[0], pf[0]
+
+    # landmarks on the rays of uniform image points of the home view
+    m = cfg.image_margin
+    uv = jax.random.uniform(ks[1], (N, 2), dtype, m, 1 - m)
+    flip = jnp.asarray(_FLIP, dtype)
+    ray_cv = jnp.stack([(uv[:, 0] * W - 0.5 * W) / f, (uv[:, 1] * H - 0.5 * H) / f, jnp.ones((N,), dtype)], -1)
+    ray_w = jnp.matmul(ray_cv * flip[None, :], Rc0.T, precision=_HI)  # R_mj @ (flip * ray)
+    h = jax.random.uniform(ks[2], (N,), dtype, cfg.landmark_height[0], cfg.landmark_height[1])
+    down = ray_w[:, 2] < -1e-3
+    t = jnp.where(down, (h - c0[2]) / jnp.where(down, ray_w[:, 2], -jnp.ones_like(h)), jnp.full_like(h, 0.6))
+    t = jnp.where(t > 0, t, jnp.full_like(t, 0.6))
+    X = c0[None, :] + t[:, None] * ray_w
+
+    xi_all, Z_all = jax.vmap(_project, in_axes=(None, 0, 0, None, None))(X, Rc_t, c_t, f, cfg.image_size)
+    d_ee = jnp.einsum("tji,tj->ti", Rf_t[:-1], pf_t[1:] - pf_t[:-1], precision=_HI)
+    rotvec = jax.vmap(lambda a, b: geo.so3_log(jnp.matmul(a.T, b, precision=_HI)))(Rf_t[:-1], Rf_t[1:])
+    sl = slice(T + 1, T + 1 + V)
+    xi_cal, Z_cal = jax.vmap(_project, in_axes=(None, 0, 0, None, None))(X, Rc[sl], cc[sl], f, cfg.image_size)
+    px_cal = xi_cal * jnp.asarray([W, H], dtype)[None, None, :]
+
+    # truth
+    R_cam_ee = jnp.matmul((Rc0 * flip[None, :]).T, Rf0, precision=_HI)  # OpenCV camera from flange
+    K_n = R.normalized_intrinsics(f, f, 0.5 * W, 0.5 * H, W, H, dtype=dtype)
+    tip = 0.5 * (lt[-1] + rt[-1])
+    tip_ee = jnp.matmul(Rf[-1].T, tip - pf[-1], precision=_HI)
+    return {
+        "X": X, "xi_all": xi_all, "Z_all": Z_all, "in_view": _in_view(xi_all, Z_all, cfg),
+        "d_ee": d_ee, "rotvec_ee": rotvec, "Rf": Rf_t, "pf": pf_t, "Rc": Rc_t, "c": c_t, "f": f,
+        "q_traj": q_traj, "q_cal": q_cal, "px_cal": px_cal, "cal_in_view": _in_view(xi_cal, Z_cal, cfg),
+        "R_cam_ee": R_cam_ee, "K_n": K_n, "axis": axis, "code": code, "tip_ee": tip_ee,
+        "ik_err_m": jnp.max(jnp.where(jnp.arange(L)[:, None] < jnp.asarray([T, V - 1])[None, :], ik_err,
+                                      jnp.zeros_like(ik_err))),
+    }
+
+
+def simulate(model, chain, keys, codes, cfg: SimConfig, dtype, compiler_options=None):
+    """E episodes: keys (E,) PRNG keys, codes (E,) int32 excitation (0 full,
+    1 planar, 2 single axis); batched MJX model via vmap in_axes.
+
+    ``compiler_options`` (e.g. ``{"xla_backend_optimization_level": 0}``)
+    compiles the episode program with those XLA options.
+    """
+    from knowbody_jax.sim.mjx_util import put_model
+
+    scene = scene_info(model)
+    mx = put_model(model)
+    kk = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
+    fn = _simulate_jit
+    if compiler_options:
+        fn = jax.jit(_simulate_jit, static_argnames=("scene", "cfg", "dtype_name"), compiler_options=compiler_options)
+    return fn(mx, chain, kk[:, 0], kk[:, 1], codes, scene=scene, cfg=cfg, dtype_name=jnp.dtype(dtype).name)
+
+
+@functools.partial(jax.jit, static_argnames=("scene", "cfg", "dtype_name"))
+def _simulate_jit(mx, chain, k_cam, k_ep, codes, scene, cfg, dtype_name):
+    dtype = jnp.dtype(dtype_name)
+    cam_pos, cam_quat, cam_fovy, truth = jax.vmap(lambda k: _randomize_camera(k, mx, scene, cfg, dtype))(k_cam)
+    fields = {"cam_pos": cam_pos, "cam_quat": cam_quat, "cam_fovy": cam_fovy}
+    mx_b = mx.tree_replace(fields)
+    in_axes = jax.tree_util.tree_map(lambda _: None, mx).tree_replace({k: 0 for k in fields})
+    ep = jax.vmap(lambda m, k, c: simulate_episode(m, chain, k, c, scene, cfg, dtype), in_axes=(in_axes, 0, 0))(
+        mx_b, k_ep, codes)
+    ep.update(truth)
+    return ep
+
+
+# --------------------------------------------------------------------------
+# observations per condition
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def corrupt(ep, key, noise_px, outlier_fraction, cfg: SimConfig) -> R.Transitions:
+    """Transitions of E episodes with pixel noise and outliers (vmapped)."""
+    W, H = cfg.image_size
+
+    def one(xi_all, Z_all, in_view, d_ee, rotvec, k):
+        dtype = xi_all.dtype
+        sc = jnp.asarray([W, H], dtype)[None, None, :]
+        k1, k2, k3, k4, k5 = jax.random.split(k, 5)
+        xi = xi_all[:-1] + noise_px * jax.random.normal(k1, xi_all[:-1].shape, dtype) / sc
+        xi1 = xi_all[1:] + noise_px * jax.random.normal(k2, xi_all[1:].shape, dtype) / sc
+        out = jax.random.uniform(k3, xi.shape[:2], dtype) < outlier_fraction
+        xi1 = jnp.where(out[..., None], jax.random.uniform(k4, xi1.shape, dtype), xi1)
+        Z1 = Z_all[1:] * (1 + cfg.depth_noise_rel * jax.random.normal(k5, Z_all[1:].shape, dtype))
+        T = d_ee.shape[0]
+        return R.Transitions(xi=xi, xi_next=xi1, depth_next=Z1, corr_valid=in_view[:-1] & in_view[1:],
+                             d_ee=d_ee, rotvec_ee=rotvec, group=jnp.zeros((T,), jnp.int32),
+                             valid=jnp.ones((T,), bool))
+
+    E = ep["xi_all"].shape[0]
+    return jax.vmap(one)(ep["xi_all"], ep["Z_all"], ep["in_view"], ep["d_ee"], ep["rotvec_ee"],
+                         jax.random.split(key, E))
+
+
+def _angle2(a, b):
+    return jnp.arctan2(jnp.abs(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]), jnp.sum(a * b, -1))
+
+
+def _perp_unit(key, n, dtype):
+    """A random unit vector orthogonal to unit n (3,)."""
+    g = jax.random.normal(key, (3,), dtype)
+    g = g - jnp.dot(g, n) * n
+    return _unit(g)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "rcfg"))
+def evaluate(models: R.ResponseModel, ep, key, cfg: SimConfig, rcfg: R.ResponseConfig):
+    """Per-episode query outcomes (module docstring), vmapped over episodes."""
+    W, H = cfg.image_size
+    Q = cfg.n_queries
+
+    def one(model, e, k):
+        dtype = model.a.dtype
+        sc = jnp.asarray([W, H], dtype)
+        kq = jax.random.split(k, 6)
+        xi0 = e["xi_all"][0]
+        vis = e["in_view"][0]
+        # landmarks to query: random visible ones
+        logits = jnp.where(vis, jnp.zeros(vis.shape, dtype), jnp.full(vis.shape, -jnp.inf, dtype))
+        j = jax.random.categorical(kq[0], logits, shape=(Q,))
+        xi_q = xi0[j]
+        th = jax.random.uniform(kq[1], (Q,), dtype, 0.0, 2 * np.pi)
+        s_px = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
+        R0 = e["Rf"][0]
+
+        def executed_flow(d_base, jj):
+            """True pixel motion of landmark jj when the camera moves 1 cm along d_base."""
+            Xj = e["X"][jj][None, :]
+            c0 = e["c"][0]
+            a, _ = _project(Xj, e["Rc"][0], c0, e["f"], cfg.image_size)
+            b, _ = _project(Xj, e["Rc"][0], c0 + 0.01 * d_base, e["f"], cfg.image_size)
+            return (b[0] - a[0]) * sc
+
+        def dquery(x, s):
+            return R.direction_query(model, x, s, R0, rcfg)
+
+        res = jax.vmap(dquery)(xi_q, s_px / sc[None, :])
+        d_base = jnp.where(jnp.isfinite(res.d_base), res.d_base, jnp.zeros_like(res.d_base))
+        flow = jax.vmap(executed_flow)(d_base, j)
+        err = jnp.rad2deg(_angle2(flow, s_px))
+        dir_ok = res.status == 0
+
+        # out-of-support requests
+        n = e["axis"]
+        ku = jax.random.split(kq[2], Q)
+        ang = jnp.deg2rad(jax.random.uniform(kq[3], (Q,), dtype, 30.0, 90.0))
+        perp = jax.vmap(lambda kk: _perp_unit(kk, n, dtype))(ku)
+        sign = jnp.where(jax.random.uniform(kq[4], (Q,), dtype) < 0.5, -jnp.ones((Q,), dtype), jnp.ones((Q,), dtype))
+        # planar: n is the plane normal -> tilt an in-plane direction out by ang
+        d_out_planar = jnp.cos(ang)[:, None] * perp + (sign * jnp.sin(ang))[:, None] * n[None, :]
+        d_in_planar = perp
+        # single: n is the axis -> directions >= 30 deg off the axis
+        d_out_single = (sign * jnp.cos(ang))[:, None] * n[None, :] + jnp.sin(ang)[:, None] * perp
+        d_in_single = sign[:, None] * n[None, :]
+
+        def tquery(x, d):
+            return R.translation_response(model, x, d, rcfg).status
+
+        code = e["code"]
+        d_out = jnp.where(code == 1, d_out_planar, d_out_single)
+        d_in = jnp.where(code == 1, d_in_planar, d_in_single)
+        t_out = jax.vmap(tquery)(xi_q, d_out)
+        t_in = jax.vmap(tquery)(xi_q, d_in)
+        # single axis: image directions >= 30 deg off the axis's true image direction
+        a_t, b_t, c_t = R.response_from_camera(e["R_cam_ee"], e["K_n"])
+        J_ax = jax.vmap(lambda x: jnp.matmul(R.jacobian_at(a_t, b_t, c_t, x), n, precision=_HI) * sc)(xi_q)
+        phi = sign * ang
+        cph, sph = jnp.cos(phi), jnp.sin(phi)
+        s_off = jnp.stack([cph * J_ax[:, 0] - sph * J_ax[:, 1], sph * J_ax[:, 0] + cph * J_ax[:, 1]], -1)
+        d_off = jax.vmap(dquery)(xi_q, s_off / sc[None, :]).status
+        d_on = jax.vmap(dquery)(xi_q, (sign[:, None] * J_ax) / sc[None, :]).status
+        return {"dir_err_deg": err, "dir_supported": dir_ok, "dir_unc_deg": res.uncertainty_deg,
+                "t_out_status": t_out, "t_in_status": t_in, "d_off_status": d_off, "d_on_status": d_on}
+
+    E = models.a.shape[0]
+    sub = {k: ep[k] for k in ("xi_all", "in_view", "X", "c", "Rc", "f", "Rf", "axis", "code", "R_cam_ee", "K_n")}
+    out = jax.vmap(one)(models, sub, jax.random.split(key, E))
+    R_est, focal_n = jax.vmap(lambda m: CAL.rotation_from_response(m.a, m.b, m.c))(models)
+    out["rot_err_deg"] = jax.vmap(CAL.rotation_angle_deg)(R_est, ep["R_cam_ee"])
+    out["R_resp"] = R_est
+    out["focal_n_est"] = focal_n
+    return out
+
+
+@jax.jit
+def pool_envelopes(tip_ee, key):
+    """Simulated independent fingertip measurements, pooled (module docstring)."""
+
+    def one(t, k):
+        dtype = t.dtype
+        ks = jax.random.split(k, 6)
+        S = 5
+        n_src = jax.random.randint(ks[0], (), 3, S + 1)
+        valid = jnp.arange(S) < n_src
+        sig = jax.random.uniform(ks[1], (S, 1), dtype, 0.0005, 0.003)
+        pts = t[None, :] + sig * jax.random.normal(ks[2], (S, 3), dtype)
+        gross = jax.random.uniform(ks[3], (S,), dtype) < 0.05
+        off = _unit(jax.random.normal(ks[4], (S, 3), dtype)) * jax.random.uniform(ks[5], (S, 1), dtype, 0.01, 0.03)
+        pts = jnp.where(gross[:, None], pts + off, pts)
+        errs = jnp.broadcast_to(2 * sig, (S, 3))
+        res = OFF.pool_offsets(pts, errs, valid)
+        covered = jnp.all(jnp.abs(res.point - t) <= res.envelope)
+        return covered, res.status, jnp.max(res.envelope), jnp.max(jnp.abs(res.point - t))
+
+    E = tip_ee.shape[0]
+    return jax.vmap(one)(tip_ee, jax.random.split(key, E))
+
+
+def calib_inputs(ep, key, noise_px, outlier_fraction, cfg: SimConfig):
+    """Noisy tracked pixels of the calibration views (E, V, N, 2) and mask."""
+    W, H = cfg.image_size
+    px = ep["px_cal"]
+    dtype = px.dtype
+    k1, k2, k3 = jax.random.split(key, 3)
+    px = px + noise_px * jax.random.normal(k1, px.shape, dtype)
+    out = jax.random.uniform(k2, px.shape[:-1], dtype) < outlier_fraction
+    rnd = jax.random.uniform(k3, px.shape, dtype) * jnp.asarray([W, H], dtype)[None, None, None, :]
+    out = out.at[:, 0].set(False)  # the reference view's detections are the landmarks
+    return jnp.where(out[..., None], rnd, px), ep["cal_in_view"]
+
+
+# --------------------------------------------------------------------------
+# driver
+
+
+def _device_line():
+    import platform
+
+    devs = jax.devices()
+    return (f"{platform.processor() or platform.machine()} | jax {jax.__version__} "
+            f"{jax.default_backend()} x{len(devs)}: {devs[0].device_kind}")
+
+
+def _chunked(fn, tree, batch):
+    """Apply fn to leading-axis chunks of ``batch`` (last one padded), concatenated."""
+    E = jax.tree_util.tree_leaves(tree)[0].shape[0]
+    outs = []
+    for s0 in range(0, E, batch):
+        part = jax.tree_util.tree_map(lambda x: x[s0:s0 + batch], tree)
+        n = jax.tree_util.tree_leaves(part)[0].shape[0]
+        if n < batch:
+            part = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], batch - n, 0)]), part)
+        outs.append(jax.tree_util.tree_map(lambda x: x[:n], fn(part)))
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *outs)
+
+
+def _stats(x):
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"n": 0, "median": None, "p95": None, "mean": None}
+    return {"n": int(x.size), "median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
+            "mean": float(np.mean(x))}
+
+
+def _fmt(x, spec=".3f"):
+    return "-" if x is None else format(x, spec)
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog=NAME,
+        description=("MJX randomized response study: N randomized FR3 episodes (wrist-camera mount, "
+                     "intrinsics, landmarks, excitation, noise, outliers, rotation leakage) simulated at "
+                     "once, the response fit vmapped over all of them; direction error, unknown rate, "
+                     "camera rotation, pooled-offset coverage, differentiable mount calibration, and "
+                     "fits/s against a NumPy per-episode lstsq loop."),
+    )
+    p.add_argument("--quick", action="store_true", help="small sizes (< 1 min on 2 CPU cores with a warm cache)")
+    p.add_argument("--episodes", "-E", type=int,
+                   help="episodes per excitation type (default 256 on CPU, 4096 elsewhere; quick 32)")
+    p.add_argument("--transitions", "-T", type=int, default=30, help="transitions per episode (default 30)")
+    p.add_argument("--landmarks", "-N", type=int, default=64, help="landmarks per episode (default 64)")
+    p.add_argument("--noise", type=float, nargs="+", help="pixel noise grid, px (default 0.5 1 2 4; quick 0.5 1 2)")
+    p.add_argument("--outliers", type=float, nargs="+", help="outlier grid (default 0 0.2 0.4; quick 0 0.2)")
+    p.add_argument("--leak-deg", type=float, default=SimConfig.max_leak_deg,
+                   help="max rotation leakage per transition, deg (default %(default)s)")
+    p.add_argument("--mount-deg", type=float, default=SimConfig.max_mount_deg,
+                   help="max wrist-camera mount rotation, deg (default %(default)s)")
+    p.add_argument("--calib-outliers", type=float, default=0.1,
+                   help="mistrack fraction in the calibration views (default 0.1)")
+    p.add_argument("--agree-tol-deg", type=float, default=1.0,
+                   help="tolerance of response-vs-mount rotation agreement (default 1 deg)")
+    p.add_argument("--throughput-episodes", type=int, help="episodes timed (default 4096; quick 256)")
+    p.add_argument("--baseline-episodes", type=int, help="episodes in the NumPy loop (default 64; quick 8)")
+    p.add_argument("--batch", type=int, help="episodes per compiled call (default: --episodes)")
+    p.add_argument("--repeats", type=int, help="timed repeats of the JAX pass, best kept (default 3; quick 1)")
+    p.add_argument("--no-calibration", action="store_true", help="skip the mount calibration")
+    p.add_argument("--fast-compile", action="store_true",
+                   help="compile at XLA -O0 (about 2x faster compiles, slower runs; for tiny smoke runs)")
+    p.add_argument("--float64", action="store_true", help="x64 on and everything in float64 (default float32)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache-dir", default=os.environ.get("KNOWBODY_JAX_CACHE", DEFAULT_CACHE),
+                   help="JAX persistent compilation cache (default $KNOWBODY_JAX_CACHE or %(default)s; '' = off)")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default %(default)s)")
+    p.add_argument("--no-plot", action="store_true")
+    return p
+
+
+HEADLINE = (1.0, 0.2)  # px, outlier fraction
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.cache_dir:
+        os.makedirs(args.cache_dir, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    from knowbody_jax.kinematics import Chain
+    from knowbody_jax.sim.assets import load_model
+    from knowbody_jax.studies.bench_response import blas_single_thread, numpy_fit
+
+    con = Console()
+    t_start = time.perf_counter()
+    backend = jax.default_backend()
+    E = args.episodes or (32 if args.quick else (256 if backend == "cpu" else 4096))
+    noise = tuple(args.noise or ((0.5, 1.0, 2.0) if args.quick else (0.5, 1.0, 2.0, 4.0)))
+    outl = tuple(args.outliers or ((0.0, 0.2) if args.quick else (0.0, 0.2, 0.4)))
+    if HEADLINE[0] not in noise:
+        noise = tuple(sorted(noise + (HEADLINE[0],)))
+    if HEADLINE[1] not in outl:
+        outl = tuple(sorted(outl + (HEADLINE[1],)))
+    n_thr = args.throughput_episodes or (256 if args.quick else 4096)
+    nb = args.baseline_episodes or (8 if args.quick else 64)
+    repeats = args.repeats or (1 if args.quick else 3)
+    batch = min(args.batch or E, E)
+    dtype = jnp.float64 if args.float64 else jnp.float32
+    cfg = SimConfig(n_transitions=args.transitions, n_landmarks=args.landmarks, max_leak_deg=args.leak_deg,
+                    max_mount_deg=args.mount_deg)
+    W, H = cfg.image_size
+    rcfg = R.ResponseConfig(image_size=cfg.image_size)
+    device = _device_line()
+    con.print(f"[bold]{NAME}[/] on {device}; {E} episodes x {len(EXCITATIONS)} excitations, T={cfg.n_transitions}, "
+              f"N={cfg.n_landmarks}, {jnp.dtype(dtype).name}")
+
+    model = load_model()
+    chain = Chain.from_mjmodel(model, dtype=dtype)
+    key = jax.random.key(args.seed)
+    k_sim, k_cond, k_eval, k_pool, k_cal, k_thr = jax.random.split(key, 6)
+    timings = {}
+
+    # 1. simulate ------------------------------------------------------------
+    opts = {"xla_backend_optimization_level": 0} if args.fast_compile else None
+
+    def jit(f, static=()):
+        return jax.jit(f, static_argnames=static, compiler_options=opts) if opts else f
+
+    corrupt_ = jit(corrupt, ("cfg",))
+    evaluate_ = jit(evaluate, ("cfg", "rcfg"))
+    pool_ = jit(pool_envelopes)
+    eps = {}
+    with Progress(console=con, transient=True) as prog:
+        task = prog.add_task("MJX episodes", total=len(EXCITATIONS))
+        t0 = time.perf_counter()
+        for i, name in enumerate(EXCITATIONS):
+            codes = jnp.full((E,), i, jnp.int32)
+            keys = jax.random.split(jax.random.fold_in(k_sim, i), E)
+            eps[name] = jax.block_until_ready(
+                _chunked(lambda t: simulate(model, chain, t[0], t[1], cfg, dtype, opts), (keys, codes), batch))
+            prog.advance(task)
+        timings["simulate_s"] = time.perf_counter() - t0
+    ik_err = max(float(np.max(eps[n]["ik_err_m"])) for n in EXCITATIONS)
+    con.print(f"simulated {E * len(EXCITATIONS)} episodes in {timings['simulate_s']:.1f} s "
+              f"(incl. compile); landmarks in view {float(np.mean(eps['full']['in_view'])):.3f}, "
+              f"calibration views {float(np.mean(eps['full']['cal_in_view'])):.3f}")
+
+    fit = jax.jit(jax.vmap(functools.partial(R.fit_response, config=rcfg)), compiler_options=opts)
+
+    def fit_all(tr):
+        return _chunked(fit, tr, batch)
+
+    # 2. conditions ----------------------------------------------------------
+    conds = [("full", nz, of) for of in outl for nz in noise]
+    conds += [(name, HEADLINE[0], HEADLINE[1]) for name in ("planar", "single")]
+    rows = []
+    head_models = None
+    t0 = time.perf_counter()
+    with Progress(console=con, transient=True) as prog:
+        task = prog.add_task("conditions (fit + queries)", total=len(conds))
+        for ci, (name, nz, of) in enumerate(conds):
+            ep = eps[name]
+            tr = corrupt_(ep, jax.random.fold_in(k_cond, ci), jnp.asarray(nz, dtype), jnp.asarray(of, dtype), cfg)
+            models = fit_all(tr)
+            ev = evaluate_(models, ep, jax.random.fold_in(k_eval, ci), cfg, rcfg)
+            ev = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(ev))
+            st = np.asarray(models.status)
+            sup = st == 0
+            dsup = ev["dir_supported"] & sup[:, None]
+            row = {
+                "excitation": name, "noise_px": nz, "outlier_fraction": of,
+                "fit_supported": float(np.mean(sup)),
+                "direction_error_deg": _stats(ev["dir_err_deg"][dsup]),
+                "query_supported": float(np.mean(dsup)),
+                "holdout_residual_px": _stats(np.asarray(models.stats.holdout_residual_px)[sup]),
+                "holdout_direction_error_deg": _stats(np.asarray(models.stats.holdout_direction_error_deg)[sup]),
+                "rank": {int(r): int(np.sum(np.asarray(models.rank) == r)) for r in range(4)},
+                "_dir_err": ev["dir_err_deg"][dsup],
+            }
+            if name == "full":
+                row["camera_rotation_error_deg"] = _stats(ev["rot_err_deg"][sup])
+            else:
+                out = [ev["t_out_status"]]
+                inn = [ev["t_in_status"]]
+                if name == "single":
+                    out.append(ev["d_off_status"])
+                    inn.append(ev["d_on_status"])
+                out = np.concatenate([o.reshape(-1) for o in out])
+                inn = np.concatenate([o.reshape(-1) for o in inn])
+                row["unknown_rate_out_of_support"] = float(np.mean(out == 1))
+                row["n_out_of_support"] = int(out.size)
+                row["supported_rate_in_support"] = float(np.mean(inn == 0))
+            if (name, nz, of) == ("full",) + HEADLINE:
+                head_models, head_ev = models, ev
+            rows.append(row)
+            prog.advance(task)
+    timings["conditions_s"] = time.perf_counter() - t0
+
+    table = Table(title="response fit vs noise / outliers / excitation")
+    for col in ("excitation", "noise px", "outliers", "fit ok", "query ok", "dir err med", "dir err p95",
+                "holdout px", "cam rot err med", "unknown (out)", "supported (in)"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(r["excitation"], f"{r['noise_px']:.1f}", f"{r['outlier_fraction']:.2f}",
+                      f"{r['fit_supported']:.3f}", f"{r['query_supported']:.3f}",
+                      _fmt(r["direction_error_deg"]["median"]), _fmt(r["direction_error_deg"]["p95"]),
+                      _fmt(r["holdout_residual_px"]["median"], ".2f"),
+                      _fmt(r.get("camera_rotation_error_deg", {}).get("median")),
+                      _fmt(r.get("unknown_rate_out_of_support"), ".4f"), _fmt(r.get("supported_rate_in_support")))
+    con.print(table)
+
+    head = next(r for r in rows if (r["excitation"], r["noise_px"], r["outlier_fraction"]) == ("full",) + HEADLINE)
+    oos = [r for r in rows if "unknown_rate_out_of_support" in r]
+    n_oos = sum(r["n_out_of_support"] for r in oos)
+    unknown_rate = sum(r["unknown_rate_out_of_support"] * r["n_out_of_support"] for r in oos) / max(n_oos, 1)
+
+    # 3. pooled offsets ---------------------------------------------------------
+    tips = jnp.concatenate([eps[n]["tip_ee"] for n in EXCITATIONS])
+    cov, pst, env, perr = (np.asarray(x) for x in pool_(tips, k_pool))
+    envelope_coverage = float(np.mean(cov[pst == 0])) if np.any(pst == 0) else None
+    con.print(f"pooled offsets: {int(np.sum(pst == 0))} episodes supported, envelope coverage "
+              f"{_fmt(envelope_coverage, '.4f')}, median max half-width {np.median(env) * 1e3:.2f} mm, "
+              f"median max |error| {np.median(perr) * 1e3:.2f} mm")
+
+    # 4. mount calibration -------------------------------------------------------
+    calib = None
+    if not args.no_calibration:
+        epf = eps["full"]
+        R0, p0 = nominal_mount(model, dtype)
+        import mujoco
+
+        sc = scene_info(model)
+        f0 = 0.5 * H / np.tan(0.5 * np.deg2rad(model.cam_fovy[sc.cam]))
+        f0 = jnp.asarray([f0, f0], dtype)
+        pp = jnp.asarray([0.5 * W, 0.5 * H], dtype)
+        px, vis = calib_inputs(epf, k_cal, HEADLINE[0], args.calib_outliers, cfg)
+        ccfg = CAL.MountConfig()
+        cal_fn = jax.jit(jax.vmap(lambda q, x, v: CAL.calibrate_mount(chain, q, x, v, R0, p0, f0, pp, ccfg)),
+                         compiler_options=opts)
+        with Progress(console=con, transient=True) as prog:
+            task = prog.add_task("mount calibration (optax L-BFGS)", total=None)
+            t0 = time.perf_counter()
+            cal = _chunked(lambda t: cal_fn(*t), (epf["q_cal"], px, vis), batch)
+            cal = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(cal))
+            timings["calibration_s"] = time.perf_counter() - t0
+            prog.update(task, completed=1, total=1)
+        R_true = np.swapaxes(np.asarray(epf["R_cam_ee"]), 1, 2)  # flange from camera
+        p_true = np.einsum("eji,ej->ei", np.asarray(epf["Rf"][:, 0]), np.asarray(epf["c"][:, 0] - epf["pf"][:, 0]))
+        rot_err = np.asarray(jax.vmap(CAL.rotation_angle_deg)(jnp.asarray(cal.R_flange_cam), jnp.asarray(R_true)))
+        foc_err = np.abs(cal.focal_scale / np.asarray(epf["focal_scale"]) - 1)
+        lever_err = np.linalg.norm(cal.p_flange_cam - p_true, axis=-1)
+        hm = head_models
+        agree = np.asarray(jax.vmap(CAL.response_agreement_deg)(hm.a, hm.b, hm.c, jnp.asarray(cal.R_flange_cam)))
+        ok = (cal.status == 0) & (np.asarray(hm.status) == 0) & (np.asarray(hm.rank) == 3)
+        csup = cal.status == 0
+        calib = {
+            "supported": float(np.mean(csup)),
+            "reasons": {CAL.Reason(int(r)).name: int(np.sum(cal.reason == r)) for r in np.unique(cal.reason)},
+            "mount_rotation_error_deg": _stats(rot_err[csup]),
+            "nominal_rotation_error_deg": _stats(np.asarray(epf["mount_rot_deg"])),
+            "focal_scale_rel_error": _stats(foc_err[csup]),
+            "lever_arm_error_mm": _stats(1e3 * lever_err[csup]),
+            "reprojection_rms_px": _stats(cal.inlier_rms_px[csup]),
+            "reprojection_rms_all_px": _stats(cal.rms_px[csup]),
+            "initial_rms_px": _stats(cal.initial_inlier_rms_px),
+            "inlier_fraction": _stats(cal.inlier_fraction[csup]),
+            "response_vs_mount_rotation_deg": _stats(agree[ok]),
+            "agree_tol_deg": args.agree_tol_deg,
+            "agree_within_tol": float(np.mean(agree[ok] <= args.agree_tol_deg)) if np.any(ok) else None,
+            "noise_px": HEADLINE[0], "outlier_fraction": args.calib_outliers, "views": cfg.n_calib_views,
+            "config": dataclasses.asdict(ccfg),
+        }
+        t = Table(title=f"mount calibration (optax {ccfg.optimizer}), {int(np.sum(csup))}/{E} supported")
+        for col in ("quantity", "median", "p95"):
+            t.add_column(col, justify="right")
+        for label, k in (("rotation error deg", "mount_rotation_error_deg"),
+                         ("nominal (start) error deg", "nominal_rotation_error_deg"),
+                         ("focal scale rel. error", "focal_scale_rel_error"),
+                         ("lever arm error mm", "lever_arm_error_mm"),
+                         ("reprojection RMS px (inliers)", "reprojection_rms_px"),
+                         ("start RMS px (inliers)", "initial_rms_px"),
+                         ("response vs mount rotation deg", "response_vs_mount_rotation_deg")):
+            t.add_row(label, _fmt(calib[k]["median"], ".4f"), _fmt(calib[k]["p95"], ".4f"))
+        con.print(t)
+        con.print(f"response vs mount agree within {args.agree_tol_deg} deg: {_fmt(calib['agree_within_tol'], '.3f')}")
+
+    # 5. throughput ------------------------------------------------------------
+    epf = eps["full"]
+    reps = -(-n_thr // E)
+    trs = [corrupt_(epf, jax.random.fold_in(k_thr, r), jnp.asarray(HEADLINE[0], dtype),
+                   jnp.asarray(HEADLINE[1], dtype), cfg) for r in range(reps)]
+    tr_thr = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:n_thr], *trs)
+    jax.block_until_ready(tr_thr)
+    jax.block_until_ready(fit_all(jax.tree_util.tree_map(lambda x: x[:batch], tr_thr)))  # warm
+    best = np.inf
+    with Progress(console=con, transient=True) as prog:
+        task = prog.add_task("timed JAX fits", total=repeats)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fit_all(tr_thr))
+            best = min(best, time.perf_counter() - t0)
+            prog.advance(task)
+    fits_per_s = n_thr / best
+    blas = blas_single_thread()
+    nb = min(nb, n_thr)
+    host = jax.tree_util.tree_map(np.asarray, jax.tree_util.tree_map(lambda x: x[:nb], tr_thr))
+    eps_np = [{k: getattr(host, k)[i] for k in ("xi", "xi_next", "depth_next", "corr_valid", "d_ee", "rotvec_ee",
+                                                 "valid")} for i in range(nb)]
+    with Progress(console=con, transient=True) as prog:
+        task = prog.add_task("NumPy lstsq loop", total=nb)
+        t0 = time.perf_counter()
+        for e in eps_np:
+            numpy_fit(e, rcfg)
+            prog.advance(task)
+        base_s = time.perf_counter() - t0
+    base_fps = nb / base_s
+    ratio = fits_per_s / base_fps
+    con.print(f"throughput ({cfg.n_transitions} x {cfg.n_landmarks}): JAX {fits_per_s:.1f} fits/s "
+              f"({n_thr} fits in {best:.2f} s, chunks of {batch}) | NumPy {base_fps:.1f} fits/s "
+              f"({nb} fits; {blas}) | ratio {ratio:.2f}x  [{device}]")
+
+    fig = {
+        "device": device, "backend": backend, "dtype": jnp.dtype(dtype).name,
+        "episodes_per_excitation": E, "transitions": cfg.n_transitions, "landmarks": cfg.n_landmarks,
+        "headline_condition": {"noise_px": HEADLINE[0], "outlier_fraction": HEADLINE[1], "excitation": "full"},
+        "median_direction_error_deg": head["direction_error_deg"]["median"],
+        "p95_direction_error_deg": head["direction_error_deg"]["p95"],
+        "median_holdout_residual_px": head["holdout_residual_px"]["median"],
+        "median_camera_rotation_error_deg": head["camera_rotation_error_deg"]["median"],
+        "unknown_rate_out_of_support": unknown_rate, "n_out_of_support": n_oos,
+        "envelope_coverage": envelope_coverage,
+        "envelope_median_halfwidth_mm": float(np.median(env) * 1e3),
+        "fits_per_s": fits_per_s, "baseline_fits_per_s": base_fps, "baseline_ratio": ratio,
+        "throughput_episodes": n_thr, "unique_geometry_episodes": min(E, n_thr), "baseline_episodes": nb,
+        "baseline": "bench_response.numpy_fit: per-episode NumPy port, np.linalg.lstsq solves", "baseline_blas": blas,
+        "max_ik_error_m": ik_err,
+        "mount_rotation_error_deg": calib["mount_rotation_error_deg"]["median"] if calib else None,
+        "response_vs_mount_rotation_deg": calib["response_vs_mount_rotation_deg"]["median"] if calib else None,
+        "mount_calibration": calib,
+        "conditions": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
+        "targets": {
+            "median_direction_error_deg < 1": bool((head["direction_error_deg"]["median"] or np.inf) < 1.0),
+            "unknown_rate_out_of_support >= 0.99": bool(unknown_rate >= 0.99),
+            "envelope_coverage >= 0.95": bool((envelope_coverage or 0.0) >= 0.95),
+        },
+        "timings_s": timings, "sim_config": dataclasses.asdict(cfg),
+    }
+    fig["timings_s"]["total_s"] = time.perf_counter() - t_start
+    for k, v in fig["targets"].items():
+        con.print(f"target {k}: {'[green]met[/]' if v else '[red]missed[/]'}")
+
+    if not args.no_plot:
+        _plots(args.out, rows, noise, outl, calib and {"rot": rot_err[csup], "agree": agree[ok]}, device)
+        con.print(f"plots -> {args.out}/")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(fig, fh, indent=2)
+        con.print(f"figures -> {args.json}")
+    con.print(f"total {fig['timings_s']['total_s']:.1f} s")
+    return 0
+
+
+def _plots(out, rows, noise, outl, calib, device):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out, exist_ok=True)
+    f, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    full = [r for r in rows if r["excitation"] == "full"]
+    for of in outl:
+        rr = [r for r in full if r["outlier_fraction"] == of]
+        data = [r["_dir_err"] for r in rr]
+        pos = [r["noise_px"] * (1 + 0.06 * (outl.index(of) - 1)) for r in rr]
+        bp = ax[0].boxplot(data, positions=pos, widths=[0.08 * p for p in pos], showfliers=False,
+                           patch_artist=True, manage_ticks=False)
+        for b in bp["boxes"]:
+            b.set_facecolor(plt.cm.viridis(outl.index(of) / max(len(outl) - 1, 1)))
+        ax[0].plot([], [], "s", color=plt.cm.viridis(outl.index(of) / max(len(outl) - 1, 1)),
+                   label=f"{of:.0%} outliers")
+    ax[0].set_xscale("log")
+    ax[0].set_xlabel("pixel noise (px)")
+    ax[0].set_ylabel("executed direction error (deg)")
+    ax[0].axhline(1.0, color="r", lw=0.8, ls="--")
+    ax[0].legend(fontsize=7)
+    ax[0].set_title("full excitation", fontsize=9)
+    for r in rows:
+        if r["noise_px"] == HEADLINE[0] and r["outlier_fraction"] == HEADLINE[1]:
+            x = np.sort(r["_dir_err"])
+            if x.size:
+                ax[1].plot(x, np.arange(1, x.size + 1) / x.size, label=r["excitation"])
+    ax[1].set_xscale("log")
+    ax[1].set_xlabel("executed direction error (deg)")
+    ax[1].set_ylabel("CDF")
+    ax[1].set_title(f"{HEADLINE[0]} px, {HEADLINE[1]:.0%} outliers", fontsize=9)
+    ax[1].legend(fontsize=7)
+    f.suptitle(device, fontsize=7)
+    f.tight_layout()
+    f.savefig(os.path.join(out, "direction_error.png"), dpi=120)
+    plt.close(f)
+    if calib:
+        f, ax = plt.subplots(figsize=(5, 3.2))
+        ax.hist(calib["rot"], bins=30, alpha=0.7, label="mount rotation error")
+        ax.hist(calib["agree"], bins=30, alpha=0.7, label="response vs mount")
+        ax.set_xlabel("deg")
+        ax.legend(fontsize=7)
+        f.tight_layout()
+        f.savefig(os.path.join(out, "mount_calibration.png"), dpi=120)
+        plt.close(f)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
