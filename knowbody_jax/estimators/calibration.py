@@ -140,7 +140,7 @@ class MountConfig:
 
     stages: tuple = (("huber", 8.0, 10, 40.0), ("cauchy", 2.0, 12, 8.0))
     optimizer: str = "lbfgs"
-    learning_rate: float = 1e-3
+    learning_rate: float = 0.1  # internal units (param_scale): 1 mrad, 1 mm, 0.1 % a step
     lbfgs_memory: int = 10
     max_linesearch_steps: int = 8
     inlier_px: float = 5.0
@@ -245,7 +245,8 @@ def rotation_from_response(a, b, c, principal_n=(0.5, 0.5)):
     M = rows / jnp.where(nrm > 0, nrm, jnp.ones_like(nrm))[:, None]
     Uu, _, Vt = jnp.linalg.svd(M)
     det = jnp.linalg.det(jnp.matmul(Uu, Vt, precision=_HI))
-    fix = jnp.stack([jnp.ones_like(det), jnp.ones_like(det), jnp.where(det < 0, -jnp.ones_like(det), jnp.ones_like(det))])
+    one = jnp.ones_like(det)
+    fix = jnp.stack([one, one, jnp.where(det < 0, -one, one)])
     R = jnp.matmul(Uu * fix[None, :], Vt, precision=_HI)
     cz = jnp.where(nrm[2] > 0, nrm[2], jnp.ones_like(nrm[2]))
     return R, nrm[:2] / cz

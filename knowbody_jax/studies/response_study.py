@@ -79,6 +79,18 @@ single-axis excitation at the headline condition (1 px, 20 %). The fit
   simulated episodes the set is repeated with fresh noise) vs the NumPy
   per-episode ``lstsq`` port ``bench_response.numpy_fit`` on the first
   ``--baseline-episodes`` of the same data, in the same run.
+
+Rotation leakage is the dominant error source at low pixel noise: its
+rotational flow (about f * angle, ~1 px per 0.1 deg) is a per-transition
+error that does not average over landmarks, so with ``max_leak_deg`` 0.2
+the fit's camera rotation error is ~0.5-0.7 deg, against ~0.2 deg with
+``--leak-deg 0`` (measured with ``--quick``).
+
+Compile time. The episode program, the fit, the queries and the
+calibration compile for ~1.5 min on a 2-core CPU; the JAX persistent
+compilation cache (``--cache-dir``, on by default) brings a second
+``--quick`` run to ~35 s. ``--fast-compile`` compiles at XLA -O0 (about
+half the compile time, slower runs): for smoke tests, not for timings.
 """
 
 from __future__ import annotations
@@ -89,6 +101,7 @@ import functools
 import json
 import math
 import os
+import sys
 import time
 
 import knowbody_jax  # noqa: F401  (XLA flags before jax)
@@ -636,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
     from knowbody_jax.sim.assets import load_model
     from knowbody_jax.studies.bench_response import blas_single_thread, numpy_fit
 
-    con = Console()
+    con = Console(width=None if sys.stdout.isatty() else 150)
     t_start = time.perf_counter()
     backend = jax.default_backend()
     E = args.episodes or (32 if args.quick else (256 if backend == "cpu" else 4096))
@@ -772,8 +785,6 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_calibration:
         epf = eps["full"]
         R0, p0 = nominal_mount(model, dtype)
-        import mujoco
-
         sc = scene_info(model)
         f0 = 0.5 * H / np.tan(0.5 * np.deg2rad(model.cam_fovy[sc.cam]))
         f0 = jnp.asarray([f0, f0], dtype)
@@ -863,9 +874,11 @@ def main(argv: list[str] | None = None) -> int:
     con.print(f"throughput ({cfg.n_transitions} x {cfg.n_landmarks}): JAX {fits_per_s:.1f} fits/s "
               f"({n_thr} fits in {best:.2f} s, chunks of {batch}) | NumPy {base_fps:.1f} fits/s "
               f"({nb} fits; {blas}) | ratio {ratio:.2f}x  [{device}]")
+    if args.fast_compile:
+        con.print("[yellow]--fast-compile: JAX compiled at -O0, fits/s and ratio are not representative[/]")
 
     fig = {
-        "device": device, "backend": backend, "dtype": jnp.dtype(dtype).name,
+        "device": device, "backend": backend, "dtype": jnp.dtype(dtype).name, "fast_compile": args.fast_compile,
         "episodes_per_excitation": E, "transitions": cfg.n_transitions, "landmarks": cfg.n_landmarks,
         "headline_condition": {"noise_px": HEADLINE[0], "outlier_fraction": HEADLINE[1], "excitation": "full"},
         "median_direction_error_deg": head["direction_error_deg"]["median"],
@@ -926,6 +939,8 @@ def _plots(out, rows, noise, outl, calib, device):
         ax[0].plot([], [], "s", color=plt.cm.viridis(outl.index(of) / max(len(outl) - 1, 1)),
                    label=f"{of:.0%} outliers")
     ax[0].set_xscale("log")
+    ax[0].set_xticks(list(noise), [f"{n:g}" for n in noise])
+    ax[0].minorticks_off()
     ax[0].set_xlabel("pixel noise (px)")
     ax[0].set_ylabel("executed direction error (deg)")
     ax[0].axhline(1.0, color="r", lw=0.8, ls="--")
