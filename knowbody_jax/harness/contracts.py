@@ -27,7 +27,13 @@ is allowed (``additionalProperties: false`` everywhere).
 A motion segment declares ``frame`` (``base`` | ``ee`` | ``tip``), a
 ``target`` that is either a pose (``kind: "pose"``, ``position_m`` and an
 optional orientation) or a displacement (``kind: "displacement"``,
-``translation_m`` and an optional rotation); an orientation or rotation is
+``translation_m`` and an optional rotation). Frames (the same semantics as
+``knowbody_jax.queries.motion_feasibility`` and the executor): ``base`` =
+the flange origin, position and orientation in base coordinates; ``ee`` =
+relative to the segment-start flange frame; ``tip`` = the functional part
+(fingertip centre at the opening in effect, or the attached tool's part),
+its position in base coordinates and the flange orientation in base axes,
+mapped to the flange by the pinned body (eq:functional_inverse). An orientation or rotation is
 ``{"quaternion_wxyz": [w, x, y, z]}`` or ``{"rotation_vector_rad": [rx, ry,
 rz]}``. Units: metres and radians. It also declares an optional gripper
 command (``{"opening_m": ...}``), the phase, the expected effect,
@@ -158,8 +164,9 @@ _DEFS: dict[str, dict] = {
         "kind": {"const": "pose"},
         "position_m": _vec(3),
         "orientation": _nullable({"$ref": "#/$defs/orientation"}),
-    }, description="Absolute pose of the segment frame's origin, expressed in `frame` (m); "
-                   "orientation null keeps the current one."),
+    }, description="Pose target (m): frame base = flange origin in base coordinates; tip = the "
+                   "functional part in base coordinates (flange orientation in base axes); ee = relative "
+                   "to the segment-start flange frame. Orientation null keeps the current one."),
     "displacement": _obj({
         "kind": {"const": "displacement"},
         "translation_m": _vec(3),
@@ -957,17 +964,19 @@ def _check_limits(d: Decision, lim: MotionLimits) -> list[str]:
                            f"declared max {_fmt(lim.max_translation_m)} m per segment")
             ori = t.rotation
         else:
-            if s.frame == "base" and lim.workspace_base_m is not None:
+            # base: the flange origin in base coordinates; tip: the functional part in base
+            # coordinates (both absolute); ee: an offset in the segment-start flange frame
+            if s.frame in ("base", "tip") and lim.workspace_base_m is not None:
                 for axis, v, (lo, hi) in zip("xyz", t.position_m, lim.workspace_base_m):
                     if not lo <= v <= hi:
                         out.append(f"limit: {where}.target.position_m: {axis} = {_fmt(v)} m is outside the declared "
                                    f"base-frame workspace [{_fmt(lo)}, {_fmt(hi)}] m")
-            if s.frame != "base" and lim.max_translation_m is not None:
+            if s.frame == "ee" and lim.max_translation_m is not None:
                 dist = math.sqrt(sum(v * v for v in t.position_m))
                 if dist > lim.max_translation_m:
                     out.append(f"limit: {where}.target.position_m: a {s.frame}-frame pose {_fmt(dist)} m away "
                                f"exceeds the declared max {_fmt(lim.max_translation_m)} m per segment")
-            ori = t.orientation if s.frame != "base" else None  # a base-frame orientation is absolute
+            ori = t.orientation if s.frame == "ee" else None  # base / tip orientations are absolute
         if ori is not None and lim.max_rotation_rad is not None:
             ang = ori.angle_rad()
             if ang > lim.max_rotation_rad:

@@ -1,0 +1,324 @@
+"""The KnowBody online interaction loop for one episode (paper algorithm
+``alg:online_loop``, "KnowBody online interaction loop").
+
+Per round (one planner decision):
+
+1. observe: telemetry + the three views, appended to E as an
+   ``observation`` record (the interaction clock t advances);
+2. compile the context (18 blocks, bounded, images with ids and hashes);
+3. the planner decides (tools bound to this observation and the episode
+   pin; the decision is validated before anything acts on it); the
+   ``decision`` record (every tool call, every rejection) goes to E;
+4. a motion goes to the executor (gates S on fresh telemetry; a rejected
+   request moves nothing), its ``execution`` record to E; an observe
+   decision moves nothing; ``done`` asks the verifier for completion;
+   ``give_up`` ends the episode;
+5. the verifier (separate context) is called on grasp / release /
+   milestone phases, stagnation and completion; ``verification`` to E;
+   a verified grasp of a tool records its attachment in M (a measured
+   grip-to-tip offset, ``attachment_measurement`` in E); a release
+   releases it;
+6. a ``progress`` record checkpoints the round (budget, clocks, M, the
+   simulator state), so a killed process continues the same episode group
+   from E (``resume``).
+
+Experience (continual protocol): at the end the skill's learned task
+parameters go to E as an ``experience`` record citing the episode; the next
+episode of that task retrieves them (``retrieved_evidence`` block) and hands
+them to its skill. With cross-episode updates off (fixed-budget protocol)
+nothing is retrieved.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from knowbody_jax.harness.clocks import Budget, Resource
+from knowbody_jax.harness.context import BodyPin, ImageInput, PlannerInputs, compile_context
+from knowbody_jax.harness.contracts import (
+    DoneDecision, GiveUpDecision, MotionDecision, ObserveDecision, TaskContract,
+)
+from knowbody_jax.harness.skills.base import Feedback
+
+__all__ = ["EpisodeResult", "run_episode", "experience_for", "SIM_STATE_FIELDS"]
+
+SIM_STATE_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time")
+ATTACHMENT_NOISE_M = 0.0015  # 1-sigma of the simulated grip-to-tip measurement
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    episode_id: str
+    task: str
+    planner: str
+    success: bool
+    rounds: int
+    reason: str
+    verdicts: list = dataclasses.field(default_factory=list)
+    executions: dict = dataclasses.field(default_factory=dict)
+    rejections: int = 0
+    learned: dict = dataclasses.field(default_factory=dict)
+    knowledge_used: dict = dataclasses.field(default_factory=dict)
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    final_views: dict | None = None
+    resumed: bool = False
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("final_views")
+        return _jsonable(d)
+
+
+def experience_for(evidence, task: str) -> tuple[dict, list[str]]:
+    """Latest learned parameters of ``task`` from ``experience`` records of
+    successful episodes in E (later records override earlier ones), and the
+    ids of the records used."""
+    params: dict = {}
+    ids: list[str] = []
+    for rec in evidence.find(kind="experience"):
+        c = rec.content
+        if c.get("task") == task and c.get("success") and c.get("parameters"):
+            params.update(c["parameters"])
+            ids.append(rec.record_id)
+    return params, ids
+
+
+def _milestone(decision: MotionDecision) -> str | None:
+    for s in reversed(decision.plan.segments):
+        if s.phase in ("grasp", "release") or s.phase.startswith("milestone:"):
+            return s.phase
+    return None
+
+
+def _sim_snapshot(robot) -> dict | None:
+    snap = getattr(robot, "snapshot", None)
+    return snap() if callable(snap) else None
+
+
+def run_episode(store, robot, planner, verifier, contract: TaskContract, *, episode_id: str,
+                budget: Budget | None = None, knowledge: Mapping[str, float] | None = None,
+                knowledge_ids: tuple[str, ...] = (), cameras=("wrist", "left", "right"),
+                attach_tools: Mapping[str, str] | None = None, rng=None, resume: Mapping | None = None,
+                on_round: Callable[[int, str], None] | None = None, with_images: bool = True,
+                record_experience: bool = True) -> EpisodeResult:
+    """Run one episode to success, give-up or budget exhaustion (module docstring).
+
+    ``store``: open ``knowbody_jax.store.Store`` with B published;
+    ``robot``: a ``harness.robot.Robot`` (``MujocoRobot``);
+    ``planner``: a ``Planner`` (``ScriptedPlanner`` gets its feedback via
+    ``set_feedback``); ``verifier``: ``harness.verifier.ScriptedVerifier``;
+    ``knowledge``: task parameters retrieved from earlier episodes (the
+    caller decides the protocol); ``attach_tools``: grasped object name ->
+    functional part recorded as an attachment after a verified grasp (e.g.
+    ``{"marker": "marker_tip"}``); ``resume``: the last ``progress`` record's
+    content when continuing a killed process.
+    """
+    from knowbody_jax.harness.executor import Executor
+    from knowbody_jax.init_body import record_observation
+    from knowbody_jax.queries import QueryContext
+    from knowbody_jax.store.state import WorkingState
+
+    t0 = time.perf_counter()
+    E = store.evidence
+    rng = np.random.default_rng(0) if rng is None else rng
+    pin = store.registry.begin_episode(episode_id)  # the same pin when continuing
+    budget = budget or Budget.for_task(contract, contract.task_id)
+    M = WorkingState.fresh(episode_id)
+    t = 0
+    res = EpisodeResult(episode_id, contract.task_id, getattr(planner, "model", type(planner).__name__), False, 0,
+                        "", knowledge_used=dict(knowledge or {}))
+    if resume is not None:
+        budget = Budget.from_json(resume["budget"])
+        M = WorkingState.from_json(resume["working_state"]) if resume.get("working_state") else M
+        t = int(resume["t"])
+        res.rounds = int(resume["rounds"])
+        res.resumed = True
+        restore = getattr(robot, "restore", None)
+        if resume.get("sim_state") is not None and callable(restore):
+            restore(resume["sim_state"])
+        E.append("resume", {"episode_id": episode_id, "from_round": res.rounds, "t": t,
+                            "note": "process restarted; continuing the same episode group from E"},
+                 episode_id=episode_id)
+    else:
+        E.append("task_contract", contract.to_json(), episode_id=episode_id,
+                 source_ids=[i for i in knowledge_ids if i in E])
+    skill = getattr(planner, "skill", None)
+    if skill is not None and hasattr(skill, "reset"):  # after any restore: the skill plans from the current state
+        skill.reset(robot.privileged(), dict(knowledge or {}))
+    ctx = QueryContext(store, episode_id, state=M)
+    executor = Executor(robot, ctx, contract.motion_limits)
+    body_pin = BodyPin.from_episode_pin(pin)
+    fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds)
+    causal: list[dict] = []
+    retrieved = [{"evidence_id": i, "kind": "experience", "value": {"parameters": dict(knowledge or {})}}
+                 for i in knowledge_ids][:1]
+    held_tool: str | None = None
+
+    while True:
+        spent, why = budget.exhausted
+        if spent:
+            res.reason = f"budget: {why}"
+            break
+        # 1. observe
+        obs = robot.observe(cameras=cameras)
+        oid = f"{episode_id}.o{t:03d}"
+        rec = record_observation(E, episode_id, obs, oid, label=f"round {res.rounds}")
+        budget.charge(Resource.INTERACTION)
+        t += 1
+        # 2. compile
+        captured = _now()
+        views = obs.get("views") or {}
+        images = tuple(ImageInput.from_rgb(views[c], oid, c, captured) for c in cameras
+                       if with_images and c in views)
+        inputs = PlannerInputs(
+            task=contract, observation_id=oid, captured_at=captured, pin=body_pin, images=images,
+            scene={"observation_record": rec.record_id, "telemetry": {
+                "q_rad": _jsonable(obs["q"]), "opening_m": float(obs["opening"]),
+                "flange_p_base_m": _jsonable(obs["p_t"])}},
+            body_state={"attachments": [a.to_json() for a in M.attachments]},
+            retrieved_evidence=retrieved, causal_memory=causal[:6],
+            remaining=budget.summary(), mode="recovery" if fb.verdict == "NEEDS_WORK" else "nominal",
+            mode_reason="the verifier asked for more work" if fb.verdict == "NEEDS_WORK" else "")
+        context = compile_context(inputs)
+        # 3. decide
+        if hasattr(planner, "set_feedback"):
+            planner.set_feedback(dataclasses.replace(fb, round_index=res.rounds))
+        out = planner.decide(context, ctx, budget=budget)
+        drec = E.append("decision", _jsonable(out.to_json()) | {"context": context.summary()},
+                        episode_id=episode_id, observation_id=oid, source_ids=[rec.record_id])
+        if out.status == "exhausted":
+            res.reason = f"budget: {out.reason}"
+            break
+        res.rounds += int(out.attempts)
+        res.rejections += len(out.rejections)
+        if on_round is not None:
+            on_round(res.rounds, out.status)
+        verdict = None
+        execution = None
+        if not out.ok:
+            execution = f"decision {out.status}: {out.reason}"
+        else:
+            d = out.decision
+            if isinstance(d, MotionDecision):
+                er = executor.execute(d)
+                erec = E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
+                                source_ids=[drec.record_id])
+                execution = er.status if er.status == "executed" else f"{er.status}: {er.reason}"
+                res.executions[er.status] = res.executions.get(er.status, 0) + 1
+                causal.insert(0, {"round": res.rounds, "execution": erec.record_id, "status": er.status,
+                                  "reason": er.reason})
+                ms = _milestone(d) if er.status == "executed" else None
+                if ms is not None:
+                    v = verifier.verify(ms)
+                    verdict = v.verdict.value
+                    E.append("verification", _jsonable(v.to_json()), episode_id=episode_id,
+                             observation_id=oid, source_ids=[erec.record_id])
+                    res.verdicts.append((res.rounds, ms, verdict))
+                    M, held_tool = _update_attachments(M, E, robot, ms, verdict, attach_tools or {}, held_tool,
+                                                       episode_id, oid, erec.record_id, rng)
+                    ctx.set_state(M)
+                    if verdict == "PASS":
+                        budget.note_progress()
+            elif isinstance(d, ObserveDecision):
+                execution = "observed (nothing moved)"
+            elif isinstance(d, DoneDecision):
+                v = verifier.verify("completion")
+                verdict = v.verdict.value
+                E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid,
+                         source_ids=[drec.record_id])
+                res.verdicts.append((res.rounds, "completion", verdict))
+                if verdict == "PASS":
+                    res.success, res.reason = True, "verified complete"
+            elif isinstance(d, GiveUpDecision):
+                res.reason = f"gave up: {d.blocker}"
+        if not res.success and budget.stagnant:
+            v = verifier.verify("stagnation")
+            E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid)
+            budget.note_progress()
+        fb = Feedback(privileged=robot.privileged(), execution=execution, verdict=verdict, sensed=robot.sensed(),
+                      round_index=res.rounds)
+        E.append("progress", {"episode_id": episode_id, "rounds": res.rounds, "t": t,
+                              "budget": budget.to_json(), "working_state": M.to_json(),
+                              "sim_state": _jsonable(_sim_snapshot(robot)), "privileged_sim_state": True},
+                 episode_id=episode_id, source_ids=[drec.record_id])
+        if res.success or res.reason.startswith("gave up"):
+            break
+
+    ok, details = robot.success()
+    if ok != res.success:  # the verifier is the authority on completion; record any disagreement
+        details = dict(details) | {"note": "simulator success differs from the verifier's completion verdict"}
+    res.sim_s = float(robot.telemetry().get("time_s", 0.0))
+    res.wall_s = time.perf_counter() - t0
+    res.learned = dict(skill.learned()) if skill is not None and hasattr(skill, "learned") else {}
+    try:
+        res.final_views = robot.observe(cameras=cameras).get("views")
+    except Exception:  # views are for the strip only
+        res.final_views = None
+    summary = E.append("episode_summary", res.to_json() | {"simulator_success": bool(ok),
+                                                            "simulator_details": _jsonable(details)},
+                       episode_id=episode_id)
+    if record_experience and res.learned:
+        E.append("experience", {"task": contract.task_id, "parameters": _jsonable(res.learned),
+                                "success": res.success, "episode_id": episode_id,
+                                "applicability": "same robot configuration and task family"},
+                 episode_id=episode_id, source_ids=[summary.record_id])
+    store.registry.end_episode(episode_id)
+    return res
+
+
+def _update_attachments(M, E, robot, milestone: str, verdict: str, attach_tools: Mapping[str, str],
+                        held_tool: str | None, episode_id: str, oid: str, source: str, rng):
+    """A verified grasp of a tool records an attachment in M from a measured
+    grip-to-tip offset; a verified release releases it."""
+    if milestone == "grasp" and verdict == "PASS" and attach_tools:
+        sensed = robot.sensed()
+        held = sensed.get("held_object") or sensed.get("held")
+        tool = held if isinstance(held, str) else next(iter(attach_tools))
+        part = attach_tools.get(tool)
+        if part is not None:
+            r_true = robot.part_offset_ee(part)
+            r_meas = np.asarray(r_true, float) + rng.normal(0.0, ATTACHMENT_NOISE_M, 3)
+            env = (3 * ATTACHMENT_NOISE_M,) * 3
+            mrec = E.append("attachment_measurement", {
+                "tool": tool, "functional_part": part, "r_tip_ee_m": r_meas.tolist(), "frame": "ee",
+                "envelope_m": list(env),
+                "method": (f"simulated measurement of the held tool's tip: simulator truth + N(0, "
+                           f"{ATTACHMENT_NOISE_M * 1e3:.1f} mm) per axis (stands in for triangulating the tip "
+                           "in the two fixed views)")}, episode_id=episode_id, observation_id=oid,
+                source_ids=[source])
+            M = M.set_attachment(f"att-{tool}", tool=tool, functional_part=part,
+                                 r_tip_ee=tuple(float(x) for x in r_meas), envelope=env,
+                                 source_ids=(mrec.record_id,))
+            return M, tool
+    if milestone == "release" and verdict == "PASS" and held_tool is not None:
+        M = M.release_attachment(f"att-{held_tool}", source_observation_id=oid)
+        return M, None
+    return M, held_tool

@@ -1,0 +1,210 @@
+"""Scripted planners: the offline stand-ins for the frozen VLM.
+
+Both implement the ``Planner`` protocol (``decide(context, tools, *,
+budget)``) and answer through exactly the same machinery a VLM answer goes
+through: read-only tool calls go through ``planners.run_tool`` (schema
+checks, binding to the call's observation and body pin, analysis-call
+accounting), the decision is built as contract JSON and accepted only if
+``parse_decision`` passes it with the call's binding, and each decision
+charges one reasoning round.
+
+``ScriptedPlanner(skill, mode="knowbody")``
+    Task knowledge comes from the task's skill (``harness.skills``), which
+    reads the simulator's privileged object poses; every decision says so in
+    its rationale. Body relations come only from the body queries: the
+    skill's acting-part targets are sent in the ``tip`` frame (the harness
+    maps the functional part to the flange with the pinned body,
+    eq:functional_inverse), ``active_part_relation`` supplies the cited
+    acting-part estimate, and ``motion_feasibility`` is asked before a
+    motion is proposed; an infeasible plan goes back to the skill (up to
+    ``max_replans`` times within the same round).
+
+``ScriptedPlanner(skill, mode="naive")``
+    The ablation: the same skill and numbers, but it ignores the body
+    queries and commands the flange as if it were the acting part (targets
+    in the ``base`` frame, no feasibility check).
+
+The episode runner hands the planner its feedback (privileged poses,
+previous execution and verdict, sensed task state) through
+``set_feedback`` before each call; it is not part of the compiled context,
+because a VLM planner must not see privileged simulator state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping
+from typing import Any
+
+from knowbody_jax.harness.clocks import Budget, Resource
+from knowbody_jax.harness.context import CompiledContext
+from knowbody_jax.harness.contracts import parse_decision
+from knowbody_jax.harness.planners import PlannerResult, Rejection, ToolBox, _CallState, run_tool
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Skill, Step
+
+__all__ = ["ScriptedPlanner", "PRIVILEGED_NOTE", "milestone_phase", "MODES"]
+
+MODES = ("knowbody", "naive")
+PRIVILEGED_NOTE = ("scripted planner: object poses read from the simulator's privileged state "
+                   "(not available to a real robot)")
+_GRASP_PHASES = ("grasp",)
+
+
+def milestone_phase(milestone: str | None) -> str | None:
+    """The segment phase that marks a round's milestone for the runner:
+    ``grasp`` and ``release`` as is, anything else as ``milestone:<name>``."""
+    if milestone is None:
+        return None
+    return milestone if milestone in ("grasp", "release") else f"milestone:{milestone}"
+
+
+class ScriptedPlanner:
+    """A scripted planner over a task skill (see the module docstring)."""
+
+    def __init__(self, skill: Skill, *, mode: str = "knowbody", max_replans: int = 3):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.skill = skill
+        self.mode = mode
+        self.max_replans = int(max_replans)
+        self.model = f"scripted-{mode}"
+        self._feedback = Feedback(privileged={})
+        self.last_round: Round | Done | GiveUp | None = None
+
+    # -- runner interface ---------------------------------------------------
+    def set_feedback(self, feedback: Feedback) -> None:
+        self._feedback = feedback
+
+    # -- planner protocol ---------------------------------------------------
+    def decide(self, context: CompiledContext, tools: ToolBox, *, budget: Budget | None = None) -> PlannerResult:
+        t0 = time.perf_counter()
+        obs, body = context.observation_id, context.body_id
+        base = dict(model=self.model, observation_id=obs, body_id=body, usage={}, http_requests=0, retries=0)
+        if budget is not None:
+            spent, why = budget.exhausted
+            if spent:
+                return PlannerResult("exhausted", None, why, (), (), 0, content=None, **base)
+        state = _CallState(context, tools, budget)
+        fb = self._feedback
+        cited: list[str] = []
+        obj: dict | None = None
+        for _ in range(self.max_replans + 1):
+            out = self.skill.next_round(fb)
+            self.last_round = out
+            obj, why_not = self._decision(out, state, obs, body, cited)
+            if obj is not None:
+                break
+            fb = dataclasses.replace(fb, execution=f"rejected: {why_not}", verdict=None)
+        if obj is None:  # every replan was infeasible: say so as a give-up with the last reason
+            obj = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; no feasible plan after "
+                               f"{self.max_replans + 1} tries")
+            obj.update(kind="give_up", blocker=f"no feasible motion: {why_not}",
+                       why_unresolvable="the body queries report every candidate plan infeasible from the current "
+                                        "configuration")
+        call_index = 0
+        if budget is not None:
+            ch = budget.charge(Resource.REASONING_ROUND)
+            if not ch.ok:
+                return PlannerResult("exhausted", None, ch.reason, (), tuple(state.records), 0, content=None,
+                                     elapsed_s=time.perf_counter() - t0, **base)
+            call_index = budget.clocks.i
+        import json
+
+        content = json.dumps(obj, allow_nan=False)
+        decision, errors = parse_decision(content, context.binding(known_evidence=state.knows))
+        if decision is None:
+            rej = Rejection(1, call_index, content, tuple(errors))
+            return PlannerResult("invalid", None, "; ".join(errors), (rej,), tuple(state.records), 1,
+                                 content=content, elapsed_s=time.perf_counter() - t0, **base)
+        return PlannerResult("valid", decision, None, (), tuple(state.records), 1, content=content,
+                             elapsed_s=time.perf_counter() - t0, **base)
+
+    # -- building decisions ---------------------------------------------------
+    def _shared(self, obs: str, body: str, cited: list[str], rationale: str) -> dict:
+        fb = self._feedback
+        prev = None
+        if fb.execution is not None or fb.verdict is not None:
+            prev = f"execution: {fb.execution or 'none'}; verifier: {fb.verdict or 'not called'}"[:2000]
+        return {"observation_id": obs, "body_id": body, "rationale": rationale[:2000],
+                "cited_evidence_ids": sorted(set(cited))[:64], "previous_outcome": prev, "state_updates": [],
+                "release_assessment": None, "expected_observation": None}
+
+    def _segments(self, rnd: Round, fc_sources: list[str]) -> list[dict]:
+        frame = "tip" if self.mode == "knowbody" else "base"
+        segs = []
+        ms = milestone_phase(rnd.milestone)
+        for k, st in enumerate(rnd.steps):
+            last = k == len(rnd.steps) - 1
+            phase = ms if (last and ms is not None) else st.phase
+            orient = None if st.quaternion_wxyz is None else {"quaternion_wxyz": list(st.quaternion_wxyz)}
+            fc = None
+            if self.mode == "knowbody" and st.phase in _GRASP_PHASES + ("descend", "contact", "write", "push"):
+                fc = {"relation": "grasp" if st.phase in _GRASP_PHASES else "descent",
+                      "functional_part": st.functional_part, "target_ref": st.phase,
+                      "clearance_m": None, "source_ids": sorted(set(fc_sources))[:64]}
+            segs.append({
+                "frame": frame,
+                "target": {"kind": "pose", "position_m": list(st.position_m), "orientation": orient},
+                "gripper": None if st.gripper_opening_m is None else {"opening_m": float(st.gripper_opening_m)},
+                "phase": phase[:64],
+                "expected_effect": (st.expected_effect or f"{st.phase} of the {st.functional_part}")[:2000],
+                "observe_after": bool(st.observe_after or last),
+                "functional_contract": fc,
+            })
+        return segs
+
+    def _decision(self, out, state: _CallState, obs: str, body: str, cited: list[str]) -> tuple[dict | None, str]:
+        if isinstance(out, Done):
+            d = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; {out.rationale}")
+            d.update(kind="done")
+            return d, ""
+        if isinstance(out, GiveUp):
+            d = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; giving up")
+            d.update(kind="give_up", blocker=out.blocker[:2000] or "blocked",
+                     why_unresolvable=(out.why_unresolvable or "the skill has no recovery for this state")[:2000])
+            return d, ""
+        if not isinstance(out, Round):
+            return None, f"skill returned {type(out).__name__}"
+        if out.kind == "observe":
+            d = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; {out.rationale or 'observe'}")
+            d.update(kind="observe", wait_s=None, evidence_request={
+                "question": (out.question or "what changed after the last motion?")[:2000],
+                "alternatives": ["the expected effect happened", "it did not happen"],
+                "expected_observation": (out.expected_observation or "a stationary view of the scene")[:2000],
+                "stopping_condition": "one stationary observation"})
+            return d, ""
+        fc_sources: list[str] = []
+        if self.mode == "knowbody":
+            part = out.steps[0].functional_part
+            rel = run_tool(state, "active_part_relation", {"functional_part": part, "target": None})
+            if rel.get("status") != "supported":
+                return None, f"active_part_relation({part}) {rel.get('status')}: {_first(rel)}"
+            fc_sources += [s for s in rel.get("source_ids") or () if state.knows(s)]
+        segs = self._segments(out, fc_sources)
+        if self.mode == "knowbody":
+            feas = run_tool(state, "motion_feasibility", {"segments": segs})
+            if feas.get("status") != "supported":
+                return None, f"motion_feasibility {feas.get('status')}: {_first(feas)}"
+            r = feas.get("result") or {}
+            if not (r.get("endpoint_reachable") and r.get("path_feasible")):
+                return None, (f"motion_feasibility: {r.get('first_failed_stage')} at segment "
+                              f"{r.get('fail_segment')}")
+            fc_sources += [s for s in feas.get("source_ids") or () if state.knows(s)]
+        cited.extend(fc_sources)
+        rationale = f"{PRIVILEGED_NOTE}; {out.rationale or 'next phase'}"
+        if self.mode == "knowbody":
+            rationale += "; acting-part targets in the tip frame (body queries), feasibility checked"
+        else:
+            rationale += "; naive: the flange is commanded as if it were the acting part (no body queries)"
+        d = self._shared(obs, body, cited, rationale)
+        d.update(kind="motion", expected_observation=(out.expected_observation or "the motion's expected effect")[:2000],
+                 evidence_request=None, reobserve_condition="after the last segment",
+                 plan={"plan_id": f"plan-{obs}"[:128], "source_observation_id": obs,
+                       "strategy": (out.rationale or out.steps[0].phase)[:500], "segments": segs})
+        return d, ""
+
+
+def _first(resp: Mapping[str, Any]) -> str:
+    lim = resp.get("limitations") or ["no reason given"]
+    return str(lim[0])[:300]

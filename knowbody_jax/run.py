@@ -1,0 +1,325 @@
+"""``knowbody run``: the main job (paper section "Real-Robot Evaluation",
+figure ``fig:task_results``).
+
+Default (fixed-budget protocol): the four simulated tasks x ``--trials``
+trials, the scripted KnowBody planner (initialized B0, cross-episode updates
+off) against the naive planner (same task scripts, no body queries, flange
+commanded as the acting part), paired seeds (the same object layouts for
+both planners). Prints the paper's table (successes / attempts per task,
+mean reasoning rounds on successes), writes the evidence store, a JSON
+summary and one image strip (the three views at the end) per trial.
+
+``--protocol continual``: persistent updates on; each task is attempted
+until five successes are recorded (at most ``--max-attempts``); learned task
+parameters are reused by later attempts; rounds per success are reported.
+
+``--planner openai``: the KnowBody harness with an OpenAI-compatible VLM
+(``--base-url``, ``--model``, key from ``KNOWBODY_API_KEY`` /
+``OPENAI_API_KEY``) in place of the scripted planner.
+
+``--resume``: continue a killed run from its store (finished trials are
+kept, the open episode continues from its last checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summarize"]
+
+ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
+DEFAULT_OUT = Path("out/run")
+
+
+def make_skill(task: str):
+    """The task's scripted skill (``harness.skills``)."""
+    if task == "duck_box":
+        from knowbody_jax.harness.skills.duck import DuckSkill
+
+        return DuckSkill()
+    if task == "push_apple":
+        from knowbody_jax.harness.skills.push import PushSkill
+
+        return PushSkill()
+    if task == "marker_write":
+        from knowbody_jax.harness.skills.marker import MarkerSkill
+
+        return MarkerSkill()
+    if task == "pour":
+        from knowbody_jax.harness.skills.pour import PourSkill
+
+        return PourSkill()
+    raise KeyError(f"no skill for task {task!r}")
+
+
+SKILLS = ("duck_box", "push_apple", "marker_write", "pour")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from knowbody_jax.harness.task_contracts import EVAL_TASKS
+
+    p = argparse.ArgumentParser(
+        prog="knowbody run",
+        description="Run the harness loop on the simulated tasks: scripted KnowBody vs naive planner "
+                    "(fixed-budget protocol), the continual protocol, or an OpenAI-compatible VLM.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=list(EVAL_TASKS), choices=list(EVAL_TASKS),
+                   help="tasks to run")
+    p.add_argument("--trials", type=int, default=4, help="trials per task and planner (fixed protocol)")
+    p.add_argument("--protocol", choices=("fixed", "continual"), default="fixed",
+                   help="fixed: cross-episode updates off; continual: persistent updates, five successes per task")
+    p.add_argument("--max-attempts", type=int, default=8, help="continual protocol: attempts per task at most")
+    p.add_argument("--planner", choices=("scripted", "openai"), default="scripted",
+                   help="scripted: KnowBody vs naive scripted planners (offline); openai: a VLM endpoint")
+    p.add_argument("--base-url", default=os.environ.get("KNOWBODY_BASE_URL"),
+                   help="OpenAI-compatible endpoint (e.g. http://localhost:8000/v1); default the OpenAI API")
+    p.add_argument("--model", default=os.environ.get("KNOWBODY_MODEL", "gpt-4o"), help="model name (openai planner)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the object layouts")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output directory (strips, summary)")
+    p.add_argument("--store", type=Path, default=None, help="evidence store directory (default OUT/store)")
+    p.add_argument("--resume", action="store_true", help="continue the run recorded in the store")
+    p.add_argument("--json", type=Path, default=None, help="write the summary JSON here too")
+    p.add_argument("--body", choices=("b0", "declared"), default="b0",
+                   help="b0: initialize B0 from the recorded off-task trajectory (~1 min); declared: the "
+                        "datasheet body from declared hardware only (faster; for smoke tests)")
+    p.add_argument("--no-images", action="store_true", help="do not attach images to the planner context")
+    p.add_argument("--no-strips", action="store_true", help="do not write the per-trial image strips")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def _trial_plan(args) -> list[dict]:
+    from knowbody_jax.harness.task_contracts import EVAL_TASKS
+
+    planners = ["knowbody", "naive"] if args.planner == "scripted" else ["openai"]
+    plan = []
+    for task in args.tasks:
+        ti = EVAL_TASKS.index(task)
+        if args.protocol == "fixed":
+            for k in range(args.trials):
+                for pl in planners:
+                    plan.append({"task": task, "planner": pl, "trial": k, "seed": args.seed + 1000 * ti + k,
+                                 "episode_id": f"{task}.{pl}.t{k:02d}"})
+        else:
+            for k in range(args.max_attempts):
+                pl = planners[0]
+                plan.append({"task": task, "planner": pl, "trial": k, "seed": args.seed + 1000 * ti + 500 + k,
+                             "episode_id": f"{task}.{pl}.c{k:02d}"})
+    return plan
+
+
+def _planner(kind: str, task: str, args):
+    from knowbody_jax.harness.scripted import ScriptedPlanner
+
+    if kind in ("knowbody", "naive"):
+        return ScriptedPlanner(make_skill(task), mode=kind)
+    from knowbody_jax.harness.planners import OpenAIPlanner
+
+    return OpenAIPlanner.from_env(model=args.model, base_url=args.base_url)
+
+
+def _strip(path: Path, views: dict | None) -> None:
+    if not views:
+        return
+    import cv2
+
+    imgs = [np.asarray(views[k]) for k in ("wrist", "left", "right") if k in views]
+    if not imgs:
+        return
+    h = min(i.shape[0] for i in imgs)
+    imgs = [cv2.resize(i, (int(i.shape[1] * h / i.shape[0]), h)) for i in imgs]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(imgs, axis=1), cv2.COLOR_RGB2BGR))
+
+
+def summarize(results: list[dict], protocol: str) -> dict:
+    """Per planner and task: successes, attempts, mean rounds on successes
+    (and, continual, the rounds of each recorded success in order)."""
+    out: dict = {}
+    for r in results:
+        d = out.setdefault(r["planner"], {}).setdefault(r["task"], {"successes": 0, "attempts": 0, "rounds": []})
+        d["attempts"] += 1
+        if r["success"]:
+            d["successes"] += 1
+            d["rounds"].append(r["rounds"])
+    for per_task in out.values():
+        for d in per_task.values():
+            d["mean_rounds_on_successes"] = float(np.mean(d["rounds"])) if d["rounds"] else None
+            if protocol == "continual":
+                d["rounds_per_success"] = list(d["rounds"])
+            d.pop("rounds")
+    return out
+
+
+def _print_table(summary: dict, console, protocol: str) -> None:
+    from rich.table import Table
+
+    tasks = sorted({t for per in summary.values() for t in per})
+    tb = Table(title=f"knowbody run ({protocol} protocol): successes/attempts, mean rounds on successes")
+    tb.add_column("task")
+    for pl in summary:
+        tb.add_column(f"{pl} success")
+        tb.add_column(f"{pl} rounds")
+        if protocol == "continual":
+            tb.add_column(f"{pl} rounds per success")
+    for t in tasks:
+        row = [t]
+        for pl, per in summary.items():
+            d = per.get(t)
+            if d is None:
+                row += ["-", "-"] + (["-"] if protocol == "continual" else [])
+                continue
+            row.append(f"{d['successes']}/{d['attempts']}")
+            m = d["mean_rounds_on_successes"]
+            row.append("-" if m is None else f"{m:.1f}")
+            if protocol == "continual":
+                row.append(" ".join(str(x) for x in d.get("rounds_per_success", [])) or "-")
+        tb.add_row(*row)
+    tot = ["all"]
+    for pl, per in summary.items():
+        s = sum(d["successes"] for d in per.values())
+        a = sum(d["attempts"] for d in per.values())
+        tot += [f"{s}/{a} ({100.0 * s / max(a, 1):.0f} %)", ""] + ([""] if protocol == "continual" else [])
+    tb.add_row(*tot)
+    console.print(tb)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.trials < 1 or args.max_attempts < 1:
+        print("knowbody run: --trials and --max-attempts must be >= 1", file=sys.stderr)
+        return 2
+    import knowbody_jax  # noqa: F401  (XLA flags, GL backend)
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from knowbody_jax.harness.episode import experience_for, run_episode
+    from knowbody_jax.harness.robot import MujocoRobot
+    from knowbody_jax.harness.task_contracts import contract_for
+    from knowbody_jax.harness.verifier import ScriptedVerifier
+    from knowbody_jax.init_body import InitConfig, initialize_body
+    from knowbody_jax.store import Store
+
+    console = Console(stderr=True, quiet=args.quiet)
+    store_dir = args.store or (args.out / "store")
+    if store_dir.exists() and not args.resume:
+        if args.store is None:  # our own default output: start over
+            shutil.rmtree(store_dir)
+        else:
+            print(f"knowbody run: store {store_dir} exists; pass --resume to continue it, or choose a new "
+                  "--store", file=sys.stderr)
+            return 2
+    if args.resume and not (store_dir / "STORE.json").exists():
+        print(f"knowbody run: --resume: no store at {store_dir}", file=sys.stderr)
+        return 2
+    if args.planner == "openai":
+        from knowbody_jax.harness.planners import resolve_api_key
+
+        try:
+            resolve_api_key(None, args.base_url)
+        except Exception as e:  # missing key for a hosted endpoint
+            print(f"knowbody run: {e}", file=sys.stderr)
+            return 2
+    t_start = time.perf_counter()
+    store = Store.open(store_dir, create=True)
+    try:
+        E = store.evidence
+        if args.resume:
+            manifests = E.find(kind="run_manifest")
+            if not manifests:
+                print(f"knowbody run: --resume: {store_dir} holds no run manifest", file=sys.stderr)
+                return 2
+            saved = manifests[-1].content["args"]
+            for k in ("tasks", "trials", "protocol", "max_attempts", "planner", "seed", "model", "base_url", "body"):
+                setattr(args, k, saved[k])
+        else:
+            E.append("run_manifest", {"args": {k: (str(v) if isinstance(v, Path) else v)
+                                               for k, v in vars(args).items()},
+                                      "note": "knowbody run configuration"})
+        if store.registry.head() is None:
+            if args.body == "declared":
+                from knowbody_jax.init_body import declared_body
+                from knowbody_jax.store import Knowledge
+
+                bid = store.registry.publish(declared_body(), Knowledge(), note="declared hardware body")
+                console.print(f"published the declared-hardware body {bid}")
+            else:
+                console.print("[bold]B0[/]: recording the off-task trajectory (bread into basket) and fitting ...")
+                r0 = initialize_body(store, InitConfig())
+                console.print(f"published B0 {r0.body_id}")
+        plan = _trial_plan(args)
+        done = {rec.content["episode_id"]: rec.content for rec in E.find(kind="episode_summary")}
+        results = [dict(done[p["episode_id"]], planner=p["planner"], trial=p["trial"], seed=p["seed"])
+                   for p in plan if p["episode_id"] in done]
+        open_pin = store.registry.open_episode()
+        successes: dict[str, int] = {}
+        for r in results:
+            if r.get("success"):
+                successes[r["task"]] = successes.get(r["task"], 0) + 1
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console, disable=args.quiet) as prog:
+            bar = prog.add_task("trials", total=len(plan), completed=len(results))
+            for p in plan:
+                if p["episode_id"] in done:
+                    continue
+                if args.protocol == "continual" and successes.get(p["task"], 0) >= 5:
+                    prog.advance(bar)
+                    continue
+                task = p["task"]
+                robot = MujocoRobot(task, p["seed"])
+                resume = None
+                if open_pin is not None and open_pin.episode_id == p["episode_id"]:
+                    prog_recs = E.find(kind="progress", episode=p["episode_id"])
+                    resume = prog_recs[-1].content if prog_recs else None
+                knowledge, kids = ({}, [])
+                if args.protocol == "continual":
+                    knowledge, kids = experience_for(E, task)
+                digit = robot.privileged().get("digit") if task == "marker_write" else None
+                contract = contract_for(task, digit=digit)
+                prog.update(bar, description=f"{p['episode_id']}")
+                planner = _planner(p["planner"], task, args)
+                try:
+                    res = run_episode(store, robot, planner, ScriptedVerifier(robot), contract,
+                                      episode_id=p["episode_id"], knowledge=knowledge, knowledge_ids=tuple(kids),
+                                      attach_tools=ATTACH_TOOLS.get(task), rng=np.random.default_rng(p["seed"]),
+                                      resume=resume, with_images=not args.no_images,
+                                      record_experience=True)
+                finally:
+                    robot.close()
+                if not args.no_strips:
+                    _strip(args.out / "strips" / f"{p['episode_id']}.png", res.final_views)
+                r = res.to_json() | {"planner": p["planner"], "trial": p["trial"], "seed": p["seed"]}
+                results.append(r)
+                if res.success:
+                    successes[task] = successes.get(task, 0) + 1
+                prog.advance(bar)
+                open_pin = None
+        summary = summarize(results, args.protocol)
+        _print_table(summary, Console(), args.protocol)
+        out = {"protocol": args.protocol, "planner": args.planner, "trials": args.trials, "tasks": args.tasks,
+               "seed": args.seed, "summary": summary, "episodes": results, "store": str(store_dir),
+               "wall_s": time.perf_counter() - t_start,
+               "note": ("simulated FR3 tasks; scripted planners read privileged object poses; body relations "
+                        "only through the body queries (KnowBody) or not at all (naive)")}
+        args.out.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(out, indent=1, allow_nan=False, default=str)
+        (args.out / "summary.json").write_text(text)
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(text)
+        console.print(f"store: {store_dir}   summary: {args.out / 'summary.json'}")
+    finally:
+        store.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
