@@ -1,0 +1,497 @@
+"""The executor: preflight gates S against fresh telemetry, retiming, and
+segment-by-segment execution with a record of requested, planned and
+achieved motion.
+
+Paper: section "Body-Conditioned Interaction" ("Expose full-arm
+feasibility": the planner's motion is checked by fixed gates S - IK, joint
+limits, workspace, modeled self-collision, retiming - against fresh
+telemetry before anything moves; a rejected request moves nothing) and the
+achieved-motion records of the evidence store (requested vs achieved).
+
+``Executor(robot, ctx, limits).execute(decision)`` runs, in order:
+
+a. **binding and fresh telemetry**: the decision must be a
+   ``MotionDecision`` bound to the episode's latest observation
+   (``ctx.latest_observation()``; ``observation_id`` and the plan's
+   ``source_observation_id``) and to the episode's body pin; the robot's
+   joints now (``robot.telemetry()``) must match the observation's measured
+   ``q`` within ``telemetry_tol_rad`` (and the opening within
+   ``opening_tol_m``) - else ``rejected`` "stale observation" / "stale
+   telemetry".
+b. **declared limits** (``MotionLimits`` of the task contract), each
+   violation naming the limit: ``max_segments``; ``gripper_opening_m``;
+   ``max_translation_m`` on each segment's commanded-point displacement
+   (a displacement's ``translation_m``; an ee-frame pose's offset; for a
+   base-frame pose the flange move, for a tip-frame pose the tip move - the
+   tip offset is recovered from the planned waypoint); ``max_rotation_rad``
+   on each segment's rotation angle; ``workspace_base_m`` on base-frame pose
+   targets and on every planned flange waypoint (the box is a base-frame,
+   i.e. flange, box). Checks that need the planned waypoints run right after
+   the feasibility query, before its verdict is read.
+c. **gates S**: ``ctx.motion_feasibility`` on the decision's segments (the
+   pinned chain, the observation's joints): IK, joint limits, workspace,
+   modeled self-collision, path discontinuity - ``rejected`` with the first
+   failed stage and its segment; a query answered ``unknown`` (e.g. the tip
+   offset is unknown) is ``rejected`` as unknown, ``invalid`` as invalid.
+d. **retiming**: each segment's flange path is split like the backend's
+   straight-line move (<= 2 cm, <= 0.15 rad pieces) and solved by damped
+   least squares on the pinned chain (``control.dls_ik``, seeded by the
+   previous piece); the duration is the smallest that keeps the smoothstep
+   profile's peak joint speed (1.5x the mean) within ``velocity_safety`` of
+   the FR3 velocity limits (``fr3_velocity_limits``), the Cartesian speed
+   within ``speed_m_s`` and the angular speed within
+   ``angular_speed_rad_s``, at least ``min_duration_s``; a segment that
+   needs more than ``max_duration_s`` (or whose IK here fails) is
+   ``rejected``.
+e. **execution**: ``robot.move_flange`` to each planned flange waypoint
+   with its duration, then the segment's gripper command; stop at the first
+   tracking failure (the robot's own failure, or the achieved flange more
+   than ``pos_tol_m`` / ``rot_tol_rad`` from the planned waypoint) -
+   ``failed``.
+f. ``ExecutionRecord``: requested (the segments' JSON), planned (flange
+   waypoints, q_end, durations, every gate's result), achieved (per segment:
+   flange pose, errors, gripper result), status "executed" | "rejected" |
+   "failed", reason, ``moved``.
+
+``execute`` never raises: an unexpected error becomes ``rejected`` (if
+nothing was commanded yet) or ``failed``. A rejected request issues no robot
+command at all. ``ExecutionRecord.to_json()`` serialises with
+``allow_nan=False`` (non-finite numbers become null).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from knowbody_jax.harness.contracts import Displacement, MotionDecision, MotionLimits, PoseTarget
+from knowbody_jax.harness.robot import Robot, mat_to_quat_wxyz, quat_wxyz_to_mat
+
+__all__ = ["Executor", "ExecutionRecord", "RetimingConfig", "FR3_VELOCITY_LIMITS", "STATUSES", "STAGES"]
+
+#: Franka FR3 joint velocity limits (rad/s), Franka's published figures (FACTS.md);
+#: used when the robot does not report its own (``robot.v_max``).
+FR3_VELOCITY_LIMITS = (2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26)
+STATUSES = ("executed", "rejected", "failed")
+#: Where a request stopped (``ExecutionRecord.stage``).
+STAGES = ("binding", "telemetry", "limits", "feasibility", "retiming", "execution")
+
+
+@dataclasses.dataclass(frozen=True)
+class RetimingConfig:
+    """Retiming settings (step d). Speeds: m/s, rad/s; durations: s."""
+
+    velocity_safety: float = 0.5  # fraction of the FR3 joint velocity limits
+    peak_factor: float = 1.5  # peak / mean speed of the smoothstep profile
+    speed_m_s: float = 0.12
+    angular_speed_rad_s: float = 0.6
+    min_duration_s: float = 0.15
+    max_duration_s: float = 20.0
+    piece_m: float = 0.02  # IK piece length (the backend's waypoint spacing)
+    piece_rad: float = 0.15
+    ik_tol: tuple[float, float] = (1e-3, 1e-2)
+
+
+# ------------------------------------------------------------------ record
+def _plain(x: Any) -> Any:
+    """JSON-able copy: numpy -> lists / scalars, non-finite floats -> None."""
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if x is None or isinstance(x, str):
+        return x
+    return repr(x)
+
+
+@dataclasses.dataclass
+class ExecutionRecord:
+    """Outcome of ``Executor.execute``.
+
+    ``status``: "executed" | "rejected" | "failed"; ``reason``: words (the
+    limit, gate stage and segment, tracking error...); ``stage``: where it
+    stopped (``STAGES``) or None when executed; ``failed_segment``: index or
+    None; ``moved``: whether any robot command was issued that moved it.
+    ``requested``: decision ids and the segments' JSON; ``planned``: flange
+    waypoints (base frame), q_end, per-segment durations, ``gates`` (name ->
+    result); ``achieved``: per executed segment the robot's move result and
+    gripper result, with errors to the planned waypoint; ``telemetry_before``
+    / ``telemetry_after``: robot telemetry (q, opening, R_t, p_t, time_s).
+    """
+
+    status: str
+    reason: str
+    moved: bool = False
+    stage: str | None = None
+    failed_segment: int | None = None
+    requested: dict = dataclasses.field(default_factory=dict)
+    planned: dict = dataclasses.field(default_factory=dict)
+    achieved: list = dataclasses.field(default_factory=list)
+    telemetry_before: dict | None = None
+    telemetry_after: dict | None = None
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "executed"
+
+    def to_json(self) -> dict:
+        out = _plain(dataclasses.asdict(self))
+        json.dumps(out, allow_nan=False)  # the guarantee, checked
+        return out
+
+    def summary(self) -> str:
+        """One line for the planner's feedback: "executed" / "rejected: ..." / "failed: ..."."""
+        return "executed" if self.ok else f"{self.status}: {self.reason}"
+
+
+# ------------------------------------------------------------------ helpers
+def _angle(Ra, Rb) -> float:
+    """Geodesic angle (rad) between rotations, by atan2(|sin|, cos)."""
+    M = np.asarray(Ra).T @ np.asarray(Rb)
+    c = 0.5 * (np.trace(M) - 1.0)
+    s = 0.5 * np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    return float(math.atan2(s, c))
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.4g}"
+
+
+def _tel_json(tel: Mapping | None) -> dict | None:
+    if tel is None:
+        return None
+    return {k: _plain(np.asarray(v)) if isinstance(v, np.ndarray) else _plain(v) for k, v in tel.items()}
+
+
+def _obs_telemetry(rec) -> tuple[dict | None, str | None]:
+    c = rec.content if isinstance(getattr(rec, "content", None), Mapping) else {}
+    shapes = {"q": (7,), "opening": (), "R_t": (3, 3), "p_t": (3,)}
+    out = {}
+    for k, shp in shapes.items():
+        if c.get(k) is None:
+            return None, f"observation {rec.observation_id} carries no measured {k}"
+        try:
+            v = np.asarray(c[k], float)
+        except (TypeError, ValueError):
+            return None, f"observation {rec.observation_id} telemetry {k} is malformed"
+        if v.shape != shp or not np.all(np.isfinite(v)):
+            return None, f"observation {rec.observation_id} telemetry {k} is malformed or non-finite"
+        out[k] = v
+    return out, None
+
+
+def _robot_telemetry(robot) -> tuple[dict | None, str | None]:
+    try:
+        tel = robot.telemetry()
+        out = {"q": np.asarray(tel["q"], float).reshape(7), "opening": float(tel["opening"]),
+               "R_t": np.asarray(tel["R_t"], float).reshape(3, 3), "p_t": np.asarray(tel["p_t"], float).reshape(3),
+               "time_s": float(tel.get("time_s", math.nan))}
+    except Exception as exc:  # a backend that cannot report is not fresh telemetry
+        return None, f"robot telemetry unavailable ({type(exc).__name__}: {exc})"
+    if not all(np.all(np.isfinite(out[k])) for k in ("q", "opening", "R_t", "p_t")):
+        return None, "robot telemetry is non-finite"
+    return out, None
+
+
+def _in_box(p, box) -> str | None:
+    for axis, v, (lo, hi) in zip("xyz", p, box):
+        if not lo <= float(v) <= hi:
+            return f"{axis} = {_fmt(float(v))} m outside [{_fmt(lo)}, {_fmt(hi)}] m"
+    return None
+
+
+# ------------------------------------------------------------------ executor
+class Executor:
+    """Gates S, retiming and execution of motion decisions (module docstring).
+
+    ``robot``: a ``Robot``; ``ctx``: the episode's ``queries.QueryContext``
+    (its latest observation is the one decisions must be bound to);
+    ``limits``: the task contract's declared ``MotionLimits`` (None = none).
+    ``telemetry_tol_rad``: largest joint change since the observation that
+    still counts as fresh; ``opening_tol_m`` the same for the opening;
+    ``pos_tol_m`` / ``rot_tol_rad``: tracking tolerance of each achieved
+    flange pose to its planned waypoint; ``v_max`` (7,) rad/s overrides the
+    robot's velocity limits (default ``robot.v_max``, else
+    ``FR3_VELOCITY_LIMITS``).
+    """
+
+    def __init__(self, robot: Robot, ctx, limits: MotionLimits | None = None, *, telemetry_tol_rad: float = 1e-3,
+                 opening_tol_m: float = 2e-3, pos_tol_m: float = 0.005, rot_tol_rad: float = 0.05,
+                 retiming: RetimingConfig = RetimingConfig(), v_max: Sequence[float] | None = None):
+        self.robot = robot
+        self.ctx = ctx
+        self.limits = limits
+        self.telemetry_tol_rad = float(telemetry_tol_rad)
+        self.opening_tol_m = float(opening_tol_m)
+        self.pos_tol_m = float(pos_tol_m)
+        self.rot_tol_rad = float(rot_tol_rad)
+        self.retiming = retiming
+        vm = v_max if v_max is not None else getattr(robot, "v_max", None)
+        self.v_max = np.asarray(FR3_VELOCITY_LIMITS if vm is None else vm, float).reshape(7)
+
+    # ---------------------------------------------------------------- API
+    def execute(self, decision: MotionDecision) -> ExecutionRecord:
+        """Check, retime and execute one motion decision; never raises."""
+        t0 = time.perf_counter()
+        rec = ExecutionRecord(status="rejected", reason="")
+        state = {"commanded": False}
+        try:
+            self._execute(decision, rec, state)
+        except Exception as exc:  # never raise at the boundary
+            rec.status = "failed" if state["commanded"] else "rejected"
+            rec.reason = f"internal error: {type(exc).__name__}: {exc}"[:500]
+            rec.stage = rec.stage or ("execution" if state["commanded"] else "binding")
+        if state["commanded"]:
+            tel, _ = _robot_telemetry(self.robot)
+            rec.telemetry_after = _tel_json(tel)
+        rec.wall_s = time.perf_counter() - t0
+        return rec
+
+    # ------------------------------------------------------------ internals
+    @staticmethod
+    def _reject(rec: ExecutionRecord, stage: str, reason: str, segment: int | None = None) -> None:
+        rec.status, rec.stage, rec.reason, rec.failed_segment = "rejected", stage, reason, segment
+
+    def _execute(self, d: Any, rec: ExecutionRecord, state: dict) -> None:
+        gates: dict[str, Any] = {}
+        rec.planned["gates"] = gates
+        # -- a. binding and fresh telemetry
+        if not isinstance(d, MotionDecision):
+            rec.requested = {"kind": getattr(d, "kind", type(d).__name__)}
+            return self._reject(rec, "binding", f"not a motion decision (kind {rec.requested['kind']!r})")
+        segs = tuple(d.plan.segments)
+        rec.requested = {"observation_id": d.observation_id, "body_id": d.body_id, "plan_id": d.plan.plan_id,
+                         "source_observation_id": d.plan.source_observation_id,
+                         "segments": [s.to_json() for s in segs]}
+        latest = self.ctx.latest_observation()
+        if latest is None:
+            return self._reject(rec, "binding", "stale observation: the episode has no observation in E")
+        for name, oid in (("observation_id", d.observation_id),
+                          ("plan.source_observation_id", d.plan.source_observation_id)):
+            if oid != latest.observation_id:
+                gates["binding"] = {"passed": False, "latest_observation_id": latest.observation_id}
+                return self._reject(rec, "binding", f"stale observation: {name} {oid!r} is not the latest "
+                                    f"observation {latest.observation_id!r}")
+        if d.body_id != self.ctx.body_id:
+            gates["binding"] = {"passed": False, "body_id": self.ctx.body_id}
+            return self._reject(rec, "binding", f"body pin mismatch: {d.body_id!r} is not the episode's pin "
+                                f"{self.ctx.body_id!r}")
+        gates["binding"] = {"passed": True, "observation_id": latest.observation_id}
+        obs_tel, why = _obs_telemetry(latest)
+        if why:
+            return self._reject(rec, "telemetry", f"stale telemetry: {why}")
+        now, why = _robot_telemetry(self.robot)
+        if why:
+            return self._reject(rec, "telemetry", f"stale telemetry: {why}")
+        rec.telemetry_before = _tel_json(now)
+        dq = float(np.max(np.abs(now["q"] - obs_tel["q"])))
+        dg = abs(now["opening"] - float(obs_tel["opening"]))
+        gates["telemetry"] = {"passed": dq <= self.telemetry_tol_rad and dg <= self.opening_tol_m,
+                              "max_joint_change_rad": dq, "opening_change_m": dg,
+                              "tol_rad": self.telemetry_tol_rad, "tol_opening_m": self.opening_tol_m}
+        if dq > self.telemetry_tol_rad:
+            return self._reject(rec, "telemetry", f"stale telemetry: the joints moved {_fmt(dq)} rad since "
+                                f"observation {latest.observation_id} (tolerance {_fmt(self.telemetry_tol_rad)} "
+                                "rad): re-observe")
+        if dg > self.opening_tol_m:
+            return self._reject(rec, "telemetry", f"stale telemetry: the opening changed {_fmt(dg)} m since "
+                                f"observation {latest.observation_id}: re-observe")
+        # -- b. declared limits on the request
+        viol = self._request_limits(segs)
+        if viol:
+            gates["limits"] = {"passed": False, "violations": viol}
+            return self._reject(rec, "limits", viol[0][1], viol[0][0])
+        # -- c. gates S (the feasibility query)
+        req = {"observation_id": latest.observation_id, "body_id": self.ctx.body_id,
+               "segments": rec.requested["segments"]}
+        resp = self.ctx.motion_feasibility(req)
+        result = resp.get("result") or {}
+        gates["feasibility"] = {"status": resp.get("status"), "result": result, "error": resp.get("error"),
+                                "limitations": resp.get("limitations"),
+                                "component_versions": resp.get("component_versions")}
+        if result.get("waypoints_flange_base"):
+            P = np.array([w["position_m"] for w in result["waypoints_flange_base"]], float)
+            Qw = np.array([w["quaternion_wxyz"] for w in result["waypoints_flange_base"]], float)
+            rec.planned["waypoints_flange_base"] = result["waypoints_flange_base"]
+            rec.planned["q_end"] = result.get("q_end")
+            viol = self._planned_limits(segs, P, Qw, obs_tel)
+            if viol:
+                gates["limits"] = {"passed": False, "violations": viol}
+                return self._reject(rec, "limits", viol[0][1], viol[0][0])
+            gates["limits"] = {"passed": True, "declared": None if self.limits is None else self.limits.to_json()}
+        if resp.get("status") != "supported":
+            lim = resp.get("limitations") or ["no reason given"]
+            return self._reject(rec, "feasibility", f"gates S {resp.get('status')}: {lim[0]}")
+        if not (result.get("endpoint_reachable") and result.get("path_feasible")):
+            k = int(result.get("fail_segment", -1))
+            what = "endpoint unreachable" if not result.get("endpoint_reachable") else "path infeasible"
+            return self._reject(rec, "feasibility", f"gates S: {what}: first failed stage "
+                                f"{result.get('first_failed_stage')!r} at segment {k}", k if k >= 0 else None)
+        # -- d. retiming
+        ok, timing = self._retime(obs_tel, P, Qw)
+        gates["retiming"] = timing
+        rec.planned["durations_s"] = timing.get("durations_s")
+        if not ok:
+            return self._reject(rec, "retiming", timing["reason"], timing.get("segment"))
+        # -- e. execution
+        for k, seg in enumerate(segs):
+            state["commanded"] = True
+            res = self.robot.move_flange(P[k], Qw[k], speed_m_s=self.retiming.speed_m_s,
+                                         duration_s=float(timing["durations_s"][k]))
+            entry: dict[str, Any] = {"segment": k, "phase": seg.phase, "move": _plain(res)}
+            rec.moved = rec.moved or bool(res.get("moved", True))
+            pa = np.asarray(res.get("p_base", np.full(3, np.nan)), float)
+            qa = np.asarray(res.get("quat_wxyz", [1.0, 0.0, 0.0, 0.0]), float)
+            e_p = float(np.linalg.norm(pa - P[k]))
+            e_r = _angle(quat_wxyz_to_mat(qa), quat_wxyz_to_mat(Qw[k])) if np.all(np.isfinite(qa)) else math.nan
+            entry.update(p_flange_base=pa, quat_wxyz=qa, pos_error_to_plan_m=e_p, rot_error_to_plan_rad=e_r)
+            rec.achieved.append(entry)
+            if not res.get("ok", False) or not (e_p <= self.pos_tol_m and e_r <= self.rot_tol_rad):
+                rec.status, rec.stage, rec.failed_segment = "failed", "execution", k
+                rec.reason = (f"tracking failure at segment {k} ({seg.phase}): robot {res.get('reason')!r}, "
+                              f"flange {_fmt(e_p)} m / {_fmt(e_r)} rad from the planned waypoint "
+                              f"(tolerance {_fmt(self.pos_tol_m)} m / {_fmt(self.rot_tol_rad)} rad)")
+                return None
+            if seg.gripper is not None:
+                g = self.robot.set_gripper(float(seg.gripper.opening_m))
+                entry["gripper"] = _plain(g)
+                rec.moved = rec.moved or bool(g.get("moved", True))
+                if not g.get("ok", True):
+                    rec.status, rec.stage, rec.failed_segment = "failed", "execution", k
+                    rec.reason = f"gripper command failed at segment {k}: {g.get('reason')}"
+                    return None
+        rec.status, rec.stage, rec.reason = "executed", None, "ok"
+        return None
+
+    # ------------------------------------------------------------- limits
+    def _request_limits(self, segs) -> list[tuple[int | None, str]]:
+        """Declared-limit violations visible in the request alone."""
+        lim = self.limits
+        out: list[tuple[int | None, str]] = []
+        if lim is None:
+            return out
+        if lim.max_segments is not None and len(segs) > lim.max_segments:
+            out.append((None, f"limit max_segments: {len(segs)} segments exceed the declared "
+                              f"{lim.max_segments}"))
+        for k, s in enumerate(segs):
+            t = s.target
+            if s.gripper is not None and lim.gripper_opening_m is not None:
+                lo, hi = lim.gripper_opening_m
+                if not lo <= s.gripper.opening_m <= hi:
+                    out.append((k, f"limit gripper_opening_m: segment {k} commands {_fmt(s.gripper.opening_m)} m "
+                                   f"outside the declared [{_fmt(lo)}, {_fmt(hi)}] m"))
+            rel = isinstance(t, Displacement) or s.frame == "ee"
+            if rel and lim.max_translation_m is not None:
+                v = t.translation_m if isinstance(t, Displacement) else t.position_m
+                dist = float(np.linalg.norm(v))
+                if dist > lim.max_translation_m:
+                    out.append((k, f"limit max_translation_m: segment {k} moves {_fmt(dist)} m > the declared "
+                                   f"{_fmt(lim.max_translation_m)} m"))
+            ori = t.rotation if isinstance(t, Displacement) else (t.orientation if s.frame == "ee" else None)
+            if ori is not None and lim.max_rotation_rad is not None and ori.angle_rad() > lim.max_rotation_rad:
+                out.append((k, f"limit max_rotation_rad: segment {k} rotates {_fmt(ori.angle_rad())} rad > the "
+                               f"declared {_fmt(lim.max_rotation_rad)} rad"))
+            if isinstance(t, PoseTarget) and s.frame == "base" and lim.workspace_base_m is not None:
+                why = _in_box(t.position_m, lim.workspace_base_m)
+                if why:
+                    out.append((k, f"limit workspace_base_m: segment {k} base-frame target {why}"))
+        return out
+
+    def _planned_limits(self, segs, P, Qw, tel) -> list[tuple[int | None, str]]:
+        """Violations that need the planned flange waypoints P (W, 3), Qw (W, 4)."""
+        lim = self.limits
+        out: list[tuple[int | None, str]] = []
+        if lim is None:
+            return out
+        p_prev, R_prev = np.asarray(tel["p_t"], float), np.asarray(tel["R_t"], float)
+        for k, s in enumerate(segs):
+            Rk = quat_wxyz_to_mat(Qw[k])
+            if isinstance(s.target, PoseTarget) and s.frame in ("base", "tip"):
+                if s.frame == "base":
+                    dist = float(np.linalg.norm(P[k] - p_prev))
+                else:  # the tip offset in the flange frame, recovered from the waypoint
+                    x = np.asarray(s.target.position_m, float)
+                    off = Rk.T @ (x - P[k])
+                    dist = float(np.linalg.norm(x - (p_prev + R_prev @ off)))
+                if lim.max_translation_m is not None and dist > lim.max_translation_m:
+                    out.append((k, f"limit max_translation_m: segment {k} ({s.frame}-frame pose) moves "
+                                   f"{_fmt(dist)} m > the declared {_fmt(lim.max_translation_m)} m"))
+                ang = _angle(R_prev, Rk)
+                if lim.max_rotation_rad is not None and ang > lim.max_rotation_rad:
+                    out.append((k, f"limit max_rotation_rad: segment {k} ({s.frame}-frame pose) rotates "
+                                   f"{_fmt(ang)} rad > the declared {_fmt(lim.max_rotation_rad)} rad"))
+            if lim.workspace_base_m is not None:
+                why = _in_box(P[k], lim.workspace_base_m)
+                if why:
+                    out.append((k, f"limit workspace_base_m: segment {k} planned flange waypoint {why}"))
+            p_prev, R_prev = P[k], Rk
+        return out
+
+    # ------------------------------------------------------------ retiming
+    def _retime(self, tel, P, Qw) -> tuple[bool, dict]:
+        """Per-segment durations from the joint velocity limits (step d)."""
+        from knowbody_jax.sim import control
+
+        cfg = self.retiming
+        chain = self.ctx.view.chain
+        v_allowed = cfg.velocity_safety * self.v_max
+        q = np.asarray(tel["q"], float)
+        p0, R0 = np.asarray(tel["p_t"], float), np.asarray(tel["R_t"], float)
+        durations, peaks, terms = [], [], []
+        for k in range(P.shape[0]):
+            R1 = quat_wxyz_to_mat(Qw[k])
+            dist, ang = float(np.linalg.norm(P[k] - p0)), _angle(R0, R1)
+            n = max(1, int(math.ceil(dist / cfg.piece_m)), int(math.ceil(ang / cfg.piece_rad)))
+            q0 = q
+            max_piece = np.zeros(7)
+            q0_quat, q1_quat = mat_to_quat_wxyz(R0), mat_to_quat_wxyz(R1)
+            for j in range(1, n + 1):
+                t = j / n
+                Rj = quat_wxyz_to_mat(_slerp(q0_quat, q1_quat, t))
+                qj, ep, er = control.solve_tip_ik(chain, q0, Rj, p0 + t * (P[k] - p0), "flange")
+                if ep > cfg.ik_tol[0] or er > cfg.ik_tol[1]:
+                    return False, {"passed": False, "segment": k, "durations_s": None,
+                                   "reason": f"retiming: IK of segment {k} piece {j}/{n} failed "
+                                             f"({_fmt(ep)} m, {_fmt(er)} rad)"}
+                max_piece = np.maximum(max_piece, np.abs(qj - q0))
+                q0 = qj
+            t_joint = float(np.max(cfg.peak_factor * n * max_piece / v_allowed))
+            parts = {"joint_s": t_joint, "cartesian_s": dist / cfg.speed_m_s,
+                     "angular_s": ang / cfg.angular_speed_rad_s, "min_s": cfg.min_duration_s}
+            T = max(parts.values())
+            terms.append(parts)
+            durations.append(T)
+            peaks.append((cfg.peak_factor * n * max_piece / T).tolist())
+            if T > cfg.max_duration_s:
+                return False, {"passed": False, "segment": k, "durations_s": durations, "terms": terms,
+                               "reason": f"retiming: segment {k} needs {_fmt(T)} s > the max "
+                                         f"{_fmt(cfg.max_duration_s)} s"}
+            q, p0, R0 = q0, P[k], R1
+        return True, {"passed": True, "durations_s": durations, "terms": terms, "peak_joint_speed_rad_s": peaks,
+                      "v_max_rad_s": self.v_max.tolist(), "velocity_safety": cfg.velocity_safety}
+
+
+def _slerp(q0, q1, t: float) -> np.ndarray:
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    if q0 @ q1 < 0:
+        q1 = -q1
+    c = float(np.clip(q0 @ q1, -1.0, 1.0))
+    th = math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
+    q = q0 + t * (q1 - q0) if th < 1e-9 else (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
+    return q / np.linalg.norm(q)

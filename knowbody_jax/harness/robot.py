@@ -1,0 +1,314 @@
+"""The robot the harness acts on: a small protocol and its MuJoCo backend.
+
+Paper: section "Body-Conditioned Interaction" (the executor acts on fresh
+telemetry; a rejected request moves nothing) and section "Real-Robot
+Evaluation" (the four tasks). The harness only sees a ``Robot``:
+
+``telemetry() -> dict``
+    ``q`` (7,) rad, ``opening`` m, ``R_t`` (3, 3) and ``p_t`` (3,) (flange
+    pose in the base frame, m), ``time_s``. Reading it never moves anything.
+``observe(cameras=("wrist", "left", "right")) -> dict``
+    What ``sim.control.observe`` returns for the wrist camera (telemetry,
+    ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 metric Z, ``K`` (3, 3),
+    camera pose) plus ``time_s`` and ``views`` {camera: rgb} for every
+    requested camera. No physics step.
+``move_flange(p_base (3,), quat_wxyz (4,), *, speed_m_s, duration_s=None) -> dict``
+    Straight-line (slerp) move of the flange to the pose, base frame.
+    ``duration_s`` (the executor's retiming) overrides the duration the
+    backend would pick from ``speed_m_s``. Returns ``ok``, ``reason`` ("ok",
+    "ik_unreachable" - nothing moved -, "tracking_error", "invalid_input" -
+    nothing moved), ``moved``, the achieved flange pose ``p_base`` /
+    ``quat_wxyz``, ``pos_error_m`` / ``rot_error_rad`` to the target, ``q``,
+    ``duration_s`` and ``max_joint_speed_ratio`` (largest |qdot_j| / v_max_j
+    seen during the move).
+``set_gripper(opening_m) -> dict``
+    Command the opening; ``opening_cmd``, measured ``opening``, ``blocked``
+    (fingers stopped short: something between them), ``moved``.
+``name``
+    A short label of the backend.
+
+``MujocoRobot(task_name, seed)`` runs one task scene in C MuJoCo: the model
+is loaded and reset with the seed (``Task.reset``; same seed, same scene),
+renderers are made on the first ``observe``, and for ``marker_write`` the
+task's ``InkTracker`` is updated after every physics step (and drawn into
+rendered images). ``privileged()`` and ``sensed()`` are simulator ground
+truth for the scripted planner and verifier, labelled ``"privileged": True``
+(a real robot has neither). Plain numpy + mujoco (no jax traced here beyond
+``control``'s IK).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from knowbody_jax.sim import control
+from knowbody_jax.sim import tasks as T
+
+__all__ = ["Robot", "MujocoRobot", "MANIPULATED_OBJECT", "fr3_velocity_limits", "quat_wxyz_to_mat",
+           "mat_to_quat_wxyz"]
+
+DEFAULT_CAMERAS = ("wrist", "left", "right")
+#: The object each task manipulates (what "held" and the grasp verdicts are about).
+MANIPULATED_OBJECT = {"bread_basket": "bread", "duck_box": "duck", "push_apple": "apple",
+                      "marker_write": "marker", "pour": "bottle_src"}
+PRIVILEGED_SOURCE = "simulator ground truth (knowbody_jax.harness.robot); not available to a real robot"
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """What the harness needs of a robot (see the module docstring)."""
+
+    name: str
+
+    def telemetry(self) -> dict: ...
+
+    def observe(self, cameras: Sequence[str] = DEFAULT_CAMERAS) -> dict: ...
+
+    def move_flange(self, p_base, quat_wxyz, *, speed_m_s: float, duration_s: float | None = None) -> dict: ...
+
+    def set_gripper(self, opening_m: float) -> dict: ...
+
+
+# ------------------------------------------------------------------ helpers
+def quat_wxyz_to_mat(q) -> np.ndarray:
+    """Unit quaternion wxyz (4,) -> rotation matrix (3, 3) (normalised first)."""
+    w, x, y, z = (float(v) for v in np.asarray(q, float).reshape(4))
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def mat_to_quat_wxyz(R) -> np.ndarray:
+    """Rotation matrix (3, 3) -> unit quaternion wxyz (4,) with w >= 0."""
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(R, float).reshape(9))
+    return q if q[0] >= 0 else -q
+
+
+def fr3_velocity_limits(model) -> np.ndarray:
+    """FR3 joint velocity limits (7,) rad/s from the model's custom numeric
+    ``fr3_velocity_limits`` (sim_assets/fr3.xml; Franka's published
+    [2.62 2.62 2.62 2.62 5.26 4.18 5.26])."""
+    import mujoco
+
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "fr3_velocity_limits")
+    if i < 0:
+        raise KeyError("model lacks the custom numeric 'fr3_velocity_limits'")
+    a, n = int(model.numeric_adr[i]), int(model.numeric_size[i])
+    return np.asarray(model.numeric_data[a:a + n], float).copy()
+
+
+def _finite(x, shape) -> np.ndarray | None:
+    try:
+        a = np.asarray(x, float)
+    except (TypeError, ValueError):
+        return None
+    if a.shape != shape or not np.all(np.isfinite(a)):
+        return None
+    return a
+
+
+# --------------------------------------------------------------- MuJoCo robot
+class MujocoRobot:
+    """One simulated task episode in C MuJoCo behind the ``Robot`` protocol.
+
+    ``task_name``: a ``sim.tasks.TASKS`` name; ``seed``: the reset seed
+    (object layout); ``width`` x ``height``: rendered image size.
+    Attributes: ``task``, ``model``, ``data``, ``chain`` (the simulator's
+    chain, used by the backend's own IK), ``info`` (what ``Task.reset``
+    returned; ``info["ink"]`` is the marker task's ``InkTracker``), ``io``
+    (arm indices), ``v_max`` (7,) rad/s.
+    """
+
+    def __init__(self, task_name: str, seed: int, *, width: int = 320, height: int = 180):
+        import mujoco
+
+        self.task = T.get_task(task_name)
+        self.name = f"mujoco:{task_name}"
+        self.seed = int(seed)
+        self.width, self.height = int(width), int(height)
+        self.model = self.task.load_model()
+        self.data = mujoco.MjData(self.model)
+        self.info = self.task.reset(self.model, self.data, np.random.default_rng(self.seed))
+        self.chain = control.chain_for(self.model)
+        self.io = control.ArmIO.from_model(self.model, self.chain)
+        self.v_max = fr3_velocity_limits(self.model)
+        self.ink: T.InkTracker | None = self.info.get("ink")
+        self.object = MANIPULATED_OBJECT.get(self.task.name)
+        self._renderer = None
+        self._speed_ratio = 0.0
+        self._robot_geoms = self._subtree_geoms("link0")
+        self._pad_geoms = {self._geom_id(g) for g in T.PAD_GEOMS}
+
+    # -- model helpers -----------------------------------------------------
+    def _geom_id(self, name: str) -> int:
+        import mujoco
+
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+    def _body_id(self, name: str) -> int:
+        import mujoco
+
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+
+    def _subtree_geoms(self, root: str) -> set[int]:
+        r = self._body_id(root)
+        m = self.model
+        return {g for g in range(m.ngeom) if m.body_rootid[m.geom_bodyid[g]] == m.body_rootid[r]}
+
+    def _on_step(self, model, data) -> None:
+        if self.ink is not None:
+            self.ink.update(model, data)
+        v = np.abs(data.qvel[self.io.dof_adr]) / self.v_max
+        self._speed_ratio = max(self._speed_ratio, float(np.max(v)))
+
+    # -- Robot protocol ----------------------------------------------------
+    def telemetry(self) -> dict:
+        Rf, pf = control.site_pose(self.model, self.data, "flange")
+        return {"q": self.data.qpos[self.io.qpos_adr].copy(), "opening": control.opening(self.model, self.data),
+                "R_t": Rf, "p_t": pf, "time_s": float(self.data.time)}
+
+    @property
+    def renderer(self):
+        if self._renderer is None:
+            from knowbody_jax.sim.render import Renderer
+
+            self._renderer = Renderer(self.model, self.width, self.height)
+        return self._renderer
+
+    def _rgb(self, camera: str) -> np.ndarray:
+        r = self.renderer
+        if self.ink is None:
+            return r.rgb(self.data, camera)
+        # draw the ink into the scene before rendering (the plain Renderer.rgb cannot)
+        rr = r._rgb  # noqa: SLF001  (the mujoco.Renderer of sim.render.Renderer)
+        rr.update_scene(self.data, camera=camera)
+        self.ink.draw(self.model, self.data, rr.scene)
+        return rr.render().copy()
+
+    def observe(self, cameras: Sequence[str] = DEFAULT_CAMERAS) -> dict:
+        obs = control.observe(self.model, self.data, self.renderer, "wrist")
+        if self.ink is not None:
+            obs["rgb"] = self._rgb("wrist")
+        obs["time_s"] = float(self.data.time)
+        obs["views"] = {c: (obs["rgb"] if c == "wrist" else self._rgb(c)) for c in cameras}
+        return obs
+
+    def move_flange(self, p_base, quat_wxyz, *, speed_m_s: float = 0.12, duration_s: float | None = None,
+                    tol_m: float = 0.005) -> dict:
+        p = _finite(p_base, (3,))
+        q = _finite(quat_wxyz, (4,))
+        bad = p is None or q is None or not np.isfinite(speed_m_s) or speed_m_s <= 0 or (
+            duration_s is not None and not (np.isfinite(duration_s) and duration_s > 0))
+        if not bad and abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+            bad = True
+        if bad:
+            tel = self.telemetry()
+            return {"ok": False, "reason": "invalid_input", "moved": False, "p_base": tel["p_t"].tolist(),
+                    "quat_wxyz": mat_to_quat_wxyz(tel["R_t"]).tolist(), "pos_error_m": None, "rot_error_rad": None,
+                    "q": tel["q"].tolist(), "duration_s": 0.0, "max_joint_speed_ratio": 0.0}
+        R = quat_wxyz_to_mat(q)
+        steps = None if duration_s is None else max(1, int(math.ceil(duration_s / self.model.opt.timestep)))
+        self._speed_ratio = 0.0
+        t0 = float(self.data.time)
+        res = control.move_tip_to(self.model, self.data, self.chain, p, R, tip_site="flange", steps=steps,
+                                  speed=float(speed_m_s), tol=tol_m, on_step=self._on_step)
+        return {"ok": bool(res.ok), "reason": res.reason, "moved": res.steps > 0,
+                "p_base": res.p_flange.tolist(), "quat_wxyz": mat_to_quat_wxyz(res.R_flange).tolist(),
+                "pos_error_m": float(res.pos_error), "rot_error_rad": float(res.rot_error),
+                "ik_pos_error_m": float(res.ik_pos_error), "ik_rot_error_rad": float(res.ik_rot_error),
+                "q": res.q.tolist(), "duration_s": float(self.data.time) - t0,
+                "max_joint_speed_ratio": float(self._speed_ratio)}
+
+    def set_gripper(self, opening_m: float) -> dict:
+        try:
+            g = float(opening_m)
+        except (TypeError, ValueError):
+            g = math.nan
+        if not math.isfinite(g):
+            return {"ok": False, "reason": "invalid_input", "moved": False, "opening_cmd": None,
+                    "opening": control.opening(self.model, self.data), "blocked": False}
+        out = control.set_gripper(self.model, self.data, g, on_step=self._on_step)
+        return {"ok": True, "reason": "ok", "moved": True, **out}
+
+    # -- privileged task state ----------------------------------------------
+    def privileged(self) -> dict:
+        """``Task.privileged_poses``: ground-truth object poses (privileged)."""
+        return self.task.privileged_poses(self.model, self.data)
+
+    def touching_pads(self, body: str) -> tuple[bool, bool]:
+        """(left pad touches ``body``, right pad touches ``body``)."""
+        return (T.touching(self.model, self.data, body, ("pad_left",)),
+                T.touching(self.model, self.data, body, ("pad_right",)))
+
+    def held_object(self) -> str | None:
+        """The task object touched by both pads (the manipulated one first), or None."""
+        cands = [self.object] if self.object else []
+        cands += [b for b in self.task.objects if b not in cands and not b.startswith("water")]
+        for b in cands:
+            if all(self.touching_pads(b)):
+                return b
+        return None
+
+    def object_contacts(self, body: str) -> dict:
+        """Geoms in contact with ``body``: {"pads": [...], "robot": [...], "other": [...]} (names)."""
+        import mujoco
+
+        b = self._body_id(body)
+        m, d = self.model, self.data
+        out = {"pads": set(), "robot": set(), "other": set()}
+        for c in d.contact[: d.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            for ga, gb in ((g1, g2), (g2, g1)):
+                if m.geom_bodyid[ga] == b and m.geom_bodyid[gb] != b:
+                    name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, gb) or f"geom{gb}"
+                    key = "pads" if gb in self._pad_geoms else "robot" if gb in self._robot_geoms else "other"
+                    out[key].add(name)
+        return {k: sorted(v) for k, v in out.items()}
+
+    def sensed(self) -> dict:
+        """Task state the scripted planner may read (privileged): the held
+        object, for marker_write the ink points (paper frame, m) and the digit
+        score, for pour the water counts in the source / target / spilled."""
+        out: dict[str, Any] = {"privileged": True, "source": PRIVILEGED_SOURCE, "task": self.task.name,
+                               "held": self.held_object(), "opening_m": control.opening(self.model, self.data)}
+        if self.task.name == "marker_write" and self.ink is not None:
+            pts = self.ink.points
+            sc = T.digit_score(self.ink, self.info.get("digit", ""))
+            out.update(ink_points=pts.tolist(), ink_strokes=len(self.ink.strokes), digit=self.info.get("digit"),
+                       ink_digit_score=None if not math.isfinite(sc.score) else sc.score,
+                       ink_digit_passed=bool(sc.passed), ink_digit_reason=sc.reason)
+        if self.task.name == "pour":
+            w = self.task.water_positions(self.model, self.data)
+            n = len(w)
+            src = T.inside_site_box(self.model, self.data, "src_inner", w)
+            dst = T.inside_site_box(self.model, self.data, "dst_inner", w)
+            r = float(self.model.geom_size[self._geom_id("water00")][0])
+            on_table = (~src) & (~dst) & (w[:, 2] < 3.0 * r)
+            out.update(water_n=n, water_in_source=int(src.sum()), water_in_target=int(dst.sum()),
+                       water_spilled=int(on_table.sum()), water_elsewhere=int(n - src.sum() - dst.sum()))
+        return out
+
+    def success(self) -> tuple[bool, dict]:
+        """``Task.success`` from the simulator state (with reset's info)."""
+        ok, details = self.task.success(self.model, self.data, self.info)
+        return bool(ok), details
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
