@@ -1,0 +1,170 @@
+"""Duck and push skills (harness.skills.duck / .push): full duck_box and
+push_apple episodes in C MuJoCo through the oracle executor, with a tiny
+verifier and sensed state read from the simulator; true, biased (+-3 mm)
+and naive (flange as the acting part) offsets; knowledge saves rounds."""
+
+import knowbody_jax  # noqa: F401
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
+from knowbody_jax.harness.skills.duck import GRASP_DEPTH_KEY, DuckSkill, grasp_yaw
+from knowbody_jax.harness.skills.push import OVERSHOOT_KEY, PushSkill
+from knowbody_jax.sim import control, tasks
+
+ROUND_LIMIT = 30  # the paper's reasoning-round limit for duck and push
+SKILLS = {"duck_box": DuckSkill, "push_apple": PushSkill}
+OBJECT = {"duck_box": "duck", "push_apple": "apple"}
+
+
+def _held(m, d, body) -> bool:
+    return tasks.touching(m, d, body, ("pad_left",)) and tasks.touching(m, d, body, ("pad_right",))
+
+
+def sensed(m, d, task_name) -> dict:
+    return {"held": _held(m, d, OBJECT[task_name])}
+
+
+def verify(milestone, m, d, task, before) -> str:
+    """Tiny verifier from simulator state (the harness's verifier has the
+    same meanings): grasp = the object touches both pads and is lifted;
+    release = no pad touches it; contact = the pusher moved the apple (> 1 cm)
+    and it stays on the table; placed = the apple rests over the paper."""
+    obj = OBJECT[task.name]
+    p = d.body(obj).xpos
+    if p[2] < -0.05:
+        return "BLOCKED"
+    if milestone == "grasp":
+        ok = _held(m, d, obj) and p[2] > before[2] + 0.02
+    elif milestone == "release":
+        ok = not (tasks.touching(m, d, obj, ("pad_left",)) or tasks.touching(m, d, obj, ("pad_right",)))
+    elif milestone == "contact":
+        ok = np.linalg.norm((p - before)[:2]) > 0.01 and p[2] < 0.05
+    elif milestone == "placed":
+        ok = task.success(m, d)[0]
+    else:
+        raise AssertionError(f"unknown milestone {milestone!r}")
+    return "PASS" if ok else "NEEDS_WORK"
+
+
+def biased_offset(bias_ee):
+    """True fingertip offset plus a constant flange-frame bias (m): the
+    harness's estimate error."""
+    bias_ee = np.asarray(bias_ee, float)
+
+    def fn(m, d, part):
+        return true_part_offset_ee(m, d, part) + bias_ee
+
+    return fn
+
+
+def zero_offset(m, d, part):
+    return np.zeros(3)  # naive: the flange is the acting part
+
+
+_MODELS = {}
+
+
+def _model(name):
+    if name not in _MODELS:
+        m = tasks.TASKS[name].load_model()
+        _MODELS[name] = (m, control.chain_for(m))
+    return _MODELS[name]
+
+
+def run_episode(task_name, seed, knowledge=None, offset_fn=None, round_limit=ROUND_LIMIT):
+    """One episode: dict(success, rounds (decisions incl. the final Done /
+    GiveUp), end ("done" / "give_up" / "budget"), learned, skill, verdicts)."""
+    task = tasks.TASKS[task_name]
+    m, chain = _model(task_name)
+    d = mujoco.MjData(m)
+    info = task.reset(m, d, np.random.default_rng(seed))
+    skill = SKILLS[task_name]()
+    skill.reset(task.privileged_poses(m, d), dict(knowledge or {}))
+    fb = Feedback(privileged=task.privileged_poses(m, d), sensed=sensed(m, d, task_name))
+    verdicts, end, rounds = [], "budget", 0
+    obj = OBJECT[task_name]
+    while rounds < round_limit:
+        out = skill.next_round(fb)
+        rounds += 1
+        if isinstance(out, (Done, GiveUp)):
+            end = "done" if isinstance(out, Done) else "give_up"
+            break
+        assert isinstance(out, Round)
+        before = d.body(obj).xpos.copy()
+        res = execute_round_oracle(m, d, chain, out, offset_fn=offset_fn)
+        verdict = None
+        if out.milestone is not None and res.ok:
+            verdict = verify(out.milestone, m, d, task, before)
+            verdicts.append((out.milestone, verdict))
+        fb = Feedback(privileged=task.privileged_poses(m, d), execution="ok" if res.ok else res.reason,
+                      verdict=verdict, sensed=sensed(m, d, task_name), round_index=rounds)
+    ok, details = task.success(m, d, info)
+    return {"success": bool(ok and end == "done"), "sim_success": bool(ok), "rounds": rounds, "end": end,
+            "learned": skill.learned(), "skill": skill, "verdicts": verdicts, "details": details,
+            "give_up": out.blocker if isinstance(out, GiveUp) else None}
+
+
+# ------------------------------------------------------------------ units
+def test_grasp_yaw_closes_the_fingers_along_the_requested_axis():
+    m, _ = _model("duck_box")
+    d = mujoco.MjData(m)
+    from knowbody_jax.harness.skills.base import quat_to_mat, down_quat
+
+    for phi in (0.3, -1.2, 2.5):
+        yaw = grasp_yaw(phi)
+        assert abs(yaw + 0.25 * math.pi) <= 0.5 * math.pi + 1e-9  # within pi/2 of the ready pose
+        # pads' closing axis of the flange orientation, from the model's finger slide axes
+        R = quat_to_mat(down_quat(yaw))
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        mujoco.mj_forward(m, d)
+        Rf, _ = control.site_pose(m, d, "flange")
+        _, pl = control.site_pose(m, d, "left_tip")
+        _, pr = control.site_pose(m, d, "right_tip")
+        axis_flange = Rf.T @ (pl - pr)
+        axis = R @ axis_flange
+        want = np.array([math.cos(phi), math.sin(phi), 0.0])
+        assert abs(abs(axis @ want) / np.linalg.norm(axis) - 1.0) < 1e-6
+
+
+# --------------------------------------------------------------- episodes
+@pytest.mark.parametrize("task_name", ["duck_box", "push_apple"])
+def test_true_geometry_episodes_succeed(task_name):
+    seeds = (0, 1, 2)
+    res = [run_episode(task_name, s) for s in seeds]
+    wins = [r["success"] for r in res]
+    assert sum(wins) >= len(seeds) - 0 * 1, [(r["end"], r["give_up"], r["details"]) for r in res]
+    for r in res:
+        assert r["rounds"] <= 12, r["rounds"]
+
+
+@pytest.mark.parametrize("task_name,bias", [("duck_box", (0.0, 0.0, 0.003)), ("duck_box", (0.003, 0.0, 0.0)),
+                                            ("push_apple", (0.0, 0.0, -0.003)), ("push_apple", (0.0, 0.003, 0.0))])
+def test_biased_offset_episodes_succeed(task_name, bias):
+    res = [run_episode(task_name, s, offset_fn=biased_offset(bias)) for s in (3, 4)]
+    assert all(r["success"] for r in res), [(r["end"], r["give_up"], r["details"]) for r in res]
+
+
+@pytest.mark.parametrize("task_name", ["duck_box", "push_apple"])
+def test_naive_flange_as_part_does_not_succeed(task_name):
+    # the fingertips ride ~0.14 m below where the flange is sent: the pads hit
+    # the table before any milestone (the plough may still shove the apple
+    # about: success means the skill's Done with the task condition met)
+    res = [run_episode(task_name, s, offset_fn=zero_offset) for s in (0, 5)]
+    assert not any(r["success"] for r in res), [r["details"] for r in res]
+    assert all(r["end"] in ("give_up", "budget") and not r["verdicts"] for r in res), res
+
+
+@pytest.mark.parametrize("task_name,key", [("duck_box", GRASP_DEPTH_KEY), ("push_apple", OVERSHOOT_KEY)])
+def test_knowledge_saves_rounds(task_name, key):
+    first = run_episode(task_name, 6)
+    assert first["success"] and key in first["learned"], first
+    second = run_episode(task_name, 7, knowledge=first["learned"])
+    cold = run_episode(task_name, 7)
+    assert second["success"] and cold["success"]
+    assert second["rounds"] < cold["rounds"], (second["rounds"], cold["rounds"])
+    assert key in second["learned"]  # re-validated in the second episode
