@@ -65,6 +65,16 @@ def _model():
     return _MODEL["m"], _MODEL["chain"]
 
 
+_CACHE = {}
+
+
+def cached_episode(seed, bias=None):
+    """``run_episode`` memoised per (seed, tip bias along the marker axis)."""
+    if (seed, bias) not in _CACHE:
+        _CACHE[seed, bias] = run_episode(seed, offset_fn=None if bias is None else biased_offset([0.0, 0.0, bias]))
+    return _CACHE[seed, bias]
+
+
 def run_episode(seed, knowledge=None, offset_fn=None, round_limit=ROUND_LIMIT, digit=None):
     """One episode: returns dict(success, rounds (decisions incl. the final
     Done/GiveUp), end ("done"/"give_up"/"budget"), learned, score, skill,
@@ -107,7 +117,7 @@ def run_episode(seed, knowledge=None, offset_fn=None, round_limit=ROUND_LIMIT, d
 
 # ------------------------------------------------------------------ tests
 def test_true_geometry_episodes_write_the_digit_and_learn_a_press_depth():
-    runs = [run_episode(seed) for seed in (0, 1)]
+    runs = [cached_episode(seed) for seed in (0, 1)]
     for r in runs:
         assert r["success"] and r["end"] == "done", r
         assert r["rounds"] <= 30, r["rounds"]
@@ -122,9 +132,9 @@ def test_true_geometry_episodes_write_the_digit_and_learn_a_press_depth():
 def test_biased_tip_offset_is_absorbed_by_probing(bias):
     """A tip estimate 3 mm too long (+, the tip is believed further from the
     flange than it is) or too short along the marker axis (flange z)."""
-    r = run_episode(2, offset_fn=biased_offset([0.0, 0.0, bias]))
-    assert r["success"], r
-    ref = run_episode(2)["learned"][PRESS_DEPTH_KEY]
+    r = cached_episode(1, bias)
+    assert r["success"] and r["end"] == "done", r
+    ref = cached_episode(1)["learned"][PRESS_DEPTH_KEY]
     # the learnt depth follows the bias (one to one, within one probe step)
     assert abs((r["learned"][PRESS_DEPTH_KEY] - ref) - bias) <= 0.0021, (r["learned"], ref)
 
@@ -136,16 +146,16 @@ def test_naive_flange_as_acting_part_fails():
 
 
 def test_knowledge_saves_rounds_and_a_wrong_value_is_revised():
-    first = run_episode(3)
+    first = cached_episode(0)
     k = first["learned"]
     assert first["success"] and PRESS_DEPTH_KEY in k
-    again = run_episode(4, knowledge=k)
-    base = run_episode(4)
-    assert again["success"] and base["success"]
+    again = run_episode(1, knowledge=k)
+    base = cached_episode(1)
+    assert again["success"] and base["success"] and again["learned"] == k
     assert again["rounds"] < base["rounds"], (again["rounds"], base["rounds"])
     assert again["skill"].stats["probes"] == 1
     # a stale value (tip estimate now 3 mm too long): first descent inks nothing, probing resumes
-    stale = run_episode(4, knowledge=k, offset_fn=biased_offset([0.0, 0.0, 0.006]))
+    stale = run_episode(1, knowledge=k, offset_fn=biased_offset([0.0, 0.0, 0.006]))
     assert stale["success"], stale
     assert stale["skill"].stats["probes"] > 1 and stale["learned"][PRESS_DEPTH_KEY] > k[PRESS_DEPTH_KEY]
 
@@ -154,3 +164,107 @@ def test_sensed_keys_and_unknown_digit_gives_up():
     assert set(SENSED_KEYS) == {"held", "ink_points"}
     r = run_episode(5, digit="9")
     assert r["end"] == "give_up" and r["rounds"] == 1 and not r["success"]
+
+
+# ------------------------------------------- skill logic on a fake world (no physics)
+def _fake_privileged(digit):
+    return {"privileged": True, "digit": digit, "objects": {
+        "marker": {"p": [0.45, 0.15, 0.065], "top": [0.45, 0.15, 0.13]},
+        "paper": {"p": [0.55, -0.1, 0.0], "top_z": 0.001, "digit_right": [0.0, -1.0, 0.0], "digit_up": [1.0, 0.0, 0.0],
+                  "half_size": [0.075, 0.105, 0.0005]}}}
+
+
+def run_fake(digit, ink_below, knowledge=None, skip_every=0):
+    """Drive the skill with a world that inks wherever the commanded tip is
+    at most ``ink_below`` (m, base z) - 0.5 mm per ink point along the path;
+    ``skip_every``: the first write chunk leaves no ink (a lost contact).
+    Returns (end, rounds, skill, write_points [(x, y, z)])."""
+    skill = MarkerSkill()
+    skill.reset(_fake_privileged(digit), knowledge or {})
+    ink, verdict, rounds, pts = 0, None, 0, []
+    last = np.zeros(3)
+    while rounds < ROUND_LIMIT:
+        out = skill.next_round(Feedback(_fake_privileged(digit), "ok" if rounds else None, verdict,
+                                        {"held": True, "ink_points": ink}, round_index=rounds))
+        rounds += 1
+        if isinstance(out, (Done, GiveUp)):
+            return out, rounds, skill, pts
+        before = ink
+        assert 1 <= len(out.steps) <= 16
+        for st in out.steps:
+            p = np.asarray(st.position_m)
+            if st.functional_part == "marker_tip" and p[2] <= ink_below and not (skip_every and out.milestone == "stroke"):
+                ink += max(1, int(np.linalg.norm(p[:2] - last[:2]) / 0.0005))
+            if st.phase == "write":
+                pts.append(p)
+            last = p
+        if out.milestone == "stroke":
+            skip_every = max(0, skip_every - 1)
+        verdict = None if out.milestone is None else ("PASS" if ink > before or out.milestone in ("grasp", "lift", "write")
+                                                      else "NEEDS_WORK")
+    return None, rounds, skill, pts
+
+
+@pytest.mark.parametrize("digit", ["0", "1", "2", "3", "4", "7"])
+def test_write_rounds_trace_the_template_in_order(digit):
+    top, thr = 0.001, 0.0025
+    end, rounds, skill, pts = run_fake(digit, top + thr - 0.003)  # inks from 0.5 mm below the top face
+    assert isinstance(end, Done), end
+    press = skill.learned()[PRESS_DEPTH_KEY]
+    P = np.array(pts)
+    assert np.allclose(P[:, 2], top - press)  # every write step at the learnt depth
+    want = np.concatenate(tasks.template_points(digit, skill.config.digit_height_m, (0.0, 0.0), skill.config.segment_m))
+    want = want[1:]  # the first point is the contact probe's
+    paper_xy = np.stack([-(P[:, 1] - (-0.1)), P[:, 0] - 0.55], axis=1)  # base -> paper frame of the fake sheet
+    assert len(paper_xy) == len(want)
+    np.testing.assert_allclose(paper_xy, want, atol=1e-9)
+
+
+def test_probing_learns_the_inking_depth_and_knowledge_skips_it():
+    top, c = 0.001, MarkerSkill().config
+    for ink_below in (top - 0.002, top + 0.001, top - 0.006):
+        end, rounds, skill, _ = run_fake("7", ink_below)
+        assert isinstance(end, Done)
+        press = skill.learned()[PRESS_DEPTH_KEY]
+        # the first inking probe is within one probe step below the inking height
+        z_first = top - (press - c.press_margin_m)
+        assert ink_below - c.probe_step_m < z_first <= ink_below + 1e-12, (ink_below, z_first)
+        end_k, rounds_k, skill_k, _ = run_fake("7", ink_below, knowledge=skill.learned())
+        assert isinstance(end_k, Done) and skill_k.stats["probes"] == 1 and rounds_k < rounds
+        assert skill_k.learned() == skill.learned()
+    # stale knowledge (inks 4 mm deeper now): probing resumes and the value deepens
+    end, rounds, skill, _ = run_fake("7", top - 0.006, knowledge={PRESS_DEPTH_KEY: 0.001})
+    assert isinstance(end, Done) and skill.stats["probes"] > 1 and skill.learned()[PRESS_DEPTH_KEY] > 0.005
+
+
+def test_no_ink_gives_up_within_budget_and_lost_contact_restrokes_deeper():
+    end, rounds, skill, _ = run_fake("1", -1.0)  # never inks
+    assert isinstance(end, GiveUp) and "no ink" in end.blocker and rounds < 30
+    assert skill.learned() == {}
+    end, rounds, skill, _ = run_fake("1", 0.0, skip_every=1)
+    assert isinstance(end, Done) and skill.stats["restrokes"] == 1
+    end, rounds, skill, _ = run_fake("1", 0.0, skip_every=5)  # contact never comes back
+    assert isinstance(end, GiveUp) and "too little ink" in end.blocker
+
+
+def test_rejected_plan_is_replanned_with_another_wrist_yaw():
+    from knowbody_jax.harness.skills.base import quat_to_mat
+
+    priv = _fake_privileged("1")
+    skill = MarkerSkill()
+    skill.reset(priv, {})
+    first = skill.next_round(Feedback(priv))
+    again = skill.next_round(Feedback(priv, execution="rejected: motion_feasibility: path at segment 0"))
+    assert again.steps[0].phase == first.steps[0].phase == "approach"
+    assert again.steps[0].position_m == first.steps[0].position_m
+    Ra, Rb = quat_to_mat(first.steps[0].quaternion_wxyz), quat_to_mat(again.steps[0].quaternion_wxyz)
+    np.testing.assert_allclose(Ra[:, 2], [0.0, 0.0, -1.0], atol=1e-9)  # tool axis down in both
+    np.testing.assert_allclose(Rb[:, 2], [0.0, 0.0, -1.0], atol=1e-9)
+    assert abs(Ra[:, 0] @ Rb[:, 0]) < 1e-9  # fingers turned a quarter turn
+    grasp = skill.next_round(Feedback(priv, execution="ok"))  # accepted: the new yaw is kept
+    assert grasp.milestone == "grasp" and grasp.steps[0].quaternion_wxyz == again.steps[0].quaternion_wxyz
+    assert sum(skill.stats["rounds"].values()) == 2  # the rejected plan is not counted
+    skill.reset(priv, {})
+    skill.next_round(Feedback(priv))
+    outs = [skill.next_round(Feedback(priv, execution="rejected: ik")) for _ in range(3)]
+    assert isinstance(outs[-1], GiveUp) and all(isinstance(o, Round) for o in outs[:-1])

@@ -49,6 +49,7 @@ Knowledge (continual protocol)
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import re
@@ -57,7 +58,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.harness.skills.base import DOWN_QUAT, Done, Feedback, GiveUp, Round, Step
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, down_quat
 
 __all__ = ["MarkerSkill", "MarkerConfig", "PRESS_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
 
@@ -66,6 +67,10 @@ SENSED_KEYS = ("held", "ink_points")
 MILESTONES = ("grasp", "lift", "contact", "stroke", "write")
 GRIPPER_OPEN = 0.085
 GRIPPER_CLOSED = 0.0
+# wrist yaws tried in turn when a plan is rejected as infeasible (the marker
+# is round, so the fingers' closing axis is free)
+YAWS = (0.0, 0.5 * math.pi, -0.5 * math.pi)
+_PAPER_STATES = ("contact", "write")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +98,8 @@ class MarkerConfig:
     restroke_deepen_m: float = 0.0015
     max_restrokes: int = 2
     max_failures: int = 3
+    max_grasp_tries: int = 2
+    upright_tolerance_m: float = 0.01  # marker top this much lower: it fell or tilted
     write_speed_m_s: float = 0.06
     min_ink_fraction: float = 0.25  # of the points a fully inked chunk would leave (0.5 mm spacing)
 
@@ -146,6 +153,10 @@ class MarkerSkill:
         self._probe_z: float | None = None  # last commanded contact height (tip, base z)
         self._ink_before = 0
         self._expected_ink = 0
+        self._yaw_index = 0
+        self._grasp_tries = 0
+        self._rejections = 0
+        self._snapshot: tuple[dict, Feedback] | None = None
         self._state = "approach"
         self.stats = {"probes": 0, "restrokes": 0, "rounds": {}, "used_knowledge": self._known is not None}
 
@@ -153,6 +164,23 @@ class MarkerSkill:
         return {} if self._press is None else {PRESS_DEPTH_KEY: float(self._press)}
 
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]:
+        """The next decision. ``feedback.execution`` "rejected: ..." means
+        the previous round was not executed (the planner found it
+        infeasible): the skill returns to the state before it and replans
+        with the next wrist yaw (``YAWS``), up to ``len(YAWS) - 1`` times."""
+        if feedback.execution is not None and feedback.execution.startswith("rejected") and self._snapshot:
+            self._rejections += 1
+            if self._rejections >= len(YAWS):
+                return GiveUp(f"no feasible plan for {self._state}: {feedback.execution}",
+                              f"rejected with every wrist yaw in {YAWS}")
+            state, feedback = self._snapshot
+            keep = self._rejections
+            self.__dict__.update(copy.deepcopy(state))  # back to before the rejected round
+            self._rejections, self._yaw_index = keep, (state["_yaw_index"] + keep) % len(YAWS)
+        else:
+            self._rejections = 0
+        state = {k: v for k, v in self.__dict__.items() if k not in ("_snapshot", "config")}
+        self._snapshot = (copy.deepcopy(state), feedback)
         out = self._next(feedback)
         if isinstance(out, Round):
             ph = out.steps[0].phase if out.steps else out.kind
@@ -167,8 +195,13 @@ class MarkerSkill:
         p = self._paper_p + self._right * float(xy[0]) + self._up * float(xy[1])
         return (float(p[0]), float(p[1]), self._top_z + float(height))
 
+    @property
+    def _quat(self) -> tuple[float, float, float, float]:
+        """Flange orientation: tool axis down, fingers at the current yaw."""
+        return down_quat(YAWS[self._yaw_index])
+
     def _tip(self, phase: str, p, effect: str = "", speed=None, observe=False) -> Step:
-        return Step(phase, p, DOWN_QUAT, None, effect, observe, "marker_tip", speed)
+        return Step(phase, p, self._quat, None, effect, observe, "marker_tip", speed)
 
     # ------------------------------------------------------------ rounds
     def _next(self, fb: Feedback) -> Union[Round, Done, GiveUp]:
@@ -182,7 +215,7 @@ class MarkerSkill:
             return GiveUp(f"verifier says BLOCKED after {self._state}", "the verifier reports no way forward")
         ink = int(fb.sensed.get("ink_points", 0) or 0)
         failed = fb.execution is not None and fb.execution != "ok"
-        if failed:
+        if failed and self._state not in _PAPER_STATES:  # on the paper ink decides (pressing may track badly)
             self._failures += 1
             if self._failures > c.max_failures:
                 return GiveUp(f"execution failed {self._failures} times (last: {fb.execution})",
@@ -191,8 +224,9 @@ class MarkerSkill:
 
         if st == "approach":
             self._state = "grasp"
+            self._grasp_tries += 1
             p = (*self._marker_xy, self._marker_top_z + c.approach_clearance_m)
-            return Round("motion", (Step("approach", p, DOWN_QUAT, GRIPPER_OPEN, "fingers open above the marker",
+            return Round("motion", (Step("approach", p, self._quat, GRIPPER_OPEN, "fingers open above the marker",
                                          functional_part="fingertip_center"),),
                          rationale="approach above the marker in its holder (privileged marker pose)",
                          expected_observation="gripper open, centred above the marker")
@@ -203,19 +237,25 @@ class MarkerSkill:
             z = self._marker_top_z - c.grasp_below_top_m
             p = (*self._marker_xy, z)
             return Round("motion", (
-                Step("descend", p, DOWN_QUAT, None, "fingers around the marker's upper half",
+                Step("descend", p, self._quat, None, "fingers around the marker's upper half",
                      functional_part="fingertip_center"),
-                Step("grasp", p, DOWN_QUAT, GRIPPER_CLOSED, "pads closed on the marker",
+                Step("grasp", p, self._quat, GRIPPER_CLOSED, "pads closed on the marker",
                      functional_part="fingertip_center"),
             ), milestone="grasp", rationale="descend around the marker and close the gripper",
                 expected_observation="fingers stopped on the marker (blocked short of closed)")
         if st == "lift":
-            if failed or fb.verdict == "NEEDS_WORK":
+            if failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False:
+                marker = (fb.privileged.get("objects") or {}).get("marker") or {}
+                upright = "top" in marker and float(marker["top"][2]) > self._marker_top_z - c.upright_tolerance_m
+                if self._grasp_tries < c.max_grasp_tries and upright:  # open, back up, grasp where it is now
+                    self._marker_xy = np.asarray(marker["p"], float)[:2]
+                    self._state = "approach"
+                    return self._next(dataclasses.replace(fb, execution="ok", verdict=None))
                 return GiveUp(f"grasp failed ({fb.execution}, verdict {fb.verdict})",
-                              "the marker is not between the pads")
+                              "the marker is not between the pads" + ("" if upright else " and no longer upright"))
             self._state = "transfer"
             p = (*self._marker_xy, self._marker_top_z - c.grasp_below_top_m + c.lift_m)
-            return Round("motion", (Step("lift", p, DOWN_QUAT, None, "marker lifted clear of the holder",
+            return Round("motion", (Step("lift", p, self._quat, None, "marker lifted clear of the holder",
                                          functional_part="fingertip_center"),),
                          milestone="lift", rationale="lift the marker straight out of its holder",
                          expected_observation="marker held, its tip above the holder")
@@ -250,6 +290,9 @@ class MarkerSkill:
 
     def _contact(self, fb: Feedback, ink: int, failed: bool):
         c = self.config
+        if failed and self._probe_z is None and ink == 0:
+            return GiveUp(f"carrying the marker over the paper failed: {fb.execution}",
+                          "the tip is not above the first stroke")
         first = self._strokes[0][0]
         if self._probe_z is None and ink > 0:  # the tip inked already while hovering
             self._probe_z = self._top_z + (c.probe_start_m if self._known is None else c.hover_m)
@@ -287,16 +330,17 @@ class MarkerSkill:
         """Split the strokes into rounds of <= max_segments_per_round steps;
         a pen lift (up, over, down) costs 3 steps."""
         c = self.config
-        chunks, cur = [], []
+        chunks, cur, n = [], [], 0
         for s, pts in enumerate(self._strokes):
             for k in range(len(pts)):
                 if s == 0 and k == 0:
                     continue  # the contact point
-                cost = 4 if k == 0 else 1  # up, over, down, then the segment from the stroke start
-                if len(cur) + cost > c.max_segments_per_round:
+                cost = 3 if k == 0 else 1  # a stroke start: up, over, down
+                if n + cost > c.max_segments_per_round or (k == 0 and n + 4 > c.max_segments_per_round):
                     chunks.append(cur)
-                    cur = []
+                    cur, n = [], 0
                 cur.append((s, k))
+                n += cost
         if cur:
             chunks.append(cur)
         self._chunks = chunks
@@ -330,7 +374,7 @@ class MarkerSkill:
         c = self.config
         if self._expected_ink:  # a chunk was just written: check it left ink
             new = ink - self._ink_before
-            bad = fb.verdict == "NEEDS_WORK" or new < c.min_ink_fraction * self._expected_ink or failed
+            bad = fb.verdict == "NEEDS_WORK" or new < c.min_ink_fraction * self._expected_ink
             if bad and self._restrokes < c.max_restrokes:
                 self._restrokes += 1
                 self.stats["restrokes"] += 1
