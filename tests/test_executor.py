@@ -109,7 +109,7 @@ def test_mujoco_robot_is_a_robot_and_reproducible():
     assert np.allclose(tel["R_t"].T @ tel["R_t"], np.eye(3), atol=1e-9)
     np.testing.assert_allclose(fr3_velocity_limits(a.model), [2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
     assert a.privileged()["privileged"] is True and a.sensed()["privileged"] is True
-    assert a.sensed()["held"] is None
+    assert a.sensed()["held"] is False and a.sensed()["held_object"] is None
     # bad input to the backend moves nothing
     snap = a.data.qpos.copy(), float(a.data.time)
     r = a.move_flange([np.nan, 0, 0.3], DOWN, speed_m_s=0.1)

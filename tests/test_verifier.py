@@ -59,23 +59,29 @@ def test_real_grasp_passes_and_release_after_rest(robot):
     assert pre.verdict == Verdict.NEEDS_WORK and "nothing" in pre.reason
     g = control.set_gripper(r.model, r.data, 0.0)
     assert g["blocked"]  # the fingers stopped on the duck
+    # held between the pads but still on the table: a grasp, not yet a lift
     on_table = v.verify("grasp")
-    assert on_table.verdict == Verdict.NEEDS_WORK and "not lifted" in on_table.reason
-    assert "table" in on_table.details["support_contacts"]
+    assert on_table.verdict == Verdict.PASS and on_table.details["lifted"] is False
+    assert "table" in on_table.details["support_contacts"] and "not lifted" in on_table.reason
+    strict = ScriptedVerifier(r, grasp_requires_lift=True).verify("grasp")
+    assert strict.verdict == Verdict.NEEDS_WORK and "not lifted" in strict.reason
+    assert v.verify("milestone:lift").verdict == Verdict.NEEDS_WORK
     _tip_to(r, c + [0.0, 0.0, 0.08], R)
     ok = v.verify("grasp")
     assert ok.verdict == Verdict.PASS, ok.reason
     assert ok.details["left_pad_touches"] and ok.details["right_pad_touches"] and ok.details["between_pads"]
     assert ok.details["height_gain_m"] > 0.05 and ok.details["support_contacts"] == []
     assert v.verify("milestone:grasp").verdict == Verdict.PASS
-    assert r.sensed()["held"] == "duck"
+    assert v.verify("milestone:lift").verdict == Verdict.PASS
+    assert ScriptedVerifier(r, grasp_requires_lift=True).verify("grasp").verdict == Verdict.PASS
+    assert r.sensed()["held"] is True and r.sensed()["held_object"] == "duck"
     assert _json(ok)["details"]["privileged"] is True
     assert v.verify("release").verdict == Verdict.NEEDS_WORK  # still held
     control.set_gripper(r.model, r.data, control.GRIPPER_OPEN)
     _settle(r)
     rel = v.verify("release")
     assert rel.verdict == Verdict.PASS, rel.reason
-    assert r.sensed()["held"] is None and v.verify("grasp").verdict == Verdict.NEEDS_WORK
+    assert r.sensed()["held"] is False and v.verify("grasp").verdict == Verdict.NEEDS_WORK
 
 
 def test_closing_on_nothing_needs_work(robot):
@@ -126,3 +132,30 @@ def test_blocked_when_off_the_table_or_out_of_reach(robot):
         out = v.verify(event)
         assert out.verdict == Verdict.BLOCKED and "off the table" in out.reason, (event, out.reason)
     assert v.verify("grasp", scope="duck").scope == "duck"
+
+
+def test_task_milestones_marker_ink_and_pour():
+    m = MujocoRobot("marker_write", 0)
+    v = ScriptedVerifier(m)
+    assert m.sensed()["ink_points"] == 0 and m.sensed()["held"] is False
+    assert v.verify("milestone:contact").verdict == Verdict.NEEDS_WORK  # no ink yet
+    # ink along a short line (as the tracker records it while the tip touches the paper)
+    m.ink.strokes.append([np.array([0.0, 0.001 * k]) for k in range(12)])
+    c = v.verify("milestone:contact")
+    assert c.verdict == Verdict.PASS and c.details["new_ink_points"] == 12
+    assert v.verify("milestone:stroke").verdict == Verdict.NEEDS_WORK  # nothing new since
+    w = v.verify("milestone:write")
+    assert w.verdict == Verdict.NEEDS_WORK and w.details["ink_digit_passed"] is False
+    assert m.sensed()["ink_points"] == 12 and len(m.sensed()["ink_trace_paper_m"]) == 12
+    snap = m.snapshot()
+    json.dumps(snap, allow_nan=False)
+    m.ink.reset()
+    m.restore(snap)
+    assert m.sensed()["ink_points"] == 12 and np.array_equal(m.data.qpos, np.asarray(snap["qpos"]))
+    m.close()
+    p = MujocoRobot("pour", 0)
+    s = p.sensed()
+    assert s["water_in_source"] + s["water_in_target"] + s["water_spilled"] == s["water_n"] == 30
+    assert s["water_in_target"] == 0
+    assert ScriptedVerifier(p).verify("milestone:poured").verdict == Verdict.NEEDS_WORK
+    p.close()

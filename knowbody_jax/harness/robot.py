@@ -31,9 +31,10 @@ Evaluation" (the four tasks). The harness only sees a ``Robot``:
 is loaded and reset with the seed (``Task.reset``; same seed, same scene),
 renderers are made on the first ``observe``, and for ``marker_write`` the
 task's ``InkTracker`` is updated after every physics step (and drawn into
-rendered images). ``privileged()`` and ``sensed()`` are simulator ground
-truth for the scripted planner and verifier, labelled ``"privileged": True``
-(a real robot has neither). Plain numpy + mujoco (no jax traced here beyond
+rendered images). ``privileged()``, ``sensed()``, ``part_offset_ee()`` and
+``snapshot()`` / ``restore()`` are simulator ground truth for the scripted
+planner, the verifier and the runner's checkpoints, labelled
+``"privileged": True`` (a real robot has none of them). Plain numpy + mujoco (no jax traced here beyond
 ``control``'s IK).
 """
 
@@ -275,15 +276,26 @@ class MujocoRobot:
         return {k: sorted(v) for k, v in out.items()}
 
     def sensed(self) -> dict:
-        """Task state the scripted planner may read (privileged): the held
-        object, for marker_write the ink points (paper frame, m) and the digit
-        score, for pour the water counts in the source / target / spilled."""
+        """Task state the scripted planner may read (privileged).
+
+        ``held``: the task's manipulated object is touched by both pads
+        (bool); ``held_object``: the task object touched by both pads (name)
+        or None; ``opening_m``. marker_write: ``ink_points`` (int, ink points
+        so far), ``ink_trace_paper_m`` (the points (N, 2), paper frame, m),
+        ``ink_strokes``, ``digit``, ``ink_digit_score`` (digit heights, None
+        when not scored), ``ink_digit_passed``. pour: ``water_in_source``,
+        ``water_in_target``, ``water_spilled`` (in neither), ``water_on_table``
+        (in neither and resting low), ``water_n``.
+        """
+        held = self.held_object()
         out: dict[str, Any] = {"privileged": True, "source": PRIVILEGED_SOURCE, "task": self.task.name,
-                               "held": self.held_object(), "opening_m": control.opening(self.model, self.data)}
+                               "held": bool(held is not None and held == self.object), "held_object": held,
+                               "opening_m": control.opening(self.model, self.data)}
         if self.task.name == "marker_write" and self.ink is not None:
             pts = self.ink.points
             sc = T.digit_score(self.ink, self.info.get("digit", ""))
-            out.update(ink_points=pts.tolist(), ink_strokes=len(self.ink.strokes), digit=self.info.get("digit"),
+            out.update(ink_points=int(len(pts)), ink_trace_paper_m=pts.tolist(), ink_strokes=len(self.ink.strokes),
+                       digit=self.info.get("digit"),
                        ink_digit_score=None if not math.isfinite(sc.score) else sc.score,
                        ink_digit_passed=bool(sc.passed), ink_digit_reason=sc.reason)
         if self.task.name == "pour":
@@ -292,10 +304,47 @@ class MujocoRobot:
             src = T.inside_site_box(self.model, self.data, "src_inner", w)
             dst = T.inside_site_box(self.model, self.data, "dst_inner", w)
             r = float(self.model.geom_size[self._geom_id("water00")][0])
-            on_table = (~src) & (~dst) & (w[:, 2] < 3.0 * r)
+            neither = (~src) & (~dst)
             out.update(water_n=n, water_in_source=int(src.sum()), water_in_target=int(dst.sum()),
-                       water_spilled=int(on_table.sum()), water_elsewhere=int(n - src.sum() - dst.sum()))
+                       water_spilled=int(neither.sum()), water_on_table=int((neither & (w[:, 2] < 3.0 * r)).sum()))
         return out
+
+    def part_offset_ee(self, functional_part: str = "fingertip_center") -> np.ndarray:
+        """Simulator truth (privileged): the functional part's offset from the
+        flange in the flange frame (m), at the current opening
+        (``skills.base.true_part_offset_ee``)."""
+        from knowbody_jax.harness.skills.base import true_part_offset_ee
+
+        return true_part_offset_ee(self.model, self.data, functional_part)
+
+    def snapshot(self) -> dict:
+        """The simulator state as JSON-able lists (privileged): time, qpos,
+        qvel, act, ctrl, mocap poses, warm-start accelerations and the ink
+        strokes; ``restore`` puts it back."""
+        d = self.data
+        snap = {"privileged": True, "task": self.task.name, "seed": self.seed, "time": float(d.time),
+                "qpos": d.qpos.tolist(), "qvel": d.qvel.tolist(), "act": d.act.tolist(), "ctrl": d.ctrl.tolist(),
+                "qacc_warmstart": d.qacc_warmstart.tolist(),
+                "mocap_pos": d.mocap_pos.tolist(), "mocap_quat": d.mocap_quat.tolist()}
+        if self.ink is not None:
+            snap["ink_strokes"] = [np.asarray(s).reshape(-1, 2).tolist() for s in self.ink.strokes]
+        return snap
+
+    def restore(self, snap) -> None:
+        """Put back a ``snapshot`` (same task scene); then ``mj_forward``."""
+        import mujoco
+
+        if snap.get("task", self.task.name) != self.task.name:
+            raise ValueError(f"snapshot of task {snap.get('task')!r}, robot runs {self.task.name!r}")
+        d = self.data
+        d.time = float(snap["time"])
+        for k in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat"):
+            if k in snap:
+                getattr(d, k)[...] = np.asarray(snap[k], float).reshape(getattr(d, k).shape)
+        if self.ink is not None and "ink_strokes" in snap:
+            self.ink.reset()
+            self.ink.strokes = [[np.asarray(p, float) for p in s] for s in snap["ink_strokes"]]
+        mujoco.mj_forward(self.model, d)
 
     def success(self) -> tuple[bool, dict]:
         """``Task.success`` from the simulator state (with reset's info)."""

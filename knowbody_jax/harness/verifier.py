@@ -18,17 +18,25 @@ context, and return the same ``Verification``.
 Events
 ------
 ``"grasp"``      the scoped object (default: the task's manipulated object,
-                 ``robot.MANIPULATED_OBJECT``) is between the pads, touched
-                 by both, and lifted off its support (no contact with
-                 anything but the robot, and at least ``lift_min_m`` above
-                 its initial height) -> PASS; otherwise NEEDS_WORK with what
-                 is missing (e.g. the gripper closed on nothing).
+                 ``robot.MANIPULATED_OBJECT``) is between the pads and
+                 touched by both -> PASS; otherwise NEEDS_WORK with what is
+                 missing (e.g. the gripper closed on nothing). Whether it is
+                 lifted off its support (no contact with anything but the
+                 robot, at least ``lift_min_m`` above its initial height) is
+                 in the details; with ``grasp_requires_lift=True`` it is
+                 required too. (The task skills close the gripper and lift
+                 in separate rounds for the marker and the bottle - milestones
+                 ``grasp`` then ``lift`` - and in one round for the duck.)
 ``"release"``    nothing holds the object (neither pad touches it) and it is
                  at rest (speed < ``tasks.REST_SPEED``) -> PASS.
-``"milestone:<name>"``  ``grasp``/``lift``, ``release``/``place``,
-                 ``contact`` (the robot touches the object), ``ink``/``write``
-                 (marker_write: ink on the paper), ``pour`` (water in the
-                 target), ``completion``/``success``; any other name is
+``"milestone:<name>"``  ``grasp``; ``lift`` (held and lifted off its
+                 support); ``release`` / ``place``; ``contact`` (marker_write:
+                 new ink since the previous ink check; other tasks: the robot
+                 touches the object); ``stroke`` / ``ink`` (new ink since the
+                 previous ink check); ``write`` (the trace reads as the target
+                 digit, ``tasks.digit_score``); ``poured`` / ``pour`` (at
+                 least the task's success fraction of the water in the
+                 target); ``completion`` / ``success``; any other name is
                  NEEDS_WORK with ``details["checked"] = False``.
 ``"stagnation"`` PASS when the task's progress measure (distance of the
                  object to its goal, ink points, water in the target)
@@ -119,7 +127,11 @@ class ScriptedVerifier:
     """Milestone checks from the simulator state of ``robot`` (a
     ``harness.robot.MujocoRobot``); see the module docstring.
 
-    ``lift_min_m``: height gain over the initial pose that counts as lifted;
+    ``lift_min_m``: height gain of the object's body origin over its pose
+    after the task's reset (``robot.info["initial_poses"]``) that counts as
+    lifted;
+    ``grasp_requires_lift``: the ``grasp`` event also requires the lift;
+    ``min_new_ink``: ink points a ``contact`` / ``stroke`` must add (marker);
     ``reach_m`` / ``off_table_m``: the BLOCKED thresholds; ``between_margin``:
     how far (fraction of the pad gap) the object's centre of mass may project
     outside the pad-to-pad segment and still be "between the pads".
@@ -128,16 +140,22 @@ class ScriptedVerifier:
     name = "scripted"
 
     def __init__(self, robot, *, lift_min_m: float = 0.005, reach_m: float = REACH_M, off_table_m: float = 0.05,
-                 between_margin: float = 0.25):
+                 between_margin: float = 0.25, grasp_requires_lift: bool = False, min_new_ink: int = 3):
         self.robot = robot
+        self.grasp_requires_lift = bool(grasp_requires_lift)
+        self.min_new_ink = int(min_new_ink)
+        self._ink_ref = self._ink_count()
         self.lift_min_m = float(lift_min_m)
         self.reach_m = float(reach_m)
         self.off_table_m = float(off_table_m)
         self.between_margin = float(between_margin)
+        # object heights after the task's reset (body origins), else at construction
+        init = ((getattr(robot, "info", None) or {}).get("initial_poses") or {}).get("objects") or {}
         self._initial_z: dict[str, float] = {}
         for b in robot.task.objects:
             if not b.startswith("water"):
-                self._initial_z[b] = float(self._com(b)[2])
+                p = (init.get(b) or {}).get("p")
+                self._initial_z[b] = float(p[2]) if p is not None else float(self._origin(b)[2])
         self._progress_ref = self._progress()
 
     # -------------------------------------------------------------- public
@@ -165,6 +183,12 @@ class ScriptedVerifier:
 
         m, d = self._model()
         return d.xipos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)].copy()
+
+    def _origin(self, body: str) -> np.ndarray:
+        import mujoco
+
+        m, d = self._model()
+        return d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)].copy()
 
     def _speed(self, body: str) -> float:
         m, d = self._model()
@@ -202,7 +226,8 @@ class ScriptedVerifier:
         com = self._com(obj)
         a = pr - pl
         t = float((com - pl) @ a / max(float(a @ a), 1e-12))
-        lift = float(com[2] - self._initial_z.get(obj, com[2]))
+        z = float(self._origin(obj)[2])
+        lift = z - self._initial_z.get(obj, z)
         return {"object": obj, "left_pad_touches": left, "right_pad_touches": right,
                 "between_pads": bool(-self.between_margin <= t <= 1.0 + self.between_margin),
                 "pad_axis_fraction": t, "contacts": contacts, "support_contacts": contacts["other"],
@@ -251,7 +276,12 @@ class ScriptedVerifier:
         return Verification(Verdict.NEEDS_WORK, label, f"unknown event {event!r}; events: {', '.join(EVENTS)}",
                             {"checked": False})
 
-    def _grasp(self, label: str, obj: str | None) -> Verification:
+    def _ink_count(self) -> int:
+        ink = getattr(self.robot, "ink", None)
+        return 0 if ink is None else int(len(ink.points))
+
+    def _grasp(self, label: str, obj: str | None, *, require_lift: bool | None = None) -> Verification:
+        need_lift = self.grasp_requires_lift if require_lift is None else require_lift
         if obj is None:
             return Verification(Verdict.NEEDS_WORK, label, "no object to grasp in this task", {"checked": False})
         s = self._state(obj)
@@ -267,12 +297,22 @@ class ScriptedVerifier:
             return Verification(Verdict.NEEDS_WORK, label, f"only the {side} pad touches the {obj}", s)
         if not s["between_pads"]:
             return Verification(Verdict.NEEDS_WORK, label, f"the {obj} is not between the pads", s)
-        if not lifted:
-            why = (f"the {obj} still rests on {', '.join(s['support_contacts'])}" if s["support_contacts"]
-                   else f"the {obj} is only {s['height_gain_m'] * 1000:.1f} mm above its start")
+        if lifted:
+            return Verification(Verdict.PASS, label, f"the {obj} is held between both pads and lifted "
+                                f"{s['height_gain_m'] * 1000:.0f} mm off its support", s)
+        why = (f"the {obj} still rests on {', '.join(s['support_contacts'])}" if s["support_contacts"]
+               else f"the {obj} is only {s['height_gain_m'] * 1000:.1f} mm above its start")
+        if need_lift:
             return Verification(Verdict.NEEDS_WORK, label, f"held but not lifted: {why}", s)
-        return Verification(Verdict.PASS, label, f"the {obj} is held between both pads and lifted "
-                            f"{s['height_gain_m'] * 1000:.0f} mm off its support", s)
+        return Verification(Verdict.PASS, label, f"the {obj} is held between both pads (not lifted yet: {why})", s)
+
+    def _new_ink(self, label: str) -> Verification:
+        n = self._ink_count()
+        new, self._ink_ref = n - self._ink_ref, n
+        d = {"n_ink_points": n, "new_ink_points": new, "min_new_ink": self.min_new_ink, "privileged": True}
+        ok = new >= self.min_new_ink
+        return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
+                            f"{new} new ink points since the last ink check ({n} in all)", d)
 
     def _release(self, label: str, obj: str | None) -> Verification:
         if obj is None:
@@ -286,30 +326,41 @@ class ScriptedVerifier:
         return Verification(Verdict.PASS, label, f"the {obj} is released and at rest", s)
 
     def _milestone(self, name: str, label: str, obj: str | None) -> Verification:
-        if name in ("grasp", "lift", "grasped", "lifted"):
+        task = self.robot.task.name
+        if name in ("grasp", "grasped"):
             return self._grasp(label, obj)
+        if name in ("lift", "lifted"):
+            return self._grasp(label, obj, require_lift=True)
         if name in ("release", "released", "place", "placed"):
             return self._release(label, obj)
         if name in ("completion", "success", "done"):
             return self._completion(label, obj)
+        if task == "marker_write" and name in ("contact", "stroke", "ink", "inked"):
+            return self._new_ink(label)
+        if task == "marker_write" and name in ("write", "written", "digit"):
+            sensed = self.robot.sensed()
+            self._ink_ref = int(sensed["ink_points"])
+            d = {k: sensed[k] for k in ("ink_points", "ink_strokes", "ink_digit_score", "ink_digit_passed",
+                                        "ink_digit_reason", "digit")} | {"privileged": True}
+            ok = bool(sensed["ink_digit_passed"])
+            return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
+                                f"the trace {'reads' if ok else 'does not read'} as {sensed['digit']!r} "
+                                f"(score {sensed['ink_digit_score']}, reason {sensed['ink_digit_reason']})", d)
+        if task == "pour" and name in ("pour", "poured", "pouring"):
+            sensed = self.robot.sensed()
+            n, tot = sensed["water_in_target"], sensed["water_n"]
+            need = getattr(self.robot.task, "success_fraction", 0.5)
+            d = {k: v for k, v in sensed.items() if k.startswith("water")} | {"required_fraction": need,
+                                                                             "privileged": True}
+            ok = tot > 0 and n / tot >= need
+            return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
+                                f"{n} of {tot} water spheres in the target (need {need:.0%})", d)
         if name == "contact" and obj is not None:
             s = self._state(obj)
             touch = bool(s["contacts"]["pads"] or s["contacts"]["robot"])
             return Verification(Verdict.PASS if touch else Verdict.NEEDS_WORK, label,
                                 f"the robot {'touches' if touch else 'does not touch'} the {obj}", s)
-        sensed = self.robot.sensed()
-        if name in ("ink", "write", "writing", "written") and "ink_points" in sensed:
-            n = len(sensed["ink_points"])
-            d = {k: sensed[k] for k in ("ink_strokes", "ink_digit_score", "ink_digit_passed", "digit")}
-            d.update(n_ink_points=n, privileged=True)
-            return Verification(Verdict.PASS if n > 0 else Verdict.NEEDS_WORK, label,
-                                f"{n} ink points on the paper", d)
-        if name in ("pour", "poured", "pouring") and "water_in_target" in sensed:
-            n = sensed["water_in_target"]
-            d = {k: v for k, v in sensed.items() if k.startswith("water")} | {"privileged": True}
-            return Verification(Verdict.PASS if n > 0 else Verdict.NEEDS_WORK, label,
-                                f"{n} water spheres in the target", d)
-        return Verification(Verdict.NEEDS_WORK, label, f"no scripted check for milestone {name!r}",
+        return Verification(Verdict.NEEDS_WORK, label, f"no scripted check for milestone {name!r} in task {task!r}",
                             {"checked": False, "privileged": True})
 
     def _stagnation(self, label: str) -> Verification:
