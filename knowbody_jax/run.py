@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", default=list(EVAL_TASKS), choices=list(EVAL_TASKS),
                    help="tasks to run")
     p.add_argument("--trials", type=int, default=4, help="trials per task and planner (fixed protocol)")
+    p.add_argument("--planners", nargs="+", choices=("knowbody", "naive"), default=["knowbody", "naive"],
+                   help="scripted planners to compare (fixed protocol; continual runs KnowBody only)")
     p.add_argument("--protocol", choices=("fixed", "continual"), default="fixed",
                    help="fixed: cross-episode updates off; continual: persistent updates, five successes per task")
     p.add_argument("--max-attempts", type=int, default=8, help="continual protocol: attempts per task at most")
@@ -99,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _trial_plan(args) -> list[dict]:
     from knowbody_jax.harness.task_contracts import EVAL_TASKS
 
-    planners = ["knowbody", "naive"] if args.planner == "scripted" else ["openai"]
+    planners = list(args.planners) if args.planner == "scripted" else ["openai"]
     plan = []
     for task in args.tasks:
         ti = EVAL_TASKS.index(task)
@@ -238,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"knowbody run: --resume: {store_dir} holds no run manifest", file=sys.stderr)
                 return 2
             saved = manifests[-1].content["args"]
-            for k in ("tasks", "trials", "protocol", "max_attempts", "planner", "seed", "model", "base_url", "body"):
+            for k in ("tasks", "trials", "protocol", "max_attempts", "planner", "planners", "seed", "model", "base_url",
+                      "body"):
                 setattr(args, k, saved[k])
         else:
             E.append("run_manifest", {"args": {k: (str(v) if isinstance(v, Path) else v)

@@ -4,7 +4,7 @@
 Each contract carries the task text, success criteria, the diagnostic scope,
 the reasoning-round limit of section "Tasks and metrics" (duck 30, push 30,
 writing 80, pour 100) and the declared planner-facing motion limits (per
-segment translation <= 0.35 m and rotation <= 2.4 rad, at most 16 segments,
+segment translation <= 0.6 m and rotation <= 2.4 rad, at most 16 segments,
 gripper 0..85 mm, base-frame workspace box above the table).
 """
 
@@ -18,7 +18,7 @@ __all__ = ["EVAL_TASKS", "TASK_TEXT", "contract_for", "DEFAULT_LIMITS"]
 #: The evaluation tasks in the paper's order (a)-(d).
 EVAL_TASKS = ("duck_box", "push_apple", "marker_write", "pour")
 
-DEFAULT_LIMITS = MotionLimits(max_translation_m=0.35, max_rotation_rad=2.4, max_segments=16,
+DEFAULT_LIMITS = MotionLimits(max_translation_m=0.6, max_rotation_rad=2.4, max_segments=16,
                               gripper_opening_m=(0.0, 0.085),
                               workspace_base_m=((0.15, 0.85), (-0.45, 0.45), (-0.05, 0.80)))
 
