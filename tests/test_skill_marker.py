@@ -174,7 +174,7 @@ def _fake_privileged(digit):
                   "half_size": [0.075, 0.105, 0.0005]}}}
 
 
-def run_fake(digit, ink_below, knowledge=None, skip_every=0):
+def run_fake(digit, ink_below, knowledge=None, skip_every=0, sense_ink=True):
     """Drive the skill with a world that inks wherever the commanded tip is
     at most ``ink_below`` (m, base z) - 0.5 mm per ink point along the path;
     ``skip_every``: the first write chunk leaves no ink (a lost contact).
@@ -185,7 +185,8 @@ def run_fake(digit, ink_below, knowledge=None, skip_every=0):
     last = np.zeros(3)
     while rounds < ROUND_LIMIT:
         out = skill.next_round(Feedback(_fake_privileged(digit), "ok" if rounds else None, verdict,
-                                        {"held": True, "ink_points": ink}, round_index=rounds))
+                                        {"held": True, "ink_points": ink} if sense_ink else {"held": True},
+                                        round_index=rounds))
         rounds += 1
         if isinstance(out, (Done, GiveUp)):
             return out, rounds, skill, pts
@@ -193,15 +194,16 @@ def run_fake(digit, ink_below, knowledge=None, skip_every=0):
         assert 1 <= len(out.steps) <= 16
         for st in out.steps:
             p = np.asarray(st.position_m)
-            if st.functional_part == "marker_tip" and p[2] <= ink_below and not (skip_every and out.milestone == "stroke"):
+            lost = skip_every and out.milestone == "stroke"
+            if st.functional_part == "marker_tip" and p[2] <= ink_below and not lost:
                 ink += max(1, int(np.linalg.norm(p[:2] - last[:2]) / 0.0005))
             if st.phase == "write":
                 pts.append(p)
             last = p
         if out.milestone == "stroke":
             skip_every = max(0, skip_every - 1)
-        verdict = None if out.milestone is None else ("PASS" if ink > before or out.milestone in ("grasp", "lift", "write")
-                                                      else "NEEDS_WORK")
+        passed = ink > before or out.milestone in ("grasp", "lift", "write")
+        verdict = None if out.milestone is None else ("PASS" if passed else "NEEDS_WORK")
     return None, rounds, skill, pts
 
 
@@ -245,6 +247,10 @@ def test_no_ink_gives_up_within_budget_and_lost_contact_restrokes_deeper():
     assert isinstance(end, Done) and skill.stats["restrokes"] == 1
     end, rounds, skill, _ = run_fake("1", 0.0, skip_every=5)  # contact never comes back
     assert isinstance(end, GiveUp) and "too little ink" in end.blocker
+    # no sensed ink: the verifier's verdicts alone find contact and catch the lost stroke
+    end, _, skill, _ = run_fake("1", 0.0, skip_every=1, sense_ink=False)
+    assert isinstance(end, Done) and skill.stats["restrokes"] == 1
+    assert skill.learned() == run_fake("1", 0.0, skip_every=1)[2].learned()
 
 
 def test_rejected_plan_is_replanned_with_another_wrist_yaw():

@@ -19,7 +19,8 @@ Privileged input (``Task.privileged_poses`` plus the target digit)
 Sensed input (``Feedback.sensed``)
     ``held``: bool, the marker is between both finger pads;
     ``ink_points``: int, ink points on the paper so far (the wrist view's
-    visible trace; in simulation ``len(InkTracker.points)``).
+    visible trace; in simulation ``len(InkTracker.points)``). Without
+    ``ink_points`` the ``contact`` / ``stroke`` verdicts decide alone.
 
 Milestones (the verifier's "PASS" / "NEEDS_WORK" / "BLOCKED")
     ``grasp``: the pads closed on the marker; ``lift``: marker held and its
@@ -33,6 +34,13 @@ transfer over the first stroke (``marker_tip`` from here on: the harness
 registers the held marker's tip as an attachment after the grasp) ->
 contact (probe or knowledge descent) -> write (template strokes, <= 16
 segments a round, pen lifts inside a round) -> retreat -> Done.
+
+Recovery: a round the planner rejects as infeasible (execution
+"rejected: ...") is replanned from the same state with the fingers turned a
+quarter turn (the marker is round); a grasp that does not hold the marker is
+retried once where the marker now stands; a write chunk that leaves too
+little ink is redone from its start 1.5 mm deeper (twice at most). On the
+paper, ink decides, not tracking (pressing into the table may track badly).
 
 Knowledge (continual protocol)
     ``marker.press_depth_m``: how far below the paper's top face the tip
@@ -294,8 +302,9 @@ class MarkerSkill:
             return GiveUp(f"carrying the marker over the paper failed: {fb.execution}",
                           "the tip is not above the first stroke")
         first = self._strokes[0][0]
-        if self._probe_z is None and ink > 0:  # the tip inked already while hovering
+        if self._probe_z is None and ink > 0:  # the tip inked already while hovering: contact is no lower
             self._probe_z = self._top_z + (c.probe_start_m if self._known is None else c.hover_m)
+            self._known = None  # the knowledge descent was not what inked: press a margin deeper
             self.stats["probes"] += 1
             return self._found_contact(fb, ink)
         inked = ink > self._ink_before if self._probe_z is not None else False
@@ -374,7 +383,8 @@ class MarkerSkill:
         c = self.config
         if self._expected_ink:  # a chunk was just written: check it left ink
             new = ink - self._ink_before
-            bad = fb.verdict == "NEEDS_WORK" or new < c.min_ink_fraction * self._expected_ink
+            sensed_short = "ink_points" in fb.sensed and new < c.min_ink_fraction * self._expected_ink
+            bad = fb.verdict == "NEEDS_WORK" or sensed_short  # without sensed ink the verdict decides
             if bad and self._restrokes < c.max_restrokes:
                 self._restrokes += 1
                 self.stats["restrokes"] += 1
