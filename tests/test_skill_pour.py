@@ -1,0 +1,221 @@
+"""Pouring skill (harness.skills.pour) run against the oracle executor in C
+MuJoCo: full episodes with the true acting-part geometry, with a 3 mm
+biased offset, with the naive flange-as-acting-part offset, and with the
+pour parameters supplied as knowledge. The sensed state and the verifier
+below are computed from the simulator state only."""
+
+import knowbody_jax  # noqa: F401
+
+import math
+import time
+
+import mujoco
+import numpy as np
+import pytest
+
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
+from knowbody_jax.harness.skills.pour import KNOWLEDGE_KEYS, MILESTONES, SENSED_KEYS, PourConfig, PourSkill
+from knowbody_jax.sim import control
+from knowbody_jax.sim.tasks import TASKS, body_pose, inside_site_box, touching
+
+TASK = TASKS["pour"]
+ROUND_LIMIT = 100  # the paper's reasoning-round limit for pouring
+
+
+# ------------------------------------------------------------ sim-side helpers
+def sensed_state(m, d) -> dict:
+    """The skill's sensed keys, from the simulator state."""
+    w = TASK.water_positions(m, d)
+    src = int(inside_site_box(m, d, "src_inner", w).sum())
+    tgt = int(inside_site_box(m, d, "dst_inner", w).sum())
+    held = touching(m, d, "bottle_src", ("pad_left",)) and touching(m, d, "bottle_src", ("pad_right",))
+    return {"held": bool(held), "water_in_source": src, "water_in_target": tgt, "water_spilled": len(w) - src - tgt}
+
+
+def verify(milestone, m, d) -> str:
+    """Tiny verifier: PASS / NEEDS_WORK / BLOCKED for the skill's milestones."""
+    s = sensed_state(m, d)
+    R, p = body_pose(m, d, "bottle_src")
+    if milestone == "grasp":
+        return "PASS" if s["held"] else "NEEDS_WORK"
+    if milestone == "lift":
+        return "PASS" if s["held"] and p[2] > 0.02 else "NEEDS_WORK"
+    if milestone == "poured":
+        if s["water_in_target"] >= TASK.success_fraction * TASK.n_water:
+            return "PASS"
+        return "NEEDS_WORK" if s["water_in_source"] > 0 else "BLOCKED"
+    if milestone == "release":
+        return "PASS" if not s["held"] and R[2, 2] > 0.95 and p[2] < 0.01 else "NEEDS_WORK"
+    raise AssertionError(f"unexpected milestone {milestone!r}")
+
+
+class _Recorder(dict):
+    """A sensed mapping that records which keys the skill reads."""
+
+    read: set = set()
+
+    def __getitem__(self, k):
+        _Recorder.read.add(k)
+        return super().__getitem__(k)
+
+    def get(self, k, default=None):
+        _Recorder.read.add(k)
+        return super().get(k, default)
+
+
+def biased(bias_ee):
+    bias_ee = np.asarray(bias_ee, float)
+
+    def offset_fn(model, data, part):
+        return true_part_offset_ee(model, data, part) + bias_ee
+
+    return offset_fn
+
+
+def zero_offset(model, data, part):
+    return np.zeros(3)
+
+
+def run_episode(m, chain, seed, knowledge=None, offset_fn=None, max_rounds=ROUND_LIMIT) -> dict:
+    d = mujoco.MjData(m)
+    info = TASK.reset(m, d, seed)
+    skill = PourSkill()
+    skill.reset(TASK.privileged_poses(m, d), knowledge or {})
+    fb = Feedback(privileged=TASK.privileged_poses(m, d), sensed=_Recorder(sensed_state(m, d)))
+    t0, sim0, log, out = time.perf_counter(), d.time, [], None
+    for i in range(max_rounds):
+        out = skill.next_round(fb)
+        if not isinstance(out, Round):
+            break
+        res = execute_round_oracle(m, d, chain, out, offset_fn=offset_fn)
+        verdict = verify(out.milestone, m, d) if out.milestone else None
+        log.append({"kind": out.kind, "milestone": out.milestone, "steps": len(out.steps),
+                    "phase": out.steps[0].phase if out.steps else "observe",
+                    "execution": res.reason, "verdict": verdict, **sensed_state(m, d)})
+        fb = Feedback(privileged=TASK.privileged_poses(m, d), execution=res.reason if out.kind == "motion" else None,
+                      verdict=verdict, sensed=_Recorder(sensed_state(m, d)), round_index=i + 1)
+    ok, det = TASK.success(m, d, info)
+    R, p = body_pose(m, d, "bottle_src")
+    return {"success": ok, "details": det, "final": out, "rounds": len(log) + (0 if isinstance(out, Round) else 1),
+            "log": log, "learned": skill.learned(), "sim_s": d.time - sim0, "wall_s": time.perf_counter() - t0,
+            "bottle_upright": float(R[2, 2]), "bottle_z": float(p[2]), "held_at_end": sensed_state(m, d)["held"]}
+
+
+@pytest.fixture(scope="module")
+def sim():
+    m = TASK.load_model()
+    return m, control.chain_for(m)
+
+
+@pytest.fixture(scope="module")
+def episodes(sim):
+    """Lazily run and cache the episodes the tests share."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            m, chain = sim
+            if name == "plain0":
+                cache[name] = run_episode(m, chain, 0)
+            elif name == "known1":  # continual protocol: what episode 0 learned, supplied to episode 1
+                cache[name] = run_episode(m, chain, 1, knowledge=get("plain0")["learned"])
+            elif name == "biased2":  # 3 mm off along the flange's (1, -1, 1) / sqrt 3, no knowledge
+                cache[name] = run_episode(m, chain, 2, offset_fn=biased(0.003 * np.array([1.0, -1.0, 1.0]) / 3 ** 0.5))
+            elif name == "naive0":
+                cache[name] = run_episode(m, chain, 0, offset_fn=zero_offset, max_rounds=30)
+        return cache[name]
+
+    return get
+
+
+def _assert_clean_success(ep):
+    assert ep["success"], (ep["details"], ep["final"], ep["log"][-6:])
+    assert isinstance(ep["final"], Done), ep["final"]
+    assert ep["rounds"] <= ROUND_LIMIT
+    verdicts = {r["milestone"]: r["verdict"] for r in ep["log"] if r["milestone"]}
+    assert set(verdicts) == set(MILESTONES) and all(v == "PASS" for v in verdicts.values()), verdicts
+    # put back: upright, on the table, not held
+    assert ep["bottle_upright"] > 0.95 and ep["bottle_z"] < 0.01 and not ep["held_at_end"]
+
+
+# --------------------------------------------------------------------- tests
+@pytest.mark.parametrize("name", ["plain0", "known1"])
+def test_true_geometry_episodes_succeed(episodes, name):
+    ep = episodes(name)
+    _assert_clean_success(ep)
+    assert ep["details"]["in_target"] >= 15
+    assert _Recorder.read <= set(SENSED_KEYS), _Recorder.read
+
+
+def test_probing_learns_the_flow_tilts(episodes):
+    ep = episodes("plain0")
+    lr = ep["learned"]
+    assert set(lr) == set(KNOWLEDGE_KEYS), lr
+    cfg = PourConfig()
+    assert cfg.probe_start_rad < lr["pour.tilt_rad"] <= lr["pour.empty_tilt_rad"] <= cfg.max_tilt_rad
+    # the learnt onset is where the source first lost water in the probe rounds
+    tilt_rounds = [r for r in ep["log"] if r["phase"] == "tilt"]
+    src = [r["water_in_source"] for r in tilt_rounds]
+    assert src[0] == TASK.n_water and src[-1] == 0 and any(s < TASK.n_water for s in src)
+
+
+def test_supplied_knowledge_needs_fewer_rounds(episodes):
+    plain, known = episodes("plain0"), episodes("known1")
+    assert known["success"] and plain["success"]
+    assert known["rounds"] < plain["rounds"], (known["rounds"], plain["rounds"])
+    assert known["learned"] == {}  # nothing had to be probed
+
+
+def test_biased_offset_3mm_is_tolerated(episodes):
+    ep = episodes("biased2")
+    _assert_clean_success(ep)
+
+
+def test_naive_flange_as_acting_part_fails(episodes):
+    ep = episodes("naive0")
+    assert not ep["success"]
+    assert isinstance(ep["final"], GiveUp), ep["final"]
+    assert not any(r["held"] for r in ep["log"])  # never got hold of the bottle
+    assert any(r["execution"] != "ok" for r in ep["log"])
+
+
+def test_tilt_steps_keep_the_spout_at_the_pour_point():
+    """Geometry without physics: with a bottle held at some offset in the
+    command frame, every tilt step's commanded pose puts the spout at the
+    pour point, and the flange turns the bottle's up axis toward the target."""
+    skill = PourSkill()
+    c_t = np.array([0.5, 0.2, 0.048])
+    objs = {"bottle_src": {"p": [0.45, -0.1, 0.0], "yaw": 0.2, "R": np.eye(3).tolist(),
+                           "outer_half_size": [0.032, 0.032, 0.055]},
+            "bottle_dst": {"p": [0.5, 0.2, 0.0], "inner": {"p": c_t.tolist(), "half_size": [0.035, 0.035, 0.042]}},
+            "water": {"n": 30}}
+    skill.reset({"objects": objs}, {})
+    rnd = skill.next_round(Feedback(privileged={"objects": objs}))
+    assert rnd.kind == "motion" and rnd.steps[-1].phase == "descend"
+    # pretend the bottle is held 3 mm off centre and 2 deg turned in the command frame
+    from knowbody_jax.harness.skills.pour import _rot
+    R_cb = skill.last_R.T @ _rot(np.array([0.0, 0.0, 1.0]), math.radians(2.0))
+    skill.T_cb = (R_cb, np.array([0.003, 0.0, 0.08]))
+    skill.spout_b = np.array([0.0, -0.032, 0.11])
+    d = skill._pour_direction(c_t)
+    assert d[1] < 0  # target at y > 0: pour toward the centre line
+    P = np.array([0.5, 0.2 + 0.017, 0.13])
+    skill.pour_plan = {"P": P, "R0": skill.last_R.copy(), "axis": np.cross([0.0, 0.0, 1.0], d), "d": d, "yaw": 0.0}
+    steps = skill._tilt_steps(0.9, 1.8, "tilt", 1)
+    assert len(steps) == 1 + math.ceil(0.9 / PourConfig().substep_rad)
+    from knowbody_jax.harness.skills.base import quat_to_mat
+    for st in steps:
+        R = quat_to_mat(st.quaternion_wxyz)
+        spout = np.asarray(st.position_m) + R @ (skill.T_cb[1] + skill.T_cb[0] @ skill.spout_b)
+        np.testing.assert_allclose(spout, P, atol=1e-9)
+    R_last = quat_to_mat(steps[-1].quaternion_wxyz)
+    up = R_last @ R_cb @ np.array([0.0, 0.0, 1.0])  # bottle up axis in the base frame
+    assert math.degrees(math.atan2(np.linalg.norm(np.cross(up, [0, 0, 1.0])), up[2])) == pytest.approx(103.1, abs=1.0)
+    assert up @ d > 0.9
+
+
+def test_missing_poses_give_up():
+    skill = PourSkill()
+    skill.reset({"objects": {}}, {})
+    out = skill.next_round(Feedback(privileged={"objects": {}}))
+    assert isinstance(out, GiveUp) and "bottle" in out.blocker
