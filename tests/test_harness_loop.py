@@ -143,11 +143,15 @@ def test_scripted_knowbody_episode_goes_through_gates_and_verifier(store):
     assert res.success == ok
     assert res.success, res.reason
     assert 1 <= res.rounds <= 30
-    # every decision's tool calls were bound to its own observation
+    # every motion was checked by the body queries, bound to its decision's own observation
     for rec in store.evidence.find(kind="decision", episode="scripted1"):
         c = rec.content
+        if c["decision"] and c["decision"]["kind"] == "motion":
+            assert [t["name"] for t in c["tool_calls"]] == ["active_part_relation", "motion_feasibility"]
+            assert all(s["frame"] == "tip" for s in c["decision"]["plan"]["segments"])
         for tc in c["tool_calls"]:
             assert tc["result"]["observation_id"] == c["observation_id"]
+            assert tc["result"]["status"] == "supported"
     ex = store.evidence.find(kind="execution", episode="scripted1")
     assert ex and all(e.content["status"] in ("executed", "rejected", "failed") for e in ex)
     grasp = [v for v in res.verdicts if v[1] == "grasp"]

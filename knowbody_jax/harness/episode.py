@@ -224,14 +224,15 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         verdict = None
         execution = None
         if not out.ok:
-            execution = f"decision {out.status}: {out.reason}"
+            execution = f"rejected: decision {out.status}: {out.reason}"
         else:
             d = out.decision
             if isinstance(d, MotionDecision):
                 er = executor.execute(d)
                 erec = E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
                                 source_ids=[drec.record_id])
-                execution = er.status if er.status == "executed" else f"{er.status}: {er.reason}"
+                # skills read "ok" | "rejected: <why>" | "failed: <why>" (skills.base.Feedback)
+                execution = "ok" if er.status == "executed" else f"{er.status}: {er.reason}"
                 res.executions[er.status] = res.executions.get(er.status, 0) + 1
                 causal.insert(0, {"round": res.rounds, "execution": erec.record_id, "status": er.status,
                                   "reason": er.reason})
@@ -248,7 +249,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     if verdict == "PASS":
                         budget.note_progress()
             elif isinstance(d, ObserveDecision):
-                execution = "observed (nothing moved)"
+                execution = "ok"  # an observation moves nothing
             elif isinstance(d, DoneDecision):
                 v = verifier.verify("completion")
                 verdict = v.verdict.value

@@ -40,7 +40,7 @@ from typing import Any
 from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.context import CompiledContext
 from knowbody_jax.harness.contracts import parse_decision
-from knowbody_jax.harness.planners import PlannerResult, Rejection, ToolBox, _CallState, run_tool
+from knowbody_jax.harness.planners import PlannerResult, Rejection, ToolBox, ToolCallRecord, _CallState, run_tool
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Skill, Step
 
 __all__ = ["ScriptedPlanner", "PRIVILEGED_NOTE", "milestone_phase", "MODES"]
@@ -177,13 +177,13 @@ class ScriptedPlanner:
         fc_sources: list[str] = []
         if self.mode == "knowbody":
             part = out.steps[0].functional_part
-            rel = run_tool(state, "active_part_relation", {"functional_part": part, "target": None})
+            rel = _tool(state, "active_part_relation", {"functional_part": part, "target": None})
             if rel.get("status") != "supported":
                 return None, f"active_part_relation({part}) {rel.get('status')}: {_first(rel)}"
             fc_sources += [s for s in rel.get("source_ids") or () if state.knows(s)]
         segs = self._segments(out, fc_sources)
         if self.mode == "knowbody":
-            feas = run_tool(state, "motion_feasibility", {"segments": segs})
+            feas = _tool(state, "motion_feasibility", {"segments": segs})
             if feas.get("status") != "supported":
                 return None, f"motion_feasibility {feas.get('status')}: {_first(feas)}"
             r = feas.get("result") or {}
@@ -203,6 +203,16 @@ class ScriptedPlanner:
                  plan={"plan_id": f"plan-{obs}"[:128], "source_observation_id": obs,
                        "strategy": (out.rationale or out.steps[0].phase)[:500], "segments": segs})
         return d, ""
+
+
+def _tool(state: _CallState, name: str, arguments: dict) -> dict:
+    """``run_tool`` plus the call's ``ToolCallRecord`` (as a VLM call records it)."""
+    import json
+
+    text = json.dumps(arguments, allow_nan=False)
+    res = run_tool(state, name, text)
+    state.records.append(ToolCallRecord(1, f"scripted-{len(state.records)}", name, text, res))
+    return res
 
 
 def _first(resp: Mapping[str, Any]) -> str:
