@@ -98,10 +98,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import math
 import os
-import sys
 import time
 
 import knowbody_jax  # noqa: F401  (XLA flags before jax)
@@ -115,9 +113,10 @@ from knowbody_jax.estimators import offsets as OFF
 from knowbody_jax.estimators import response as R
 from knowbody_jax.estimators.synthetic import random_rotation
 from knowbody_jax.sim.mjx_util import mjx_traced
+from knowbody_jax.studies import _common as C
 
 NAME = "response_study"
-DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "knowbody_jax", "xla")
+DEFAULT_CACHE = C.DEFAULT_CACHE
 EXCITATIONS = ("full", "planar", "single")
 _HI = jax.lax.Precision.HIGHEST
 _FLIP = (1.0, -1.0, -1.0)  # OpenCV camera axes from MuJoCo's (x right, y up, z back)
@@ -260,33 +259,24 @@ def _excitation(key, code, dtype):
     return E, n
 
 
-def simulate_episode(mx, chain, key, code, scene: Scene, cfg: SimConfig, dtype):
-    """One episode (module docstring). ``mx`` holds this episode's camera
-    fields; ``code`` 0 full, 1 planar, 2 single axis. Returns a dict of arrays."""
+def episode_joints(chain, key, code, scene: Scene, cfg: SimConfig, dtype):
+    """Joint side of one episode (module docstring): home configuration,
+    off-task trajectory (sequential IK) and calibration views (IK from home),
+    finger opening. ``code`` 0 full, 1 planar, 2 single axis.
+
+    Returns q_traj (T + 1, 7), q_cal (V, 7) (first = home), finger (),
+    axis (3,) (plane normal / excitation axis), code (), ik_err_m ().
+    """
     from knowbody_jax.sim.control import dls_ik
     from knowbody_jax import kinematics as kin
 
-    T, N, V = cfg.n_transitions, cfg.n_landmarks, cfg.n_calib_views
-    W, H = cfg.image_size
+    T, V = cfg.n_transitions, cfg.n_calib_views
     ks = jax.random.split(key, 12)
     q_full0 = jnp.asarray(scene.q_ready, dtype)
     q_home = q_full0[:7] + cfg.home_joint_sigma * jax.random.normal(ks[0], (7,), dtype)
     q_home = jnp.clip(q_home, chain.q_min + 0.05, chain.q_max - 0.05)
-    fovy = jnp.deg2rad(jnp.asarray(mx.cam_fovy[scene.cam], dtype))
-    f = 0.5 * H / jnp.tan(0.5 * fovy)
 
-    def full(q7, finger=None):
-        qf = q_full0.at[:7].set(q7)
-        if finger is not None:
-            qf = qf.at[scene.finger_adr[0]].set(finger).at[scene.finger_adr[1]].set(finger)
-        return qf
-
-    def poses(qs_full):
-        out = jax.vmap(lambda qq: _mjx_poses(mx, scene, qq))(qs_full)
-        return tuple(jnp.asarray(o, dtype) for o in out)
-
-    # off-task trajectory (sequential IK) and calibration views (IK from
-    # home), solved by one vmapped dls_ik per scan step
+    # one vmapped pair of dls_ik per scan step: trajectory step + calibration view
     Rf0, pf0 = kin.fk_site(chain, q_home, "flange")
     E, axis = _excitation(ks[3], code, dtype)
     zero3 = jnp.zeros((3,), dtype)
@@ -314,22 +304,54 @@ def simulate_episode(mx, chain, key, code, scene: Scene, cfg: SimConfig, dtype):
         away = jnp.dot(jnp.matmul(Rt, d, precision=_HI), pt - pf0) > 0
         d = jnp.where(away, -d, d)
         w = _unit(jax.random.normal(kc, (3,), dtype)) * (leak * jax.random.uniform(kd, (), dtype))
-        q1, e1, _ = dls_ik(chain, q, jnp.matmul(Rt, geo.so3_exp(w), precision=_HI),
-                           pt + jnp.matmul(Rt, d, precision=_HI), zero3, damping, site="flange", iters=cfg.ik_iters)
-        q2, e2, _ = dls_ik(chain, q_home, R_c, p_c, zero3, damping, site="flange", iters=cfg.ik_iters)
-        return q1, (jnp.stack([q1, q2]), jnp.stack([e1, e2]))
+        R_tgt = jnp.stack([jnp.matmul(Rt, geo.so3_exp(w), precision=_HI), R_c])
+        p_tgt = jnp.stack([pt + jnp.matmul(Rt, d, precision=_HI), p_c])
+        q_seed = jnp.stack([q, q_home])
+        q12, e12, _ = jax.vmap(lambda q0, R_, p_: dls_ik(chain, q0, R_, p_, zero3, damping, site="flange",
+                                                          iters=cfg.ik_iters))(q_seed, R_tgt, p_tgt)
+        return q12[0], (q12, e12)
 
     _, (q_out, ik_err) = jax.lax.scan(step, q_home, (jax.random.split(ks[4], L), R_cal_t, p_cal_t))
     q_traj = jnp.concatenate([q_home[None], q_out[:T, 0]], 0)  # (T + 1, 7)
     q_cal = jnp.concatenate([q_home[None], q_out[:V - 1, 1]], 0)  # (V, 7), first = home
     finger = jax.random.uniform(ks[6], (), dtype, 0.0, scene.finger_max)
+    used = jnp.arange(L)[:, None] < jnp.asarray([T, V - 1])[None, :]
+    return {"q_traj": q_traj, "q_cal": q_cal, "finger": finger, "axis": axis, "code": code,
+            "ik_err_m": jnp.max(jnp.where(used, ik_err, jnp.zeros_like(ik_err)))}
 
-    # MJX poses of every configuration (one batched kinematics + camlight)
-    qs = jnp.concatenate([jax.vmap(full)(q_traj), jax.vmap(full)(q_cal), full(q_home, finger)[None]], 0)
-    Rf, pf, Rc, cc, lt, rt = poses(qs)
+
+def episode_poses(mx, joints, scene: Scene, dtype):
+    """MJX poses of every configuration of one episode (one batched
+    kinematics + camlight on the episode's model ``mx``): q_traj, q_cal, then
+    home with the fingers at ``finger``. Returns Rf, pf (flange), Rc, cc
+    (MuJoCo camera frame, centre), lt, rt (finger tips), each (T + 1 + V + 1, ...)."""
+    q_full0 = jnp.asarray(scene.q_ready, dtype)
+
+    def full(q7, finger=None):
+        qf = q_full0.at[:7].set(q7)
+        if finger is not None:
+            qf = qf.at[scene.finger_adr[0]].set(finger).at[scene.finger_adr[1]].set(finger)
+        return qf
+
+    q_home = joints["q_traj"][0]
+    qs = jnp.concatenate([jax.vmap(full)(joints["q_traj"]), jax.vmap(full)(joints["q_cal"]),
+                          full(q_home, joints["finger"])[None]], 0)
+    out = jax.vmap(lambda qq: _mjx_poses(mx, scene, qq))(qs)
+    return dict(zip(("Rf", "pf", "Rc", "cc", "lt", "rt"), (jnp.asarray(o, dtype) for o in out)))
+
+
+def episode_observe(key, fovy_deg, joints, poses, cfg: SimConfig, dtype):
+    """Landmarks, projections, measured motion and truth of one episode from
+    its MJX poses (module docstring); ``key`` is the episode key given to
+    ``episode_joints``, ``fovy_deg`` its wrist camera's fovy."""
+    T, N, V = cfg.n_transitions, cfg.n_landmarks, cfg.n_calib_views
+    W, H = cfg.image_size
+    ks = jax.random.split(key, 12)
+    f = 0.5 * H / jnp.tan(0.5 * jnp.deg2rad(jnp.asarray(fovy_deg, dtype)))
+    Rf, pf, Rc, cc, lt, rt = (poses[k] for k in ("Rf", "pf", "Rc", "cc", "lt", "rt"))
     Rf_t, pf_t, Rc_t, c_t = Rf[:T + 1], pf[:T + 1], Rc[:T + 1], cc[:T + 1]
     Rc0, c0 = Rc[0], cc[0]
-    Rf0, pf0 = Rf[0], pf[0]
+    Rf0 = Rf[0]
 
     # landmarks on the rays of uniform image points of the home view
     m = cfg.image_margin
@@ -358,42 +380,99 @@ def simulate_episode(mx, chain, key, code, scene: Scene, cfg: SimConfig, dtype):
     return {
         "X": X, "xi_all": xi_all, "Z_all": Z_all, "in_view": _in_view(xi_all, Z_all, cfg),
         "d_ee": d_ee, "rotvec_ee": rotvec, "Rf": Rf_t, "pf": pf_t, "Rc": Rc_t, "c": c_t, "f": f,
-        "q_traj": q_traj, "q_cal": q_cal, "px_cal": px_cal, "cal_in_view": _in_view(xi_cal, Z_cal, cfg),
-        "R_cam_ee": R_cam_ee, "K_n": K_n, "axis": axis, "code": code, "tip_ee": tip_ee,
-        "ik_err_m": jnp.max(jnp.where(jnp.arange(L)[:, None] < jnp.asarray([T, V - 1])[None, :], ik_err,
-                                      jnp.zeros_like(ik_err))),
+        "q_traj": joints["q_traj"], "q_cal": joints["q_cal"], "px_cal": px_cal,
+        "cal_in_view": _in_view(xi_cal, Z_cal, cfg), "R_cam_ee": R_cam_ee, "K_n": K_n, "axis": joints["axis"],
+        "code": joints["code"], "tip_ee": tip_ee, "ik_err_m": joints["ik_err_m"],
     }
 
 
-def simulate(model, chain, keys, codes, cfg: SimConfig, dtype, compiler_options=None):
-    """E episodes: keys (E,) PRNG keys, codes (E,) int32 excitation (0 full,
-    1 planar, 2 single axis); batched MJX model via vmap in_axes.
-
-    ``compiler_options`` (e.g. ``{"xla_backend_optimization_level": 0}``)
-    compiles the episode program with those XLA options.
-    """
-    from knowbody_jax.sim.mjx_util import put_model
-
-    scene = scene_info(model)
-    mx = put_model(model)
-    kk = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
-    fn = _simulate_jit
-    if compiler_options:
-        fn = jax.jit(_simulate_jit, static_argnames=("scene", "cfg", "dtype_name"), compiler_options=compiler_options)
-    return fn(mx, chain, kk[:, 0], kk[:, 1], codes, scene=scene, cfg=cfg, dtype_name=jnp.dtype(dtype).name)
+def simulate_episode(mx, chain, key, code, scene: Scene, cfg: SimConfig, dtype):
+    """One episode (module docstring). ``mx`` holds this episode's camera
+    fields; ``code`` 0 full, 1 planar, 2 single axis. Returns a dict of arrays.
+    (``simulate`` runs the same three parts as separately compiled, batched
+    stages.)"""
+    joints = episode_joints(chain, key, code, scene, cfg, dtype)
+    poses = episode_poses(mx, joints, scene, dtype)
+    return episode_observe(key, mx.cam_fovy[scene.cam], joints, poses, cfg, dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("scene", "cfg", "dtype_name"))
-def _simulate_jit(mx, chain, k_cam, k_ep, codes, scene, cfg, dtype_name):
+# The batched simulation runs as three compiled programs (IK, MJX poses,
+# observation): XLA compiles the three far faster than their fusion into one
+# program (measured ~4x on a 2-core CPU), and the first two can compile in
+# parallel (``_common.precompile``).
+
+
+def _sim_joints(chain, k_ep, codes, scene, cfg, dtype_name):
+    dtype = jnp.dtype(dtype_name)
+    return jax.vmap(lambda k, c: episode_joints(chain, k, c, scene, cfg, dtype))(k_ep, codes)
+
+
+def _sim_poses(mx, k_cam, joints, scene, cfg, dtype_name):
     dtype = jnp.dtype(dtype_name)
     cam_pos, cam_quat, cam_fovy, truth = jax.vmap(lambda k: _randomize_camera(k, mx, scene, cfg, dtype))(k_cam)
     fields = {"cam_pos": cam_pos, "cam_quat": cam_quat, "cam_fovy": cam_fovy}
     mx_b = mx.tree_replace(fields)
     in_axes = jax.tree_util.tree_map(lambda _: None, mx).tree_replace({k: 0 for k in fields})
-    ep = jax.vmap(lambda m, k, c: simulate_episode(m, chain, k, c, scene, cfg, dtype), in_axes=(in_axes, 0, 0))(
-        mx_b, k_ep, codes)
+    poses = jax.vmap(lambda m, j: episode_poses(m, j, scene, dtype), in_axes=(in_axes, 0))(mx_b, joints)
+    return poses, truth
+
+
+def _sim_observe(k_ep, joints, poses, truth, cfg, dtype_name):
+    dtype = jnp.dtype(dtype_name)
+    ep = jax.vmap(lambda k, fv, j, p: episode_observe(k, fv, j, p, cfg, dtype))(k_ep, truth["cam_fovy"], joints,
+                                                                                poses)
     ep.update(truth)
     return ep
+
+
+def simulation_programs(model, chain, E: int, cfg: SimConfig, dtype, compiler_options=None):
+    """The three jitted stages of ``simulate`` for E episodes, statics bound.
+
+    Returns (mx, {"sim_joints": (fn, specs), "sim_poses": ..., "sim_observe":
+    ...}): ``fn(*args)`` takes args shaped like ``specs``
+    (``jax.ShapeDtypeStruct`` trees): sim_joints (chain, k_ep, codes),
+    sim_poses (mx, k_cam, joints), sim_observe (k_ep, joints, poses, truth).
+    """
+    from knowbody_jax.sim.mjx_util import put_model
+
+    scene = scene_info(model)
+    mx = put_model(model)
+    dn = jnp.dtype(dtype).name
+    jit = functools.partial(jax.jit, compiler_options=compiler_options)
+    f_j = jit(functools.partial(_sim_joints, scene=scene, cfg=cfg, dtype_name=dn))
+    f_p = jit(functools.partial(_sim_poses, scene=scene, cfg=cfg, dtype_name=dn))
+    f_o = jit(functools.partial(_sim_observe, cfg=cfg, dtype_name=dn))
+    k = jax.eval_shape(lambda: jax.random.split(jax.random.key(0), E))
+    codes = jax.ShapeDtypeStruct((E,), jnp.int32)
+    j = jax.eval_shape(f_j, chain, k, codes)
+    p, tr = jax.eval_shape(f_p, mx, k, j)
+    return mx, {"sim_joints": (f_j, (_spec(chain), k, codes)), "sim_poses": (f_p, (_spec(mx), k, j)),
+                "sim_observe": (f_o, (k, j, p, tr))}
+
+
+def _spec(tree):
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), tree)
+
+
+def simulate(model, chain, keys, codes, cfg: SimConfig, dtype, compiler_options=None, programs=None):
+    """E episodes: keys (E,) PRNG keys, codes (E,) int32 excitation (0 full,
+    1 planar, 2 single axis); batched MJX model via vmap in_axes.
+
+    ``compiler_options`` (e.g. ``{"xla_backend_optimization_level": 0}``)
+    compiles the stages with those XLA options. ``programs`` = (mx, {name:
+    callable}) replaces the stages (e.g. by ahead-of-time compiled ones of
+    ``simulation_programs``, called with the same arguments).
+    """
+    if programs is None:
+        mx, progs = simulation_programs(model, chain, keys.shape[0], cfg, dtype, compiler_options)
+        call = {name: fn for name, (fn, _) in progs.items()}
+    else:
+        mx, call = programs
+    kk = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
+    k_cam, k_ep = kk[:, 0], kk[:, 1]
+    joints = call["sim_joints"](chain, k_ep, codes)
+    poses, truth = call["sim_poses"](mx, k_cam, joints)
+    return call["sim_observe"](k_ep, joints, poses, truth)
 
 
 # --------------------------------------------------------------------------
@@ -538,8 +617,10 @@ def pool_envelopes(tip_ee, key):
     return jax.vmap(one)(tip_ee, jax.random.split(key, E))
 
 
+@functools.partial(jax.jit, static_argnames=("cfg",))
 def calib_inputs(ep, key, noise_px, outlier_fraction, cfg: SimConfig):
-    """Noisy tracked pixels of the calibration views (E, V, N, 2) and mask."""
+    """Noisy tracked pixels of the calibration views (E, V, N, 2) and mask;
+    ``ep`` needs ``px_cal`` and ``cal_in_view``."""
     W, H = cfg.image_size
     px = ep["px_cal"]
     dtype = px.dtype
@@ -555,17 +636,11 @@ def calib_inputs(ep, key, noise_px, outlier_fraction, cfg: SimConfig):
 # driver
 
 
-def _device_line():
-    import platform
-
-    devs = jax.devices()
-    return (f"{platform.processor() or platform.machine()} | jax {jax.__version__} "
-            f"{jax.default_backend()} x{len(devs)}: {devs[0].device_kind}")
-
-
 def _chunked(fn, tree, batch):
     """Apply fn to leading-axis chunks of ``batch`` (last one padded), concatenated."""
     E = jax.tree_util.tree_leaves(tree)[0].shape[0]
+    if E == batch:
+        return fn(tree)
     outs = []
     for s0 in range(0, E, batch):
         part = jax.tree_util.tree_map(lambda x: x[s0:s0 + batch], tree)
@@ -576,17 +651,8 @@ def _chunked(fn, tree, batch):
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *outs)
 
 
-def _stats(x):
-    x = np.asarray(x, float)
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return {"n": 0, "median": None, "p95": None, "mean": None}
-    return {"n": int(x.size), "median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
-            "mean": float(np.mean(x))}
-
-
-def _fmt(x, spec=".3f"):
-    return "-" if x is None else format(x, spec)
+_stats = C.stats
+_fmt = C.fmt
 
 
 def _parser():
@@ -635,21 +701,16 @@ HEADLINE = (1.0, 0.2)  # px, outlier fraction
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.cache_dir:
-        os.makedirs(args.cache_dir, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    C.setup_cache(args.cache_dir)
     if args.float64:
         jax.config.update("jax_enable_x64", True)
-    from rich.console import Console
-    from rich.progress import Progress
     from rich.table import Table
 
     from knowbody_jax.kinematics import Chain
     from knowbody_jax.sim.assets import load_model
     from knowbody_jax.studies.bench_response import blas_single_thread, numpy_fit
 
-    con = Console(width=None if sys.stdout.isatty() else 150)
+    con = C.console(wide=True)
     t_start = time.perf_counter()
     backend = jax.default_backend()
     E = args.episodes or (32 if args.quick else (256 if backend == "cpu" else 4096))
@@ -668,7 +729,7 @@ def main(argv: list[str] | None = None) -> int:
                     max_mount_deg=args.mount_deg)
     W, H = cfg.image_size
     rcfg = R.ResponseConfig(image_size=cfg.image_size)
-    device = _device_line()
+    device = C.device_line()
     con.print(f"[bold]{NAME}[/] on {device}; {E} episodes x {len(EXCITATIONS)} excitations, T={cfg.n_transitions}, "
               f"N={cfg.n_landmarks}, {jnp.dtype(dtype).name}")
 
@@ -678,24 +739,75 @@ def main(argv: list[str] | None = None) -> int:
     k_sim, k_cond, k_eval, k_pool, k_cal, k_thr = jax.random.split(key, 6)
     timings = {}
 
+    # 0. compile every program ahead of time, side by side (module docstring)
+    o0 = {"xla_backend_optimization_level": 0}
+    opts = o0 if args.fast_compile else None  # the timed fit and the calibration
+    light = o0 if (args.fast_compile or (args.quick and backend == "cpu")) else None  # short-running stages
+    R0, p0 = nominal_mount(model, dtype)
+    sc = scene_info(model)
+    f0 = 0.5 * H / np.tan(0.5 * np.deg2rad(model.cam_fovy[sc.cam]))
+    f0 = jnp.asarray([f0, f0], dtype)
+    pp = jnp.asarray([0.5 * W, 0.5 * H], dtype)
+    ccfg = CAL.MountConfig()
+    mx, sim_progs = simulation_programs(model, chain, batch, cfg, dtype, light)
+    lj = functools.partial(jax.jit, compiler_options=light)
+    progs = {
+        "corrupt": lj(functools.partial(corrupt.__wrapped__, cfg=cfg)),
+        "evaluate": lj(functools.partial(evaluate.__wrapped__, cfg=cfg, rcfg=rcfg)),
+        "pool": lj(pool_envelopes.__wrapped__),
+        "calib_inputs": lj(functools.partial(calib_inputs.__wrapped__, cfg=cfg)),
+        "fit": jax.jit(jax.vmap(functools.partial(R.fit_response, config=rcfg)), compiler_options=opts),
+        "calibrate": jax.jit(jax.vmap(lambda q, x, v: CAL.calibrate_mount(chain, q, x, v, R0, p0, f0, pp, ccfg)),
+                             compiler_options=opts),
+    }
+    sd = jax.ShapeDtypeStruct
+    ep_spec = jax.eval_shape(sim_progs["sim_observe"][0], *sim_progs["sim_observe"][1])
+    ep_spec = jax.tree_util.tree_map(lambda x: sd((E,) + x.shape[1:], x.dtype), ep_spec)
+    k_spec = jax.eval_shape(lambda: jax.random.key(0))
+    s_spec = sd((), dtype)
+    tr_spec = jax.eval_shape(progs["corrupt"], ep_spec, k_spec, s_spec, s_spec)
+    m_spec = jax.eval_shape(progs["fit"], tr_spec)
+    cal_sub = ("px_cal", "cal_in_view")
+    batched = lambda t: jax.tree_util.tree_map(lambda x: sd((batch,) + x.shape[1:], x.dtype), t)  # noqa: E731
+    pc = C.Precompiler(workers=2)
+    t0 = time.perf_counter()
+    with C.progress(con) as prog:
+        task = prog.add_task("tracing (compiles run alongside)", total=None)
+        for name in ("sim_joints", "sim_poses", "sim_observe"):
+            pc.add(name, *((sim_progs[name][0],) + tuple(sim_progs[name][1])))
+        if not args.no_calibration:
+            q_spec = sd((batch,) + ep_spec["q_cal"].shape[1:], dtype)
+            px_spec = sd((batch,) + ep_spec["px_cal"].shape[1:], dtype)
+            v_spec = sd((batch,) + ep_spec["cal_in_view"].shape[1:], jnp.bool_)
+            pc.add("calibrate", progs["calibrate"], q_spec, px_spec, v_spec)
+            pc.add("calib_inputs", progs["calib_inputs"], {k: ep_spec[k] for k in cal_sub}, k_spec, s_spec, s_spec)
+        pc.add("fit", progs["fit"], batched(tr_spec))
+        pc.add("corrupt", progs["corrupt"], ep_spec, k_spec, s_spec, s_spec)
+        ev_keys = ("xi_all", "in_view", "X", "c", "Rc", "f", "Rf", "axis", "code", "R_cam_ee", "K_n")
+        pc.add("evaluate", progs["evaluate"], m_spec, {k: ep_spec[k] for k in ev_keys}, k_spec)
+        pc.add("pool", progs["pool"], sd((len(EXCITATIONS) * E, 3), dtype), k_spec)
+        prog.update(task, completed=1, total=1)
+    timings["trace_s"] = time.perf_counter() - t0
+    fs = lambda x: jnp.asarray(x, dtype)  # noqa: E731  (scalar args of the compiled programs)
+
+    def corrupt_(ep, k, nz, of, cfg_=None):
+        return pc["corrupt"](ep, k, fs(nz), fs(of))
+
+    def evaluate_(models, ep, k, cfg_=None, rcfg_=None):
+        return pc["evaluate"](models, {kk: ep[kk] for kk in ev_keys}, k)
+
     # 1. simulate ------------------------------------------------------------
-    opts = {"xla_backend_optimization_level": 0} if args.fast_compile else None
-
-    def jit(f, static=()):
-        return jax.jit(f, static_argnames=static, compiler_options=opts) if opts else f
-
-    corrupt_ = jit(corrupt, ("cfg",))
-    evaluate_ = jit(evaluate, ("cfg", "rcfg"))
-    pool_ = jit(pool_envelopes)
     eps = {}
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         task = prog.add_task("MJX episodes", total=len(EXCITATIONS))
         t0 = time.perf_counter()
+        sim_call = (mx, {name: pc[name] for name in sim_progs})
         for i, name in enumerate(EXCITATIONS):
             codes = jnp.full((E,), i, jnp.int32)
             keys = jax.random.split(jax.random.fold_in(k_sim, i), E)
             eps[name] = jax.block_until_ready(
-                _chunked(lambda t: simulate(model, chain, t[0], t[1], cfg, dtype, opts), (keys, codes), batch))
+                _chunked(lambda t: simulate(model, chain, t[0], t[1], cfg, dtype, programs=sim_call), (keys, codes),
+                         batch))
             prog.advance(task)
         timings["simulate_s"] = time.perf_counter() - t0
     ik_err = max(float(np.max(eps[n]["ik_err_m"])) for n in EXCITATIONS)
@@ -703,10 +815,8 @@ def main(argv: list[str] | None = None) -> int:
               f"(incl. compile); landmarks in view {float(np.mean(eps['full']['in_view'])):.3f}, "
               f"calibration views {float(np.mean(eps['full']['cal_in_view'])):.3f}")
 
-    fit = jax.jit(jax.vmap(functools.partial(R.fit_response, config=rcfg)), compiler_options=opts)
-
     def fit_all(tr):
-        return _chunked(fit, tr, batch)
+        return _chunked(pc["fit"], tr, batch)
 
     # 2. conditions ----------------------------------------------------------
     conds = [("full", nz, of) for of in outl for nz in noise]
@@ -714,7 +824,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     head_models = None
     t0 = time.perf_counter()
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         task = prog.add_task("conditions (fit + queries)", total=len(conds))
         for ci, (name, nz, of) in enumerate(conds):
             ep = eps[name]
@@ -774,7 +884,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # 3. pooled offsets ---------------------------------------------------------
     tips = jnp.concatenate([eps[n]["tip_ee"] for n in EXCITATIONS])
-    cov, pst, env, perr = (np.asarray(x) for x in pool_(tips, k_pool))
+    cov, pst, env, perr = (np.asarray(x) for x in pc["pool"](tips, k_pool))
     envelope_coverage = float(np.mean(cov[pst == 0])) if np.any(pst == 0) else None
     con.print(f"pooled offsets: {int(np.sum(pst == 0))} episodes supported, envelope coverage "
               f"{_fmt(envelope_coverage, '.4f')}, median max half-width {np.median(env) * 1e3:.2f} mm, "
@@ -784,16 +894,9 @@ def main(argv: list[str] | None = None) -> int:
     calib = None
     if not args.no_calibration:
         epf = eps["full"]
-        R0, p0 = nominal_mount(model, dtype)
-        sc = scene_info(model)
-        f0 = 0.5 * H / np.tan(0.5 * np.deg2rad(model.cam_fovy[sc.cam]))
-        f0 = jnp.asarray([f0, f0], dtype)
-        pp = jnp.asarray([0.5 * W, 0.5 * H], dtype)
-        px, vis = calib_inputs(epf, k_cal, HEADLINE[0], args.calib_outliers, cfg)
-        ccfg = CAL.MountConfig()
-        cal_fn = jax.jit(jax.vmap(lambda q, x, v: CAL.calibrate_mount(chain, q, x, v, R0, p0, f0, pp, ccfg)),
-                         compiler_options=opts)
-        with Progress(console=con, transient=True) as prog:
+        px, vis = pc["calib_inputs"]({k: epf[k] for k in cal_sub}, k_cal, fs(HEADLINE[0]), fs(args.calib_outliers))
+        cal_fn = pc["calibrate"]
+        with C.progress(con) as prog:
             task = prog.add_task("mount calibration (optax L-BFGS)", total=None)
             t0 = time.perf_counter()
             cal = _chunked(lambda t: cal_fn(*t), (epf["q_cal"], px, vis), batch)
@@ -849,7 +952,7 @@ def main(argv: list[str] | None = None) -> int:
     jax.block_until_ready(tr_thr)
     jax.block_until_ready(fit_all(jax.tree_util.tree_map(lambda x: x[:batch], tr_thr)))  # warm
     best = np.inf
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         task = prog.add_task("timed JAX fits", total=repeats)
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -862,7 +965,7 @@ def main(argv: list[str] | None = None) -> int:
     host = jax.tree_util.tree_map(np.asarray, jax.tree_util.tree_map(lambda x: x[:nb], tr_thr))
     eps_np = [{k: getattr(host, k)[i] for k in ("xi", "xi_next", "depth_next", "corr_valid", "d_ee", "rotvec_ee",
                                                  "valid")} for i in range(nb)]
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         task = prog.add_task("NumPy lstsq loop", total=nb)
         t0 = time.perf_counter()
         for e in eps_np:
@@ -904,6 +1007,8 @@ def main(argv: list[str] | None = None) -> int:
         "timings_s": timings, "sim_config": dataclasses.asdict(cfg),
     }
     fig["timings_s"]["total_s"] = time.perf_counter() - t_start
+    fig["compile_s"] = dict(pc.seconds)
+    pc.close()
     for k, v in fig["targets"].items():
         con.print(f"target {k}: {'[green]met[/]' if v else '[red]missed[/]'}")
 
@@ -911,9 +1016,7 @@ def main(argv: list[str] | None = None) -> int:
         _plots(args.out, rows, noise, outl, calib and {"rot": rot_err[csup], "agree": agree[ok]}, device)
         con.print(f"plots -> {args.out}/")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(fig, fh, indent=2)
+        C.write_json(args.json, fig)
         con.print(f"figures -> {args.json}")
     con.print(f"total {fig['timings_s']['total_s']:.1f} s")
     return 0
