@@ -76,9 +76,15 @@ def _model(name):
     return _MODELS[name]
 
 
-def run_episode(task_name, seed, knowledge=None, offset_fn=None, round_limit=ROUND_LIMIT):
+def run_episode(task_name, seed, knowledge=None, offset_fn=None, round_limit=ROUND_LIMIT, harness_style=False,
+                after_round=None):
     """One episode: dict(success, rounds (decisions incl. the final Done /
-    GiveUp), end ("done" / "give_up" / "budget"), learned, skill, verdicts)."""
+    GiveUp), end ("done" / "give_up" / "budget"), learned, skill, verdicts).
+
+    ``harness_style``: feedback as the harness's runner words it (execution
+    "executed", ``sensed["held"]`` the held object's name or None) and no
+    verifier (verdict None). ``after_round(k, rnd, m, d)``: an intervention
+    after round k's execution (before the verdict)."""
     task = tasks.TASKS[task_name]
     m, chain = _model(task_name)
     d = mujoco.MjData(m)
@@ -97,12 +103,19 @@ def run_episode(task_name, seed, knowledge=None, offset_fn=None, round_limit=ROU
         assert isinstance(out, Round)
         before = d.body(obj).xpos.copy()
         res = execute_round_oracle(m, d, chain, out, offset_fn=offset_fn)
+        if after_round is not None:
+            after_round(rounds, out, m, d)
         verdict = None
-        if out.milestone is not None and res.ok:
+        if out.milestone is not None and res.ok and not harness_style:
             verdict = verify(out.milestone, m, d, task, before)
             verdicts.append((out.milestone, verdict))
-        fb = Feedback(privileged=task.privileged_poses(m, d), execution="ok" if res.ok else res.reason,
-                      verdict=verdict, sensed=sensed(m, d, task_name), round_index=rounds)
+        sens = sensed(m, d, task_name)
+        execution = "ok" if res.ok else res.reason
+        if harness_style:
+            sens = {"held": obj if sens["held"] else None, "privileged": True}
+            execution = "executed" if res.ok else f"failed: {res.reason}"
+        fb = Feedback(privileged=task.privileged_poses(m, d), execution=execution, verdict=verdict, sensed=sens,
+                      round_index=rounds)
     ok, details = task.success(m, d, info)
     return {"success": bool(ok and end == "done"), "sim_success": bool(ok), "rounds": rounds, "end": end,
             "learned": skill.learned(), "skill": skill, "verdicts": verdicts, "details": details,
@@ -134,12 +147,11 @@ def test_grasp_yaw_closes_the_fingers_along_the_requested_axis():
 # --------------------------------------------------------------- episodes
 @pytest.mark.parametrize("task_name", ["duck_box", "push_apple"])
 def test_true_geometry_episodes_succeed(task_name):
-    seeds = (0, 1, 2)
-    res = [run_episode(task_name, s) for s in seeds]
-    wins = [r["success"] for r in res]
-    assert sum(wins) >= len(seeds) - 0 * 1, [(r["end"], r["give_up"], r["details"]) for r in res]
+    res = [run_episode(task_name, s) for s in (0, 1, 2)]  # 20/20 seeds measured (report)
+    assert all(r["success"] for r in res), [(r["end"], r["give_up"], r["details"]) for r in res]
     for r in res:
         assert r["rounds"] <= 12, r["rounds"]
+        assert r["verdicts"][-1][1] == "PASS"
 
 
 @pytest.mark.parametrize("task_name,bias", [("duck_box", (0.0, 0.0, 0.003)), ("duck_box", (0.003, 0.0, 0.0)),
@@ -168,3 +180,83 @@ def test_knowledge_saves_rounds(task_name, key):
     assert second["success"] and cold["success"]
     assert second["rounds"] < cold["rounds"], (second["rounds"], cold["rounds"])
     assert key in second["learned"]  # re-validated in the second episode
+
+
+def test_wrong_knowledge_is_revised_not_trusted():
+    # duck: a depth too shallow to hold -> the ladder resumes deeper
+    r = run_episode("duck_box", 8, knowledge={GRASP_DEPTH_KEY: 0.01})
+    assert r["success"], r
+    assert r["verdicts"][0] == ("grasp", "NEEDS_WORK")
+    assert r["learned"][GRASP_DEPTH_KEY] > 0.02
+    # push: an overshoot far too large stops the push ~0.14 m short of the
+    # paper's centre -> re-measured and pushed again
+    r = run_episode("push_apple", 8, knowledge={OVERSHOOT_KEY: 0.15})
+    assert r["success"], r
+    assert r["verdicts"][0] == ("placed", "NEEDS_WORK") and len(r["verdicts"]) >= 2
+    assert abs(r["learned"][OVERSHOOT_KEY]) < 0.05
+
+
+def test_duck_dropped_on_the_way_is_regrasped_deeper():
+    dropped = []
+
+    def slip(k, rnd, m, d):  # the first carry loses the duck: open the gripper mid-air
+        if rnd.milestone == "grasp" and not dropped:
+            control.set_gripper(m, d, 0.085)
+            control.step_sim(m, d, 300)
+            dropped.append(k)
+
+    r = run_episode("duck_box", 9, knowledge={GRASP_DEPTH_KEY: 0.05}, after_round=slip)
+    assert dropped and r["success"], r
+    depths = [h["depth_m"] for h in r["skill"].history if h["round"] == "grasp"]
+    assert len(depths) >= 2 and depths[-1] > depths[0], depths
+
+
+def test_harness_style_feedback_without_verifier():
+    r = run_episode("duck_box", 10, harness_style=True)
+    assert r["success"] and GRASP_DEPTH_KEY in r["learned"], r
+    r = run_episode("push_apple", 10, harness_style=True)
+    assert r["success"] and OVERSHOOT_KEY in r["learned"], r
+
+
+def _poses(task_name, seed=11):
+    task = tasks.TASKS[task_name]
+    m, _ = _model(task_name)
+    d = mujoco.MjData(m)
+    task.reset(m, d, seed)
+    return task.privileged_poses(m, d)
+
+
+def _moved(priv, obj, key, p):
+    import copy
+
+    out = copy.deepcopy(priv)
+    o = out["objects"][obj]
+    shift = np.asarray(p, float) - np.asarray(o[key], float)
+    for k in ("p", "body_centre", "head_centre"):
+        if k in o:
+            o[k] = (np.asarray(o[k], float) + shift).tolist()
+    return out
+
+
+@pytest.mark.parametrize("task_name,obj,key", [("duck_box", "duck", "body_centre"), ("push_apple", "apple", "p")])
+def test_give_up_with_a_concrete_blocker(task_name, obj, key):
+    priv = _poses(task_name)
+    skill = SKILLS[task_name]()
+    for p, words in (((0.5, 0.0, -0.4), "fell off the table"), ((1.05, 0.2, 0.036), "out of reach")):
+        skill.reset(priv, {})
+        out = skill.next_round(Feedback(privileged=_moved(priv, obj, key, p)))
+        assert isinstance(out, GiveUp) and words in out.blocker, out
+    # a blocked milestone, and repeated failed executions
+    skill.reset(priv, {})
+    assert isinstance(skill.next_round(Feedback(privileged=priv)), Round)
+    assert isinstance(skill.next_round(Feedback(privileged=priv, verdict="BLOCKED")), GiveUp)
+    skill.reset(priv, {})
+    outs = [skill.next_round(Feedback(privileged=priv, execution=None if k == 0 else "tracking_error"))
+            for k in range(4)]
+    assert all(isinstance(o, Round) for o in outs[:3]) and isinstance(outs[3], GiveUp), outs
+    assert "failed" in outs[3].blocker
+    # the first round of a fresh episode is a motion round of the acting part
+    skill.reset(priv, {})
+    rnd = skill.next_round(Feedback(privileged=priv))
+    assert rnd.kind == "motion" and rnd.milestone in ("grasp", "contact")
+    assert all(st.functional_part == "fingertip_center" for st in rnd.steps)

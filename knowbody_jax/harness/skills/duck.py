@@ -29,19 +29,25 @@ Milestones (the verifier's "PASS" / "NEEDS_WORK" / "BLOCKED")
 Rounds: grasp (approach over the duck, descend, close, lift above the box
 walls) -> release (transport over the box, lower, open, retreat) -> Done
 when the duck's body centre lies inside the box's inner volume. A typical
-episode uses 2 rounds with the grasp depth known and 3 without it (one
-failed shallow probe); recovery adds one grasp round per regrasp.
+episode takes 3 decisions (grasp, release, Done) with the grasp depth known
+and 4 without it (one failed shallow probe); each regrasp adds a grasp and
+a release round.
 
 Knowledge (continual protocol)
     ``duck.grasp_depth_m``: how far below the duck's highest point the
     fingertip centre must be commanded (fingers open) for the closed pads
-    to hold the duck through a lift. Too shallow, the pads close over the
-    head and the grasp fails (measured: below ~0.028 m); deep enough, the
-    pads close on the head or the body and hold. Without it the skill
-    probes the ladder ``probe_depths_m`` from shallow to deep, one grasp
-    round each, until a grasp holds; ``learned()`` returns the depth that
-    held. With it the skill grasps there once; if that fails it resumes the
-    ladder below the failing depth (the value is revised, never trusted
+    to hold the duck through the lift and the carry. Too shallow, the pads
+    close over the head and miss (measured with the true offset: below
+    ~0.028 m); at ~0.04 m they pinch the head, which holds a lift but with
+    a 3 mm lateral error of the fingertip estimate slips out during the
+    carry in ~1 of 8 episodes; from ~0.05 m down to the table they close on
+    the neck or the body and hold. Without it the skill probes the ladder
+    ``probe_depths_m`` from shallow to deep (shallow first: a too-deep
+    guess drives the pads into the table), one grasp round each, going
+    deeper after a grasp that does not hold the lift or loses the duck on
+    the way; ``learned()`` returns the depth whose grasp put the duck into
+    the box. With it the skill grasps there once; if that fails it resumes
+    the ladder below the failing depth (the value is revised, never trusted
     blindly).
 
 Recovery: a failed or rejected execution is replanned from the current
@@ -112,7 +118,7 @@ class DuckConfig:
     duck's lowest point above the box floor when the gripper opens;
     ``table_clearance_m``: lowest commanded fingertip height."""
 
-    probe_depths_m: tuple[float, ...] = (0.015, 0.04, 0.065, 0.09)
+    probe_depths_m: tuple[float, ...] = (0.02, 0.05, 0.08)
     approach_clearance_m: float = 0.05
     wall_clearance_m: float = 0.04
     drop_m: float = 0.012
@@ -184,8 +190,6 @@ class DuckSkill:
             else:  # no verifier: touching (if sensed) and lifted
                 holds = sensed is not False and self._rest_z is not None and body[2] > self._rest_z + 0.02
             if holds:
-                if self._found is None:
-                    self._found = self._last_depth
                 self._depth = self._last_depth
                 return self._release_round(duck, box)
             self._next_depth_after(self._last_depth)  # executed, but the pads did not hold it: deeper
@@ -194,9 +198,14 @@ class DuckSkill:
             if self._in_box(body, box):
                 if not released:  # still touching: open and retreat again
                     return self._release_round(duck, box, reopen_only=True)
+                self._found = self._depth  # this depth held through the carry
                 return Done("the duck's body centre is inside the paper box and the gripper has let go")
             if not released and sensed:  # still held outside the box: carry it again
                 return self._release_round(duck, box)
+            # lost on the way (the grasp held the lift but not the carry): deeper, if the ladder allows
+            deeper = [x for x in cfg.probe_depths_m if x > (self._depth or 0.0) + 1e-9]
+            if deeper:
+                self._next_depth_after(self._depth)
         if self._depth is None:
             return GiveUp("no probed grasp depth held the duck",
                           f"tried depths {list(cfg.probe_depths_m)} m below its top")

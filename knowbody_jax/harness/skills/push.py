@@ -32,7 +32,11 @@ Knowledge (continual protocol)
     the skill first pushes the apple only ``probe_push_m`` (a large unknown
     roll-on then cannot carry it past the paper), measures
     the overshoot from where the apple stopped, and pushes the rest in one
-    go. With it the skill pushes once. ``learned()`` returns the mean
+    go. With it the skill pushes once. Measured in this scene (0.15 m/s,
+    true offset, 20 seeds): 0.010-0.012 m (once 0.020), i.e. the leading
+    pad's 8 mm plus 2-4 mm of roll-on: the apple's rolling resistance stops
+    it soon after the pusher, so here the value corrects a ~1 cm error and
+    what the knowledge saves is the cautious probe push. ``learned()`` returns the mean
     overshoot measured in this episode's pushes. A push that leaves the
     apple off the paper is followed by another from its current position
     with the re-measured value.
