@@ -175,6 +175,7 @@ def test_over_limit_motions_are_rejected_naming_the_limit(rig):
     for segs, name in cases:
         rec = ex.execute(rig.decision(segs))
         assert rec.status == "rejected" and rec.stage == "limits" and f"limit {name}" in rec.reason, (name, rec.reason)
+        assert rec.summary().startswith("rejected: limit")
         assert not rec.moved
     # within every limit, the same kind of request passes the limits gate
     rec = Executor(rig.robot, rig.ctx, lim, retiming=RetimingConfig(max_duration_s=1e-3)).execute(
@@ -226,6 +227,7 @@ def test_feasible_tip_and_base_motion_executes_on_plan(rig):
     fr = _FailingRobot(r)
     rec = Executor(fr, rig.ctx, None).execute(rig.decision(segs))
     assert rec.status == "failed" and rec.failed_segment == 0 and fr.calls == 1 and rec.moved
+    assert rec.summary() == "tracking_error"
     assert len(rec.achieved) == 1 and "gripper" not in rec.achieved[0]
     _json_ok(rec)
     # back to a fresh observation and execute for real
@@ -233,6 +235,7 @@ def test_feasible_tip_and_base_motion_executes_on_plan(rig):
     ex = Executor(r, rig.ctx, C.MotionLimits(max_translation_m=0.3, gripper_opening_m=(0.0, 0.085)))
     rec = ex.execute(rig.decision(segs))
     assert rec.status == "executed" and rec.moved and rec.reason == "ok", rec.reason
+    assert rec.summary() == "ok"
     P = np.array([w["position_m"] for w in rec.planned["waypoints_flange_base"]])
     Qw = np.array([w["quaternion_wxyz"] for w in rec.planned["waypoints_flange_base"]])
     # the plan: the tip (declared fingertip, flange z down) at the target; then a base displacement

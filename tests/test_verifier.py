@@ -138,24 +138,33 @@ def test_task_milestones_marker_ink_and_pour():
     m = MujocoRobot("marker_write", 0)
     v = ScriptedVerifier(m)
     assert m.sensed()["ink_points"] == 0 and m.sensed()["held"] is False
+    assert m.privileged()["digit"] == m.info["digit"] and m.info["digit"] in m.privileged()["description"]
     assert v.verify("milestone:contact").verdict == Verdict.NEEDS_WORK  # no ink yet
     # ink along a short line (as the tracker records it while the tip touches the paper)
     m.ink.strokes.append([np.array([0.0, 0.001 * k]) for k in range(12)])
     c = v.verify("milestone:contact")
     assert c.verdict == Verdict.PASS and c.details["new_ink_points"] == 12
     assert v.verify("milestone:stroke").verdict == Verdict.NEEDS_WORK  # nothing new since
+    m.ink.strokes[-1].append(np.array([0.0, 0.02]))
+    assert v.verify("milestone:contact").verdict == Verdict.PASS  # one new point: a dot
+    m.ink.strokes[-1].append(np.array([0.0, 0.021]))
+    assert v.verify("milestone:stroke").verdict == Verdict.NEEDS_WORK  # a stroke needs more
     w = v.verify("milestone:write")
     assert w.verdict == Verdict.NEEDS_WORK and w.details["ink_digit_passed"] is False
-    assert m.sensed()["ink_points"] == 12 and len(m.sensed()["ink_trace_paper_m"]) == 12
+    assert m.sensed()["ink_points"] == 14 and len(m.sensed()["ink_trace_paper_m"]) == 14
     snap = m.snapshot()
     json.dumps(snap, allow_nan=False)
     m.ink.reset()
     m.restore(snap)
-    assert m.sensed()["ink_points"] == 12 and np.array_equal(m.data.qpos, np.asarray(snap["qpos"]))
+    assert m.sensed()["ink_points"] == 14 and np.array_equal(m.data.qpos, np.asarray(snap["qpos"]))
     m.close()
     p = MujocoRobot("pour", 0)
     s = p.sensed()
     assert s["water_in_source"] + s["water_in_target"] + s["water_spilled"] == s["water_n"] == 30
     assert s["water_in_target"] == 0
-    assert ScriptedVerifier(p).verify("milestone:poured").verdict == Verdict.NEEDS_WORK
+    vp = ScriptedVerifier(p)
+    assert vp.verify("milestone:poured").verdict == Verdict.NEEDS_WORK
+    # the water the bottle carries is not its support: only the table is
+    c = p.object_contacts("bottle_src")
+    assert c["contents"] and all(g.startswith("water") for g in c["contents"]) and c["other"] == ["table"]
     p.close()

@@ -156,8 +156,14 @@ class ExecutionRecord:
         return out
 
     def summary(self) -> str:
-        """One line for the planner's feedback: "executed" / "rejected: ..." / "failed: ..."."""
-        return "executed" if self.ok else f"{self.status}: {self.reason}"
+        """The outcome in the skills' feedback vocabulary (``skills.base.Feedback.execution``):
+        "ok" (executed), "rejected: <reason>", "tracking_error" (a segment did not reach its
+        planned waypoint) or "failed: <reason>"."""
+        if self.ok:
+            return "ok"
+        if self.status == "failed" and self.stage == "execution" and self.reason.startswith("tracking failure"):
+            return "tracking_error"
+        return f"{self.status}: {self.reason}"
 
 
 # ------------------------------------------------------------------ helpers

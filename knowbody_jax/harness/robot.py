@@ -242,8 +242,14 @@ class MujocoRobot:
 
     # -- privileged task state ----------------------------------------------
     def privileged(self) -> dict:
-        """``Task.privileged_poses``: ground-truth object poses (privileged)."""
-        return self.task.privileged_poses(self.model, self.data)
+        """``Task.privileged_poses`` (ground-truth object poses, privileged)
+        plus the task text ``description`` and, for marker_write, the target
+        ``digit`` (copied from ``reset``'s info)."""
+        out = self.task.privileged_poses(self.model, self.data)
+        out["description"] = self.info.get("description", self.task.description)
+        if "digit" in self.info:
+            out["digit"] = self.info["digit"]
+        return out
 
     def touching_pads(self, body: str) -> tuple[bool, bool]:
         """(left pad touches ``body``, right pad touches ``body``)."""
@@ -260,18 +266,23 @@ class MujocoRobot:
         return None
 
     def object_contacts(self, body: str) -> dict:
-        """Geoms in contact with ``body``: {"pads": [...], "robot": [...], "other": [...]} (names)."""
+        """Geoms in contact with ``body`` (names): "pads" (the finger pads),
+        "robot" (other robot geoms), "contents" (the pour task's water
+        spheres, carried by the bottle) and "other" (supports: the table,
+        containers, other objects)."""
         import mujoco
 
         b = self._body_id(body)
         m, d = self.model, self.data
-        out = {"pads": set(), "robot": set(), "other": set()}
+        out = {"pads": set(), "robot": set(), "contents": set(), "other": set()}
         for c in d.contact[: d.ncon]:
             g1, g2 = int(c.geom1), int(c.geom2)
             for ga, gb in ((g1, g2), (g2, g1)):
                 if m.geom_bodyid[ga] == b and m.geom_bodyid[gb] != b:
                     name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, gb) or f"geom{gb}"
-                    key = "pads" if gb in self._pad_geoms else "robot" if gb in self._robot_geoms else "other"
+                    owner = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.geom_bodyid[gb])) or ""
+                    key = ("pads" if gb in self._pad_geoms else "robot" if gb in self._robot_geoms
+                           else "contents" if owner.startswith("water") else "other")
                     out[key].add(name)
         return {k: sorted(v) for k, v in out.items()}
 

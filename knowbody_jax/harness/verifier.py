@@ -32,7 +32,8 @@ Events
 ``"milestone:<name>"``  ``grasp``; ``lift`` (held and lifted off its
                  support); ``release`` / ``place``; ``contact`` (marker_write:
                  new ink since the previous ink check; other tasks: the robot
-                 touches the object); ``stroke`` / ``ink`` (new ink since the
+                 touches the object; a dot - one new point - is contact);
+                 ``stroke`` / ``ink`` (``min_new_ink`` new points since the
                  previous ink check); ``write`` (the trace reads as the target
                  digit, ``tasks.digit_score``); ``poured`` / ``pour`` (at
                  least the task's success fraction of the water in the
@@ -131,7 +132,8 @@ class ScriptedVerifier:
     after the task's reset (``robot.info["initial_poses"]``) that counts as
     lifted;
     ``grasp_requires_lift``: the ``grasp`` event also requires the lift;
-    ``min_new_ink``: ink points a ``contact`` / ``stroke`` must add (marker);
+    ``min_new_ink``: ink points a ``stroke`` must add (marker; a ``contact``
+    needs one);
     ``reach_m`` / ``off_table_m``: the BLOCKED thresholds; ``between_margin``:
     how far (fraction of the pad gap) the object's centre of mass may project
     outside the pad-to-pad segment and still be "between the pads".
@@ -306,11 +308,11 @@ class ScriptedVerifier:
             return Verification(Verdict.NEEDS_WORK, label, f"held but not lifted: {why}", s)
         return Verification(Verdict.PASS, label, f"the {obj} is held between both pads (not lifted yet: {why})", s)
 
-    def _new_ink(self, label: str) -> Verification:
+    def _new_ink(self, label: str, need: int) -> Verification:
         n = self._ink_count()
         new, self._ink_ref = n - self._ink_ref, n
-        d = {"n_ink_points": n, "new_ink_points": new, "min_new_ink": self.min_new_ink, "privileged": True}
-        ok = new >= self.min_new_ink
+        d = {"n_ink_points": n, "new_ink_points": new, "min_new_ink": need, "privileged": True}
+        ok = new >= need
         return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
                             f"{new} new ink points since the last ink check ({n} in all)", d)
 
@@ -336,7 +338,7 @@ class ScriptedVerifier:
         if name in ("completion", "success", "done"):
             return self._completion(label, obj)
         if task == "marker_write" and name in ("contact", "stroke", "ink", "inked"):
-            return self._new_ink(label)
+            return self._new_ink(label, 1 if name == "contact" else self.min_new_ink)
         if task == "marker_write" and name in ("write", "written", "digit"):
             sensed = self.robot.sensed()
             self._ink_ref = int(sensed["ink_points"])
