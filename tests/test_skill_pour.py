@@ -119,8 +119,9 @@ def episodes(sim):
                 cache[name] = run_episode(m, chain, 0)
             elif name == "known1":  # continual protocol: what episode 0 learned, supplied to episode 1
                 cache[name] = run_episode(m, chain, 1, knowledge=get("plain0")["learned"])
-            elif name == "biased2":  # 3 mm off along the flange's (1, -1, 1) / sqrt 3, no knowledge
-                cache[name] = run_episode(m, chain, 2, offset_fn=biased(0.003 * np.array([1.0, -1.0, 1.0]) / 3 ** 0.5))
+            elif name == "biased2":  # 3 mm off along the flange's (1, -1, 1) / sqrt 3, with episode 0's knowledge
+                cache[name] = run_episode(m, chain, 2, knowledge=get("plain0")["learned"],
+                                          offset_fn=biased(0.003 * np.array([1.0, -1.0, 1.0]) / 3 ** 0.5))
             elif name == "naive0":
                 cache[name] = run_episode(m, chain, 0, offset_fn=zero_offset, max_rounds=30)
         return cache[name]
@@ -175,8 +176,9 @@ def test_naive_flange_as_acting_part_fails(episodes):
     ep = episodes("naive0")
     assert not ep["success"]
     assert isinstance(ep["final"], GiveUp), ep["final"]
+    # the fingertips are ~0.14 m below where the naive planner believes: the descent runs into the table
+    assert ep["log"][0]["execution"] == "tracking_error", ep["log"][0]
     assert not any(r["held"] for r in ep["log"])  # never got hold of the bottle
-    assert any(r["execution"] != "ok" for r in ep["log"])
 
 
 def test_tilt_steps_keep_the_spout_at_the_pour_point():

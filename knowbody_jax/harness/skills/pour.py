@@ -1,42 +1,52 @@
 """Pouring skill: pour the water spheres from the source bottle into the target.
 
 The scripted planner's task half for ``sim.tasks.Pour`` (task (d) of the
-paper's real-robot evaluation). A state machine over rounds:
+paper's real-robot evaluation, round limit 100). A state machine, one
+``Round`` per planner decision:
 
-1. ``approach``: above the source bottle at a grasp yaw that closes the
-   fingers across two opposite walls, then down until the pads straddle the
-   walls a few millimetres below the rim.
+1. ``approach`` (1 round): above the source bottle, fingers closing across
+   two opposite walls (hand yaw = the bottle's wall yaw nearest the ready
+   pose's), then down until the pads straddle the walls just below the rim.
 2. ``grasp`` (milestone "grasp"): close the gripper.
-3. ``lift`` (milestone "lift"): straight up. From the bottle pose seen
-   while it is held, the skill keeps the bottle's pose in the *command
-   frame* (flange orientation, commanded acting-part position), so later
-   targets put the bottle's spout where it must be whatever constant error
-   the acting-part offset has.
-4. ``transport``: turn the bottle so that its pour direction (a wall normal)
-   points from the source toward the target, carry it above the target, tilt
-   to the start tilt and lower until the spout is at the pour point (a few
-   centimetres above the target's mouth, ``pour.spout_offset_m`` behind the
-   mouth's centre).
-5. ``tilt``: tilt about the fingers' closing axis with the spout held at the
-   pour point (a Step keeps the acting part's position only when the pivot
-   is the acting part; here each Step's position is recomputed from the
-   tilt so that the spout stays put), each stage followed by a hold while
-   the water runs. Without knowledge: stages of ``probe_step_rad`` from
-   ``probe_start_rad``, each one round, the water counts read in the next
-   round's feedback; the first tilt at which the source loses water is
-   ``pour.tilt_rad`` (flow onset) and the one at which the source is empty
-   is ``pour.empty_tilt_rad``. With both known: one round to the onset and
-   one round through the known range, in the same stages.
-6. ``check`` (observe round, milestone "poured").
-7. ``untilt``, ``place`` (back where the bottle stood), ``release``
-   (milestone "release"), ``retreat``, then ``Done``.
+3. ``lift`` (milestone "lift"): straight up. From the bottle pose seen while
+   it is held, the skill keeps the bottle's pose in the *command frame*
+   (commanded flange orientation, commanded acting-part position) and
+   refreshes it every round; every later target is computed through it, so
+   a constant error of the acting-part offset (or a slip in the grasp) is
+   absorbed.
+4. ``transport`` (1 round): carry the bottle over the target while tilting
+   it to the start tilt (no flow there), then lower it until the spout - the
+   rim edge of the wall facing the pour direction - is at the pour point:
+   ``spout_above_mouth_m`` above the target's rim, ``pour.spout_offset_m``
+   (knowledge, else the config's) behind the mouth's centre.
+5. ``tilt``: the bottle turns about the horizontal axis in the pads' plane,
+   its mouth toward one finger (``_pour_direction``), with the spout held at
+   the pour point: a tilt about the grasp point would be a Step with the same
+   position and a new orientation; here every Step's position is recomputed
+   from its orientation so that the spout stays put. Each stage ends with a
+   still Step while the water runs. Without knowledge, probing: stages of
+   ``probe_step_rad`` from ``probe_start_rad``, one round each, the water
+   counts read from the next round's sensed state; the first tilt after
+   which the source has lost water is ``pour.tilt_rad`` (flow onset), the
+   one after which it is empty ``pour.empty_tilt_rad`` (both returned by
+   ``learned()``). With both known: one round from just below the onset
+   through the known range plus ``tilt_margin_rad``; if the source is not
+   empty then, probing resumes and revises ``pour.empty_tilt_rad``.
+   A tilt the arm cannot execute ends the tilting at the largest executed.
+6. ``check``: an observe round (milestone "poured").
+7. ``untilt`` (spout up, bottle upright over a free spot beside the target),
+   ``place`` (lower), ``release`` (milestone "release"), ``retreat``, then
+   ``Done`` if at least half of the water is in the target, else ``GiveUp``.
+
+A grasp not confirmed (execution failure, verifier not PASS, or ``held``
+false after the grasp or the lift) is retried - open, back off, approach
+again - up to ``max_grasp_tries`` times, then ``GiveUp``.
 
 Reads only ``feedback.privileged`` (``Task.privileged_poses``: bottle poses
-and sizes), ``feedback.execution``, ``feedback.verdict`` and
-``feedback.sensed`` with keys ``SENSED_KEYS``. Milestones: ``MILESTONES``.
-A grasp that the verifier does not pass is retried (re-open, re-approach)
-up to ``max_grasp_tries`` times; a motion that fails to execute twice in the
-same phase ends in ``GiveUp``.
+and sizes), ``feedback.execution``, ``feedback.verdict``, ``feedback.sensed``
+(keys ``SENSED_KEYS``) and, for the very first move, ``feedback.tip_p_base``.
+Milestones: ``MILESTONES``. Knowledge: ``KNOWLEDGE_KEYS`` (plus
+``pour.spout_offset_m``, accepted, never probed).
 
 Frames: base frame (= world), metres, radians, quaternions wxyz.
 """
@@ -91,7 +101,6 @@ class PourConfig:
     place_clearance_m: float = 0.004  # bottle base above the table at release
     max_segment_m: float = 0.3  # split longer straight moves (contract limit 0.35 m)
     max_grasp_tries: int = 3
-    max_exec_failures: int = 2
     fast_speed_m_s: float = 0.25  # free-space moves
     slow_speed_m_s: float = 0.08  # moves with the water in the bottle near the target
     lift_speed_m_s: float = 0.15
@@ -156,7 +165,6 @@ class PourSkill:
         self._learned: dict[str, float] = {}
         self.phase = "approach"
         self.grasp_tries = 0
-        self.exec_failures = 0
         self.rounds = 0
         self.tilt = 0.0  # executed tilt of the bottle (rad)
         self.flow_seen = False
@@ -176,8 +184,6 @@ class PourSkill:
         self._known_done = False
         self._fallback = False
         self.prev_ok = True
-        objs = dict(privileged or {}).get("objects", {})
-        self.home_p = np.array(objs["bottle_src"]["p"], float) if "bottle_src" in objs else None
 
     def learned(self) -> dict[str, float]:
         """Parameters found by probing in this episode (flow-onset tilt
@@ -286,14 +292,6 @@ class PourSkill:
             self.last_p, self.last_R = self._start_p, self._start_R
         return False
 
-    def _fail(self, fb: Feedback) -> bool:
-        """True when the previous motion did not execute (counts failures)."""
-        ex = fb.execution
-        if ex is None or ex == "ok":
-            return False
-        self.exec_failures += 1
-        return True
-
     # ------------------------------------------------------------ machine
     def _next(self, fb: Feedback) -> Union[Round, Done, GiveUp]:
         objs = self._objs(fb)
@@ -301,12 +299,7 @@ class PourSkill:
             return GiveUp("no bottle poses in the privileged state", "the pour skill needs both bottles' poses")
         if self.n_water is None and "water" in objs:
             self.n_water = int(objs["water"]["n"])
-        if self.home_p is None:
-            self.home_p = np.array(objs["bottle_src"]["p"], float)
-        self.prev_ok = True
-        if self._last_kind == "motion":
-            self.prev_ok = self._commit(fb, objs)
-            self.exec_failures += 0 if self.prev_ok else 1
+        self.prev_ok = self._commit(fb, objs) if self._last_kind == "motion" else True
         if self.last_p is not None:
             self._start_p, self._start_R = self.last_p.copy(), self.last_R.copy()
         return getattr(self, f"_phase_{self.phase}")(fb, objs)
@@ -328,7 +321,7 @@ class PourSkill:
         steps = self._segments("approach", start, above, R, speed=c.fast_speed_m_s,
                                effect="gripper open above the source bottle")
         steps[0] = dataclasses.replace(steps[0], gripper_opening_m=_OPEN)
-        steps.append(self._step("descend", grasp, R, speed=c.slow_speed_m_s,
+        steps.append(self._step("descend", grasp, R, speed=c.lift_speed_m_s,
                                 effect="pads straddle two opposite walls below the rim"))
         self.grasp_p, self.grasp_R = grasp, R
         self.phase = "grasp"
@@ -502,11 +495,11 @@ class PourSkill:
         P = self.pour_plan["P"]
         R_t = self._R_tilt(self.tilt)
         high = P + np.array([0.0, 0.0, c.travel_height_m])
-        steps = [self._step("untilt", self._cmd_for_spout(R_t, high), R_t, speed=c.slow_speed_m_s,
+        steps = [self._step("untilt", self._cmd_for_spout(R_t, high), R_t, speed=c.lift_speed_m_s,
                             effect="spout raised above the target's rim")]
         R0 = self.pour_plan["R0"]
         steps.append(self._step("untilt", self._cmd_for_bottle(R0, self._place_spot(objs) + np.array(
-            [0.0, 0.0, c.lift_m])), R0, speed=c.slow_speed_m_s, effect="bottle upright above a free spot"))
+            [0.0, 0.0, c.lift_m])), R0, speed=c.fast_speed_m_s, effect="bottle upright above a free spot"))
         self._plan.append((0.0, self.last_p.copy(), self.last_R.copy()))
         self.phase = "place"
         return Round("motion", tuple(steps), rationale="turn the bottle upright away from the target",
@@ -525,7 +518,7 @@ class PourSkill:
         self._update_hold(objs)
         R = self.last_R
         down = self._cmd_for_bottle(R, self._place_spot(objs) + np.array([0.0, 0.0, c.place_clearance_m]))
-        steps = [self._step("place", down, R, speed=c.slow_speed_m_s, effect="bottle base just above the table")]
+        steps = [self._step("place", down, R, speed=c.lift_speed_m_s, effect="bottle base just above the table")]
         self.phase = "release"
         return Round("motion", tuple(steps), rationale="lower the bottle onto the free spot",
                      expected_observation="bottle upright on the table")
@@ -549,6 +542,8 @@ class PourSkill:
     def _phase_done(self, fb, objs):
         n = self.n_water or 0
         tgt = self._sensed(fb, "water_in_target", (getattr(self, "pour_result", None) or {}).get("in_target"))
+        spilled = self._sensed(fb, "water_spilled", None)
         if tgt is not None and n and tgt < 0.5 * n:
-            return GiveUp(f"only {tgt}/{n} of the water reached the target", "the spilled water cannot be recovered")
-        return Done(f"poured: {tgt}/{n} of the water in the target; bottle put back")
+            return GiveUp(f"only {tgt}/{n} of the water reached the target ({spilled} spilled)",
+                          "the spilled water cannot be recovered")
+        return Done(f"poured: {tgt}/{n} of the water in the target, {spilled} spilled; bottle put back")
