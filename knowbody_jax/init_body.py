@@ -159,7 +159,7 @@ def _jsonable(d: dict) -> dict:
     """Telemetry dict -> JSON-able content (arrays as lists, images dropped)."""
     out = {}
     for k, v in d.items():
-        if k in ("rgb", "depth"):
+        if k in ("rgb", "depth", "views"):
             continue
         if isinstance(v, np.ndarray):
             out[k] = v.tolist()

@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-images", action="store_true", help="do not attach images to the planner context")
     p.add_argument("--no-strips", action="store_true", help="do not write the per-trial image strips")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    from knowbody_jax.studies._common import add_cache_dir
+
+    add_cache_dir(p)
     return p
 
 
@@ -210,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     from knowbody_jax.init_body import InitConfig, initialize_body
     from knowbody_jax.store import Store
 
+    from knowbody_jax.studies._common import setup_cache
+
+    setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
     console = Console(stderr=True, quiet=args.quiet)
     store_dir = args.store or (args.out / "store")
     if store_dir.exists() and not args.resume:

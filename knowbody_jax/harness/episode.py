@@ -118,6 +118,22 @@ def _milestone(decision: MotionDecision) -> str | None:
     return None
 
 
+def _record_observation(E, episode_id: str, obs: dict, oid: str, *, label: str):
+    """One ``observation`` record: telemetry as content (what the queries
+    read), the wrist RGB + depth and every other view's RGB as blobs."""
+    from knowbody_jax.init_body import observation_content
+
+    views = obs.get("views") or {}
+    tel = {k: v for k, v in obs.items() if k != "views"}
+    images = {f"{c}_rgb": v for c, v in views.items() if c != "wrist"}
+    arrays = {}
+    if obs.get("rgb") is not None:
+        images["wrist_rgb"] = obs["rgb"]
+        arrays["wrist_depth"] = np.asarray(obs["depth"], np.float32)
+    return E.append("observation", observation_content(tel, label=label) | {"views": sorted(views)},
+                    episode_id=episode_id, observation_id=oid, images=images or None, arrays=arrays or None)
+
+
 def _sim_snapshot(robot) -> dict | None:
     snap = getattr(robot, "snapshot", None)
     return snap() if callable(snap) else None
@@ -142,7 +158,6 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     content when continuing a killed process.
     """
     from knowbody_jax.harness.executor import Executor
-    from knowbody_jax.init_body import record_observation
     from knowbody_jax.queries import QueryContext
     from knowbody_jax.store.state import WorkingState
 
@@ -190,7 +205,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         # 1. observe
         obs = robot.observe(cameras=cameras)
         oid = f"{episode_id}.o{t:03d}"
-        rec = record_observation(E, episode_id, obs, oid, label=f"round {res.rounds}")
+        rec = _record_observation(E, episode_id, obs, oid, label=f"round {res.rounds}")
         budget.charge(Resource.INTERACTION)
         t += 1
         # 2. compile
