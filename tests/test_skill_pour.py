@@ -221,3 +221,67 @@ def test_missing_poses_give_up():
     skill.reset({"objects": {}}, {})
     out = skill.next_round(Feedback(privileged={"objects": {}}))
     assert isinstance(out, GiveUp) and "bottle" in out.blocker
+
+
+# ------------------------------------------------ the decision logic, no physics
+def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, max_rounds=60):
+    """Drive the skill with synthetic feedback: a motion executes up to its
+    first step that tilts past ``reach_deg`` ("ik_unreachable" there); the
+    source holds 30 spheres below ``onset_deg``, ``mid`` up to ``empty_deg``
+    and none beyond (the rest land in the target). The bottle pose stays
+    fixed (any pose serves as the held pose)."""
+    from knowbody_jax.harness.skills.base import quat_to_mat
+
+    objs = {"bottle_src": {"p": [0.45, -0.15, 0.0], "yaw": 0.0, "R": np.eye(3).tolist(),
+                           "outer_half_size": [0.032, 0.032, 0.055]},
+            "bottle_dst": {"p": [0.5, 0.15, 0.0], "inner": {"p": [0.5, 0.15, 0.048], "half_size": [0.035, 0.035, 0.042]}},
+            "water": {"n": 30}}
+    skill = PourSkill()
+    skill.reset({"objects": objs}, knowledge or {})
+    tilt, fb, kinds = 0.0, Feedback(privileged={"objects": objs}), []
+    for _ in range(max_rounds):
+        out = skill.next_round(fb)
+        if not isinstance(out, Round):
+            return skill, out, kinds
+        kinds.append(out.kind)
+        ex = "ok"
+        if out.kind == "motion" and skill.pour_plan is not None and skill.phase in ("tilt", "untilt"):
+            R0 = skill.pour_plan["R0"]
+            tilts = [math.degrees(math.atan2(np.linalg.norm(np.cross((quat_to_mat(s.quaternion_wxyz) @ R0.T)[:, 2],
+                                                                    [0, 0, 1.0])),
+                                             (quat_to_mat(s.quaternion_wxyz) @ R0.T)[2, 2])) for s in out.steps]
+            n_ok = next((k for k, t in enumerate(tilts) if t > reach_deg + 1e-6), len(tilts))
+            ex = "ok" if n_ok == len(tilts) else "ik_unreachable"
+            tilt = tilts[n_ok - 1] if n_ok else tilt
+        src = 30 if tilt < onset_deg - 1e-6 else (mid if tilt < empty_deg - 1e-6 else 0)
+        verdict = {"grasp": "PASS", "lift": "PASS", "release": "PASS",
+                   "poured": "PASS" if 30 - src >= 15 else "NEEDS_WORK"}.get(out.milestone)
+        fb = Feedback(privileged={"objects": objs}, execution=ex if out.kind == "motion" else None, verdict=verdict,
+                      sensed={"held": True, "water_in_source": src, "water_in_target": 30 - src, "water_spilled": 0})
+    raise AssertionError("no Done/GiveUp within the round budget")
+
+
+def test_probing_finds_the_first_tilt_with_flow_and_knowledge_skips_it():
+    skill, out, kinds = _fake_world(onset_deg=75.0, empty_deg=95.0)
+    assert isinstance(out, Done), out
+    lr = skill.learned()
+    # probe stages 50, 60, 70, 80, 90, 100 deg: flow first seen after 80, empty after 100
+    assert math.degrees(lr["pour.tilt_rad"]) == pytest.approx(80.0)
+    assert math.degrees(lr["pour.empty_tilt_rad"]) == pytest.approx(100.0)
+    assert kinds.count("observe") == 1
+    skill_k, out_k, kinds_k = _fake_world(75.0, 95.0, knowledge=lr)
+    assert isinstance(out_k, Done) and skill_k.learned() == {}
+    assert len(kinds_k) <= len(kinds) - 4, (len(kinds_k), len(kinds))
+
+
+def test_wrong_knowledge_is_revised_and_reach_limits_the_tilt():
+    # the known range ends too early: probing resumes and revises the emptying tilt
+    wrong = {"pour.tilt_rad": math.radians(70.0), "pour.empty_tilt_rad": math.radians(75.0)}
+    skill, out, _ = _fake_world(75.0, 105.0, knowledge=wrong)
+    assert isinstance(out, Done), out
+    assert set(skill.learned()) == {"pour.empty_tilt_rad"}
+    assert math.degrees(skill.learned()["pour.empty_tilt_rad"]) >= 105.0 - 1e-6
+    # the arm cannot tilt past 85 deg and only a third runs out before 95: pour what runs, then give up
+    skill, out, _ = _fake_world(60.0, 95.0, reach_deg=85.0, mid=20)
+    assert isinstance(out, GiveUp) and "10/30" in out.blocker, out
+    assert skill.reach_rad == pytest.approx(math.radians(80.0))  # the last stage that executed
