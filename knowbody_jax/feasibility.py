@@ -332,9 +332,11 @@ def _rodrigues(a, c, s):
     ])
 
 
-def _frames(arm: Arm, q):
-    """World poses of all frames, (nf, 3, 3) and (nf, 3), plus the world joint
-    axes z (nj, 3) and anchors o (nj, 3)."""
+def _frame_lists(arm: Arm, q):
+    """World poses of all frames as lists of (3, 3) and (3,) arrays (frame 0
+    = world), plus lists of the world joint axes z and anchors o (nj of
+    each, (3,)). Lists, not stacks: every intermediate stays a small buffer
+    (see ``_check_one_sequential``)."""
     dt = q.dtype
     Rs, ps, zs, os_ = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dt)], [], []
     cq, sq = jnp.cos(q), jnp.sin(q)
@@ -348,12 +350,19 @@ def _frames(arm: Arm, q):
         ps.append(o - _mv(Rs[-1], arm.anchor[f]))
         zs.append(_mv(R_pre, arm.axis[f]))
         os_.append(o)
+    return Rs, ps, zs, os_
+
+
+def _frames(arm: Arm, q):
+    """World poses of all frames, (nf, 3, 3) and (nf, 3), plus the world joint
+    axes z (nj, 3) and anchors o (nj, 3)."""
+    Rs, ps, zs, os_ = _frame_lists(arm, q)
     return jnp.stack(Rs), jnp.stack(ps), zs, os_
 
 
 def arm_tip(arm: Arm, q):
     """Tip pose (R (3,3), p (3,)) from the arm frames."""
-    Rs, ps, _, _ = _frames(arm, q)
+    Rs, ps, _, _ = _frame_lists(arm, q)
     return _mm(Rs[arm.tip_frame], arm.R_tip), ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
 
 
@@ -361,7 +370,7 @@ def arm_tip_jacobian(arm: Arm, q):
     """Tip pose and geometric Jacobian (6, nq), rows linear then angular, world
     frame (the ``kinematics.site_jacobian`` convention, composed with the
     attachment: column = [z x (p_tip - o); z])."""
-    Rs, ps, zs, os_ = _frames(arm, q)
+    Rs, ps, zs, os_ = _frame_lists(arm, q)
     R = _mm(Rs[arm.tip_frame], arm.R_tip)
     p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
     zero = jnp.zeros(6, q.dtype)
@@ -374,10 +383,17 @@ def arm_tip_jacobian(arm: Arm, q):
 
 def _segment_distances(P0, P1, Q0, Q1):
     """Distances between segments [P0, P1] and [Q0, Q1], given component-major
-    as (3, n) arrays (vectorised along the n pairs): the clamped
+    as (3, n) arrays or as lists of 3 (n,) rows (vectorised along the n
+    pairs): the clamped
     closest-point parameters of ``kinematics.segment_distance`` (Ericson 5.1.9),
     with one reciprocal per denominator."""
-    d1, d2, r = P1 - P0, Q1 - Q0, P0 - Q0
+    if isinstance(P0, (list, tuple)):  # rows: lists of 3 (n,) arrays
+        sub = lambda u, v: [u[k] - v[k] for k in range(3)]  # noqa: E731
+        axpy = lambda u, d, x: [u[k] + d[k] * x for k in range(3)]  # noqa: E731
+    else:
+        sub = lambda u, v: u - v  # noqa: E731
+        axpy = lambda u, d, x: u + d * x[None, :]  # noqa: E731
+    d1, d2, r = sub(P1, P0), sub(Q1, Q0), sub(P0, Q0)
     dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
     a, e, b, c, f = dot(d1, d1), dot(d2, d2), dot(d1, d2), dot(d1, r), dot(d2, r)
     tiny = 1e-12
@@ -389,7 +405,7 @@ def _segment_distances(P0, P1, Q0, Q1):
     s = jnp.where(t < 0, jnp.clip(-c * inv_a, 0.0, 1.0), s)
     s = jnp.where(t > 1, jnp.clip((b - c) * inv_a, 0.0, 1.0), s)
     t = jnp.clip(t, 0.0, 1.0)
-    dv = (P0 + d1 * s[None, :]) - (Q0 + d2 * t[None, :])
+    dv = sub(axpy(P0, d1, s), axpy(Q0, d2, t))
     return jnp.sqrt(jnp.maximum(dot(dv, dv), 0.0))
 
 
@@ -412,6 +428,39 @@ def _tip_and_distance(arm: Arm, q):
     R = _mm(Rs[arm.tip_frame], arm.R_tip)
     p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
     return R, p, jnp.min(arm_collision_distances(arm, q, Rs, ps))
+
+
+def _collision_distances_small(arm: Arm, Rs, ps):
+    """``arm_collision_distances`` from frame lists (``_frame_lists``) with
+    every intermediate one coordinate row: capsule endpoints as 3 rows of
+    (nc,), pairs as rows of (npairs,), never an (npairs, 3) block. Same
+    arithmetic per pair (``_segment_distances``)."""
+    w0, w1 = [], []
+    for c, f in enumerate(arm.cap_frame):
+        w0.append(ps[f] + _mv(Rs[f], arm.cap_c0[c]))
+        w1.append(ps[f] + _mv(Rs[f], arm.cap_c1[c]))
+    i = np.asarray(arm.pair_i, dtype=np.int32)
+    j = np.asarray(arm.pair_j, dtype=np.int32)
+    rows = lambda w, idx: [jnp.stack([x[k] for x in w])[idx] for k in range(3)]  # noqa: E731
+    d = _segment_distances(rows(w0, i), rows(w1, i), rows(w0, j), rows(w1, j))
+    return d - arm.cap_radius[i] - arm.cap_radius[j]
+
+
+def _sample_checks_small(arm: Arm, q, R_t, p_t, lo, hi, cfg):
+    """``_sample_checks`` through ``_collision_distances_small``."""
+    eps = _bound_eps(q.dtype)
+    Rs, ps, _, _ = _frame_lists(arm, q)
+    R = _mm(Rs[arm.tip_frame], arm.R_tip)
+    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
+    dist = jnp.min(_collision_distances_small(arm, Rs, ps))
+    pe, re = _residual(R_t, p_t, R, p)
+    conv = (pe <= cfg.tol_pos) & (re <= cfg.tol_rot)
+    at_bound = jnp.any((q >= hi - 10 * eps) | (q <= lo + 10 * eps))
+    in_lim = jnp.all((q >= lo - 10 * eps) & (q <= hi + 10 * eps))
+    wlo = jnp.asarray(cfg.workspace_lo, q.dtype)
+    whi = jnp.asarray(cfg.workspace_hi, q.dtype)
+    in_ws = jnp.all((p >= wlo) & (p <= whi))
+    return conv, at_bound, in_lim, in_ws, dist, pe, re
 
 
 def _pose_error(R_t, p_t, R, p):
@@ -586,15 +635,12 @@ def _quat_angle(qa, qb):
     return 2.0 * jnp.arctan2(geo.safe_norm(d[1:]), jnp.abs(d[0]))
 
 
-def _path_samples(p_start, quat_start, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
-    """Sample targets of one path.
-
-    Segment w runs from the last valid waypoint before w (or the start) to
-    waypoint w; it needs n_w = ceil(max(dist / max_translation, angle /
-    max_rotation)) samples (>= 1; 0 for a masked waypoint), at t = (s+1)/n_w.
-    Returns p (W*S, 3), quat (W*S, 4), valid (W*S,), n (W,).
-    """
-    W, S = p_wp.shape[0], cfg.max_samples
+def _segments(p_start, quat_start, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """Segment starts and sample counts of one path: segment w runs from the
+    last valid waypoint before w (or the start) to waypoint w and needs n_w =
+    ceil(max(dist / max_translation, angle / max_rotation)) samples (>= 1; 0
+    for a masked waypoint). Returns p_a (W, 3), quat_a (W, 4), n (W,)."""
+    W = p_wp.shape[0]
     idx = jnp.arange(W)
     last = jax.lax.cummax(jnp.where(mask, idx, -1))
     prev = jnp.concatenate([jnp.full((1,), -1, last.dtype), last[:-1]])
@@ -607,7 +653,14 @@ def _path_samples(p_start, quat_start, p_wp, quat_wp, mask, cfg: FeasibilityConf
     need = jnp.maximum(dist / cfg.max_translation, ang / cfg.max_rotation)
     # a few ulps of slack so that an exact multiple is not rounded up
     n = jnp.maximum(jnp.ceil(need * (1.0 - 1e-6)), 1.0)
-    n = jnp.where(mask, n, jnp.zeros_like(n))
+    return p_a, q_a, jnp.where(mask, n, jnp.zeros_like(n))
+
+
+def _path_samples(p_start, quat_start, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """Sample targets of one path (segments by ``_segments``), at t = (s+1)/n_w.
+    Returns p (W*S, 3), quat (W*S, 4), valid (W*S,), n (W,)."""
+    W, S = p_wp.shape[0], cfg.max_samples
+    p_a, q_a, n = _segments(p_start, quat_start, p_wp, quat_wp, mask, cfg)
     n_cap = jnp.minimum(n, float(S))
     s = jnp.arange(S, dtype=p_wp.dtype)
     t = jnp.clip((s[None, :] + 1.0) / jnp.maximum(n_cap, 1.0)[:, None], 0.0, 1.0)  # (W, S)
@@ -616,6 +669,14 @@ def _path_samples(p_start, quat_start, p_wp, quat_wp, mask, cfg: FeasibilityConf
     slerp_w = jax.vmap(jax.vmap(geo.slerp, in_axes=(None, None, 0)), in_axes=(0, 0, 0))
     qs = slerp_w(q_a, quat_wp, t)
     return p.reshape(W * S, 3), qs.reshape(W * S, 4), valid.reshape(W * S), n
+
+
+def _sample_target(p_a, q_a, p_wp, quat_wp, n_cap, w, s):
+    """Target (R (3, 3), p (3,)) of sample s of segment w: the arithmetic of
+    ``_path_samples`` for one sample (so both give the same targets)."""
+    t = jnp.clip((s.astype(p_wp.dtype) + 1.0) / jnp.maximum(n_cap[w], 1.0), 0.0, 1.0)
+    p = p_a[w] + t * (p_wp[w] - p_a[w])
+    return geo.quat_to_mat(geo.slerp(q_a[w], quat_wp[w], t)), p
 
 
 # ------------------------------------------------------------------ the core
@@ -669,16 +730,15 @@ def _attachment_ok(R_ft, p_ft):
     return fin, fin & orth & (jnp.linalg.det(R_s) > 0)
 
 
-def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
-    """Validity and the sequential solve of one path; returns what the cold
-    solves and ``_finish_one`` need (arm built by the caller from the
-    sanitised attachment; att_fin / att_ok flag the raw one)."""
-    dt = arm.R_loc.dtype
-    nq, W, S = arm.nq, p_wp.shape[0], cfg.max_samples
+def _path_inputs(arm: Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """Input validity of one path (no exceptions: codes) and the sanitised
+    inputs, so that invalid paths never poison the arithmetic. Returns a dict:
+    lo, hi (nq,) margin limits, q0_s (nq,), safe_mask (W,), p_wp_s (W, 3),
+    quat_wp_s (W, 4), p0 (3,), quat0 (4,) start tip pose, p_a, quat_a, n_seg
+    (``_segments``), reason_invalid, invalid, bad_w."""
+    W, S = p_wp.shape[0], cfg.max_samples
     m = cfg.joint_limit_margin
     lo, hi = arm.q_min + m, arm.q_max - m
-
-    # ---- input validity (no exceptions: codes)
     fin_wp = jnp.all(jnp.isfinite(p_wp), axis=-1) & jnp.all(jnp.isfinite(quat_wp), axis=-1)
     qn = geo.safe_norm(jnp.where(jnp.isfinite(quat_wp), quat_wp, jnp.zeros_like(quat_wp)))
     unit_wp = jnp.abs(qn - 1.0) <= cfg.quat_tol
@@ -687,7 +747,6 @@ def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, ma
     fin_q0 = jnp.all(jnp.isfinite(q0))
     q0_in = jnp.all((q0 >= arm.q_min - 1e-4) & (q0 <= arm.q_max + 1e-4))
 
-    # sanitised inputs so that invalid paths never poison the arithmetic
     safe_mask = mask & fin_wp & unit_wp
     p_wp_s = jnp.where(fin_wp[:, None], p_wp, jnp.zeros_like(p_wp))
     quat_id = jnp.zeros_like(quat_wp).at[:, 0].set(1.0)
@@ -696,9 +755,8 @@ def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, ma
 
     R0, p0 = arm_tip(arm, q0_s)
     quat0 = geo.mat_to_quat(R0)
-    p_s, quat_s, valid, n_seg = _path_samples(p0, quat0, p_wp_s, quat_wp_s, safe_mask, cfg)
+    p_a, quat_a, n_seg = _segments(p0, quat0, p_wp_s, quat_wp_s, safe_mask, cfg)
     too_many = safe_mask & (n_seg > S)
-    R_s = jax.vmap(geo.quat_to_mat)(quat_s)
 
     widx = jnp.arange(W, dtype=jnp.int32)
     first_w = lambda b: jnp.min(jnp.where(b, widx, jnp.int32(W)))  # noqa: E731
@@ -715,33 +773,57 @@ def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, ma
     ]
     for cond, code in reversed(conds):
         reason_invalid = jnp.where(cond, jnp.int32(code), reason_invalid)
-    invalid = reason_invalid != 0
     bad_w = jnp.where(
         (reason_invalid == Reason.NONFINITE_INPUT) & jnp.any(bad_fin_wp), first_w(bad_fin_wp),
         jnp.where(reason_invalid == Reason.NON_UNIT_QUATERNION, first_w(bad_unit_wp),
                   jnp.where(reason_invalid == Reason.TOO_MANY_SAMPLES, first_w(too_many), jnp.int32(W))))
-    bad_w = jnp.where(bad_w < W, bad_w, jnp.int32(-1))
+    return dict(lo=lo, hi=hi, q0_s=q0_s, safe_mask=safe_mask, p_wp_s=p_wp_s, quat_wp_s=quat_wp_s, p0=p0,
+                quat0=quat0, p_a=p_a, quat_a=quat_a, n_seg=n_seg, reason_invalid=reason_invalid,
+                invalid=reason_invalid != 0, bad_w=jnp.where(bad_w < W, bad_w, jnp.int32(-1)))
+
+
+def _sample_code(arm: Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, small: bool = False):
+    """Solve one path sample from the previous sample's joints q and check
+    it: (q_new, Stage code, pos_err, rot_err, min capsule distance, |dq|).
+    ``small``: checks through ``_sample_checks_small``."""
+    qn_ = _lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
+    checks = _sample_checks_small if small else _sample_checks
+    conv, at_bound, in_lim, in_ws, dist, pe, re = checks(arm, qn_, R_t, p_t, lo, hi, cfg)
+    dq = jnp.max(jnp.abs(qn_ - q_prev))
+    code = jnp.where(
+        ~conv,
+        jnp.where(at_bound, jnp.int32(Stage.JOINT_LIMIT), jnp.int32(Stage.IK)),
+        jnp.where(~in_lim, jnp.int32(Stage.JOINT_LIMIT),
+        jnp.where(~in_ws, jnp.int32(Stage.WORKSPACE),
+        jnp.where(dist < cfg.collision_margin, jnp.int32(Stage.SELF_COLLISION),
+        jnp.where(dq > cfg.max_joint_step, jnp.int32(Stage.DISCONTINUITY), jnp.int32(Stage.NONE))))))
+    return qn_, code, pe, re, dist, dq
+
+
+def _unroll(cfg: FeasibilityConfig) -> bool:
+    u = cfg.unroll_path_iterations
+    return jax.default_backend() != "cpu" if u is None else bool(u)
+
+
+def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """Validity and the sequential solve of one path; returns what the cold
+    solves and ``_finish_one`` need (arm built by the caller from the
+    sanitised attachment; att_fin / att_ok flag the raw one)."""
+    W, S = p_wp.shape[0], cfg.max_samples
+    d = _path_inputs(arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg)
+    lo, hi, q0_s, safe_mask = d["lo"], d["hi"], d["q0_s"], d["safe_mask"]
+    p_s, quat_s, valid, n_seg = _path_samples(d["p0"], d["quat0"], d["p_wp_s"], d["quat_wp_s"], safe_mask, cfg)
+    R_s = jax.vmap(geo.quat_to_mat)(quat_s)
+    invalid, reason_invalid, bad_w = d["invalid"], d["reason_invalid"], d["bad_w"]
 
     # ---- sequential path solve (scan over W*S samples)
     q_start = jnp.clip(q0_s, lo, hi)
-
-    unroll = cfg.unroll_path_iterations
-    if unroll is None:
-        unroll = jax.default_backend() != "cpu"
+    unroll = _unroll(cfg)
 
     def step(carry, x):
         q, q_prev = carry
         R_t, p_t, v = x
-        qn_ = _lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
-        conv, at_bound, in_lim, in_ws, dist, pe, re = _sample_checks(arm, qn_, R_t, p_t, lo, hi, cfg)
-        dq = jnp.max(jnp.abs(qn_ - q_prev))
-        code = jnp.where(
-            ~conv,
-            jnp.where(at_bound, jnp.int32(Stage.JOINT_LIMIT), jnp.int32(Stage.IK)),
-            jnp.where(~in_lim, jnp.int32(Stage.JOINT_LIMIT),
-            jnp.where(~in_ws, jnp.int32(Stage.WORKSPACE),
-            jnp.where(dist < cfg.collision_margin, jnp.int32(Stage.SELF_COLLISION),
-            jnp.where(dq > cfg.max_joint_step, jnp.int32(Stage.DISCONTINUITY), jnp.int32(Stage.NONE))))))
+        qn_, code, pe, re, dist, dq = _sample_code(arm, q, q_prev, R_t, p_t, lo, hi, cfg, unroll)
         code = jnp.where(v, code, jnp.int32(Stage.NONE))
         q_keep = jnp.where(v, qn_, q)
         return (q_keep, jnp.where(v, qn_, q_prev)), (qn_, code, pe, re, dist, dq)
@@ -854,6 +936,172 @@ def _check_batch(arm: Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg:
     return jax.vmap(_finish_one, in_axes=(0, 0, 0, 0, 0, None))(inter, ok_c, q_c, pe_c, re_c, cfg)
 
 
+def _seed(q0, lo, hi, k, n_seeds: int):
+    """Seed k (int32 scalar) of ``_seeds`` (same arithmetic) without building
+    the (n_seeds, nq) table: the Halton table is held as one (n_seeds - 1,)
+    constant per joint, so no buffer exceeds a few hundred bytes."""
+    nq = q0.shape[0]
+    if n_seeds == 1:
+        return jnp.clip(q0, lo, hi)
+    h = halton(n_seeds - 1, nq)
+    kk = jnp.clip(k - 1, 0, n_seeds - 2)
+    row = jnp.stack([jnp.asarray(h[:, d], q0.dtype)[kk] for d in range(nq)])
+    return jnp.where(k == 0, jnp.clip(q0, lo, hi), lo + row * (hi - lo))
+
+
+def cold_solve_seeded(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+    """``cold_solve`` for one target with the seeds tried one at a time, q0
+    first, stopping at the first valid one: the Halton restarts run only when
+    q0 (and the restarts before them) fail. Same ``valid`` verdict as
+    ``cold_solve`` (valid iff some seed is valid); the solution returned is
+    the first valid seed's, or, when none is valid, the smallest-score seed's
+    as in ``cold_solve``. Sequential and unbatched: for one latency-bound
+    query (``_check_one_sequential``); batches use ``cold_solve``."""
+    m = cfg.joint_limit_margin
+    lo, hi = arm.q_min + m, arm.q_max - m
+    dt = q0.dtype
+
+    def cond(c):
+        return (c["k"] < cfg.n_seeds) & ~c["ok"]
+
+    def body(c):
+        k = c["k"]
+        q = _lm_iterations(arm, _seed(q0, lo, hi, k, cfg.n_seeds), R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
+        conv, _, in_lim, in_ws, dist, pe, re = _sample_checks_small(arm, q, R_t, p_t, lo, hi, cfg)
+        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
+        score = jnp.maximum(pe / cfg.tol_pos, re / cfg.tol_rot)
+        score = jnp.where(jnp.isfinite(score), score, jnp.full_like(score, jnp.inf))
+        take = ok | (k == 0) | (score < c["score"])
+        pick = lambda new, old: jnp.where(take, new, old)  # noqa: E731
+        return dict(k=k + 1, ok=ok, q=pick(q, c["q"]), pe=pick(pe, c["pe"]), re=pick(re, c["re"]),
+                    score=pick(score, c["score"]))
+
+    nan = jnp.asarray(jnp.nan, dt)
+    c = jax.lax.while_loop(cond, body, dict(k=jnp.int32(0), ok=jnp.asarray(False), q=jnp.zeros_like(q0), pe=nan,
+                                            re=nan, score=jnp.asarray(jnp.inf, dt)))
+    return c["ok"], c["q"], c["pe"], c["re"]
+
+
+def _check_one_sequential(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask,
+                          cfg: FeasibilityConfig, with_path: bool = True) -> FeasibilityResult:
+    """One path, unbatched, for latency: the same samples, per-sample solve,
+    checks and verdicts as ``_scan_one`` + ``_finish_one``, but
+
+    * a ``while_loop`` visits only the samples the path needs (not all W*S
+      padded slots) and stops at the first failed sample (later samples are
+      never reported: ``path_mask`` ends there);
+    * the cold solves are real ``lax.cond`` branches: the endpoint solve runs
+      only when the path fails, the flip solve only when it fails at IK or
+      JOINT_LIMIT, each by ``cold_solve_seeded`` (q0 alone first).
+
+    ``with_path`` False leaves ``q_path`` NaN and ``path_mask`` empty (callers
+    that read only the verdicts). q_path rows of samples not solved are NaN.
+    """
+    W, S = p_wp.shape[0], cfg.max_samples
+    nq, L = arm.nq, W * S
+    dt = arm.R_loc.dtype
+    d = _path_inputs(arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg)
+    lo, hi, q0_s, safe_mask = d["lo"], d["hi"], d["q0_s"], d["safe_mask"]
+    p_a, quat_a, p_wp_s, quat_wp_s = d["p_a"], d["quat_a"], d["p_wp_s"], d["quat_wp_s"]
+    invalid = d["invalid"]
+    n_cap = jnp.minimum(d["n_seg"], float(S))
+    n_int = n_cap.astype(jnp.int32)
+    cum = jnp.cumsum(n_int, dtype=jnp.int32)
+    n_total = jnp.sum(jnp.where(safe_mask, d["n_seg"], jnp.zeros_like(d["n_seg"]))).astype(jnp.int32)
+    n_run = jnp.where(invalid, jnp.int32(0), cum[-1])
+    unroll = _unroll(cfg)
+    nan = jnp.asarray(jnp.nan, dt)
+    inf = jnp.asarray(jnp.inf, dt)
+
+    def locate(j):
+        w = jnp.sum(cum <= j, dtype=jnp.int32)
+        w = jnp.minimum(w, W - 1)
+        return w, j - (cum[w] - n_int[w])
+
+    def cond(c):
+        return (c["j"] < n_run) & ~c["fail"]
+
+    def body(c):
+        j = c["j"]
+        w, s = locate(j)
+        R_t, p_t = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w, s)
+        qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg, unroll, True)
+        fail = code != Stage.NONE
+        out = dict(j=j + 1, q=qn_, q_prev=qn_, fail=fail, k=w * S + s, code=code, pe=pe, re=re,
+                   worst_pe=jnp.maximum(c["worst_pe"], pe), worst_re=jnp.maximum(c["worst_re"], re),
+                   min_d=jnp.minimum(c["min_d"], dist), max_dq=jnp.maximum(c["max_dq"], dq), R_f=R_t, p_f=p_t)
+        if with_path:
+            out["q_path"] = jax.lax.dynamic_update_slice(c["q_path"], qn_[None, :], (w * S + s, jnp.int32(0)))
+        return out
+
+    # as in the scan: the first sample starts from q0 saturated into the margin
+    # limits, and its |dq| is measured against the measured q0
+    c0 = dict(j=jnp.int32(0), q=jnp.clip(q0_s, lo, hi), q_prev=q0_s, fail=jnp.asarray(False), k=jnp.int32(-1),
+              code=jnp.int32(Stage.NONE), pe=nan, re=nan, worst_pe=-inf, worst_re=-inf, min_d=inf, max_dq=-inf,
+              R_f=jnp.eye(3, dtype=dt), p_f=jnp.zeros(3, dt))
+    if with_path:
+        c0["q_path"] = jnp.full((L, nq), nan)
+    c = jax.lax.while_loop(cond, body, c0)
+    any_fail = c["fail"]
+    k_fail = jnp.where(any_fail, c["k"], jnp.int32(L))
+    stage = jnp.where(any_fail, c["code"], jnp.int32(Stage.NONE))
+
+    # ---- cold solves, only where the verdict needs them
+    need_end = ~invalid & any_fail
+    w_last = jnp.max(jnp.where(n_int > 0, jnp.arange(W, dtype=jnp.int32), jnp.int32(0)))
+
+    def end_solve():
+        R_e, p_e = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w_last, n_int[w_last] - 1)
+        return cold_solve_seeded(arm, q0_s, R_e, p_e, cfg)
+
+    zq = jnp.zeros(nq, dt)
+    ok_e, q_e, pe_e, re_e = jax.lax.cond(need_end, end_solve, lambda: (jnp.asarray(False), zq, nan, nan))
+    if cfg.classify_flips:
+        need_flip = need_end & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
+        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(arm, q0_s, c["R_f"], c["p_f"], cfg)[0],
+                            lambda: jnp.asarray(False))
+        stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
+
+    path_ok = ~invalid & ~any_fail
+    endpoint_ok = ~invalid & (ok_e | path_ok)
+    none_checked = invalid | (c["j"] == 0)
+    reason_ok = jnp.where(~endpoint_ok, jnp.int32(Reason.ENDPOINT_UNREACHABLE),
+                          jnp.where(~path_ok, jnp.int32(Reason.PATH_INFEASIBLE), jnp.int32(Reason.OK)))
+    unknown = jnp.int32(Status.UNKNOWN)
+    att_status = jnp.where(invalid, jnp.int32(Status.INVALID),
+                           jnp.where(attachment_known & path_ok, jnp.int32(Status.SUPPORTED), unknown))
+    if with_path:
+        sidx = jnp.arange(S, dtype=jnp.int32)
+        kk = (jnp.arange(W, dtype=jnp.int32)[:, None] * S + sidx[None, :]).reshape(L)
+        valid = (sidx[None, :] < n_int[:, None]).reshape(L)
+        path_mask = valid & (kk <= k_fail) & ~invalid
+        q_path = c["q_path"]
+    else:
+        path_mask, q_path = jnp.zeros(L, bool), jnp.full((L, nq), nan)
+    fin = lambda x: jnp.where(none_checked, nan, x)  # noqa: E731
+    return FeasibilityResult(
+        status=jnp.where(invalid, jnp.int32(Status.INVALID), jnp.int32(Status.SUPPORTED)),
+        reason=jnp.where(invalid, d["reason_invalid"], reason_ok),
+        endpoint_reachable=endpoint_ok,
+        path_feasible=path_ok,
+        stage=jnp.where(invalid, jnp.int32(Stage.INVALID_INPUT), stage),
+        fail_segment=jnp.where(invalid, d["bad_w"], jnp.where(any_fail, k_fail // S, jnp.int32(-1))),
+        fail_sample=jnp.where(invalid | ~any_fail, jnp.int32(-1), k_fail % S),
+        q_path=q_path,
+        path_mask=path_mask,
+        n_samples=n_total,
+        q_end=jnp.where(path_ok, c["q"], q_e),
+        end_pos_err=jnp.where(invalid, nan, jnp.where(path_ok, c["pe"], pe_e)),
+        end_rot_err=jnp.where(invalid, nan, jnp.where(path_ok, c["re"], re_e)),
+        worst_pos_err=fin(c["worst_pe"]),
+        worst_rot_err=fin(c["worst_re"]),
+        min_collision_distance=fin(c["min_d"]),
+        max_joint_step=fin(c["max_dq"]),
+        scene_clearance_status=jnp.where(invalid, jnp.int32(Status.INVALID), unknown),
+        attachment_clearance_status=att_status,
+    )
+
+
 def _prepare(chain, q0, R_ft, p_ft, attachment_known, p_wp, quat_wp, mask, batched):
     dt = chain.dtype
     q0, R_ft, p_ft = (jnp.asarray(x, dt) for x in (q0, R_ft, p_ft))
@@ -893,13 +1141,43 @@ def check_paths_core(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachmen
 @functools.partial(jax.jit, static_argnames=("config",))
 def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_known,
                p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
-    """One path, unbatched: q0 (nq,), p_base (W, 3), quat_base (W, 4),
-    mask (W,); result fields without the leading P axis."""
+    """One path, unbatched, for latency (sec:interaction, "Expose full-arm
+    feasibility"): q0 (nq,), p_base (W, 3), quat_base (W, 4), mask (W,);
+    result fields without the leading P axis. Same samples and verdicts as
+    ``check_paths_core`` (``_check_one_sequential``: only the needed samples
+    are solved, up to the first failure; the cold solves run only where the
+    verdict needs them, q0 seed first). q_path rows outside path_mask are NaN."""
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, False)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
-    res = _check_batch(arm, att_fin, att_ok, q0, known, p_wp[None], quat_wp[None], mask[None], config)
-    return jax.tree_util.tree_map(lambda x: x[0], res)
+    return _check_one_sequential(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+
+
+@functools.partial(jax.jit, static_argnames=("site",))
+def prepare_arm(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flange"):
+    """(arm, att_fin, att_ok): the solver's ``Arm`` of chain C with the
+    attachment (R_flange_tip (3, 3), p_flange_tip (3,)) folded in (a bad
+    attachment is replaced by the identity and flagged: att_fin finite,
+    att_ok finite and a proper rotation). Build once per body and attachment
+    for ``check_path_arm``."""
+    dt = chain.dtype
+    return _arm_and_attachment(chain, jnp.asarray(R_flange_tip, dt), jnp.asarray(p_flange_tip, dt), site)
+
+
+def check_path_arm(arm: Arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
+                   config: FeasibilityConfig = FeasibilityConfig(), with_path: bool = True) -> FeasibilityResult:
+    """``check_path`` from a prebuilt ``prepare_arm`` (traceable; jit it or
+    call it inside a jit): skips rebuilding the arm on every query.
+    ``with_path`` False drops q_path / path_mask (NaN / empty)."""
+    dt = arm.R_loc.dtype
+    q0, p_wp, quat_wp = jnp.asarray(q0, dt), jnp.asarray(p_base, dt), jnp.asarray(quat_base, dt)
+    mask = jnp.asarray(mask, bool)
+    if q0.shape != (arm.nq,) or p_wp.ndim != 2 or p_wp.shape[1] != 3 or quat_wp.shape != (p_wp.shape[0], 4) \
+            or mask.shape != (p_wp.shape[0],):
+        raise ValueError(f"check_path_arm needs q0 ({arm.nq},), p_base (W, 3), quat_base (W, 4), mask (W,); got "
+                         f"{q0.shape}, {p_wp.shape}, {quat_wp.shape}, {mask.shape}")
+    return _check_one_sequential(arm, att_fin, att_ok, q0, jnp.asarray(attachment_known, bool), p_wp, quat_wp,
+                                 mask, config, with_path)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

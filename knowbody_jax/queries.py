@@ -1201,20 +1201,41 @@ def _subdivide(p0, q0, P, Q, config: feas.FeasibilityConfig):
 MAX_PATH_PIECES = 64
 
 
+_ARMS: dict[tuple, tuple] = {}
+
+
+def _query_arm(v: BodyView, config: feas.FeasibilityConfig):
+    """The solver arm of the view's chain (no attachment: the flange is the
+    tip), built once per body, dtype and site (``feasibility.prepare_arm``)."""
+    key = (v.body_id, str(np.dtype(v.dtype)), config.site)
+    arm = _ARMS.get(key)
+    if arm is None:
+        dt = np.dtype(v.dtype)
+        arm = feas.prepare_arm(v.chain, np.eye(3, dtype=dt), np.zeros(3, dt), site=config.site)
+        if len(_ARMS) > 32:
+            _ARMS.clear()
+        _ARMS[key] = arm
+    return arm
+
+
 def _check_one_path(v: BodyView, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig):
-    """``feasibility.check_path`` (one path, jitted) with the waypoint count
-    padded to ``feasibility.bucket_shape``'s power-of-two bucket, so each
-    bucket compiles once; the result is cut back to the real waypoints."""
+    """``feasibility.check_path`` (one path, jitted) on the view's cached arm
+    with the waypoint count padded to ``feasibility.bucket_shape``'s
+    power-of-two bucket, so each bucket compiles once."""
     W = P.shape[0]
     Wb = feas.bucket_shape(1, W)[1]
     dt = np.dtype(v.dtype)
-    pp = np.zeros((Wb, 3), dt)
-    qq = np.zeros((Wb, 4), dt)
-    qq[:, 0] = 1.0
-    mm = np.zeros(Wb, bool)
-    pp[:W], qq[:W], mm[:W] = P, Q, True
-    f, i = _feasibility_packed(v.chain, np.asarray(q0, dt), np.eye(3, dtype=dt), np.zeros(3, dt),
-                               bool(attachment_known), pp, qq, mm, config=config)
+    if Wb == W:
+        pp, qq, mm = np.asarray(P, dt), np.asarray(Q, dt), np.ones(W, bool)
+    else:
+        pp = np.zeros((Wb, 3), dt)
+        qq = np.zeros((Wb, 4), dt)
+        qq[:, 0] = 1.0
+        mm = np.zeros(Wb, bool)
+        pp[:W], qq[:W], mm[:W] = P, Q, True
+    arm, att_fin, att_ok = _query_arm(v, config)
+    f, i = _feasibility_packed(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
+                               config=config)
     return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq)
 
 
@@ -1225,24 +1246,26 @@ _FEAS_FLOATS = ("end_pos_err", "end_rot_err", "worst_pos_err", "worst_rot_err", 
 
 
 class _FeasibilityOut:
-    """Named view of ``_feasibility_packed``'s two arrays (FeasibilityResult names)."""
+    """Named view of ``_feasibility_packed``'s two arrays (FeasibilityResult
+    names), as Python ints / floats."""
 
     def __init__(self, f: np.ndarray, i: np.ndarray, nq: int):
+        iv, fv = i.tolist(), f.tolist()
         for k, name in enumerate(_FEAS_INTS):
-            setattr(self, name, i[k])
+            setattr(self, name, iv[k])
         for k, name in enumerate(_FEAS_FLOATS):
-            setattr(self, name, f[k])
+            setattr(self, name, fv[k])
         self.q_end = f[len(_FEAS_FLOATS):len(_FEAS_FLOATS) + nq]
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _feasibility_packed(chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask,
+def _feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
                         config: feas.FeasibilityConfig):
-    """``feasibility.check_path`` (inlined) with the verdict packed into one
-    float and one int array: reading 19 result leaves to the host costs
-    about a millisecond, two cost ~60 us."""
-    r = feas.check_path(chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask,
-                        config=config)
+    """``feasibility.check_path_arm`` (one path, no q_path) with the verdict
+    packed into one float and one int array: reading 19 result leaves to the
+    host costs about a millisecond, two cost ~60 us."""
+    r = feas.check_path_arm(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, config=config,
+                            with_path=False)
     ints = jnp.stack([jnp.asarray(getattr(r, k), jnp.int32) for k in _FEAS_INTS])
     dt = r.end_pos_err.dtype
     floats = jnp.concatenate([jnp.stack([jnp.asarray(getattr(r, k), dt) for k in _FEAS_FLOATS]),
