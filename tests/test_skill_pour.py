@@ -6,6 +6,7 @@ below are computed from the simulator state only."""
 
 import knowbody_jax  # noqa: F401
 
+import dataclasses
 import math
 import time
 
@@ -17,6 +18,7 @@ from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, exec
 from knowbody_jax.harness.skills.pour import KNOWLEDGE_KEYS, MILESTONES, SENSED_KEYS, PourConfig, PourSkill
 from knowbody_jax.sim import control
 from knowbody_jax.sim.tasks import TASKS, body_pose, inside_site_box, touching
+from knowbody_jax.sim.tasks import rot_z as tasks_rot_z
 
 TASK = TASKS["pour"]
 ROUND_LIMIT = 100  # the paper's reasoning-round limit for pouring
@@ -224,12 +226,16 @@ def test_missing_poses_give_up():
 
 
 # ------------------------------------------------ the decision logic, no physics
-def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, max_rounds=60):
+def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, max_rounds=60, reject_deg=180.0,
+                reject_first=False):
     """Drive the skill with synthetic feedback: a motion executes up to its
     first step that tilts past ``reach_deg`` ("ik_unreachable" there); the
     source holds 30 spheres below ``onset_deg``, ``mid`` up to ``empty_deg``
     and none beyond (the rest land in the target). The bottle pose stays
-    fixed (any pose serves as the held pose)."""
+    fixed (any pose serves as the held pose). A preflight turns down (like
+    the scripted planner's feasibility check: the skill is asked again with
+    execution "rejected: ...") any plan tilting past ``reject_deg``, and the
+    first plan of all if ``reject_first``."""
     from knowbody_jax.harness.skills.base import quat_to_mat
 
     objs = {"bottle_src": {"p": [0.45, -0.15, 0.0], "yaw": 0.0, "R": np.eye(3).tolist(),
@@ -238,18 +244,23 @@ def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, m
             "water": {"n": 30}}
     skill = PourSkill()
     skill.reset({"objects": objs}, knowledge or {})
-    tilt, fb, kinds = 0.0, Feedback(privileged={"objects": objs}), []
+    tilt, fb, kinds, rejections = 0.0, Feedback(privileged={"objects": objs}), [], 0
     for _ in range(max_rounds):
         out = skill.next_round(fb)
         if not isinstance(out, Round):
-            return skill, out, kinds
-        kinds.append(out.kind)
-        ex = "ok"
+            return skill, out, kinds, rejections
+        ex, tilts = "ok", []
         if out.kind == "motion" and skill.pour_plan is not None and skill.phase in ("tilt", "untilt"):
             R0 = skill.pour_plan["R0"]
             tilts = [math.degrees(math.atan2(np.linalg.norm(np.cross((quat_to_mat(s.quaternion_wxyz) @ R0.T)[:, 2],
                                                                     [0, 0, 1.0])),
                                              (quat_to_mat(s.quaternion_wxyz) @ R0.T)[2, 2])) for s in out.steps]
+        if (reject_first and not kinds and not rejections) or any(t > reject_deg + 1e-6 for t in tilts):
+            rejections += 1
+            fb = dataclasses.replace(fb, execution="rejected: motion_feasibility: self_collision", verdict=None)
+            continue
+        kinds.append(out.kind)
+        if tilts:
             n_ok = next((k for k, t in enumerate(tilts) if t > reach_deg + 1e-6), len(tilts))
             ex = "ok" if n_ok == len(tilts) else "ik_unreachable"
             tilt = tilts[n_ok - 1] if n_ok else tilt
@@ -262,14 +273,14 @@ def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, m
 
 
 def test_probing_finds_the_first_tilt_with_flow_and_knowledge_skips_it():
-    skill, out, kinds = _fake_world(onset_deg=75.0, empty_deg=95.0)
+    skill, out, kinds, _ = _fake_world(onset_deg=75.0, empty_deg=95.0)
     assert isinstance(out, Done), out
     lr = skill.learned()
     # probe stages 50, 60, 70, 80, 90, 100 deg: flow first seen after 80, empty after 100
     assert math.degrees(lr["pour.tilt_rad"]) == pytest.approx(80.0)
     assert math.degrees(lr["pour.empty_tilt_rad"]) == pytest.approx(100.0)
     assert kinds.count("observe") == 1
-    skill_k, out_k, kinds_k = _fake_world(75.0, 95.0, knowledge=lr)
+    skill_k, out_k, kinds_k, _ = _fake_world(75.0, 95.0, knowledge=lr)
     assert isinstance(out_k, Done) and skill_k.learned() == {}
     assert len(kinds_k) <= len(kinds) - 4, (len(kinds_k), len(kinds))
 
@@ -277,11 +288,35 @@ def test_probing_finds_the_first_tilt_with_flow_and_knowledge_skips_it():
 def test_wrong_knowledge_is_revised_and_reach_limits_the_tilt():
     # the known range ends too early: probing resumes and revises the emptying tilt
     wrong = {"pour.tilt_rad": math.radians(70.0), "pour.empty_tilt_rad": math.radians(75.0)}
-    skill, out, _ = _fake_world(75.0, 105.0, knowledge=wrong)
+    skill, out, _, _ = _fake_world(75.0, 105.0, knowledge=wrong)
     assert isinstance(out, Done), out
     assert set(skill.learned()) == {"pour.empty_tilt_rad"}
     assert math.degrees(skill.learned()["pour.empty_tilt_rad"]) >= 105.0 - 1e-6
     # the arm cannot tilt past 85 deg and only a third runs out before 95: pour what runs, then give up
-    skill, out, _ = _fake_world(60.0, 95.0, reach_deg=85.0, mid=20)
+    skill, out, _, _ = _fake_world(60.0, 95.0, reach_deg=85.0, mid=20)
     assert isinstance(out, GiveUp) and "10/30" in out.blocker, out
     assert skill.reach_rad == pytest.approx(math.radians(80.0))  # the last stage that executed
+
+
+def test_rejected_plans_are_replanned_with_variants():
+    # knowledge says tilt to 105 deg; the preflight refuses anything past 95: the known round is replanned one
+    # stage lower, the probe past it is refused too, and 95 deg becomes the tilt limit (replans happen inside
+    # a decision: no extra rounds)
+    know = {"pour.tilt_rad": math.radians(80.0), "pour.empty_tilt_rad": math.radians(100.0)}
+    skill, out, kinds, rejections = _fake_world(80.0, 100.0, knowledge=know, reject_deg=95.0)
+    assert isinstance(out, Done), out
+    assert rejections == 2 and skill.reach_rad == pytest.approx(math.radians(95.0))
+    assert len(kinds) == len(_fake_world(80.0, 100.0, knowledge=know)[2])
+    # a refused first approach is replanned across the other pair of walls, from the same state
+    objs = {"bottle_src": {"p": [0.45, -0.15, 0.0], "yaw": 0.1, "R": tasks_rot_z(0.1).tolist(),
+                           "outer_half_size": [0.032, 0.032, 0.055]},
+            "bottle_dst": {"p": [0.5, 0.15, 0.0], "inner": {"p": [0.5, 0.15, 0.048], "half_size": [0.035, 0.035, 0.042]}}}
+    skill = PourSkill()
+    skill.reset({"objects": objs}, {})
+    fb = Feedback(privileged={"objects": objs}, tip_p_base=(0.31, 0.0, 0.45))
+    first = skill.next_round(fb)
+    yaw0 = skill.grasp_yaw
+    again = skill.next_round(dataclasses.replace(fb, execution="rejected: motion_feasibility: joint_limits"))
+    assert first.steps[-1].phase == again.steps[-1].phase == "descend" and skill.phase == "grasp"
+    assert yaw0 == pytest.approx(0.1) and abs(abs(skill.grasp_yaw - yaw0) - 0.5 * math.pi) < 1e-9
+    assert first.steps[-1].position_m == again.steps[-1].position_m

@@ -53,6 +53,7 @@ Frames: base frame (= world), metres, radians, quaternions wxyz.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Mapping
@@ -184,6 +185,9 @@ class PourSkill:
         self._known_done = False
         self._fallback = False
         self.prev_ok = True
+        self.variant = 0  # replan variant after a rejection (see next_round)
+        self._snap = None
+        self._rejected_goal = self._goal = None  # tilt plans: the rejected one's and the current one's final tilt
 
     def learned(self) -> dict[str, float]:
         """Parameters found by probing in this episode (flow-onset tilt
@@ -191,7 +195,25 @@ class PourSkill:
         return dict(self._learned)
 
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]:
+        """The next decision. ``feedback.execution`` "rejected: ..." (the
+        planner's preflight turned the last plan down; nothing moved) replans
+        the same decision from the state before it with the next variant:
+        the other wall pair for the grasp, the opposite pour direction for
+        the carry, one stage less of tilt for a tilt round (none left: the
+        tilt reached is the arm's limit)."""
+        ex = feedback.execution or ""
+        if ex.startswith("rejected") and self._snap is not None:
+            state, fb0, variant, goal = self._snap
+            self.__dict__.update(copy.deepcopy(state))
+            self.variant, self._rejected_goal = variant + 1, goal
+            feedback = fb0
+        else:
+            self.variant, self._rejected_goal, self._snap = 0, None, None
+            state = {k: v for k, v in copy.deepcopy(self.__dict__).items() if k not in ("config", "_snap")}
+        fb0 = feedback
+        self._goal = None
         out = self._next(feedback)
+        self._snap = (state, fb0, self.variant, self._goal)
         self.rounds += 1
         self.history.append(self.phase)
         self._last_kind = out.kind if isinstance(out, Round) else None
@@ -311,7 +333,8 @@ class PourSkill:
         yaw_b = math.atan2(Rb[1, 0], Rb[0, 0])
         # the closing axis Rz(yaw) y must be a wall normal: yaw = yaw_b + k pi/2, the one nearest 0 (mod pi),
         # i.e. nearest the ready pose's hand yaw
-        self.grasp_yaw = min((_wrap(yaw_b + k * 0.5 * math.pi) for k in range(4)), key=abs)
+        yaws = sorted((_wrap(yaw_b + k * 0.5 * math.pi) for k in range(4)), key=abs)
+        self.grasp_yaw = yaws[self.variant % 4]
         R = _grip_R(self.grasp_yaw)
         rim = pb[2] + self._rim_height(objs)
         above = np.array([pb[0], pb[1], rim + c.approach_clearance_m])
@@ -385,7 +408,7 @@ class PourSkill:
         dst = objs["bottle_dst"]
         c_t = np.array(dst["inner"]["p"], float)
         rim_t = c_t[2] + float(dst["inner"]["half_size"][2])
-        d = self._pour_direction(c_t)
+        d = self._pour_direction(c_t) * (-1.0 if self.variant % 2 else 1.0)
         # tilt about the horizontal axis z x d (in the pads' plane): Rot(z x d, theta) turns z toward d
         yaw = self.grasp_yaw
         R0 = _grip_R(yaw)
@@ -438,6 +461,11 @@ class PourSkill:
                 self._learned["pour.empty_tilt_rad"] = self.tilt
             return self._phase_check(fb, objs)
         limit = min(c.max_tilt_rad, self.reach_rad)
+        if self._rejected_goal is not None:  # the preflight turned the last tilt plan down: one stage less
+            limit = min(limit, self._rejected_goal - c.probe_step_rad)
+            if limit <= self.tilt + 1e-9:
+                self.reach_rad = min(self.reach_rad, self.tilt)
+                limit = self.tilt
         if self.tilt >= limit - 1e-9:
             if src is not None and (not self.known_mode or self._fallback):
                 self._learned["pour.empty_tilt_rad"] = self.tilt
@@ -457,6 +485,7 @@ class PourSkill:
                 steps += self._tilt_steps(t, t1, "tilt", c.hold_steps)
                 t = t1
             if steps:
+                self._goal = t
                 return Round("motion", tuple(steps), rationale=f"pour through the known range: flow from "
                              f"{math.degrees(k_on):.0f} deg (knowledge pour.tilt_rad), empty by "
                              f"{math.degrees(k_empty):.0f} deg (pour.empty_tilt_rad); hold at each stage",
@@ -465,6 +494,7 @@ class PourSkill:
             self._fallback = True  # the known range did not empty the source: probe on
         t1 = min(limit, self.tilt + c.probe_step_rad)
         steps = self._tilt_steps(self.tilt, t1, "tilt", c.hold_steps)
+        self._goal = t1
         why = "probe the flow onset" if not self.flow_seen else "the water runs: tilt further to empty the source"
         return Round("motion", tuple(steps), rationale=f"{why}: tilt to {math.degrees(t1):.0f} deg and hold",
                      expected_observation="the water count in the source drops" if self.flow_seen
