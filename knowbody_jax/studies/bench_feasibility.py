@@ -31,9 +31,7 @@ different GPU (RTX 4090) with a different recipe.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import time
 
 import knowbody_jax  # noqa: F401  (XLA flags before jax)
@@ -41,16 +39,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from knowbody_jax.studies import _common as C
+
 NAME = "bench_feasibility"
 # FACTS.md, "Peers' figures": for context only (other GPU, other recipe)
 PYROKI_FIGURE = ("PyRoki batched IK, Franka, RTX 4090: about 67 000 solves/s at batch 2000 "
                  "(64 seeds x 6 LM steps, then the best 4 x 10 more); cuRobo about 40 000/s")
 
 
-def _device_line():
-    devs = jax.devices()
-    return (f"{platform.processor() or platform.machine()} | jax {jax.__version__} "
-            f"{jax.default_backend()} x{len(devs)}: {devs[0].device_kind}")
+_device_line = C.device_line
 
 
 def _block(x):
@@ -253,7 +250,7 @@ def _parser():
         description="Endpoint IK solves/s and sampled-path checks/s, batched (jit + vmap) vs a per-path "
                     "Python loop over the same jitted single-path function (and MuJoCo + NumPy for cold IK).",
     )
-    p.add_argument("--quick", action="store_true", help="batch 64 only, 8 baseline problems (< 1 min on 2 CPU cores)")
+    C.add_quick(p, "batch 64 only, 8 baseline problems (< 1 min on 2 CPU cores)")
     p.add_argument("--cold-sizes", type=int, nargs="+", help="cold IK batch sizes (default 1024 10240 102400 on an "
                    "accelerator, 1024 10240 on the CPU; quick 64)")
     p.add_argument("--path-sizes", type=int, nargs="+",
@@ -272,17 +269,13 @@ def _parser():
                    help="time path batches made only of paths found feasible in a first pass (so the batch-level "
                         "cond skips the cold solves: isolates the sequential path solve)")
     p.add_argument("--only", choices=("cold", "paths"), help="run one half only (its baseline too)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default %(default)s)")
-    p.add_argument("--no-plot", action="store_true")
+    C.add_seed(p)
+    C.add_output(p, NAME)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from rich.console import Console
-    from rich.progress import Progress
     from rich.table import Table
 
     if args.float64:
@@ -291,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     from knowbody_jax import kinematics as kin
     from knowbody_jax.sim.assets import default_chain
 
-    con = Console()
+    con = C.console()
     accel = jax.default_backend() != "cpu"
     cold_sizes = args.cold_sizes or ([64] if args.quick else ([1024, 10240, 102400] if accel else [1024, 10240]))
     path_sizes = args.path_sizes or ([64] if args.quick else ([1024, 10240] if accel else [1024]))
@@ -344,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         base = MujocoDLS(chain, cold_cfg)
         R_b, p_b = reachable_targets(chain, arm, nb, args.seed + 7, cold_cfg)
         okb = []
-        with Progress(console=con, transient=True) as prog:
+        with C.progress(con) as prog:
             task = prog.add_task("cold IK baseline (MuJoCo C + NumPy)", total=nb)
             t0 = time.perf_counter()
             for i in range(nb):
@@ -399,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
                                 jnp.asarray(quat[i], dt), jnp.ones(p.shape[1], bool), config=path_cfg)
 
         _block(one(0))
-        with Progress(console=con, transient=True) as prog:
+        with C.progress(con) as prog:
             task = prog.add_task("path baseline (loop over jitted check_path)", total=nb)
             t0 = time.perf_counter()
             for i in range(nb):
@@ -440,9 +433,7 @@ def main(argv: list[str] | None = None) -> int:
         "pyroki_context": PYROKI_FIGURE,
     })
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(figures, fh, indent=2)
+        C.write_json(args.json, figures)
         con.print(f"wrote {args.json}")
     if not args.no_plot and cold_sizes and path_sizes:
         import matplotlib

@@ -26,9 +26,7 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
-import platform
 import time
 import warnings
 
@@ -39,6 +37,7 @@ import numpy as np
 
 from knowbody_jax.estimators import response as R
 from knowbody_jax.estimators import synthetic as S
+from knowbody_jax.studies import _common as C
 
 NAME = "bench_response"
 
@@ -281,10 +280,7 @@ def _query_error(models, R_cam, K_n, key, cfg):
     return jax.jit(jax.vmap(one))(models, R_cam, xi, s_px)
 
 
-def _device_line():
-    devs = jax.devices()
-    return (f"{platform.processor() or platform.machine()} | jax {jax.__version__} "
-            f"{jax.default_backend()} x{len(devs)}: {devs[0].device_kind}")
+_device_line = C.device_line
 
 
 def _parser():
@@ -292,7 +288,7 @@ def _parser():
         prog=NAME,
         description="Response-fit throughput: jit(vmap(fit_response)) vs a NumPy per-episode lstsq loop.",
     )
-    p.add_argument("--quick", action="store_true", help="E=256 episodes, 32 baseline episodes (< 1 min on 2 CPU cores)")
+    C.add_quick(p, "E=256 episodes, 32 baseline episodes (< 1 min on 2 CPU cores)")
     p.add_argument("--episodes", "-E", type=int, help="episodes (default 4096; quick 256)")
     p.add_argument("--transitions", "-T", type=int, default=30, help="transitions per episode (default 30)")
     p.add_argument("--landmarks", "-N", type=int, default=64, help="landmarks per transition (default 64)")
@@ -303,19 +299,14 @@ def _parser():
     p.add_argument("--outliers", type=float, default=0.2)
     p.add_argument("--holdout-folds", type=int, default=5)
     p.add_argument("--float64", action="store_true", help="enable jax x64 and run the JAX fit in float64 (default float32)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default %(default)s)")
-    p.add_argument("--no-plot", action="store_true")
+    C.add_seed(p)
+    C.add_output(p, NAME)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from rich.console import Console
-    from rich.progress import Progress
-
-    con = Console()
+    con = C.console()
     E = args.episodes or (256 if args.quick else 4096)
     nb = min(E, args.baseline_episodes or (32 if args.quick else 256))
     repeats = args.repeats or (2 if args.quick else 3)
@@ -347,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
 
     best = np.inf
     models = None
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         task = prog.add_task("jax fits", total=repeats * len(chunks))
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -369,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
                                                   "rotvec_ee", "valid")} for i in range(min(batch, nb - s0)))
     blas = blas_single_thread()
     res = []
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         task = prog.add_task("numpy fits", total=nb)
         t0 = time.perf_counter()
         for ep in eps:
@@ -426,9 +417,7 @@ def main(argv: list[str] | None = None) -> int:
         plt.close(f)
         con.print(f"plot -> {args.out}/throughput.png")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(fig, fh, indent=2)
+        C.write_json(args.json, fig)
         con.print(f"figures -> {args.json}")
     return 0
 

@@ -36,10 +36,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import math
 import os
-import platform
 import time
 
 import knowbody_jax  # noqa: F401  (XLA flags before jax)
@@ -50,6 +48,7 @@ import numpy as np
 from knowbody_jax import sharding
 from knowbody_jax.estimators import intervals as iv
 from knowbody_jax.estimators import rules as R
+from knowbody_jax.studies import _common as C
 
 NAME = "calibration_sweep"
 
@@ -382,9 +381,7 @@ def throughput(D, gmask, val_cfg: R.ValidationConfig, n_scipy: int, seed: int = 
 # --------------------------------------------------------------------------
 
 
-def _device_line():
-    devs = jax.devices()
-    return f"{platform.processor() or platform.machine()} | jax {jax.__version__} {jax.default_backend()} x{len(devs)}: {devs[0].device_kind}"
+_device_line = C.device_line
 
 
 def _parser():
@@ -392,9 +389,8 @@ def _parser():
         prog="calibration_sweep",
         description="Calibration, power and throughput of conditional-rule validation (group bootstrap).",
     )
-    p.add_argument("--quick", action="store_true", help="small sizes (< 1 min on a 2-core CPU)")
-    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default out/%(prog)s)")
+    C.add_quick(p, "small sizes (< 1 min on a 2-core CPU)")
+    C.add_output(p, NAME, plot=False)
     p.add_argument("--n-candidates", type=int, help="null candidates reaching validation (default 10000; quick 1000)")
     p.add_argument("--resamples", type=int, help="bootstrap resamples B (default 1000; quick 500)")
     p.add_argument("--alpha", type=float, default=0.05, help="registered false-publication rate (default 0.05)")
@@ -406,7 +402,7 @@ def _parser():
     p.add_argument("--slots", type=int, default=3, help="slots per validation group (default 3)")
     p.add_argument("--min-groups", type=int, default=8, help="registered minimum of scored groups (default 8)")
     p.add_argument("--boundary-groups", type=int, nargs="+", help="group counts of the boundary null")
-    p.add_argument("--seed", type=int, default=0)
+    C.add_seed(p)
     p.add_argument("--batch", type=int, default=4096, help="candidates per jitted call")
     p.add_argument("--power-per-cell", type=int, help="datasets per power cell (default 400; quick 100)")
     p.add_argument("--boundary-n", type=int, help="blocks per boundary-null cell (default 20000; quick 2000)")
@@ -421,10 +417,7 @@ def _parser():
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from rich.console import Console
-    from rich.progress import Progress
-
-    con = Console()
+    con = C.console()
     q = args.quick
     n_cand = args.n_candidates or (1000 if q else 10_000)
     B = args.resamples or (500 if q else 1000)
@@ -447,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     fig = {"device": device, "n_devices": mesh.size, "alpha": alpha, "level": args.level, "margin": args.margin,
            "expanded": val_cfg.expanded, "n_resamples": B, "sim": dataclasses.asdict(sim)}
 
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         t0 = time.perf_counter()
         null = run_null(n_cand, args.seed, sim, rule_cfg, val_cfg, batch=args.batch, mesh=mesh, progress=prog)
         t_null = time.perf_counter() - t0
@@ -481,7 +474,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_boundary:
         ms = args.boundary_groups or ([5, 8, 12] if q else [4, 5, 6, 8, 12, 16, 20, 30])
         rows = []
-        with Progress(console=con, transient=True) as prog:
+        with C.progress(con) as prog:
             task = prog.add_task("boundary null", total=len(ms) * len(BOUNDARY_SCENARIOS))
             for si, scen in enumerate(BOUNDARY_SCENARIOS):
                 for i, m in enumerate(ms):
@@ -516,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
         gs = [6, 12] if q else [6, 10, 16, 24]
         effs = [0.0, 0.3, 0.6] if q else [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
         power = []
-        with Progress(console=con, transient=True) as prog:
+        with C.progress(con) as prog:
             task = prog.add_task("power", total=len(gs) * len(effs) * per_cell)
             for g in gs:
                 s2 = dataclasses.replace(sim, n_disc_groups=g, n_val_groups=g, min_groups=min(sim.min_groups, g))
@@ -559,9 +552,7 @@ def main(argv: list[str] | None = None) -> int:
         _plot(fig, args.out, alpha)
         con.print(f"plots in {args.out}/")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(fig, f, indent=2)
+        C.write_json(args.json, fig)
         con.print(f"figures -> {args.json}")
     return 0
 

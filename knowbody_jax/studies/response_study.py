@@ -86,11 +86,23 @@ error that does not average over landmarks, so with ``max_leak_deg`` 0.2
 the fit's camera rotation error is ~0.5-0.7 deg, against ~0.2 deg with
 ``--leak-deg 0`` (measured with ``--quick``).
 
-Compile time. The episode program, the fit, the queries and the
-calibration compile for ~1.5 min on a 2-core CPU; the JAX persistent
-compilation cache (``--cache-dir``, on by default) brings a second
-``--quick`` run to ~35 s. ``--fast-compile`` compiles at XLA -O0 (about
-half the compile time, slower runs): for smoke tests, not for timings.
+Compile time. XLA's CPU backend (LLVM) dominates a cold run, so: every
+program (three simulation stages - IK, MJX poses, observation - the
+corruption, the fit, the queries, the pooling and the calibration) is
+compiled once, ahead of time, for the one padded batch shape it serves
+(``_common.Precompiler``): the main thread traces while two worker threads
+compile side by side, and the simulation starts running as soon as its
+stages are ready while the calibration still compiles. The simulation as
+three programs compiles ~1.3x faster at -O2 (~4x at -O0) than as one fused
+program. With ``--quick`` on the CPU the short-running stages (simulation,
+queries, pooling, calibration inputs) compile at XLA -O0 (IK and MJX
+compile ~5x faster, run ~2x slower: a net win at quick sizes), the
+corruption and the calibration at -O1; the fit, whose fits/s is reported, stays at the
+default level. Measured on this 2-core CPU (issue 4): cold ``--quick``
+went from ~130 to ~80 CPU-seconds. The JAX persistent compilation cache
+(``--cache-dir``, on by default) skips the compiles of a second run (not
+the tracing). ``--fast-compile`` compiles everything at -O0 (fits/s not
+representative): for smoke tests, not for timings.
 """
 
 from __future__ import annotations
@@ -402,13 +414,21 @@ def simulate_episode(mx, chain, key, code, scene: Scene, cfg: SimConfig, dtype):
 # parallel (``_common.precompile``).
 
 
-def _sim_joints(chain, k_ep, codes, scene, cfg, dtype_name):
+def _episode_keys(keys):
+    """(camera keys, episode keys) of E episode keys, each (E,)."""
+    kk = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
+    return kk[:, 0], kk[:, 1]
+
+
+def _sim_joints(chain, keys, codes, scene, cfg, dtype_name):
     dtype = jnp.dtype(dtype_name)
+    _, k_ep = _episode_keys(keys)
     return jax.vmap(lambda k, c: episode_joints(chain, k, c, scene, cfg, dtype))(k_ep, codes)
 
 
-def _sim_poses(mx, k_cam, joints, scene, cfg, dtype_name):
+def _sim_poses(mx, keys, joints, scene, cfg, dtype_name):
     dtype = jnp.dtype(dtype_name)
+    k_cam, _ = _episode_keys(keys)
     cam_pos, cam_quat, cam_fovy, truth = jax.vmap(lambda k: _randomize_camera(k, mx, scene, cfg, dtype))(k_cam)
     fields = {"cam_pos": cam_pos, "cam_quat": cam_quat, "cam_fovy": cam_fovy}
     mx_b = mx.tree_replace(fields)
@@ -417,8 +437,9 @@ def _sim_poses(mx, k_cam, joints, scene, cfg, dtype_name):
     return poses, truth
 
 
-def _sim_observe(k_ep, joints, poses, truth, cfg, dtype_name):
+def _sim_observe(keys, joints, poses, truth, cfg, dtype_name):
     dtype = jnp.dtype(dtype_name)
+    _, k_ep = _episode_keys(keys)
     ep = jax.vmap(lambda k, fv, j, p: episode_observe(k, fv, j, p, cfg, dtype))(k_ep, truth["cam_fovy"], joints,
                                                                                 poses)
     ep.update(truth)
@@ -430,8 +451,9 @@ def simulation_programs(model, chain, E: int, cfg: SimConfig, dtype, compiler_op
 
     Returns (mx, {"sim_joints": (fn, specs), "sim_poses": ..., "sim_observe":
     ...}): ``fn(*args)`` takes args shaped like ``specs``
-    (``jax.ShapeDtypeStruct`` trees): sim_joints (chain, k_ep, codes),
-    sim_poses (mx, k_cam, joints), sim_observe (k_ep, joints, poses, truth).
+    (``jax.ShapeDtypeStruct`` trees): sim_joints (chain, keys, codes),
+    sim_poses (mx, keys, joints), sim_observe (keys, joints, poses, truth),
+    with keys the (E,) episode keys.
     """
     from knowbody_jax.sim.mjx_util import put_model
 
@@ -468,11 +490,9 @@ def simulate(model, chain, keys, codes, cfg: SimConfig, dtype, compiler_options=
         call = {name: fn for name, (fn, _) in progs.items()}
     else:
         mx, call = programs
-    kk = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
-    k_cam, k_ep = kk[:, 0], kk[:, 1]
-    joints = call["sim_joints"](chain, k_ep, codes)
-    poses, truth = call["sim_poses"](mx, k_cam, joints)
-    return call["sim_observe"](k_ep, joints, poses, truth)
+    joints = call["sim_joints"](chain, keys, codes)
+    poses, truth = call["sim_poses"](mx, keys, joints)
+    return call["sim_observe"](keys, joints, poses, truth)
 
 
 # --------------------------------------------------------------------------
@@ -664,7 +684,7 @@ def _parser():
                      "camera rotation, pooled-offset coverage, differentiable mount calibration, and "
                      "fits/s against a NumPy per-episode lstsq loop."),
     )
-    p.add_argument("--quick", action="store_true", help="small sizes (< 1 min on 2 CPU cores with a warm cache)")
+    C.add_quick(p, "small sizes (< 1 min on 2 CPU cores, cold compilation cache)")
     p.add_argument("--episodes", "-E", type=int,
                    help="episodes per excitation type (default 256 on CPU, 4096 elsewhere; quick 32)")
     p.add_argument("--transitions", "-T", type=int, default=30, help="transitions per episode (default 30)")
@@ -687,12 +707,9 @@ def _parser():
     p.add_argument("--fast-compile", action="store_true",
                    help="compile at XLA -O0 (about 2x faster compiles, slower runs; for tiny smoke runs)")
     p.add_argument("--float64", action="store_true", help="x64 on and everything in float64 (default float32)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--cache-dir", default=os.environ.get("KNOWBODY_JAX_CACHE", DEFAULT_CACHE),
-                   help="JAX persistent compilation cache (default $KNOWBODY_JAX_CACHE or %(default)s; '' = off)")
-    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default %(default)s)")
-    p.add_argument("--no-plot", action="store_true")
+    C.add_seed(p)
+    C.add_cache_dir(p)
+    C.add_output(p, NAME)
     return p
 
 
@@ -741,8 +758,11 @@ def main(argv: list[str] | None = None) -> int:
 
     # 0. compile every program ahead of time, side by side (module docstring)
     o0 = {"xla_backend_optimization_level": 0}
-    opts = o0 if args.fast_compile else None  # the timed fit and the calibration
-    light = o0 if (args.fast_compile or (args.quick and backend == "cpu")) else None  # short-running stages
+    quick_cpu = args.quick and backend == "cpu"
+    opts = o0 if args.fast_compile else None  # the timed fit
+    light = o0 if (args.fast_compile or quick_cpu) else None  # short-running stages
+    mid = o0 if args.fast_compile else ({"xla_backend_optimization_level": 1} if quick_cpu else None)
+    cal_opts = mid  # the calibration and the corruption: long-ish runs, -O1 under --quick
     R0, p0 = nominal_mount(model, dtype)
     sc = scene_info(model)
     f0 = 0.5 * H / np.tan(0.5 * np.deg2rad(model.cam_fovy[sc.cam]))
@@ -752,13 +772,13 @@ def main(argv: list[str] | None = None) -> int:
     mx, sim_progs = simulation_programs(model, chain, batch, cfg, dtype, light)
     lj = functools.partial(jax.jit, compiler_options=light)
     progs = {
-        "corrupt": lj(functools.partial(corrupt.__wrapped__, cfg=cfg)),
+        "corrupt": jax.jit(functools.partial(corrupt.__wrapped__, cfg=cfg), compiler_options=mid),
         "evaluate": lj(functools.partial(evaluate.__wrapped__, cfg=cfg, rcfg=rcfg)),
         "pool": lj(pool_envelopes.__wrapped__),
         "calib_inputs": lj(functools.partial(calib_inputs.__wrapped__, cfg=cfg)),
         "fit": jax.jit(jax.vmap(functools.partial(R.fit_response, config=rcfg)), compiler_options=opts),
         "calibrate": jax.jit(jax.vmap(lambda q, x, v: CAL.calibrate_mount(chain, q, x, v, R0, p0, f0, pp, ccfg)),
-                             compiler_options=opts),
+                             compiler_options=cal_opts),
     }
     sd = jax.ShapeDtypeStruct
     ep_spec = jax.eval_shape(sim_progs["sim_observe"][0], *sim_progs["sim_observe"][1])
@@ -773,14 +793,16 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     with C.progress(con) as prog:
         task = prog.add_task("tracing (compiles run alongside)", total=None)
-        for name in ("sim_joints", "sim_poses", "sim_observe"):
-            pc.add(name, *((sim_progs[name][0],) + tuple(sim_progs[name][1])))
+        # the IK stage, then the calibration (the longest compile) traced while the IK compiles
+        pc.add("sim_joints", *((sim_progs["sim_joints"][0],) + tuple(sim_progs["sim_joints"][1])))
         if not args.no_calibration:
             q_spec = sd((batch,) + ep_spec["q_cal"].shape[1:], dtype)
             px_spec = sd((batch,) + ep_spec["px_cal"].shape[1:], dtype)
             v_spec = sd((batch,) + ep_spec["cal_in_view"].shape[1:], jnp.bool_)
             pc.add("calibrate", progs["calibrate"], q_spec, px_spec, v_spec)
             pc.add("calib_inputs", progs["calib_inputs"], {k: ep_spec[k] for k in cal_sub}, k_spec, s_spec, s_spec)
+        for name in ("sim_poses", "sim_observe"):
+            pc.add(name, *((sim_progs[name][0],) + tuple(sim_progs[name][1])))
         pc.add("fit", progs["fit"], batched(tr_spec))
         pc.add("corrupt", progs["corrupt"], ep_spec, k_spec, s_spec, s_spec)
         ev_keys = ("xi_all", "in_view", "X", "c", "Rc", "f", "Rf", "axis", "code", "R_cam_ee", "K_n")
@@ -905,11 +927,11 @@ def main(argv: list[str] | None = None) -> int:
             prog.update(task, completed=1, total=1)
         R_true = np.swapaxes(np.asarray(epf["R_cam_ee"]), 1, 2)  # flange from camera
         p_true = np.einsum("eji,ej->ei", np.asarray(epf["Rf"][:, 0]), np.asarray(epf["c"][:, 0] - epf["pf"][:, 0]))
-        rot_err = np.asarray(jax.vmap(CAL.rotation_angle_deg)(jnp.asarray(cal.R_flange_cam), jnp.asarray(R_true)))
+        rot_err = np.asarray(jax.jit(jax.vmap(CAL.rotation_angle_deg))(jnp.asarray(cal.R_flange_cam), jnp.asarray(R_true)))
         foc_err = np.abs(cal.focal_scale / np.asarray(epf["focal_scale"]) - 1)
         lever_err = np.linalg.norm(cal.p_flange_cam - p_true, axis=-1)
         hm = head_models
-        agree = np.asarray(jax.vmap(CAL.response_agreement_deg)(hm.a, hm.b, hm.c, jnp.asarray(cal.R_flange_cam)))
+        agree = np.asarray(jax.jit(jax.vmap(CAL.response_agreement_deg))(hm.a, hm.b, hm.c, jnp.asarray(cal.R_flange_cam)))
         ok = (cal.status == 0) & (np.asarray(hm.status) == 0) & (np.asarray(hm.rank) == 3)
         csup = cal.status == 0
         calib = {
@@ -948,21 +970,28 @@ def main(argv: list[str] | None = None) -> int:
     reps = -(-n_thr // E)
     trs = [corrupt_(epf, jax.random.fold_in(k_thr, r), jnp.asarray(HEADLINE[0], dtype),
                    jnp.asarray(HEADLINE[1], dtype), cfg) for r in range(reps)]
-    tr_thr = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:n_thr], *trs)
-    jax.block_until_ready(tr_thr)
-    jax.block_until_ready(fit_all(jax.tree_util.tree_map(lambda x: x[:batch], tr_thr)))  # warm
+    # the timed set: n_thr episodes in device-resident chunks of ``batch``
+    # (last one padded, padding not counted), prepared outside the timing
+    host_thr = jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x])[:n_thr], *trs)
+    n_chunks = -(-n_thr // batch)
+    pad = jax.tree_util.tree_map(lambda x: np.concatenate([x, np.repeat(x[-1:], n_chunks * batch - n_thr, 0)]),
+                                 host_thr)
+    chunks = [jax.device_put(jax.tree_util.tree_map(lambda x: x[i * batch:(i + 1) * batch], pad))
+              for i in range(n_chunks)]
+    fit_c = pc["fit"]
+    jax.block_until_ready(fit_c(chunks[0]))  # warm
     best = np.inf
     with C.progress(con) as prog:
         task = prog.add_task("timed JAX fits", total=repeats)
         for _ in range(repeats):
             t0 = time.perf_counter()
-            jax.block_until_ready(fit_all(tr_thr))
+            jax.block_until_ready([fit_c(c) for c in chunks])
             best = min(best, time.perf_counter() - t0)
             prog.advance(task)
     fits_per_s = n_thr / best
     blas = blas_single_thread()
     nb = min(nb, n_thr)
-    host = jax.tree_util.tree_map(np.asarray, jax.tree_util.tree_map(lambda x: x[:nb], tr_thr))
+    host = jax.tree_util.tree_map(lambda x: x[:nb], host_thr)
     eps_np = [{k: getattr(host, k)[i] for k in ("xi", "xi_next", "depth_next", "corr_valid", "d_ee", "rotvec_ee",
                                                  "valid")} for i in range(nb)]
     with C.progress(con) as prog:

@@ -60,9 +60,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import os
-import platform
 import time
 from typing import Callable, NamedTuple
 
@@ -76,6 +74,7 @@ from knowbody_jax.estimators import intervals as iv
 from knowbody_jax.estimators import rules as R
 from knowbody_jax.estimators.offsets import pool_offsets
 from knowbody_jax.sim import control
+from knowbody_jax.studies import _common as C
 
 NAME = "revision_study"
 SCENE = "push_mjx.xml"
@@ -85,7 +84,7 @@ TIP_SITE = "tcp"
 # reaches a horizontal tool at table height (the ready pose ends at joint 5's
 # limit there).
 Q_SEED = (0.0, 0.5, 0.0, -2.0, 0.0, 2.5, 0.785)
-DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "knowbody_jax", "xla")
+DEFAULT_CACHE = C.DEFAULT_CACHE
 
 
 # --------------------------------------------------------------------------
@@ -786,10 +785,7 @@ def _crosscheck(sim: Simulator, seed: int, k: int) -> dict:
     }
 
 
-def _device_line():
-    devs = jax.devices()
-    cpu = platform.processor() or platform.machine()
-    return f"{cpu} | jax {jax.__version__} {jax.default_backend()} x{len(devs)}: {devs[0].device_kind}"
+_device_line = C.device_line
 
 
 def _parser():
@@ -798,40 +794,32 @@ def _parser():
         description="Revision study on MJX push episodes: Brier of an old gap rule reused after a fingertip-offset "
         "correction vs the dependency-aware refit + revalidation (alg:revision).",
     )
-    p.add_argument("--quick", action="store_true", help="64 episodes (< 1 min on a 2-core CPU after the first compile)")
-    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
-    p.add_argument("--out", metavar="DIR", default=f"out/{NAME}", help="plot directory (default out/%(prog)s)")
+    C.add_quick(p, "64 episodes (< 1 min on a 2-core CPU after the first compile)")
+    C.add_output(p, NAME, plot=False)
     p.add_argument("--n-episodes", type=int, help="total episodes, split 4:3:3:6 into discovery / validation / "
                    "revalidation / fresh blocks (default 512; quick 64)")
     p.add_argument("--backend", choices=("mjx", "mujoco"), default="mjx", help="physics (default mjx)")
     p.add_argument("--chunk", type=int, default=32, help="episodes per compiled MJX batch (default 32)")
     p.add_argument("--bias-mm", type=float, default=12.0,
                    help="bias of the believed tip offset along the tool (approach) axis, mm (default 12)")
-    p.add_argument("--seed", type=int, default=0)
+    C.add_seed(p)
     p.add_argument("--resamples", type=int, default=1000, help="validation bootstrap resamples (default 1000)")
     p.add_argument("--crosscheck", type=int, default=8,
                    help="re-run this many discovery episodes in C MuJoCo and compare (mjx backend; 0 = off)")
-    p.add_argument("--cache-dir", default=os.environ.get("KNOWBODY_JAX_CACHE", DEFAULT_CACHE),
-                   help="JAX persistent compilation cache (default $KNOWBODY_JAX_CACHE or %(default)s; '' = off)")
+    C.add_cache_dir(p)
     p.add_argument("--no-plot", action="store_true")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.cache_dir:
-        os.makedirs(args.cache_dir, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    from rich.console import Console
-    from rich.progress import Progress
-
-    con = Console()
+    C.setup_cache(args.cache_dir)
+    con = C.console()
     n = args.n_episodes or (64 if args.quick else 512)
     device = _device_line()
     con.print(f"[bold]{NAME}[/] on {device}; backend {args.backend}, {n} episodes, bias {args.bias_mm} mm")
     t0 = time.perf_counter()
-    with Progress(console=con, transient=True) as prog:
+    with C.progress(con) as prog:
         fig = run_study(n, backend=args.backend, chunk=args.chunk, seed=args.seed, bias_mm=args.bias_mm,
                         progress=prog, crosscheck=args.crosscheck, n_resamples=args.resamples)
     fig["wall_s"] = time.perf_counter() - t0
@@ -842,9 +830,7 @@ def main(argv: list[str] | None = None) -> int:
         path = _plot(fig, arrays, args.out)
         con.print(f"plot -> {path}")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(fig, f, indent=2)
+        C.write_json(args.json, fig)
         con.print(f"figures -> {args.json}")
     return 0 if "stopped" not in fig else 1
 
