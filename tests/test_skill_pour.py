@@ -279,7 +279,7 @@ def test_probing_finds_the_first_tilt_with_flow_and_knowledge_skips_it():
     # probe stages 50, 60, 70, 80, 90, 100 deg: flow first seen after 80, empty after 100
     assert math.degrees(lr["pour.tilt_rad"]) == pytest.approx(80.0)
     assert math.degrees(lr["pour.empty_tilt_rad"]) == pytest.approx(100.0)
-    assert kinds.count("observe") == 1
+    assert kinds.count("motion") == len(kinds)
     skill_k, out_k, kinds_k, _ = _fake_world(75.0, 95.0, knowledge=lr)
     assert isinstance(out_k, Done) and skill_k.learned() == {}
     assert len(kinds_k) <= len(kinds) - 4, (len(kinds_k), len(kinds))

@@ -33,7 +33,8 @@ paper's real-robot evaluation, round limit 100). A state machine, one
    through the known range plus ``tilt_margin_rad``; if the source is not
    empty then, probing resumes and revises ``pour.empty_tilt_rad``.
    A tilt the arm cannot execute ends the tilting at the largest executed.
-6. ``check``: an observe round (milestone "poured").
+6. ``check``: a still motion round (milestone "poured"; the harness verifies
+   milestones after executed motions only).
 7. ``untilt`` (spout up, bottle upright over a free spot beside the target),
    ``place`` (lower), ``release`` (milestone "release"), ``retreat``, then
    ``Done`` if at least half of the water is in the target, else ``GiveUp``.
@@ -81,6 +82,12 @@ _R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 # along Rz(-pi/4) y of the flange frame. At the ready pose they close along
 # base y.
 _HAND_YAW = -0.25 * math.pi
+# Where the first move starts when the feedback does not say
+# (``Feedback.tip_p_base`` None): roughly the fingertip centre at the FR3
+# ready pose (flange at (0.307, 0, 0.590), tool axis down). Only used to split
+# the first move into segments within the contract's 0.35 m; a few
+# centimetres off changes nothing.
+_READY_TIP_GUESS = (0.307, 0.0, 0.45)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,7 +347,7 @@ class PourSkill:
         above = np.array([pb[0], pb[1], rim + c.approach_clearance_m])
         grasp = np.array([pb[0], pb[1], rim - c.grasp_below_rim_m])
         start = self.last_p if self.last_p is not None else (
-            np.asarray(fb.tip_p_base, float) if fb.tip_p_base is not None else above)
+            np.asarray(fb.tip_p_base, float) if fb.tip_p_base is not None else np.asarray(_READY_TIP_GUESS))
         steps = self._segments("approach", start, above, R, speed=c.fast_speed_m_s,
                                effect="gripper open above the source bottle")
         steps[0] = dataclasses.replace(steps[0], gripper_opening_m=_OPEN)
@@ -502,10 +509,13 @@ class PourSkill:
 
     # 6. check
     def _phase_check(self, fb, objs):
+        """A still motion round with the "poured" milestone: the last water
+        lands, and the harness calls its verifier (milestones are verified
+        after executed motions, not after observations)."""
         self.phase = "untilt"
-        return Round("observe", milestone="poured", rationale="the source is empty or the bottle is at its "
-                     "largest tilt: count the water in the target",
-                     question="how much of the water is inside the target bottle?",
+        st = self._step("pour_hold", self.last_p, self.last_R, effect="hold over the target while the last water lands")
+        return Round("motion", (st,), milestone="poured", rationale="the source is empty or the bottle is at its "
+                     "largest tilt: hold, then count the water in the target",
                      expected_observation="at least half of the water in the target")
 
     # 7. untilt, place, release, retreat
@@ -514,7 +524,9 @@ class PourSkill:
         src = self._sensed(fb, "water_in_source", None)
         held = self._sensed(fb, "held", True)
         limit = min(c.max_tilt_rad, self.reach_rad)
-        if fb.verdict == "NEEDS_WORK" and src and held and self.tilt < limit - 1e-9:
+        tgt, n = self._sensed(fb, "water_in_target", None), self.n_water or 0
+        short = fb.verdict == "NEEDS_WORK" or (fb.verdict is None and tgt is not None and tgt < 0.5 * n)
+        if short and src and held and self.tilt < limit - 1e-9:
             self.phase = "tilt"
             return self._phase_tilt(dataclasses.replace(fb, verdict=None), objs)
         self.pour_result = {"in_target": self._sensed(fb, "water_in_target"), "in_source": src,
@@ -554,7 +566,7 @@ class PourSkill:
                      expected_observation="bottle upright on the table")
 
     def _phase_release(self, fb, objs):
-        if not self.prev_ok and fb.execution != "tracking_error":  # touching the table early is fine
+        if not self.prev_ok and "track" not in (fb.execution or ""):  # touching the table early is fine
             return GiveUp(f"place failed: {fb.execution}", "the bottle could not be lowered to the table")
         self.phase = "retreat"
         st = self._step("release", self.last_p, self.last_R, grip=_OPEN, effect="fingers open, bottle stands")
