@@ -33,6 +33,21 @@ The cold solves (endpoint, flip classification) run after the path scans,
 behind one ``lax.cond`` for the whole batch: a batch whose paths are all
 feasible (the executor's usual single check) or invalid skips them.
 
+One path at a time (``check_path`` / ``check_path_arm``, what a body query
+runs) goes through a latency core with the same samples, solves and
+verdicts: a ``while_loop`` over only the samples the path needs, stopping at
+the first failure; the endpoint solve only when the path fails, the flip
+solve only when it fails at IK / JOINT_LIMIT, each trying the q0 seed alone
+before the Halton restarts (``cold_solve_seeded``; same valid verdict as
+``cold_solve``). Its buffers are all kept at a few hundred bytes (frame lists
+instead of stacks, capsule distances as coordinate rows, one constant per
+Halton column): XLA's CPU runtime then runs the program sequentially in one
+thread, whereas one buffer above ~512 bytes anywhere in it (even in an
+untaken ``cond`` branch) switches it to concurrent thunk execution, measured
+at ~80 us plus ~1 us per op on the 2 shared cores. Warm: 0.46 ms vs 5.5 ms
+for the batched core on a batch of one (``bench_queries``, float32, 2-sample
+path).
+
 Everything is pure and jitted; ``check_paths_core`` is vmapped over paths and
 one compile serves every batch of the same padded shape. ``check_paths`` pads
 the batch to buckets (paths to a power of two, min 8; waypoints to a power of
@@ -1146,7 +1161,10 @@ def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_know
     result fields without the leading P axis. Same samples and verdicts as
     ``check_paths_core`` (``_check_one_sequential``: only the needed samples
     are solved, up to the first failure; the cold solves run only where the
-    verdict needs them, q0 seed first). q_path rows outside path_mask are NaN."""
+    verdict needs them, q0 seed first). q_path rows outside path_mask are NaN.
+    Fast (sequential XLA CPU execution) while every buffer stays small: about
+    W <= 16 waypoint slots in float64, 32 in float32, and q_path not needed
+    (``check_path_arm(..., with_path=False)``); larger is correct, slower."""
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, False)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)

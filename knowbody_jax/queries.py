@@ -86,7 +86,8 @@ Numerical cores
 ``image_direction_core``, ``active_part_core`` are module-level jits (static
 configs, fixed shapes: part tables padded to ``PART_TABLE_SIZE`` entries), so
 one compile per process and dtype serves every query; motion feasibility is
-``feasibility.check_path`` (one path) inlined in a module-level jit with the
+``feasibility.check_path_arm`` (the single-path latency core, on the body's
+arm built once per body and cached) inlined in a module-level jit with the
 waypoints padded to ``feasibility.bucket_shape``'s power-of-two buckets (one
 compile per bucket). Every core returns its outputs packed into one float
 and one int array (reading many small result leaves to the host costs ~30 us
@@ -1119,6 +1120,7 @@ def _waypoints(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | No
     g = float(tel["opening"])
     ps, qs, lim = [], [], []
     uses_tip = False
+    R_q, q_R = R, tel.get("quat_t")  # the quaternion of R_q (computed once while R is unchanged)
     for k, seg in enumerate(b.req["segments"]):
         tgt = seg["target"]
         rot_key = "orientation" if tgt["kind"] == "pose" else "rotation"
@@ -1156,7 +1158,9 @@ def _waypoints(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | No
                 R = R if Rq is None else Rq @ R
             p = x - R @ off
         ps.append(p.copy())
-        qs.append(_mat_to_quat(R))
+        if R is not R_q or q_R is None:
+            R_q, q_R = R, _mat_to_quat(R)
+        qs.append(q_R)
         if seg.get("gripper") is not None:
             g = float(seg["gripper"]["opening_m"])
     return np.stack(ps), np.stack(qs), None, uses_tip, lim
@@ -1178,23 +1182,34 @@ def _slerp(q0, q1, t: float) -> np.ndarray:
 def _subdivide(p0, q0, P, Q, config: feas.FeasibilityConfig):
     """Split segments longer than the sample cap into collinear pieces (linear
     position, slerp orientation: the same path), so a long segment is
-    checked, never rejected for its length. Returns (P', Q', segment index of
-    each piece)."""
+    checked, never rejected for its length; the last piece of a segment ends
+    exactly on its waypoint. Returns (P', Q', segment index of each piece);
+    P', Q' are P, Q themselves when no segment is split."""
     max_t = 0.95 * config.max_samples * config.max_translation
     max_r = 0.95 * config.max_samples * config.max_rotation
+    Pl, Ql = np.asarray(P, float).tolist(), np.asarray(Q, float).tolist()
+    pa, qa = [float(x) for x in p0], [float(x) for x in q0]
+    counts = []
+    for pb, qb in zip(Pl, Ql):
+        dist = math.sqrt(sum((x - y) ** 2 for x, y in zip(pb, pa)))
+        c = min(1.0, abs(sum(x * y for x, y in zip(qa, qb))))
+        ang = 2.0 * math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
+        counts.append(max(1, int(math.ceil(dist / max_t)), int(math.ceil(ang / max_r))))
+        pa, qa = pb, qb
+    if all(n == 1 for n in counts):
+        return np.asarray(P, float), np.asarray(Q, float), list(range(len(counts)))
     ps, qs, owner = [], [], []
     pa, qa = np.asarray(p0, float), np.asarray(q0, float)
-    for k, (pb, qb) in enumerate(zip(P, Q)):
-        dist = float(np.linalg.norm(pb - pa))
-        c = abs(float(np.clip(qa @ qb, -1.0, 1.0)))
-        ang = 2.0 * math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
-        n = max(1, int(math.ceil(dist / max_t)), int(math.ceil(ang / max_r)))
-        for j in range(1, n + 1):
+    for k, (pb, qb, n) in enumerate(zip(np.asarray(P, float), np.asarray(Q, float), counts)):
+        for j in range(1, n):
             t = j / n
             ps.append(pa + t * (pb - pa))
             qs.append(_slerp(qa, qb, t))
             owner.append(k)
-        pa, qa = np.asarray(pb, float), np.asarray(qb, float)
+        ps.append(pb)
+        qs.append(qb)
+        owner.append(k)
+        pa, qa = pb, qb
     return np.stack(ps), np.stack(qs), owner
 
 
@@ -1291,6 +1306,7 @@ def motion_feasibility(b: _Bound) -> dict:
     tel, why = b.telemetry("q", "R_t", "p_t", "opening")
     if why:
         return b.out("unknown", component_versions=cv, limitations=[why], **common)
+    tel["quat_t"] = _mat_to_quat(tel["R_t"])
     P, Q, why, uses_tip, lim = _waypoints(b, tel)
     if why:
         if "quaternion" in why:
@@ -1301,7 +1317,7 @@ def motion_feasibility(b: _Bound) -> dict:
     st = b.ctx.state
     attached = [a for a in (getattr(st, "attachments", ()) if st is not None else ())
                 if getattr(a.status, "value", a.status) != "released"]
-    P2, Q2, owner = _subdivide(tel["p_t"], _mat_to_quat(tel["R_t"]), P, Q, b.ctx.feasibility_config)
+    P2, Q2, owner = _subdivide(tel["p_t"], tel["quat_t"], P, Q, b.ctx.feasibility_config)
     if len(owner) > MAX_PATH_PIECES:
         return b.out("unknown", component_versions=cv, limitations=[
             f"the path needs {len(owner)} sampled pieces (> {MAX_PATH_PIECES}): propose shorter segments"], **common)
@@ -1318,7 +1334,7 @@ def motion_feasibility(b: _Bound) -> dict:
     if status != Status.SUPPORTED:
         return b.out("unknown", component_versions=cv, support=support,
                      limitations=[describe(feas.Reason, reason)], **common)
-    fin = lambda x: None if not np.isfinite(float(x)) else _f(x)  # noqa: E731
+    fin = lambda x: None if not math.isfinite(float(x)) else _f(x)  # noqa: E731
     result = {"endpoint_reachable": bool(g(res.endpoint_reachable)), "path_feasible": bool(g(res.path_feasible)),
               "first_failed_stage": describe(feas.Stage, int(g(res.stage))),
               "fail_segment": owner[int(g(res.fail_segment))] if int(g(res.fail_segment)) >= 0 else -1,

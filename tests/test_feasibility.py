@@ -5,6 +5,8 @@ and the bucketed shape (8 paths, 4 waypoints) through ``check_paths``, so the
 whole module compiles the path core twice (float64, float32).
 """
 
+import dataclasses
+
 import knowbody_jax  # noqa: F401
 
 import jax
@@ -537,3 +539,74 @@ def test_false_negative_rate_on_constructed_feasible_paths(chain, arm):
     fn_rate = 1.0 - feasible.mean()
     assert fn_rate < 0.005, fn_rate
     assert reach.mean() >= 0.995
+
+
+# ------------------------------------------ single-path core vs the batch
+def test_single_path_core_gives_the_batched_verdicts(clear, chain):
+    """``check_path`` (the latency core: a while loop over the needed samples
+    only, stopping at the first failure, cold solves only where the verdict
+    needs them, q0 seed first) reaches the batched multi-seed core's verdict
+    on every clear case (feasible, collision, workspace, reach, a branch flip)
+    and on invalid input, with the same checked samples and joint path."""
+    res = clear["res"]
+    cases = [(clear["q0"][i], clear["p"][i], clear["quat"][i], clear["mask"][i], row(res, i))
+             for i in range(len(clear["names"]))]
+    # invalid rows: NaN waypoint, non-unit quaternion, empty mask, too many samples
+    q0, p, quat, mask = clear["q0"][7], clear["p"][7].copy(), clear["quat"][7].copy(), clear["mask"][7].copy()
+    bad = [(p.copy(), quat, mask), (p, quat * np.array([[1.0], [1.02], [1.0], [1.0]]), mask),
+           (p, quat, np.zeros(W, bool)), (p + np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [2.0, 0, 0]]), quat, mask)]
+    bad[0][0][2, 1] = np.nan
+    for pb, qb, mb in bad:
+        ref = row(jax.device_get(F.check_paths(chain, q0, pb, qb, mb, config=TEST_CFG)), 0)
+        cases.append((q0, pb, qb, mb, ref))
+    eye, zero = np.eye(3), np.zeros(3)
+    for k, (q0_, p_, quat_, mask_, ref) in enumerate(cases):
+        one = jax.device_get(F.check_path(chain, q0_, eye, zero, False, p_, quat_, mask_, config=TEST_CFG))
+        for name in ("status", "reason", "stage", "fail_segment", "fail_sample", "path_feasible",
+                     "endpoint_reachable", "n_samples", "path_mask", "attachment_clearance_status"):
+            assert np.array_equal(np.asarray(getattr(one, name)), np.asarray(getattr(ref, name))), (k, name)
+        m = np.asarray(ref.path_mask)
+        np.testing.assert_allclose(one.q_path[m], ref.q_path[m], rtol=0, atol=1e-9)
+        assert np.all(np.isnan(one.q_path[~m]))  # samples never solved are not reported as numbers
+        if ref.status == Status.SUPPORTED:
+            for name in ("worst_pos_err", "min_collision_distance", "max_joint_step"):
+                assert getattr(one, name) == pytest.approx(float(getattr(ref, name)), abs=1e-9), (k, name)
+            if ref.endpoint_reachable:  # a valid endpoint solution, whichever seed gave it
+                assert one.end_pos_err <= TEST_CFG.tol_pos and one.end_rot_err <= TEST_CFG.tol_rot
+        else:
+            assert np.isnan(one.worst_pos_err) and not one.endpoint_reachable
+
+
+def test_seeded_cold_solve_agrees_with_all_seeds(chain, arm, getkey):
+    """``cold_solve_seeded`` (q0 first, restarts only when it fails, first
+    valid seed wins) is valid exactly where ``cold_solve`` (all seeds, best
+    one) is: targets reachable from q0, reachable only from a restart (the
+    wrist roll past joint 7's limit), and unreachable ones."""
+    qs = np.asarray(kin.random_configurations(getkey(), chain, 10, 0.3))
+    R, p = kin.fk_site_batch(chain, jnp.asarray(qs), "flange")
+    R, p = np.asarray(R), np.asarray(p)
+    q0s = np.tile(READY, (16, 1))
+    q0s[:10] = np.clip(qs + 0.15, np.asarray(chain.q_min), np.asarray(chain.q_max))  # near: q0 converges
+    roll_q0, _, roll_quat, _ = case_roll(chain)
+    R_roll, p_roll = flange_pose(chain, roll_q0)
+    R_far = np.tile(R[:1], (4, 1, 1))
+    p_far = p[:4] + np.array([1.5, 0.0, 0.0])  # beyond reach
+    q0s[10], q0s[11:15] = roll_q0, READY
+    R_t = np.concatenate([R, np.asarray(geo.quat_to_mat(jnp.asarray(roll_quat[1])))[None], R_far,
+                          R[:1]])
+    p_t = np.concatenate([p, p_roll[None], p_far, p[:1] + np.array([0.0, 0.0, -0.9])])  # last: below the floor
+    q0s[15] = READY
+    full = jax.jit(jax.vmap(F.cold_solve, in_axes=(None, 0, 0, 0, None)), static_argnums=4)
+    seeded = jax.jit(jax.vmap(F.cold_solve_seeded, in_axes=(None, 0, 0, 0, None)), static_argnums=4)
+    ok_f, _, _, _ = jax.device_get(full(arm, q0s, R_t, p_t, TEST_CFG))
+    ok_s, q_s, pe_s, re_s = jax.device_get(seeded(arm, q0s, R_t, p_t, TEST_CFG))
+    assert np.array_equal(ok_s, ok_f), (ok_s, ok_f)
+    # the set covers both verdicts and a target q0 alone does not solve
+    assert ok_f[:10].sum() >= 8 and ok_f[10] and not ok_f[11:].any()
+    q0_only = jax.device_get(seeded(arm, q0s[10:11], R_t[10:11], p_t[10:11],
+                                    dataclasses.replace(TEST_CFG, n_seeds=1)))[0]
+    assert not q0_only[0]
+    # a valid seeded solution really is one
+    assert np.all(pe_s[ok_s] <= TEST_CFG.tol_pos) and np.all(re_s[ok_s] <= TEST_CFG.tol_rot)
+    _, p_chk = kin.fk_site_batch(chain, jnp.asarray(q_s[ok_s]), "flange")
+    assert np.max(np.linalg.norm(np.asarray(p_chk) - p_t[ok_s], axis=1)) <= TEST_CFG.tol_pos

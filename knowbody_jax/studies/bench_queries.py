@@ -7,15 +7,24 @@ For ``image_direction``, ``active_part_relation`` and ``motion_feasibility``
   binding to the latest observation in E and the episode pin, the jitted
   core, the response assembly and its schema check (the default fast
   structural check; ``--jsonschema`` uses jsonschema on every response);
-* ``core``: the jitted numerical core alone, host arrays in, host arrays out
-  (``queries.image_direction_core`` / ``active_part_core`` /
-  ``feasibility.check_path`` through the query's padding);
+* ``core``: the jitted numerical core through the query's padding and
+  unpacking, host arrays in, host arrays out (``queries.image_direction_core``
+  / ``active_part_core`` / ``queries._check_one_path``);
+* ``compute``: the jitted core alone on prepared inputs, timed to
+  ``jax.block_until_ready`` (no padding, no unpacking); ``full - compute``
+  is the Python side (request checks, waypoints, response, validation);
 * ``eager``: the baseline - the same core computation un-jitted
-  (``jax.disable_jit()``), measured in the same run on the same inputs.
+  (``jax.disable_jit()``), measured in the same run on the same inputs;
+* for ``motion_feasibility`` also ``scan_compute``: the previous single-path
+  design (``feasibility.check_paths_core`` on a batch of one: a scan over
+  every padded sample slot and vmapped cold solves), same inputs, same run;
+  and the warm full query of an unreachable target (``unreachable``), where
+  the cold endpoint / flip solves run.
 
-Figures: median and p95 in microseconds, and the ratio eager / core. The
-body is the published one of ``--store DIR`` when given (e.g. B0 from
-``knowbody body init``; the store is only read), else
+Each timing block is repeated ``--repeats`` times (the machine is shared):
+figures are the median and p90 over all timed calls, plus the spread of the
+per-repeat medians. The body is the published one of ``--store DIR`` when
+given (e.g. B0 from ``knowbody body init``; the store is only read), else
 ``init_body.declared_body`` (declared hardware only); either is published
 into a scratch store for the run. The feasibility eager baseline takes about a
 minute per call on 2 CPU cores; ``--quick`` skips it (reported as null).
@@ -54,20 +63,32 @@ def _time(fn, n: int, warm: int = 1) -> np.ndarray:
     return ts * 1e6
 
 
-def _stats(us: np.ndarray | None) -> dict | None:
+def _stats(us, repeats: list | None = None) -> dict | None:
     if us is None:
         return None
-    return {"median_us": float(np.median(us)), "p95_us": float(np.percentile(us, 95)), "n": int(us.size)}
+    us = np.asarray(us)
+    out = {"median_us": float(np.median(us)), "p90_us": float(np.percentile(us, 90)),
+           "p95_us": float(np.percentile(us, 95)), "n": int(us.size)}
+    if repeats:
+        out["repeat_medians_us"] = [float(np.median(r)) for r in repeats]
+    return out
+
+
+def _repeat(fn, n: int, k: int) -> tuple[np.ndarray, list]:
+    """k blocks of n timed calls (one warm-up each): all samples and the blocks."""
+    blocks = [_time(fn, n) for _ in range(k)]
+    return np.concatenate(blocks), blocks
 
 
 def _parser():
     p = argparse.ArgumentParser(prog=NAME, description=(
-        "Warm latency (median, p95 in us) of image_direction, active_part_relation and motion_feasibility: the "
+        "Warm latency (median, p90 in us) of image_direction, active_part_relation and motion_feasibility: the "
         "full query, the jitted core, and the same core eager (jax.disable_jit) as the baseline."))
     p.add_argument("--quick", action="store_true",
                    help="fewer repetitions, no eager feasibility baseline (< 1 min on 2 CPU cores)")
-    p.add_argument("--reps", type=int, help="timed calls per query (default 500; quick 100); feasibility / 10")
+    p.add_argument("--reps", type=int, help="timed calls per query and repeat (default 500; quick 100); feasibility / 2")
     p.add_argument("--baseline-reps", type=int, help="timed eager calls (default 20; quick 5); feasibility 1")
+    p.add_argument("--repeats", type=int, default=3, help="timing blocks per measurement (default %(default)s)")
     p.add_argument("--store", metavar="DIR", help="benchmark the published body of this store (default: a "
                                                   "declared-hardware body in a temporary store)")
     p.add_argument("--jsonschema", action="store_true", help="validate every response with jsonschema")
@@ -87,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     from rich.progress import Progress
     from rich.table import Table
 
+    from knowbody_jax import feasibility as F
     from knowbody_jax import init_body
     from knowbody_jax import queries as Q
     from knowbody_jax.sim import control
@@ -138,52 +160,93 @@ def main(argv: list[str] | None = None) -> int:
     n_app = R_t @ v.R_ee_tcp[:, 2]
     P = (p_t + np.array([0.0, 0.0, 0.03]))[None]
     Qt = Q._mat_to_quat(R_t)[None]
+    fcfg = ctx.feasibility_config
+    dt = np.dtype(v.dtype)
     cores = {
         "image_direction": lambda: Q.unpack_direction(Q.image_direction_core(
             v.response, np.array([0.5 * W, 0.45 * H]), np.array([1.0, 0.3]), R_t, v.response_config)),
         "active_part_relation": lambda: Q.unpack_active_part(Q.active_part_core(
             tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0,
             ctx.functional_config)),
-        "motion_feasibility": lambda: Q._check_one_path(v, q, P, Qt, True, ctx.feasibility_config),
+        "motion_feasibility": lambda: Q._check_one_path(v, q, P, Qt, True, fcfg),
     }
+    # compute only: the jitted cores on prepared inputs, to block_until_ready
+    dir_in = (v.response, np.array([0.5 * W, 0.45 * H]), np.array([1.0, 0.3]), R_t)
+    part_in = (tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0)
+    arm = Q._query_arm(v, fcfg)
+    feas_in = (*arm, np.asarray(q, dt), True, np.asarray(P, dt), np.asarray(Qt, dt), np.ones(1, bool))
+    computes = {
+        "image_direction": lambda: jax.block_until_ready(Q.image_direction_core(*dir_in, v.response_config)),
+        "active_part_relation": lambda: jax.block_until_ready(Q.active_part_core(*part_in, ctx.functional_config)),
+        "motion_feasibility": lambda: jax.block_until_ready(Q._feasibility_packed(*feas_in, config=fcfg)),
+    }
+    # the previous single-path design: the batched scan core on a batch of one
+    scan_in = (v.chain, np.asarray(q, dt)[None], np.eye(3, dtype=dt), np.zeros(3, dt), True, np.asarray(P, dt)[None],
+               np.asarray(Qt, dt)[None], np.ones((1, 1), bool))
+    scan_compute = lambda: jax.block_until_ready(F.check_paths_core(*scan_in, config=fcfg))  # noqa: E731
+    far = {"observation_id": oid, "body_id": bid, "segments": [
+        {"frame": "base", "target": {"kind": "displacement", "translation_m": [0.6, 0.0, 0.0], "rotation": None}}]}
+    K = max(1, args.repeats)
     fig: dict = {"device": device, "backend": jax.default_backend(), "float64": bool(args.float64),
                  "body": body_src, "body_id": bid, "validation": "jsonschema" if args.jsonschema else "fast",
-                 "queries": {}}
+                 "repeats": K, "queries": {}}
     with Progress(console=con, transient=True) as prog:
         task = prog.add_task("queries", total=3)
         for name, req in reqs.items():
-            n = reps if name != "motion_feasibility" else max(5, reps // 10)
+            n = reps if name != "motion_feasibility" else max(20, reps // 2)
             t0 = time.perf_counter()
             first = Q.query(ctx, name, req)
             compile_s = time.perf_counter() - t0
             if first["status"] != "supported":
                 con.print(f"[red]{name} is {first['status']}: {first['limitations'][:1]}[/red]")
-            full = _time(lambda: Q.query(ctx, name, req), n)
-            core = _time(cores[name], n)
+            full, full_b = _repeat(lambda: Q.query(ctx, name, req), n, K)
+            core, core_b = _repeat(cores[name], n, K)
+            comp, comp_b = _repeat(computes[name], n, K)
             eager = None
             if name != "motion_feasibility" or not args.quick:
                 with jax.disable_jit():
                     eager = _time(cores[name], breps if name != "motion_feasibility" else 1,
                                   warm=1 if name != "motion_feasibility" else 0)
-            fs, cs, es = _stats(full), _stats(core), _stats(eager)
-            fig["queries"][name] = {"status": first["status"], "first_call_s": compile_s, "full": fs, "core": cs,
-                                    "eager_baseline": es,
-                                    "eager_over_core": None if es is None else es["median_us"] / cs["median_us"],
-                                    "eager_over_full": None if es is None else es["median_us"] / fs["median_us"]}
+            fs, cs, ms, es = _stats(full, full_b), _stats(core, core_b), _stats(comp, comp_b), _stats(eager)
+            row = {"status": first["status"], "first_call_s": compile_s, "full": fs, "core": cs, "compute": ms,
+                   "python_us": fs["median_us"] - ms["median_us"], "eager_baseline": es,
+                   "eager_over_core": None if es is None else es["median_us"] / cs["median_us"],
+                   "eager_over_full": None if es is None else es["median_us"] / fs["median_us"]}
+            if name == "motion_feasibility":
+                t0 = time.perf_counter()
+                scan_compute()
+                row["scan_first_call_s"] = time.perf_counter() - t0
+                sc, sc_b = _repeat(scan_compute, n, K)
+                row["scan_compute"] = _stats(sc, sc_b)
+                row["scan_over_compute"] = row["scan_compute"]["median_us"] / ms["median_us"]
+                un = Q.query(ctx, name, far)
+                uf, uf_b = _repeat(lambda: Q.query(ctx, name, far), max(5, n // 10), K)
+                row["unreachable"] = {"status": un["status"], "endpoint_reachable": (un["result"] or {}).get(
+                    "endpoint_reachable"), "first_failed_stage": (un["result"] or {}).get("first_failed_stage"),
+                    "full": _stats(uf, uf_b)}
+            fig["queries"][name] = row
             prog.advance(task)
     store.close()
     tmp.cleanup()
 
-    t = Table(title=f"warm latency (us) - {device}")
-    for col in ("query", "full median", "full p95", "core median", "core p95", "eager median", "eager/core",
-                "first call s"):
+    t = Table(title=f"warm latency (us), median / p90 over {K} repeats - {device}")
+    for col in ("query", "full median", "full p90", "compute median", "compute p90", "python", "core median",
+                "eager median", "eager/core", "first call s"):
         t.add_column(col, justify="right" if col != "query" else "left")
     for name, r in fig["queries"].items():
         e = r["eager_baseline"]
-        t.add_row(name, f"{r['full']['median_us']:.0f}", f"{r['full']['p95_us']:.0f}", f"{r['core']['median_us']:.0f}",
-                  f"{r['core']['p95_us']:.0f}", "-" if e is None else f"{e['median_us']:.0f}",
+        t.add_row(name, f"{r['full']['median_us']:.0f}", f"{r['full']['p90_us']:.0f}",
+                  f"{r['compute']['median_us']:.0f}", f"{r['compute']['p90_us']:.0f}", f"{r['python_us']:.0f}",
+                  f"{r['core']['median_us']:.0f}", "-" if e is None else f"{e['median_us']:.0f}",
                   "-" if e is None else f"{r['eager_over_core']:.0f}x", f"{r['first_call_s']:.1f}")
     con.print(t)
+    mf = fig["queries"]["motion_feasibility"]
+    con.print(f"motion_feasibility full-query medians per repeat: "
+              f"{', '.join(f'{x:.0f}' for x in mf['full']['repeat_medians_us'])} us")
+    con.print(f"motion_feasibility compute {mf['compute']['median_us']:.0f} us vs the previous scan design "
+              f"(check_paths_core, batch of one) {mf['scan_compute']['median_us']:.0f} us: "
+              f"{mf['scan_over_compute']:.1f}x; unreachable target ({mf['unreachable']['first_failed_stage']}): "
+              f"full {mf['unreachable']['full']['median_us']:.0f} us median")
     con.print(f"baseline: the same core, eager (jax.disable_jit), same inputs, same run; body: {body_src}")
     if not args.no_plot:
         import matplotlib
