@@ -237,3 +237,15 @@ def test_run_refuses_an_existing_store_without_resume(tmp_path):
     assert main(["--store", str(st), "--tasks", "duck_box", "--trials", "1", "--quiet"]) == 2
     assert main(["--store", str(tmp_path / "none"), "--resume", "--quiet"]) == 2
     assert main(["--trials", "0"]) == 2
+
+
+def test_experience_is_the_median_of_successful_episodes(store):
+    from knowbody_jax.harness.episode import experience_for
+
+    E = store.evidence
+    for v, ok in ((0.001, True), (0.001, True), (0.005, True), (0.009, False)):
+        E.append("experience", {"task": "marker_write", "parameters": {"marker.press_depth_m": v}, "success": ok})
+    E.append("experience", {"task": "pour", "parameters": {"pour.tilt_rad": 1.7}, "success": True})
+    params, ids = experience_for(E, "marker_write")
+    assert params == {"marker.press_depth_m": 0.001} and len(ids) == 3
+    assert experience_for(E, "duck_box") == ({}, [])

@@ -98,17 +98,24 @@ class EpisodeResult:
 
 
 def experience_for(evidence, task: str) -> tuple[dict, list[str]]:
-    """Latest learned parameters of ``task`` from ``experience`` records of
-    successful episodes in E (later records override earlier ones), and the
-    ids of the records used."""
-    params: dict = {}
+    """Task parameters learnt in earlier episodes of ``task``: for each
+    parameter the median of the values recorded by *successful* episodes
+    (``experience`` records in E), so one episode's outlier is not reused
+    blindly, and the ids of the records used.
+
+    A value one episode learnt is reused only as an estimate: the skill
+    still checks it (and revises it) when the evidence disagrees."""
+    values: dict[str, list[float]] = {}
     ids: list[str] = []
     for rec in evidence.find(kind="experience"):
         c = rec.content
-        if c.get("task") == task and c.get("success") and c.get("parameters"):
-            params.update(c["parameters"])
-            ids.append(rec.record_id)
-    return params, ids
+        if c.get("task") != task or not c.get("success") or not c.get("parameters"):
+            continue
+        ids.append(rec.record_id)
+        for k, v in c["parameters"].items():
+            if isinstance(v, (int, float)) and np.isfinite(v):
+                values.setdefault(k, []).append(float(v))
+    return {k: float(np.median(v)) for k, v in values.items()}, ids
 
 
 def _milestone(decision: MotionDecision) -> str | None:
