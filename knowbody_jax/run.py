@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", default=list(EVAL_TASKS), choices=list(EVAL_TASKS),
                    help="tasks to run")
     p.add_argument("--trials", type=int, default=4, help="trials per task and planner (fixed protocol)")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke test: one trial per task and planner (continual: two attempts per task) with the "
+                        "declared-hardware body")
     p.add_argument("--planners", nargs="+", choices=("knowbody", "naive"), default=["knowbody", "naive"],
                    help="scripted planners to compare (fixed protocol; continual runs KnowBody only)")
     p.add_argument("--protocol", choices=("fixed", "continual"), default="fixed",
@@ -199,6 +202,8 @@ def _print_table(summary: dict, console, protocol: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.quick:
+        args.trials, args.max_attempts, args.body = 1, 2, "declared"
     if args.trials < 1 or args.max_attempts < 1:
         print("knowbody run: --trials and --max-attempts must be >= 1", file=sys.stderr)
         return 2

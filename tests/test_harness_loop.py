@@ -249,3 +249,24 @@ def test_experience_is_the_median_of_successful_episodes(store):
     params, ids = experience_for(E, "marker_write")
     assert params == {"marker.press_depth_m": 0.001} and len(ids) == 3
     assert experience_for(E, "duck_box") == ({}, [])
+
+
+def test_knowbody_run_with_the_openai_planner_against_a_local_server(tmp_path, monkeypatch):
+    from knowbody_jax.run import main
+
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.delenv("KNOWBODY_API_KEY", raising=False)
+    body = init_body.declared_body().body_id
+    obs = "duck_box.openai.t00.o000"
+    script = [reply_content(_shared("give_up", obs, body, blocker="scripted server: no plan",
+                                    why_unresolvable="test"))]
+    with ScriptedServer(script) as srv:
+        rc = main(["--planner", "openai", "--base-url", srv.base_url, "--model", "scripted-model", "--tasks",
+                   "duck_box", "--trials", "1", "--body", "declared", "--out", str(tmp_path / "o"), "--quiet",
+                   "--json", str(tmp_path / "s.json"), "--no-strips"])
+        bodies = srv.bodies()
+    assert rc == 0 and len(bodies) == 1
+    assert bodies[0]["model"] == "scripted-model"
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["summary"] == {"openai": {"duck_box": {"successes": 0, "attempts": 1, "mean_rounds_on_successes": None}}}
+    assert s["episodes"][0]["reason"] == "gave up: scripted server: no plan"
