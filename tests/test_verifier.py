@@ -168,3 +168,21 @@ def test_task_milestones_marker_ink_and_pour():
     c = p.object_contacts("bottle_src")
     assert c["contents"] and all(g.startswith("water") for g in c["contents"]) and c["other"] == ["table"]
     p.close()
+
+
+def test_push_contact_means_the_apple_moved_or_is_touched():
+    import mujoco
+
+    r = MujocoRobot("push_apple", 2)
+    try:
+        v = ScriptedVerifier(r)
+        assert v.verify("milestone:contact").verdict == Verdict.NEEDS_WORK  # untouched, unmoved
+        _, p = T.body_pose(r.model, r.data, "apple")
+        quat = r.data.xquat[mujoco.mj_name2id(r.model, mujoco.mjtObj.mjOBJ_BODY, "apple")].copy()
+        T.set_free_pose(r.model, r.data, "apple", p + np.array([0.02, 0.0, 0.0]), quat)
+        mujoco.mj_forward(r.model, r.data)
+        c = v.verify("milestone:contact")
+        assert c.verdict == Verdict.PASS and abs(c.details["moved_since_last_check_m"] - 0.02) < 2e-3
+        assert v.verify("milestone:contact").verdict == Verdict.NEEDS_WORK  # no further move since
+    finally:
+        r.close()

@@ -154,6 +154,8 @@ class ScriptedVerifier:
         # object heights after the task's reset (body origins), else at construction
         init = ((getattr(robot, "info", None) or {}).get("initial_poses") or {}).get("objects") or {}
         self._initial_z: dict[str, float] = {}
+        self._contact_ref: dict[str, np.ndarray] = {}
+        self.contact_move_m = 0.01
         for b in robot.task.objects:
             if not b.startswith("water"):
                 p = (init.get(b) or {}).get("p")
@@ -358,10 +360,22 @@ class ScriptedVerifier:
             return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
                                 f"{n} of {tot} water spheres in the target (need {need:.0%})", d)
         if name == "contact" and obj is not None:
+            # contact happened: the robot touches the object now, or the object moved >= contact_move_m
+            # since the previous contact check (a push leaves the apple behind the pusher)
             s = self._state(obj)
             touch = bool(s["contacts"]["pads"] or s["contacts"]["robot"])
-            return Verification(Verdict.PASS if touch else Verdict.NEEDS_WORK, label,
-                                f"the robot {'touches' if touch else 'does not touch'} the {obj}", s)
+            p_now = np.asarray(self._origin(obj), float)
+            ref = self._contact_ref.get(obj)
+            if ref is None:
+                init = ((getattr(self.robot, "info", None) or {}).get("initial_poses") or {}).get("objects") or {}
+                ref = np.asarray((init.get(obj) or {}).get("p", p_now), float)
+            moved = float(np.linalg.norm(p_now[:2] - ref[:2]))
+            self._contact_ref[obj] = p_now
+            ok = touch or moved >= self.contact_move_m
+            s = s | {"moved_since_last_check_m": moved, "contact_move_m": self.contact_move_m}
+            why = (f"the robot touches the {obj}" if touch else f"the {obj} moved {moved * 1e3:.1f} mm since the "
+                   f"last check" + ("" if ok else f" (< {self.contact_move_m * 1e3:.0f} mm) and is not touched"))
+            return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label, why, s)
         return Verification(Verdict.NEEDS_WORK, label, f"no scripted check for milestone {name!r} in task {task!r}",
                             {"checked": False, "privileged": True})
 
