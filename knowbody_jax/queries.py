@@ -112,6 +112,8 @@ from typing import Any
 
 import numpy as np
 
+from knowbody_jax._host import quat_to_mat as _quat_to_mat, slerp as _slerp
+
 import knowbody_jax  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
@@ -599,7 +601,6 @@ def unpack_direction(packed) -> dict:
             "status": int(i[0]), "reason": int(i[1]), "image_rank": int(i[2])}
 
 
-
 @functools.partial(jax.jit, static_argnames=("config",))
 def active_part_core(table: fn.PartOffsetTable, g, g_star, p_t, R_t, x_o, x_o_err, n, p_err, rot_err,
                      config: fn.FunctionalConfig = fn.FunctionalConfig()):
@@ -664,15 +665,6 @@ def _lst(a, nd: int = 6) -> list:
 
 def _f(x, nd: int = 6) -> float:
     return round(float(x), nd)
-
-
-def _quat_to_mat(q) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _mat_to_quat(R) -> np.ndarray:
@@ -1164,19 +1156,6 @@ def _waypoints(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | No
         if seg.get("gripper") is not None:
             g = float(seg["gripper"]["opening_m"])
     return np.stack(ps), np.stack(qs), None, uses_tip, lim
-
-
-def _slerp(q0, q1, t: float) -> np.ndarray:
-    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-    if q0 @ q1 < 0:
-        q1 = -q1
-    c = float(np.clip(q0 @ q1, -1.0, 1.0))
-    th = math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
-    if th < 1e-9:
-        q = q0 + t * (q1 - q0)
-    else:
-        q = (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
-    return q / np.linalg.norm(q)
 
 
 def _subdivide(p0, q0, P, Q, config: feas.FeasibilityConfig):

@@ -318,7 +318,9 @@ def main(argv: list[str] | None = None) -> int:
                 open_pin = None
         summary = summarize(results, args.protocol)
         _print_table(summary, Console(), args.protocol)
-        out = {"protocol": args.protocol, "planner": args.planner, "trials": args.trials, "tasks": args.tasks,
+        from knowbody_jax.studies._common import device_line
+
+        out = {"device": device_line(), "protocol": args.protocol, "planner": args.planner, "trials": args.trials, "tasks": args.tasks,
                "seed": args.seed, "summary": summary, "episodes": results, "store": str(store_dir),
                "wall_s": time.perf_counter() - t_start,
                "note": ("simulated FR3 tasks; scripted planners read privileged object poses; body relations "

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from knowbody_jax._host import plain as _jsonable
 from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.context import BodyPin, ImageInput, PlannerInputs, compile_context
 from knowbody_jax.harness.contracts import (
@@ -54,23 +55,6 @@ ATTACHMENT_NOISE_M = 0.0015  # 1-sigma of the simulated grip-to-tip measurement
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if np.isfinite(v) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    return x
 
 
 @dataclasses.dataclass

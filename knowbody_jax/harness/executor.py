@@ -70,6 +70,7 @@ from typing import Any
 
 import numpy as np
 
+from knowbody_jax._host import plain as _plain, slerp as _slerp
 from knowbody_jax.harness.contracts import Displacement, MotionDecision, MotionLimits, PoseTarget
 from knowbody_jax.harness.robot import Robot, mat_to_quat_wxyz, quat_wxyz_to_mat
 
@@ -99,24 +100,6 @@ class RetimingConfig:
 
 
 # ------------------------------------------------------------------ record
-def _plain(x: Any) -> Any:
-    """JSON-able copy: numpy -> lists / scalars, non-finite floats -> None."""
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer, int)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if x is None or isinstance(x, str):
-        return x
-    return repr(x)
 
 
 @dataclasses.dataclass
@@ -491,13 +474,3 @@ class Executor:
             q, p0, R0 = q0, P[k], R1
         return True, {"passed": True, "durations_s": durations, "terms": terms, "peak_joint_speed_rad_s": peaks,
                       "v_max_rad_s": self.v_max.tolist(), "velocity_safety": cfg.velocity_safety}
-
-
-def _slerp(q0, q1, t: float) -> np.ndarray:
-    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-    if q0 @ q1 < 0:
-        q1 = -q1
-    c = float(np.clip(q0 @ q1, -1.0, 1.0))
-    th = math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
-    q = q0 + t * (q1 - q0) if th < 1e-9 else (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
-    return q / np.linalg.norm(q)

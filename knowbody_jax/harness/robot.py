@@ -46,6 +46,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from knowbody_jax._host import quat_to_mat as quat_wxyz_to_mat
 from knowbody_jax.sim import control
 from knowbody_jax.sim import tasks as T
 
@@ -75,14 +76,6 @@ class Robot(Protocol):
 
 
 # ------------------------------------------------------------------ helpers
-def quat_wxyz_to_mat(q) -> np.ndarray:
-    """Unit quaternion wxyz (4,) -> rotation matrix (3, 3) (normalised first)."""
-    w, x, y, z = (float(v) for v in np.asarray(q, float).reshape(4))
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def mat_to_quat_wxyz(R) -> np.ndarray:

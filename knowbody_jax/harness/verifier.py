@@ -64,6 +64,7 @@ from typing import Any
 
 import numpy as np
 
+from knowbody_jax._host import plain as _plain
 from knowbody_jax.sim import tasks as T
 
 __all__ = ["Verdict", "Verification", "ScriptedVerifier", "EVENTS"]
@@ -104,24 +105,6 @@ class Verification:
     def to_json(self) -> dict:
         return {"verdict": self.verdict.value, "scope": self.scope, "reason": self.reason,
                 "details": _plain(self.details)}
-
-
-def _plain(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer, int)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if x is None or isinstance(x, str):
-        return x
-    return repr(x)
 
 
 class ScriptedVerifier:

@@ -1,0 +1,56 @@
+"""Small host-side (NumPy, no jax) helpers shared by the harness, the
+queries' Python boundary and the skills: JSON-able copies of records and
+unit-quaternion arithmetic (wxyz, base-frame conventions of ``geometry``)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plain", "quat_to_mat", "slerp"]
+
+
+def plain(x: Any) -> Any:
+    """JSON-able copy: NumPy arrays -> lists, NumPy scalars -> Python,
+    non-finite floats -> None (so ``json.dumps(allow_nan=False)`` holds),
+    unknown objects -> their ``repr``."""
+    if isinstance(x, Mapping):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return plain(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if x is None or isinstance(x, str):
+        return x
+    return repr(x)
+
+
+def quat_to_mat(q) -> np.ndarray:
+    """Quaternion wxyz (4,) -> rotation matrix (3, 3), normalised first."""
+    w, x, y, z = (float(v) for v in np.asarray(q, float).reshape(4))
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def slerp(q0, q1, t: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions wxyz (shortest arc), unit result."""
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    if q0 @ q1 < 0:
+        q1 = -q1
+    c = float(np.clip(q0 @ q1, -1.0, 1.0))
+    th = math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
+    q = q0 + t * (q1 - q0) if th < 1e-9 else (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
+    return q / np.linalg.norm(q)
