@@ -18,7 +18,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 BATCH_AXIS = "batch"
 
-__all__ = ["BATCH_AXIS", "batch_mesh", "batch_sharding", "replicated", "pad_batch", "shard_batch", "unpad"]
+__all__ = ["BATCH_AXIS", "batch_mesh", "batch_sharding", "replicated", "pad_batch", "shard_batch", "unpad",
+           "round_up", "pad_to", "sharded_spec", "placed", "batch_map"]
 
 
 def batch_mesh(devices=None) -> Mesh:
@@ -76,3 +77,64 @@ def shard_batch(tree, mesh: Mesh | None = None):
 def unpad(tree, n: int):
     """Gather to host numpy and drop the padding rows."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], tree)
+
+
+def round_up(n: int, multiple: int) -> int:
+    """Smallest multiple of ``multiple`` that is >= ``n`` (and >= ``multiple``)."""
+    return max(1, -(-int(n) // int(multiple))) * int(multiple)
+
+
+def pad_to(tree, size: int):
+    """Pad every leaf's leading axis to exactly ``size`` rows by repeating the
+    last row (host NumPy leaves stay NumPy, others become jax arrays).
+    ``size`` below the batch size raises ValueError."""
+
+    def _pad(x):
+        n = int(np.shape(x)[0])
+        if n > size:
+            raise ValueError(f"batch of {n} rows does not fit {size}")
+        if n == size:
+            return x
+        if isinstance(x, np.ndarray):
+            return np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)], axis=0)
+        x = jnp.asarray(x)
+        return jnp.concatenate([x, jnp.repeat(x[-1:], size - n, axis=0)], axis=0)
+
+    return jax.tree_util.tree_map(_pad, tree)
+
+
+def sharded_spec(tree, sharding):
+    """``jax.ShapeDtypeStruct`` tree of ``tree`` (arrays or structs) carrying
+    ``sharding``: specs to lower / compile a program for placed inputs."""
+    return jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(tuple(x.shape) if hasattr(x, "shape") else np.shape(x),
+                                       x.dtype if hasattr(x, "dtype") else jnp.result_type(x), sharding=sharding),
+        tree)
+
+
+def placed(compiled):
+    """Wrap an ahead-of-time ``Compiled`` so that its positional arguments
+    are first put on the shardings it was compiled for (a no-op for arrays
+    already placed there; slices and host arrays are moved)."""
+    in_sh = compiled.input_shardings[0]
+
+    def call(*args):
+        return compiled(*jax.device_put(args, tuple(in_sh)))
+
+    call.compiled = compiled
+    return call
+
+
+def batch_map(fn, mesh: Mesh, batched):
+    """``fn`` run per shard: ``jax.shard_map`` with the leading axis of the
+    arguments flagged in ``batched`` (one bool per positional argument, each
+    covering that argument's whole pytree) split over the mesh, the others
+    replicated, and every output split over the mesh.
+
+    Each device runs ``fn`` on its own rows only, so a per-row (vmapped)
+    ``fn`` gives each row the result it gets unsharded; nothing is left to
+    the automatic partitioner (which, for the MJX pose stage of the response
+    study, returned wrong camera poses on the second shard).
+    """
+    specs = tuple(PartitionSpec(BATCH_AXIS) if b else PartitionSpec() for b in batched)
+    return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec(BATCH_AXIS), check_vma=False)

@@ -120,6 +120,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from knowbody_jax import geometry as geo
+from knowbody_jax import sharding as SH
 from knowbody_jax.estimators import calibration as CAL
 from knowbody_jax.estimators import offsets as OFF
 from knowbody_jax.estimators import response as R
@@ -224,10 +225,17 @@ def _randomize_camera(key, mx, scene: Scene, cfg: SimConfig, dtype):
     s = jax.random.uniform(k4, (), dtype, cfg.focal_range[0], cfg.focal_range[1])
     fovy0 = jnp.deg2rad(jnp.asarray(mx.cam_fovy[scene.cam], dtype))
     fovy = jnp.rad2deg(2 * jnp.arctan(jnp.tan(0.5 * fovy0) / s))
+    # row ``scene.cam`` replaced by a select, not a scatter: XLA CPU (jax
+    # 0.10.2) miscompiled the vmapped ``.at[cam].set`` + MJX camlight at a
+    # batch of one (wrong camera rotation, ~0.1 deg; a shard of one episode)
     cast = lambda x, ref: jnp.asarray(x, ref.dtype)  # noqa: E731
-    cam_pos = mx.cam_pos.at[scene.cam].set(cast(pos, mx.cam_pos))
-    cam_quat = mx.cam_quat.at[scene.cam].set(cast(quat, mx.cam_quat))
-    cam_fovy = mx.cam_fovy.at[scene.cam].set(cast(fovy, mx.cam_fovy))
+
+    def put(field, value):
+        field = jnp.asarray(field)
+        row = (jnp.arange(field.shape[0]) == scene.cam).reshape((-1,) + (1,) * (field.ndim - 1))
+        return jnp.where(row, cast(value, field)[None], field)
+
+    cam_pos, cam_quat, cam_fovy = put(mx.cam_pos, pos), put(mx.cam_quat, quat), put(mx.cam_fovy, fovy)
     truth = {"mount_rot_deg": jnp.rad2deg(geo.rotation_angle(Rp, jnp.eye(3, dtype=dtype))), "focal_scale": s,
              "cam_pos": pos, "cam_quat": quat, "cam_fovy": fovy}
     return cam_pos, cam_quat, cam_fovy, truth
@@ -313,7 +321,10 @@ def episode_joints(chain, key, code, scene: Scene, cfg: SimConfig, dtype):
         dirn = _unit(jnp.matmul(E, g, precision=_HI))
         mag = jax.random.uniform(kb, (), dtype, cfg.step_range[0], cfg.step_range[1])
         d = dirn * mag
-        away = jnp.dot(jnp.matmul(Rt, d, precision=_HI), pt - pf0) > 0
+        # away from home by more than 0.1 mm along d: at home (step 0) the
+        # dot is roundoff only, and its sign must not pick the trajectory
+        # (it differs between batch sizes, hence between device counts)
+        away = jnp.dot(jnp.matmul(Rt, d, precision=_HI), pt - pf0) > 1e-4 * mag
         d = jnp.where(away, -d, d)
         w = _unit(jax.random.normal(kc, (3,), dtype)) * (leak * jax.random.uniform(kd, (), dtype))
         R_tgt = jnp.stack([jnp.matmul(Rt, geo.so3_exp(w), precision=_HI), R_c])
@@ -446,7 +457,7 @@ def _sim_observe(keys, joints, poses, truth, cfg, dtype_name):
     return ep
 
 
-def simulation_programs(model, chain, E: int, cfg: SimConfig, dtype, compiler_options=None):
+def simulation_programs(model, chain, E: int, cfg: SimConfig, dtype, compiler_options=None, mesh=None):
     """The three jitted stages of ``simulate`` for E episodes, statics bound.
 
     Returns (mx, {"sim_joints": (fn, specs), "sim_poses": ..., "sim_observe":
@@ -454,21 +465,34 @@ def simulation_programs(model, chain, E: int, cfg: SimConfig, dtype, compiler_op
     (``jax.ShapeDtypeStruct`` trees): sim_joints (chain, keys, codes),
     sim_poses (mx, keys, joints), sim_observe (keys, joints, poses, truth),
     with keys the (E,) episode keys.
+
+    ``mesh`` (a ``sharding.batch_mesh``; E a multiple of its size): each
+    stage runs per shard (``sharding.batch_map``: every device simulates its
+    own E / n episodes, chain and model replicated) and the specs carry the
+    episode axis split over the mesh, so compiled stages chain data-parallel.
     """
     from knowbody_jax.sim.mjx_util import put_model
 
+    if mesh is not None and E % mesh.size:
+        raise ValueError(f"E={E} must be a multiple of the mesh size {mesh.size}")
     scene = scene_info(model)
     mx = put_model(model)
     dn = jnp.dtype(dtype).name
     jit = functools.partial(jax.jit, compiler_options=compiler_options)
-    f_j = jit(functools.partial(_sim_joints, scene=scene, cfg=cfg, dtype_name=dn))
-    f_p = jit(functools.partial(_sim_poses, scene=scene, cfg=cfg, dtype_name=dn))
-    f_o = jit(functools.partial(_sim_observe, cfg=cfg, dtype_name=dn))
+    per_shard = (lambda f, b: f) if mesh is None else (lambda f, b: SH.batch_map(f, mesh, b))
+    f_j = jit(per_shard(functools.partial(_sim_joints, scene=scene, cfg=cfg, dtype_name=dn), (False, True, True)))
+    f_p = jit(per_shard(functools.partial(_sim_poses, scene=scene, cfg=cfg, dtype_name=dn), (False, True, True)))
+    f_o = jit(per_shard(functools.partial(_sim_observe, cfg=cfg, dtype_name=dn), (True, True, True, True)))
     k = jax.eval_shape(lambda: jax.random.split(jax.random.key(0), E))
     codes = jax.ShapeDtypeStruct((E,), jnp.int32)
     j = jax.eval_shape(f_j, chain, k, codes)
     p, tr = jax.eval_shape(f_p, mx, k, j)
-    return mx, {"sim_joints": (f_j, (_spec(chain), k, codes)), "sim_poses": (f_p, (_spec(mx), k, j)),
+    s_chain, s_mx = _spec(chain), _spec(mx)
+    if mesh is not None:
+        bs, rs = SH.batch_sharding(mesh), SH.replicated(mesh)
+        s_chain, s_mx = SH.sharded_spec(s_chain, rs), SH.sharded_spec(s_mx, rs)
+        k, codes, j, p, tr = SH.sharded_spec((k, codes, j, p, tr), bs)
+    return mx, {"sim_joints": (f_j, (s_chain, k, codes)), "sim_poses": (f_p, (s_mx, k, j)),
                 "sim_observe": (f_o, (k, j, p, tr))}
 
 
@@ -501,7 +525,14 @@ def simulate(model, chain, keys, codes, cfg: SimConfig, dtype, compiler_options=
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def corrupt(ep, key, noise_px, outlier_fraction, cfg: SimConfig) -> R.Transitions:
-    """Transitions of E episodes with pixel noise and outliers (vmapped)."""
+    """Transitions of E episodes with pixel noise and outliers (vmapped);
+    episode i draws from ``jax.random.split(key, E)[i]``."""
+    return corrupt_keyed(ep, jax.random.split(key, ep["xi_all"].shape[0]), noise_px, outlier_fraction, cfg)
+
+
+def corrupt_keyed(ep, keys, noise_px, outlier_fraction, cfg: SimConfig) -> R.Transitions:
+    """``corrupt`` with the per-episode keys (E,) given (unjitted): an
+    episode's draws depend on its key only, not on the batch or its sharding."""
     W, H = cfg.image_size
 
     def one(xi_all, Z_all, in_view, d_ee, rotvec, k):
@@ -518,9 +549,7 @@ def corrupt(ep, key, noise_px, outlier_fraction, cfg: SimConfig) -> R.Transition
                              d_ee=d_ee, rotvec_ee=rotvec, group=jnp.zeros((T,), jnp.int32),
                              valid=jnp.ones((T,), bool))
 
-    E = ep["xi_all"].shape[0]
-    return jax.vmap(one)(ep["xi_all"], ep["Z_all"], ep["in_view"], ep["d_ee"], ep["rotvec_ee"],
-                         jax.random.split(key, E))
+    return jax.vmap(one)(ep["xi_all"], ep["Z_all"], ep["in_view"], ep["d_ee"], ep["rotvec_ee"], keys)
 
 
 def _angle2(a, b):
@@ -536,7 +565,13 @@ def _perp_unit(key, n, dtype):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "rcfg"))
 def evaluate(models: R.ResponseModel, ep, key, cfg: SimConfig, rcfg: R.ResponseConfig):
-    """Per-episode query outcomes (module docstring), vmapped over episodes."""
+    """Per-episode query outcomes (module docstring), vmapped over episodes;
+    episode i draws from ``jax.random.split(key, E)[i]``."""
+    return evaluate_keyed(models, ep, jax.random.split(key, models.a.shape[0]), cfg, rcfg)
+
+
+def evaluate_keyed(models: R.ResponseModel, ep, keys, cfg: SimConfig, rcfg: R.ResponseConfig):
+    """``evaluate`` with the per-episode keys (E,) given (unjitted)."""
     W, H = cfg.image_size
     Q = cfg.n_queries
 
@@ -603,9 +638,8 @@ def evaluate(models: R.ResponseModel, ep, key, cfg: SimConfig, rcfg: R.ResponseC
         return {"dir_err_deg": err, "dir_supported": dir_ok, "dir_unc_deg": res.uncertainty_deg,
                 "t_out_status": t_out, "t_in_status": t_in, "d_off_status": d_off, "d_on_status": d_on}
 
-    E = models.a.shape[0]
     sub = {k: ep[k] for k in ("xi_all", "in_view", "X", "c", "Rc", "f", "Rf", "axis", "code", "R_cam_ee", "K_n")}
-    out = jax.vmap(one)(models, sub, jax.random.split(key, E))
+    out = jax.vmap(one)(models, sub, keys)
     R_est, focal_n = jax.vmap(lambda m: CAL.rotation_from_response(m.a, m.b, m.c))(models)
     out["rot_err_deg"] = jax.vmap(CAL.rotation_angle_deg)(R_est, ep["R_cam_ee"])
     out["R_resp"] = R_est
@@ -615,7 +649,13 @@ def evaluate(models: R.ResponseModel, ep, key, cfg: SimConfig, rcfg: R.ResponseC
 
 @jax.jit
 def pool_envelopes(tip_ee, key):
-    """Simulated independent fingertip measurements, pooled (module docstring)."""
+    """Simulated independent fingertip measurements, pooled (module docstring);
+    episode i draws from ``jax.random.split(key, E)[i]``."""
+    return pool_keyed(tip_ee, jax.random.split(key, tip_ee.shape[0]))
+
+
+def pool_keyed(tip_ee, keys):
+    """``pool_envelopes`` with the per-episode keys (E,) given (unjitted)."""
 
     def one(t, k):
         dtype = t.dtype
@@ -633,42 +673,55 @@ def pool_envelopes(tip_ee, key):
         covered = jnp.all(jnp.abs(res.point - t) <= res.envelope)
         return covered, res.status, jnp.max(res.envelope), jnp.max(jnp.abs(res.point - t))
 
-    E = tip_ee.shape[0]
-    return jax.vmap(one)(tip_ee, jax.random.split(key, E))
+    return jax.vmap(one)(tip_ee, keys)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def calib_inputs(ep, key, noise_px, outlier_fraction, cfg: SimConfig):
     """Noisy tracked pixels of the calibration views (E, V, N, 2) and mask;
-    ``ep`` needs ``px_cal`` and ``cal_in_view``."""
+    ``ep`` needs ``px_cal`` and ``cal_in_view``; episode i draws from
+    ``jax.random.split(key, E)[i]``."""
+    return calib_inputs_keyed(ep, jax.random.split(key, ep["px_cal"].shape[0]), noise_px, outlier_fraction, cfg)
+
+
+def calib_inputs_keyed(ep, keys, noise_px, outlier_fraction, cfg: SimConfig):
+    """``calib_inputs`` with the per-episode keys (E,) given (unjitted)."""
     W, H = cfg.image_size
-    px = ep["px_cal"]
-    dtype = px.dtype
-    k1, k2, k3 = jax.random.split(key, 3)
-    px = px + noise_px * jax.random.normal(k1, px.shape, dtype)
-    out = jax.random.uniform(k2, px.shape[:-1], dtype) < outlier_fraction
-    rnd = jax.random.uniform(k3, px.shape, dtype) * jnp.asarray([W, H], dtype)[None, None, None, :]
-    out = out.at[:, 0].set(False)  # the reference view's detections are the landmarks
-    return jnp.where(out[..., None], rnd, px), ep["cal_in_view"]
+
+    def one(px, k):
+        dtype = px.dtype
+        k1, k2, k3 = jax.random.split(k, 3)
+        px = px + noise_px * jax.random.normal(k1, px.shape, dtype)
+        out = jax.random.uniform(k2, px.shape[:-1], dtype) < outlier_fraction
+        rnd = jax.random.uniform(k3, px.shape, dtype) * jnp.asarray([W, H], dtype)[None, None, :]
+        out = out.at[0].set(False)  # the reference view's detections are the landmarks
+        return jnp.where(out[..., None], rnd, px)
+
+    return jax.vmap(one)(ep["px_cal"], keys), ep["cal_in_view"]
 
 
 # --------------------------------------------------------------------------
 # driver
 
 
-def _chunked(fn, tree, batch):
-    """Apply fn to leading-axis chunks of ``batch`` (last one padded), concatenated."""
+def _chunked(fn, tree, batch, place=None):
+    """Apply fn to leading-axis chunks of ``batch`` (last one padded), concatenated.
+
+    ``place`` (e.g. ``jax.device_put(., batch_sharding)``) re-places each
+    chunk and the concatenation, so that sharded programs get sharded inputs.
+    """
+    place = (lambda t: t) if place is None else place
     E = jax.tree_util.tree_leaves(tree)[0].shape[0]
     if E == batch:
-        return fn(tree)
+        return fn(place(tree))
     outs = []
     for s0 in range(0, E, batch):
         part = jax.tree_util.tree_map(lambda x: x[s0:s0 + batch], tree)
         n = jax.tree_util.tree_leaves(part)[0].shape[0]
         if n < batch:
             part = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], batch - n, 0)]), part)
-        outs.append(jax.tree_util.tree_map(lambda x: x[:n], fn(part)))
-    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *outs)
+        outs.append(jax.tree_util.tree_map(lambda x: x[:n], fn(place(part))))
+    return place(jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *outs))
 
 
 _stats = C.stats
@@ -740,7 +793,15 @@ def main(argv: list[str] | None = None) -> int:
     n_thr = args.throughput_episodes or (256 if args.quick else 4096)
     nb = args.baseline_episodes or (8 if args.quick else 64)
     repeats = args.repeats or (1 if args.quick else 3)
-    batch = min(args.batch or E, E)
+    # the episode axis on a 1-D mesh over every device: chunks of ``batch``
+    # (a multiple of the device count), every per-episode array padded to Ep
+    # rows (repeats of the last episode, dropped before any statistic)
+    mesh = SH.batch_mesh()
+    n_dev = mesh.size
+    batch = SH.round_up(min(args.batch or E, E), n_dev)
+    Ep = SH.round_up(E, batch)
+    bs, rs = SH.batch_sharding(mesh), SH.replicated(mesh)
+    place = lambda t: jax.device_put(t, bs)  # noqa: E731
     dtype = jnp.float64 if args.float64 else jnp.float32
     cfg = SimConfig(n_transitions=args.transitions, n_landmarks=args.landmarks, max_leak_deg=args.leak_deg,
                     max_mount_deg=args.mount_deg)
@@ -748,7 +809,7 @@ def main(argv: list[str] | None = None) -> int:
     rcfg = R.ResponseConfig(image_size=cfg.image_size)
     device = C.device_line()
     con.print(f"[bold]{NAME}[/] on {device}; {E} episodes x {len(EXCITATIONS)} excitations, T={cfg.n_transitions}, "
-              f"N={cfg.n_landmarks}, {jnp.dtype(dtype).name}")
+              f"N={cfg.n_landmarks}, {jnp.dtype(dtype).name}; mesh of {n_dev} device(s), chunks of {batch}")
 
     model = load_model()
     chain = Chain.from_mjmodel(model, dtype=dtype)
@@ -769,26 +830,34 @@ def main(argv: list[str] | None = None) -> int:
     f0 = jnp.asarray([f0, f0], dtype)
     pp = jnp.asarray([0.5 * W, 0.5 * H], dtype)
     ccfg = CAL.MountConfig()
-    mx, sim_progs = simulation_programs(model, chain, batch, cfg, dtype, light)
-    lj = functools.partial(jax.jit, compiler_options=light)
+    mx, sim_progs = simulation_programs(model, chain, batch, cfg, dtype, light, mesh=mesh)
+    # every program runs per shard: episode axis in and out split over the mesh
+    sj = lambda f, b, o: jax.jit(SH.batch_map(f, mesh, b), compiler_options=o)  # noqa: E731
     progs = {
-        "corrupt": jax.jit(functools.partial(corrupt.__wrapped__, cfg=cfg), compiler_options=mid),
-        "evaluate": lj(functools.partial(evaluate.__wrapped__, cfg=cfg, rcfg=rcfg)),
-        "pool": lj(pool_envelopes.__wrapped__),
-        "calib_inputs": lj(functools.partial(calib_inputs.__wrapped__, cfg=cfg)),
-        "fit": jax.jit(jax.vmap(functools.partial(R.fit_response, config=rcfg)), compiler_options=opts),
-        "calibrate": jax.jit(jax.vmap(lambda q, x, v: CAL.calibrate_mount(chain, q, x, v, R0, p0, f0, pp, ccfg)),
-                             compiler_options=cal_opts),
+        "corrupt": sj(functools.partial(corrupt_keyed, cfg=cfg), (True, True, False, False), mid),
+        "evaluate": sj(functools.partial(evaluate_keyed, cfg=cfg, rcfg=rcfg), (True, True, True), light),
+        "pool": sj(pool_keyed, (True, True), light),
+        "calib_inputs": sj(functools.partial(calib_inputs_keyed, cfg=cfg), (True, True, False, False), light),
+        "fit": sj(jax.vmap(functools.partial(R.fit_response, config=rcfg)), (True,), opts),
+        "calibrate": sj(jax.vmap(lambda q, x, v: CAL.calibrate_mount(chain, q, x, v, R0, p0, f0, pp, ccfg)),
+                        (True, True, True), cal_opts),
     }
     sd = jax.ShapeDtypeStruct
     ep_spec = jax.eval_shape(sim_progs["sim_observe"][0], *sim_progs["sim_observe"][1])
-    ep_spec = jax.tree_util.tree_map(lambda x: sd((E,) + x.shape[1:], x.dtype), ep_spec)
-    k_spec = jax.eval_shape(lambda: jax.random.key(0))
-    s_spec = sd((), dtype)
-    tr_spec = jax.eval_shape(progs["corrupt"], ep_spec, k_spec, s_spec, s_spec)
+    rows_of = lambda t, n: jax.tree_util.tree_map(lambda x: sd((n,) + x.shape[1:], x.dtype, sharding=bs), t)  # noqa: E731
+    ep_spec = rows_of(ep_spec, Ep)
+    ks_spec = sd((Ep,), jax.eval_shape(lambda: jax.random.key(0)).dtype, sharding=bs)  # per-episode keys
+    s_spec = sd((), dtype, sharding=rs)
+    tr_spec = jax.eval_shape(progs["corrupt"], ep_spec, ks_spec, s_spec, s_spec)
     m_spec = jax.eval_shape(progs["fit"], tr_spec)
     cal_sub = ("px_cal", "cal_in_view")
-    batched = lambda t: jax.tree_util.tree_map(lambda x: sd((batch,) + x.shape[1:], x.dtype), t)  # noqa: E731
+    batched = lambda t: rows_of(t, batch)  # noqa: E731
+    P = SH.round_up(len(EXCITATIONS) * E, n_dev)  # pooled tips (all excitations)
+
+    def ep_keys(k, n=E, n_pad=Ep):
+        """Keys of episodes 0..n-1 (split of k by episode index, independent of
+        the mesh), padded to n_pad rows and placed on the mesh."""
+        return place(SH.pad_to(jax.random.split(k, n), n_pad))
     pc = C.Precompiler(workers=2)
     t0 = time.perf_counter()
     with C.progress(con) as prog:
@@ -799,46 +868,49 @@ def main(argv: list[str] | None = None) -> int:
             q_spec = sd((batch,) + ep_spec["q_cal"].shape[1:], dtype)
             px_spec = sd((batch,) + ep_spec["px_cal"].shape[1:], dtype)
             v_spec = sd((batch,) + ep_spec["cal_in_view"].shape[1:], jnp.bool_)
-            pc.add("calibrate", progs["calibrate"], q_spec, px_spec, v_spec)
-            pc.add("calib_inputs", progs["calib_inputs"], {k: ep_spec[k] for k in cal_sub}, k_spec, s_spec, s_spec)
+            pc.add("calibrate", progs["calibrate"], *SH.sharded_spec((q_spec, px_spec, v_spec), bs))
+            pc.add("calib_inputs", progs["calib_inputs"], {k: ep_spec[k] for k in cal_sub}, ks_spec, s_spec, s_spec)
         for name in ("sim_poses", "sim_observe"):
             pc.add(name, *((sim_progs[name][0],) + tuple(sim_progs[name][1])))
         pc.add("fit", progs["fit"], batched(tr_spec))
-        pc.add("corrupt", progs["corrupt"], ep_spec, k_spec, s_spec, s_spec)
+        pc.add("corrupt", progs["corrupt"], ep_spec, ks_spec, s_spec, s_spec)
         ev_keys = ("xi_all", "in_view", "X", "c", "Rc", "f", "Rf", "axis", "code", "R_cam_ee", "K_n")
-        pc.add("evaluate", progs["evaluate"], m_spec, {k: ep_spec[k] for k in ev_keys}, k_spec)
-        pc.add("pool", progs["pool"], sd((len(EXCITATIONS) * E, 3), dtype), k_spec)
+        pc.add("evaluate", progs["evaluate"], m_spec, {k: ep_spec[k] for k in ev_keys}, ks_spec)
+        pc.add("pool", progs["pool"], sd((P, 3), dtype, sharding=bs), sd((P,), ks_spec.dtype, sharding=bs))
         prog.update(task, completed=1, total=1)
     timings["trace_s"] = time.perf_counter() - t0
-    fs = lambda x: jnp.asarray(x, dtype)  # noqa: E731  (scalar args of the compiled programs)
+    fs = lambda x: jax.device_put(jnp.asarray(x, dtype), rs)  # noqa: E731  (scalar args of the compiled programs)
+    run = lambda name: SH.placed(pc[name])  # noqa: E731  (compiled program, arguments put on its shardings)
+    host = lambda t: SH.unpad(t, E)  # noqa: E731  (padded device rows -> the E episodes, NumPy)
 
     def corrupt_(ep, k, nz, of, cfg_=None):
-        return pc["corrupt"](ep, k, fs(nz), fs(of))
+        return run("corrupt")(ep, ep_keys(k), fs(nz), fs(of))
 
     def evaluate_(models, ep, k, cfg_=None, rcfg_=None):
-        return pc["evaluate"](models, {kk: ep[kk] for kk in ev_keys}, k)
+        return run("evaluate")(models, {kk: ep[kk] for kk in ev_keys}, ep_keys(k))
 
     # 1. simulate ------------------------------------------------------------
     eps = {}
     with C.progress(con) as prog:
         task = prog.add_task("MJX episodes", total=len(EXCITATIONS))
         t0 = time.perf_counter()
-        sim_call = (mx, {name: pc[name] for name in sim_progs})
+        sim_call = (jax.device_put(mx, rs), {name: run(name) for name in sim_progs})
+        chain_r = jax.device_put(chain, rs)
         for i, name in enumerate(EXCITATIONS):
-            codes = jnp.full((E,), i, jnp.int32)
-            keys = jax.random.split(jax.random.fold_in(k_sim, i), E)
+            codes = place(jnp.full((Ep,), i, jnp.int32))
+            keys = ep_keys(jax.random.fold_in(k_sim, i))
             eps[name] = jax.block_until_ready(
-                _chunked(lambda t: simulate(model, chain, t[0], t[1], cfg, dtype, programs=sim_call), (keys, codes),
-                         batch))
+                _chunked(lambda t: simulate(model, chain_r, t[0], t[1], cfg, dtype, programs=sim_call),
+                         (keys, codes), batch, place))
             prog.advance(task)
         timings["simulate_s"] = time.perf_counter() - t0
-    ik_err = max(float(np.max(eps[n]["ik_err_m"])) for n in EXCITATIONS)
+    ik_err = max(float(np.max(host(eps[n]["ik_err_m"]))) for n in EXCITATIONS)
     con.print(f"simulated {E * len(EXCITATIONS)} episodes in {timings['simulate_s']:.1f} s "
-              f"(incl. compile); landmarks in view {float(np.mean(eps['full']['in_view'])):.3f}, "
-              f"calibration views {float(np.mean(eps['full']['cal_in_view'])):.3f}")
+              f"(incl. compile); landmarks in view {float(np.mean(host(eps['full']['in_view']))):.3f}, "
+              f"calibration views {float(np.mean(host(eps['full']['cal_in_view']))):.3f}")
 
     def fit_all(tr):
-        return _chunked(pc["fit"], tr, batch)
+        return _chunked(run("fit"), tr, batch, place)
 
     # 2. conditions ----------------------------------------------------------
     conds = [("full", nz, of) for of in outl for nz in noise]
@@ -851,9 +923,9 @@ def main(argv: list[str] | None = None) -> int:
         for ci, (name, nz, of) in enumerate(conds):
             ep = eps[name]
             tr = corrupt_(ep, jax.random.fold_in(k_cond, ci), jnp.asarray(nz, dtype), jnp.asarray(of, dtype), cfg)
-            models = fit_all(tr)
-            ev = evaluate_(models, ep, jax.random.fold_in(k_eval, ci), cfg, rcfg)
-            ev = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(ev))
+            models_p = fit_all(tr)
+            ev = host(jax.block_until_ready(evaluate_(models_p, ep, jax.random.fold_in(k_eval, ci), cfg, rcfg)))
+            models = host(models_p)
             st = np.asarray(models.status)
             sup = st == 0
             dsup = ev["dir_supported"] & sup[:, None]
@@ -905,8 +977,9 @@ def main(argv: list[str] | None = None) -> int:
     unknown_rate = sum(r["unknown_rate_out_of_support"] * r["n_out_of_support"] for r in oos) / max(n_oos, 1)
 
     # 3. pooled offsets ---------------------------------------------------------
-    tips = jnp.concatenate([eps[n]["tip_ee"] for n in EXCITATIONS])
-    cov, pst, env, perr = (np.asarray(x) for x in pc["pool"](tips, k_pool))
+    tips = SH.pad_to(np.concatenate([host(eps[n]["tip_ee"]) for n in EXCITATIONS]), P)
+    pooled = run("pool")(place(tips), ep_keys(k_pool, len(EXCITATIONS) * E, P))
+    cov, pst, env, perr = SH.unpad(pooled, len(EXCITATIONS) * E)
     envelope_coverage = float(np.mean(cov[pst == 0])) if np.any(pst == 0) else None
     con.print(f"pooled offsets: {int(np.sum(pst == 0))} episodes supported, envelope coverage "
               f"{_fmt(envelope_coverage, '.4f')}, median max half-width {np.median(env) * 1e3:.2f} mm, "
@@ -916,15 +989,17 @@ def main(argv: list[str] | None = None) -> int:
     calib = None
     if not args.no_calibration:
         epf = eps["full"]
-        px, vis = pc["calib_inputs"]({k: epf[k] for k in cal_sub}, k_cal, fs(HEADLINE[0]), fs(args.calib_outliers))
-        cal_fn = pc["calibrate"]
+        px, vis = run("calib_inputs")({k: epf[k] for k in cal_sub}, ep_keys(k_cal), fs(HEADLINE[0]),
+                                      fs(args.calib_outliers))
+        cal_fn = run("calibrate")
         with C.progress(con) as prog:
             task = prog.add_task("mount calibration (optax L-BFGS)", total=None)
             t0 = time.perf_counter()
-            cal = _chunked(lambda t: cal_fn(*t), (epf["q_cal"], px, vis), batch)
-            cal = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(cal))
+            cal = _chunked(lambda t: cal_fn(*t), (epf["q_cal"], px, vis), batch, place)
+            cal = host(jax.block_until_ready(cal))
             timings["calibration_s"] = time.perf_counter() - t0
             prog.update(task, completed=1, total=1)
+        epf = host(epf)
         R_true = np.swapaxes(np.asarray(epf["R_cam_ee"]), 1, 2)  # flange from camera
         p_true = np.einsum("eji,ej->ei", np.asarray(epf["Rf"][:, 0]), np.asarray(epf["c"][:, 0] - epf["pf"][:, 0]))
         rot_err = np.asarray(jax.jit(jax.vmap(CAL.rotation_angle_deg))(jnp.asarray(cal.R_flange_cam), jnp.asarray(R_true)))
@@ -972,13 +1047,11 @@ def main(argv: list[str] | None = None) -> int:
                    jnp.asarray(HEADLINE[1], dtype), cfg) for r in range(reps)]
     # the timed set: n_thr episodes in device-resident chunks of ``batch``
     # (last one padded, padding not counted), prepared outside the timing
-    host_thr = jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x])[:n_thr], *trs)
+    host_thr = jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:n_thr], *[host(t) for t in trs])
     n_chunks = -(-n_thr // batch)
-    pad = jax.tree_util.tree_map(lambda x: np.concatenate([x, np.repeat(x[-1:], n_chunks * batch - n_thr, 0)]),
-                                 host_thr)
-    chunks = [jax.device_put(jax.tree_util.tree_map(lambda x: x[i * batch:(i + 1) * batch], pad))
-              for i in range(n_chunks)]
-    fit_c = pc["fit"]
+    pad = SH.pad_to(host_thr, n_chunks * batch)
+    chunks = [place(jax.tree_util.tree_map(lambda x: x[i * batch:(i + 1) * batch], pad)) for i in range(n_chunks)]
+    fit_c = pc["fit"]  # chunks already on its input sharding
     jax.block_until_ready(fit_c(chunks[0]))  # warm
     best = np.inf
     with C.progress(con) as prog:
@@ -1011,6 +1084,7 @@ def main(argv: list[str] | None = None) -> int:
 
     fig = {
         "device": device, "backend": backend, "dtype": jnp.dtype(dtype).name, "fast_compile": args.fast_compile,
+        "n_devices": n_dev, "mesh": {"axis": SH.BATCH_AXIS, "size": n_dev}, "batch": batch, "padded_episodes": Ep,
         "episodes_per_excitation": E, "transitions": cfg.n_transitions, "landmarks": cfg.n_landmarks,
         "headline_condition": {"noise_px": HEADLINE[0], "outlier_fraction": HEADLINE[1], "excitation": "full"},
         "median_direction_error_deg": head["direction_error_deg"]["median"],
