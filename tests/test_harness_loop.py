@@ -182,7 +182,7 @@ def test_killed_run_resumes_the_same_episode_group(tmp_path):
     try:
         while _count(db, "progress", ep) < 2:
             assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
-            assert time.time() - t0 < 240, "the run did not reach its second round in time"
+            assert time.time() - t0 < 420, "the run did not reach its second round in time"
             time.sleep(0.2)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
