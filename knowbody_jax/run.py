@@ -200,6 +200,57 @@ def _print_table(summary: dict, console, protocol: str) -> None:
     console.print(tb)
 
 
+def plot_summary(summary: dict, protocol: str, path: Path) -> Path | None:
+    """PNG of the run: fixed protocol, success rate per task and planner with
+    the mean rounds on successes written above each bar; continual protocol,
+    reasoning rounds against the successful-trial index per task (the
+    paper's figure ``fig:task_results``, upper right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({t for per in summary.values() for t in per})
+    if not tasks:
+        return None
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    if protocol == "continual":
+        for pl, per in summary.items():
+            for t in tasks:
+                r = (per.get(t) or {}).get("rounds_per_success") or []
+                if r:
+                    ax.plot(range(1, len(r) + 1), r, marker="o", label=f"{t} ({pl})")
+        from matplotlib.ticker import MaxNLocator
+
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("successful-trial index")
+        ax.set_ylabel("reasoning rounds")
+        ax.set_title("continual protocol: rounds per recorded success")
+        ax.legend(fontsize=8)
+    else:
+        width = 0.8 / max(len(summary), 1)
+        for j, (pl, per) in enumerate(summary.items()):
+            xs = [i + (j - (len(summary) - 1) / 2) * width for i in range(len(tasks))]
+            rates = [(per.get(t) or {}).get("successes", 0) / max((per.get(t) or {}).get("attempts", 0), 1)
+                     for t in tasks]
+            bars = ax.bar(xs, rates, width, label=pl)
+            for b, t in zip(bars, tasks):
+                d = per.get(t) or {}
+                m = d.get("mean_rounds_on_successes")
+                ax.annotate(f"{d.get('successes', 0)}/{d.get('attempts', 0)}" + ("" if m is None else f"\n{m:.1f} r"),
+                            (b.get_x() + b.get_width() / 2, b.get_height()), ha="center", va="bottom", fontsize=7)
+        ax.set_xticks(range(len(tasks)), tasks)
+        ax.set_ylim(0, 1.3)
+        ax.set_ylabel("success rate")
+        ax.set_title("fixed-budget protocol: successes/attempts, mean rounds on successes")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.quick:
@@ -328,10 +379,11 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         text = json.dumps(out, indent=1, allow_nan=False, default=str)
         (args.out / "summary.json").write_text(text)
+        png = plot_summary(summary, args.protocol, args.out / "summary.png")
         if args.json is not None:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(text)
-        console.print(f"store: {store_dir}   summary: {args.out / 'summary.json'}")
+        console.print(f"store: {store_dir}   summary: {args.out / 'summary.json'}" + (f"   plot: {png}" if png else ""))
     finally:
         store.close()
     return 0

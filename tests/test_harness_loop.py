@@ -270,3 +270,14 @@ def test_knowbody_run_with_the_openai_planner_against_a_local_server(tmp_path, m
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["summary"] == {"openai": {"duck_box": {"successes": 0, "attempts": 1, "mean_rounds_on_successes": None}}}
     assert s["episodes"][0]["reason"] == "gave up: scripted server: no plan"
+
+
+def test_summary_plot_is_written_only_when_there_is_something_to_plot(tmp_path):
+    from knowbody_jax.run import plot_summary
+
+    assert plot_summary({}, "fixed", tmp_path / "a.png") is None and not (tmp_path / "a.png").exists()
+    s = {"knowbody": {"duck_box": {"successes": 2, "attempts": 3, "mean_rounds_on_successes": 4.0,
+                                   "rounds_per_success": [5, 3]}}}
+    for proto in ("fixed", "continual"):
+        p = plot_summary(s, proto, tmp_path / f"{proto}.png")
+        assert p is not None and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
