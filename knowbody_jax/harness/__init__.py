@@ -11,9 +11,20 @@ Canonical Prompts").
   hard bound, at most 10 images, loud ``ContextOverflow``);
 - ``planners``: the ``Planner`` protocol, the read-only tools and their
   ``ToolBox``, and ``OpenAIPlanner`` (any OpenAI-compatible endpoint);
-- ``testing_server``: a scripted local OpenAI-compatible HTTP server.
+- ``testing_server``: a scripted local OpenAI-compatible HTTP server;
+- ``task_contracts``: the contracts of the four simulated evaluation tasks.
 
-Plain Python with I/O; no jax import.
+The loop itself lives in modules that touch the simulator and the queries
+(and so import jax / mujoco); import them directly:
+
+- ``robot``: the ``Robot`` protocol and ``MujocoRobot``;
+- ``executor``: ``Executor`` (gates S on fresh telemetry, retiming, records);
+- ``verifier``: ``ScriptedVerifier`` (separate context, scoped verdicts);
+- ``scripted``: ``ScriptedPlanner`` (KnowBody and naive modes) over ``skills``;
+- ``episode``: ``run_episode`` (algorithm alg:online_loop, checkpoints,
+  experience).
+
+This package's own namespace is plain Python with I/O; no jax import.
 """
 
 from knowbody_jax.harness.clocks import REASONING_ROUND_LIMITS, ROLES, Budget, Charge, Clocks, Resource
