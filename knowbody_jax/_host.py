@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plain", "quat_to_mat", "slerp"]
+__all__ = ["plain", "quat_to_mat", "mat_to_quat", "slerp"]
 
 
 def plain(x: Any) -> Any:
@@ -54,3 +54,21 @@ def slerp(q0, q1, t: float) -> np.ndarray:
     th = math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
     q = q0 + t * (q1 - q0) if th < 1e-9 else (math.sin((1 - t) * th) * q0 + math.sin(t * th) * q1) / math.sin(th)
     return q / np.linalg.norm(q)
+
+def mat_to_quat(R) -> np.ndarray:
+    """Rotation matrix -> unit quaternion wxyz (w >= 0), Shepperd's method."""
+    R = np.asarray(R, float)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    c = [1 + tr, 1 + R[0, 0] - R[1, 1] - R[2, 2], 1 - R[0, 0] + R[1, 1] - R[2, 2], 1 - R[0, 0] - R[1, 1] + R[2, 2]]
+    k = int(np.argmax(c))
+    if k == 0:
+        q = [c[0], R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]
+    elif k == 1:
+        q = [R[2, 1] - R[1, 2], c[1], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]
+    elif k == 2:
+        q = [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], c[2], R[1, 2] + R[2, 1]]
+    else:
+        q = [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], c[3]]
+    q = np.asarray(q) / (2.0 * math.sqrt(c[k]))
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q

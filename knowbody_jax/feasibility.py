@@ -463,11 +463,17 @@ def _collision_distances_small(arm: Arm, Rs, ps):
 
 def _sample_checks_small(arm: Arm, q, R_t, p_t, lo, hi, cfg):
     """``_sample_checks`` through ``_collision_distances_small``."""
-    eps = _bound_eps(q.dtype)
     Rs, ps, _, _ = _frame_lists(arm, q)
     R = _mm(Rs[arm.tip_frame], arm.R_tip)
     p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
     dist = jnp.min(_collision_distances_small(arm, Rs, ps))
+    return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
+
+
+def _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg):
+    """(converged, at_bound, in_limits, in_ws, dist, pos_err, rot_err) of a
+    solved sample with tip pose (R, p) and min capsule distance ``dist``."""
+    eps = _bound_eps(q.dtype)
     pe, re = _residual(R_t, p_t, R, p)
     conv = (pe <= cfg.tol_pos) & (re <= cfg.tol_rot)
     at_bound = jnp.any((q >= hi - 10 * eps) | (q <= lo + 10 * eps))
@@ -603,16 +609,8 @@ def _seeds(q0, lo, hi, n_seeds: int):
 def _sample_checks(arm: Arm, q, R_t, p_t, lo, hi, cfg):
     """Checks at a solved sample: (converged, at_bound, in_limits, in_ws,
     min capsule distance, pos_err, rot_err)."""
-    eps = _bound_eps(q.dtype)
     R, p, dist = _tip_and_distance(arm, q)
-    pe, re = _residual(R_t, p_t, R, p)
-    conv = (pe <= cfg.tol_pos) & (re <= cfg.tol_rot)
-    at_bound = jnp.any((q >= hi - 10 * eps) | (q <= lo + 10 * eps))
-    in_lim = jnp.all((q >= lo - 10 * eps) & (q <= hi + 10 * eps))
-    wlo = jnp.asarray(cfg.workspace_lo, q.dtype)
-    whi = jnp.asarray(cfg.workspace_hi, q.dtype)
-    in_ws = jnp.all((p >= wlo) & (p <= whi))
-    return conv, at_bound, in_lim, in_ws, dist, pe, re
+    return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
 
 
 def cold_solve(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):

@@ -112,7 +112,7 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax._host import quat_to_mat as _quat_to_mat, slerp as _slerp
+from knowbody_jax._host import mat_to_quat as _mat_to_quat, quat_to_mat as _quat_to_mat, slerp as _slerp
 
 import knowbody_jax  # noqa: F401  (XLA flags before jax)
 import jax
@@ -667,23 +667,6 @@ def _f(x, nd: int = 6) -> float:
     return round(float(x), nd)
 
 
-def _mat_to_quat(R) -> np.ndarray:
-    """Rotation matrix -> unit quaternion wxyz (w >= 0), Shepperd's method."""
-    R = np.asarray(R, float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    c = [1 + tr, 1 + R[0, 0] - R[1, 1] - R[2, 2], 1 - R[0, 0] + R[1, 1] - R[2, 2], 1 - R[0, 0] - R[1, 1] + R[2, 2]]
-    k = int(np.argmax(c))
-    if k == 0:
-        q = [c[0], R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]
-    elif k == 1:
-        q = [R[2, 1] - R[1, 2], c[1], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]
-    elif k == 2:
-        q = [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], c[2], R[1, 2] + R[2, 1]]
-    else:
-        q = [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], c[3]]
-    q = np.asarray(q) / (2.0 * math.sqrt(c[k]))
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
 
 
 def _rotvec_to_mat(r) -> np.ndarray:

@@ -46,7 +46,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from knowbody_jax._host import quat_to_mat as quat_wxyz_to_mat
+from knowbody_jax._host import mat_to_quat as mat_to_quat_wxyz, quat_to_mat as quat_wxyz_to_mat
 from knowbody_jax.sim import control
 from knowbody_jax.sim import tasks as T
 
@@ -78,13 +78,6 @@ class Robot(Protocol):
 # ------------------------------------------------------------------ helpers
 
 
-def mat_to_quat_wxyz(R) -> np.ndarray:
-    """Rotation matrix (3, 3) -> unit quaternion wxyz (4,) with w >= 0."""
-    import mujoco
-
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(R, float).reshape(9))
-    return q if q[0] >= 0 else -q
 
 
 def fr3_velocity_limits(model) -> np.ndarray:

@@ -33,6 +33,7 @@ because a VLM planner must not see privileged simulator state.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -109,8 +110,6 @@ class ScriptedPlanner:
                 return PlannerResult("exhausted", None, ch.reason, (), tuple(state.records), 0, content=None,
                                      elapsed_s=time.perf_counter() - t0, **base)
             call_index = budget.clocks.i
-        import json
-
         content = json.dumps(obj, allow_nan=False)
         decision, errors = parse_decision(content, context.binding(known_evidence=state.knows))
         if decision is None:
@@ -207,8 +206,6 @@ class ScriptedPlanner:
 
 def _tool(state: _CallState, name: str, arguments: dict) -> dict:
     """``run_tool`` plus the call's ``ToolCallRecord`` (as a VLM call records it)."""
-    import json
-
     text = json.dumps(arguments, allow_nan=False)
     res = run_tool(state, name, text)
     state.records.append(ToolCallRecord(1, f"scripted-{len(state.records)}", name, text, res))

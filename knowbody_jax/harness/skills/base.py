@@ -49,6 +49,8 @@ from typing import Any, Protocol, Union
 
 import numpy as np
 
+from knowbody_jax._host import mat_to_quat, quat_to_mat
+
 __all__ = [
     "Step", "Round", "Done", "GiveUp", "Feedback", "Skill",
     "DOWN_QUAT", "down_quat", "quat_to_mat", "mat_to_quat",
@@ -146,21 +148,8 @@ class Skill(Protocol):
 
 
 # ---------------------------------------------------------------- geometry
-def quat_to_mat(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
 
 
-def mat_to_quat(R) -> np.ndarray:
-    import mujoco
-
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(R, float).reshape(9))
-    return q if q[0] >= 0 else -q
 
 
 def down_quat(yaw: float = 0.0) -> tuple[float, float, float, float]:
