@@ -22,7 +22,7 @@ STUDIES = {
     ("bench", "response"): ("knowbody_jax.studies.bench_response", "response-fit throughput"),
     ("bench", "feasibility"): ("knowbody_jax.studies.bench_feasibility", "path-feasibility throughput"),
     ("bench", "queries"): ("knowbody_jax.studies.bench_queries", "warm body-query latency"),
-    ("body", "init"): ("knowbody_jax.init_body", "record the off-task trajectory and publish B0 into --store DIR"),
+    ("body", "init"): ("knowbody_jax.body.init", "record the off-task trajectory and publish B0 into --store DIR"),
 }
 
 
@@ -48,6 +48,7 @@ def cmd_robot(args) -> int:
 
     from knowbody_jax import geometry as geo
     from knowbody_jax import kinematics as kin
+    from knowbody_jax.body import declared
     from knowbody_jax.sim.assets import load_model
     from knowbody_jax.sim.render import CAMERAS, Renderer
 
@@ -69,7 +70,7 @@ def cmd_robot(args) -> int:
             f"{float(chain.v_max[qi]):.2f}",
         )
     con.print(t)
-    q = jnp.asarray(kin.FR3_READY)
+    q = jnp.asarray(declared.READY_POSE)
     R7, p7 = kin.fk_body(chain, q, "link7")
     Rf, pf = kin.fk_site(chain, q, "flange")
     Rt, pt = kin.fk_site(chain, q, "tcp")
@@ -81,8 +82,8 @@ def cmd_robot(args) -> int:
     o = Table(title="fingertip centre vs opening (flange frame, m; from the MJCF finger slides)")
     for col in ("opening (mm)", "x", "y", "z"):
         o.add_column(col, justify="right")
-    for g in (0.0, 0.0425, 0.085):
-        s = g / 2 / 0.949781
+    for g in declared.GRIPPER_OPENINGS_M:
+        s = g / 2 / declared.FINGER_SLIDE_COS
         ch_g = kin.Chain.from_mjmodel(model, passive_qpos={"finger_left": s, "finger_right": s})
         Rf_g, pf_g = kin.fk_site(ch_g, q, "flange")
         tip = 0.5 * (kin.fk_site(ch_g, q, "left_tip")[1] + kin.fk_site(ch_g, q, "right_tip")[1])

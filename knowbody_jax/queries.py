@@ -78,13 +78,13 @@ Observation contract
 The latest ``observation`` record of the episode carries the measured
 telemetry in its content: ``q`` (7,), ``opening`` (m), ``R_t`` (3, 3) and
 ``p_t`` (3,) (flange pose in the base frame) - what
-``sim.control.observe`` returns (``init_body`` stores exactly that). A
+``sim.control.observe`` returns (``body.codec.observation_content`` stores exactly that). A
 missing field makes the queries that need it ``unknown``.
 
 Numerical cores
 ---------------
 ``image_direction_core``, ``active_part_core`` are module-level jits (static
-configs, fixed shapes: part tables padded to ``PART_TABLE_SIZE`` entries), so
+configs, fixed shapes: part tables padded to ``body.snapshot.PART_TABLE_SIZE`` entries), so
 one compile per process and dtype serves every query; motion feasibility is
 ``feasibility.check_path_arm`` (the single-path latency core, on the body's
 arm built once per body and cached) inlined in a module-level jit with the
@@ -120,6 +120,8 @@ import jax.numpy as jnp
 from jsonschema import Draft202012Validator
 
 from knowbody_jax import feasibility as feas
+from knowbody_jax.body.codec import decode_body, decode_value
+from knowbody_jax.body.snapshot import BodySnapshot, float_dtype, pad_table
 from knowbody_jax.estimators import functional as fn
 from knowbody_jax.estimators import response as rsp
 from knowbody_jax.status import Status, describe
@@ -128,10 +130,7 @@ __all__ = [
     "QUERY_TYPES",
     "RESPONSE_SCHEMA",
     "REQUEST_SCHEMAS",
-    "PART_TABLE_SIZE",
-    "BodyView",
     "QueryContext",
-    "decode_body",
     "image_direction",
     "active_part_relation",
     "motion_feasibility",
@@ -147,7 +146,6 @@ __all__ = [
 
 QUERY_TYPES = ("image_direction", "active_part_relation", "motion_feasibility")
 STATUSES = ("supported", "unknown", "invalid")
-PART_TABLE_SIZE = 8
 _ID = r"^[A-Za-z0-9_.:-]{1,128}$"
 _TRACES = {"image_direction": 0, "active_part": 0}
 READ_ONLY = ("read-only: nothing was executed; the executor re-checks IK, joint limits, workspace, "
@@ -464,118 +462,6 @@ def response(query_type: str, status: str, *, observation_id: str = "", body_id:
             "safety_checked": False}
 
 
-# ------------------------------------------------------------- numeric body
-@dataclasses.dataclass(frozen=True)
-class BodyView:
-    """The numeric view of a body snapshot used by the cores (cached per id).
-
-    response: ResponseModel (R) or None; response_config: its static config;
-    image_size: (W, H) of the wrist camera mode; parts: name ->
-    PartOffsetTable padded to PART_TABLE_SIZE; part_range: name -> (g_min,
-    g_max); chain: kinematics.Chain (C); R_ee_cam / p_ee_cam: wrist mounting
-    (OpenCV axes, flange frame); cameras: C's camera models; R_ee_tcp:
-    declared tool axis frame; source ids of the R fit and G pooling records.
-    """
-
-    body: Any
-    body_id: str
-    config_id: str
-    versions: Mapping[str, str]
-    response: Any
-    response_config: Any
-    image_size: tuple[int, int]
-    parts: Mapping[str, Any]
-    part_range: Mapping[str, tuple[float, float]]
-    chain: Any
-    R_ee_cam: np.ndarray
-    p_ee_cam: np.ndarray
-    cameras: Mapping[str, Any]
-    R_ee_tcp: np.ndarray
-    response_source_ids: tuple[str, ...]
-    geometry_source_ids: tuple[str, ...]
-    support: Mapping[str, Any]
-    dtype: Any
-    support_box: np.ndarray = dataclasses.field(default_factory=lambda: np.full(4, np.nan))
-    motion_range: np.ndarray = dataclasses.field(default_factory=lambda: np.full(2, np.nan))
-    excitation_rank: int = 0
-
-
-def _dec(v):
-    from knowbody_jax.store.canonical import decode_array, is_encoded_array
-
-    return decode_array(v) if is_encoded_array(v) else v
-
-
-def _float_dtype():
-    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-
-
-def _response_from_data(R: Mapping, dtype) -> Any:
-    st = R["stats"]
-    fields = {}
-    for f in dataclasses.fields(rsp.ResponseStats):
-        v = st.get(f.name)
-        if f.name.startswith("n_"):
-            fields[f.name] = jnp.asarray(0 if v is None else v, jnp.int32)
-        elif isinstance(v, list):
-            fields[f.name] = jnp.asarray([np.nan if x is None else x for x in v], dtype)
-        else:
-            fields[f.name] = jnp.asarray(np.nan if v is None else v, dtype)
-    f = lambda k: jnp.asarray(_dec(R[k]), dtype)  # noqa: E731
-    return rsp.ResponseModel(a=f("a"), b=f("b"), c=f("c"), U=f("U"),
-                             rank=jnp.asarray(_dec(R["rank"]), jnp.int32), cov_abc=f("cov_abc"),
-                             support_box=f("support_box"), motion_range=f("motion_range"),
-                             stats=rsp.ResponseStats(**fields),
-                             status=jnp.asarray(_dec(R["status"]), jnp.int32),
-                             reason=jnp.asarray(_dec(R["reason"]), jnp.int32))
-
-
-def _pad_table(openings, r, env, valid, dtype) -> fn.PartOffsetTable:
-    n = len(openings)
-    if n > PART_TABLE_SIZE:
-        raise ValueError(f"a part table has {n} entries > PART_TABLE_SIZE={PART_TABLE_SIZE}")
-    o = np.zeros(PART_TABLE_SIZE)
-    rr = np.zeros((PART_TABLE_SIZE, 3))
-    ee = np.zeros((PART_TABLE_SIZE, 3))
-    vv = np.zeros(PART_TABLE_SIZE, bool)
-    o[:n], rr[:n], ee[:n], vv[:n] = openings, r, env, valid
-    return fn.PartOffsetTable(openings=jnp.asarray(o, dtype), r_ee=jnp.asarray(rr, dtype),
-                              envelope=jnp.asarray(ee, dtype), valid=jnp.asarray(vv))
-
-
-def decode_body(body, dtype=None) -> BodyView:
-    """Decode a ``store.Body`` into the arrays the query cores take."""
-    from knowbody_jax.init_body import chain_from_component
-    from knowbody_jax.estimators.response import ResponseConfig
-
-    dt = _float_dtype() if dtype is None else dtype
-    C, G, R, D = body.C.data, body.G.data, body.R.data, body.D.data
-    model = _response_from_data(R, dt) if "a" in R else None
-    cfg_d = dict(R.get("config", {}))
-    if "image_size" in cfg_d:
-        cfg_d["image_size"] = tuple(cfg_d["image_size"])
-    rcfg = ResponseConfig(**cfg_d) if cfg_d else ResponseConfig()
-    wrist = C["cameras"]["wrist"]
-    parts, ranges = {}, {}
-    for name, p in G.get("parts", {}).items():
-        o = np.asarray(_dec(p["openings"]), float)
-        valid = np.asarray(_dec(p["valid"]), bool)
-        parts[name] = _pad_table(o, np.asarray(_dec(p["r_ee"]), float), np.asarray(_dec(p["envelope"]), float),
-                                 valid, dt)
-        ranges[name] = (float(o[valid].min()), float(o[valid].max())) if valid.any() else (math.nan, math.nan)
-    return BodyView(
-        body=body, body_id=body.body_id, config_id=body.config_id, versions=body.component_versions,
-        response=model, response_config=rcfg, image_size=tuple(rcfg.image_size), parts=parts, part_range=ranges,
-        chain=chain_from_component(body.C, dt), R_ee_cam=np.asarray(_dec(wrist["R_ee_cam"]), float),
-        p_ee_cam=np.asarray(_dec(wrist["p_ee_cam"]), float), cameras=C["cameras"],
-        R_ee_tcp=np.asarray(_dec(C["tcp"]["R_ee_tcp"]), float),
-        response_source_ids=tuple(body.R.provenance.source_ids[:1]),
-        geometry_source_ids=tuple(body.G.provenance.source_ids[:1]), support=D, dtype=dt,
-        support_box=np.asarray(model.support_box, float) if model is not None else np.full(4, np.nan),
-        motion_range=np.asarray(model.motion_range, float) if model is not None else np.full(2, np.nan),
-        excitation_rank=int(model.rank) if model is not None else 0)
-
-
 # ------------------------------------------------------------------- cores
 @functools.partial(jax.jit, static_argnames=("config",))
 def image_direction_core(model, point_px, direction_px, R_t, config: rsp.ResponseConfig):
@@ -778,11 +664,11 @@ class QueryContext:
         return motion_feasibility(self, request)
 
 
-_VIEWS: dict[tuple[str, str], BodyView] = {}
+_VIEWS: dict[tuple[str, str], BodySnapshot] = {}
 
 
-def _cached_view(registry, body_id: str) -> BodyView:
-    key = (body_id, str(np.dtype(_float_dtype())))
+def _cached_view(registry, body_id: str) -> BodySnapshot:
+    key = (body_id, str(np.dtype(float_dtype())))
     v = _VIEWS.get(key)
     if v is None:
         v = decode_body(registry.get_body(body_id))
@@ -799,7 +685,7 @@ class _Bound:
     qtype: str
     req: dict
     obs: Any  # evidence Record
-    view: BodyView
+    view: BodySnapshot
     ctx: QueryContext
 
     def out(self, status: str, **kw) -> dict:
@@ -966,7 +852,7 @@ def _part_table(b: _Bound, part: str, g: float):
             if a.r_tip_ee is None:
                 return None, None, f"attachment {a.revision_id}: the grip-to-tip offset of {part!r} is not measured"
             env = a.envelope if a.envelope is not None else (0.0, 0.0, 0.0)
-            t = _pad_table([g], [list(a.r_tip_ee)], [list(env)], [True], b.view.dtype)
+            t = pad_table([g], [list(a.r_tip_ee)], [list(env)], [True], b.view.dtype)
             return t, {"source": "attachment", "attachment": a.revision_id,
                        "envelope_stated": a.envelope is not None}, None
     if part in b.view.parts:
@@ -1015,8 +901,8 @@ def _target(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | None,
         R_bc = tel["R_t"] @ v.R_ee_cam
         p_bc = tel["p_t"] + tel["R_t"] @ v.p_ee_cam
     else:
-        R_bc = np.asarray(_dec(cams[cam]["R_base_cam"]), float)
-        p_bc = np.asarray(_dec(cams[cam]["p_base_cam"]), float)
+        R_bc = np.asarray(decode_value(cams[cam]["R_base_cam"]), float)
+        p_bc = np.asarray(decode_value(cams[cam]["p_base_cam"]), float)
     lim.append(f"camera-frame target ({cam}, OpenCV axes) mapped to the base frame with the pinned mounting")
     return p_bc + R_bc @ p, np.abs(R_bc) @ e, None, lim, srcs
 
@@ -1181,7 +1067,7 @@ MAX_PATH_PIECES = 64
 _ARMS: dict[tuple, tuple] = {}
 
 
-def _query_arm(v: BodyView, config: feas.FeasibilityConfig):
+def _query_arm(v: BodySnapshot, config: feas.FeasibilityConfig):
     """The solver arm of the view's chain (no attachment: the flange is the
     tip), built once per body, dtype and site (``feasibility.prepare_arm``)."""
     key = (v.body_id, str(np.dtype(v.dtype)), config.site)
@@ -1195,7 +1081,7 @@ def _query_arm(v: BodyView, config: feas.FeasibilityConfig):
     return arm
 
 
-def _check_one_path(v: BodyView, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig):
+def _check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig):
     """``feasibility.check_path`` (one path, jitted) on the view's cached arm
     with the waypoint count padded to ``feasibility.bucket_shape``'s
     power-of-two bucket, so each bucket compiles once."""

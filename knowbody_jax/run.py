@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     from knowbody_jax.harness.robot import MujocoRobot
     from knowbody_jax.harness.task_contracts import contract_for
     from knowbody_jax.harness.verifier import ScriptedVerifier
-    from knowbody_jax.init_body import InitConfig, initialize_body
+    from knowbody_jax.body.init import InitConfig, initialize_body
     from knowbody_jax.store import Store
 
     from knowbody_jax.studies._common import setup_cache
@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
                                       "note": "knowbody run configuration"})
         if store.registry.head() is None:
             if args.body == "declared":
-                from knowbody_jax.init_body import declared_body
+                from knowbody_jax.body.init import declared_body
                 from knowbody_jax.store import Knowledge
 
                 bid = store.registry.publish(declared_body(), Knowledge(), note="declared hardware body")

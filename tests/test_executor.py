@@ -11,7 +11,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from knowbody_jax import init_body, queries as Q
+from knowbody_jax import queries as Q
+from knowbody_jax.body.codec import record_observation
+from knowbody_jax.body.init import declared_body
 from knowbody_jax.harness import contracts as C
 from knowbody_jax.harness.executor import ExecutionRecord, Executor, RetimingConfig
 from knowbody_jax.harness.robot import MujocoRobot, Robot, fr3_velocity_limits, quat_wxyz_to_mat
@@ -27,7 +29,7 @@ _ids = itertools.count()
 def store(tmp_path_factory):
     s = Store.open(tmp_path_factory.mktemp("exstore"), create=True)
     model = TASKS["duck_box"].load_model()
-    s.registry.publish(init_body.declared_body(model, W, H), Knowledge(), note="executor test body")
+    s.registry.publish(declared_body(model, W, H), Knowledge(), note="executor test body")
     yield s
     s.close()
 
@@ -48,7 +50,7 @@ class Rig:
         oid = f"{self.episode}:o{self.n}"
         self.n += 1
         obs = self.robot.observe(cameras=())
-        init_body.record_observation(self.store.evidence, self.episode, obs, oid, store_images=False)
+        record_observation(self.store.evidence, self.episode, obs, oid, store_images=False)
         return oid
 
     @property

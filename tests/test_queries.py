@@ -12,7 +12,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from knowbody_jax import init_body, queries as Q
+from knowbody_jax import queries as Q
+from knowbody_jax.body import codec
+from knowbody_jax.body.init import declared_body, declared_fingertip
 from knowbody_jax.estimators import response as rsp
 from knowbody_jax.sim import control
 from knowbody_jax.sim.tasks import TASKS
@@ -27,12 +29,12 @@ def world(tmp_path_factory):
     chain = control.chain_for(model)
     data = mujoco.MjData(model)
     TASKS["bread_basket"].reset(model, data, 0)
-    body = init_body.declared_body(model, W, H)
+    body = declared_body(model, W, H)
     store = Store.open(tmp_path_factory.mktemp("qstore"), create=True)
     store.registry.publish(body, Knowledge(), note="test body")
     pin = store.registry.begin_episode("qep1")
     obs = control.observe(model, data, None)
-    rec = init_body.record_observation(store.evidence, "qep1", obs, "qep1:o0")
+    rec = codec.record_observation(store.evidence, "qep1", obs, "qep1:o0")
     yield {"store": store, "pin": pin, "body": body, "obs": obs, "rec": rec, "model": model, "data": data,
            "chain": chain}
     store.close()
@@ -99,14 +101,14 @@ def test_stale_observation_and_wrong_body_are_invalid(world, ctx):
     old = _latest(ctx)
     ok = _check(ctx.image_direction(_req(ctx, direction_image=[1.0, 0.0])))
     assert ok["status"] == "supported" and ok["observation_id"] == old
-    init_body.record_observation(store.evidence, "qep1", world["obs"], f"{old}.next")
+    codec.record_observation(store.evidence, "qep1", world["obs"], f"{old}.next")
     r = _check(ctx.image_direction({"observation_id": old, "body_id": ctx.body_id, "direction_image": [1.0, 0.0]}))
     assert r["status"] == "invalid" and "stale" in r["limitations"][0] and f"{old}.next" in r["limitations"][0]
     assert r["observation_id"] == old and r["result"] is None
     r = _check(ctx.image_direction(_req(ctx, direction_image=[1.0, 0.0])))
     assert r["status"] == "supported"
     # an observation of another episode is not this episode's latest
-    init_body.record_observation(store.evidence, "other-episode", world["obs"], "other:o0")
+    codec.record_observation(store.evidence, "other-episode", world["obs"], "other:o0")
     r = _check(ctx.image_direction({"observation_id": "other:o0", "body_id": ctx.body_id,
                                     "direction_image": [1.0, 0.0]}))
     assert r["status"] == "invalid" and "stale" in r["limitations"][0]
@@ -132,7 +134,7 @@ def test_cores_compile_once_and_work_in_float32(world, ctx):
                                       target={"frame": "base", "point_m": rng.normal(size=3).tolist()}))
     assert Q.trace_counts() == before
     # float32 body arrays through the same cores
-    v32 = Q.decode_body(world["body"], dtype=jnp.float32)
+    v32 = codec.decode_body(world["body"], dtype=jnp.float32)
     v64 = ctx.view
     args = (np.array([150.0, 80.0]), np.array([0.4, -1.0]), world["obs"]["R_t"])
     r32 = Q.unpack_direction(Q.image_direction_core(v32.response, *args, v32.response_config))
@@ -152,7 +154,7 @@ def test_active_part_relation_gap_and_control_target(world, ctx):
                                                      "error_m": [0.001, 0.001, 0.001]})))
     assert r["status"] == "supported" and r["unit"] == "m"
     res, err = r["result"], r["error"]
-    r_j = init_body.declared_fingertip(world["body"].C.data, g)
+    r_j = declared_fingertip(world["body"].C.data, g)
     x_j = p_t + R_t @ r_j
     np.testing.assert_allclose(res["functional_point_base"], x_j, atol=2e-6)
     n = np.array(res["approach_base"])
@@ -209,7 +211,7 @@ def test_motion_feasibility_verdicts(world, ctx):
     assert r["status"] == "supported" and not r["result"]["endpoint_reachable"] and not r["result"]["path_feasible"]
     assert r["result"]["fail_segment"] == 0 and r["result"]["first_failed_stage"] != "none"
     # tip frame: the fingertip target maps to the flange by eq:functional_inverse
-    x_tip = world["obs"]["p_t"] + world["obs"]["R_t"] @ init_body.declared_fingertip(
+    x_tip = world["obs"]["p_t"] + world["obs"]["R_t"] @ declared_fingertip(
         world["body"].C.data, world["obs"]["opening"])
     tip = {"frame": "tip", "target": {"kind": "pose", "position_m": (x_tip + [0, 0, -0.03]).tolist(),
                                       "orientation": None}}
@@ -243,7 +245,7 @@ def test_toolbox_protocol_serves_harness_calls(world, ctx):
     with Renderer(world["model"], W, H) as rend:
         o = control.observe(world["model"], world["data"], rend)
     oid = _latest(ctx) + ".d"
-    init_body.record_observation(world["store"].evidence, "qep1", o, oid)
+    codec.record_observation(world["store"].evidence, "qep1", o, oid)
     r = _check(ctx.call("measure_depth", {"camera_role": "wrist", "pixel_uv": [100.5, 40.5]}, observation_id=oid,
                         body_id=ctx.body_id))
     assert r["status"] == "supported", r["limitations"]

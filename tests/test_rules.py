@@ -433,7 +433,7 @@ def revision_case():
     rule = R.discover(ev_old, 0, int(R.Feature.GAP), DEP_GAP, CFG)
     assert int(rule.state) == R.RuleState.CANDIDATE
     rule = rule.replace(state=jnp.asarray(R.RuleState.ELIGIBLE, jnp.int32))  # published under the old body
-    revised = R.revise_rule(rule, ev_old, rec, new, int(R.BodyComponent.GEOMETRY), R.gap_feature, CFG)
+    revised = R.revise_rule(rule, ev_old, rec, new, int(R.RuleDependency.GEOMETRY), R.gap_feature, CFG)
     return dict(rec=rec, y=y, group=group, old=old, new=new, ev_old=ev_old, rule=rule, revised=revised)
 
 
@@ -508,9 +508,9 @@ def test_independent_rules_stay_eligible_and_batched_revision(revision_case):
     c = revision_case
     indep = c["rule"].replace(dep_mask=jnp.asarray(R.FEATURE_DEPENDENCIES[R.Feature.GRIPPER_OPENING], jnp.int32),
                               feature=jnp.asarray(int(R.Feature.GRIPPER_OPENING), jnp.int32))
-    config_only = c["rule"].replace(dep_mask=jnp.asarray(int(R.BodyComponent.CONFIGURATION), jnp.int32))
+    config_only = c["rule"].replace(dep_mask=jnp.asarray(int(R.RuleDependency.CONFIGURATION), jnp.int32))
     rules = jax.tree_util.tree_map(lambda *a: jnp.stack(a), c["rule"], indep, config_only)
-    changed = int(R.BodyComponent.GEOMETRY)
+    changed = int(R.RuleDependency.GEOMETRY)
     assert np.array_equal(np.asarray(R.dependent_rules(rules.dep_mask, changed)), [True, False, False])
     f = jax.vmap(lambda r: R.revise_rule(r, c["ev_old"], c["rec"], c["new"], changed, R.gap_feature, CFG))
     out = f(rules)
@@ -526,6 +526,6 @@ def test_unremeasurable_sources_leave_rule_withheld(revision_case):
     src = int(np.flatnonzero(np.asarray(c["rule"].selected_mask))[0])
     bad_n[src] *= 2.0  # not a unit approach direction: cannot be remeasured
     rec = c["rec"].replace(n_approach=jnp.asarray(bad_n))
-    out = R.revise_rule(c["rule"], c["ev_old"], rec, c["new"], int(R.BodyComponent.GEOMETRY), R.gap_feature, CFG)
+    out = R.revise_rule(c["rule"], c["ev_old"], rec, c["new"], int(R.RuleDependency.GEOMETRY), R.gap_feature, CFG)
     assert int(out.state) == R.RuleState.WITHHELD and int(out.reason) == R.DiscoveryReason.NOT_REMEASURABLE
     assert float(out.threshold) == float(c["rule"].threshold)  # old numbers kept, not reused as eligible

@@ -1,4 +1,5 @@
-"""Knowledge K: eligibility before relevance, three-valued conditions, withheld rules visible."""
+"""Knowledge K: eligibility before relevance, three-valued conditions, withheld rules visible
+(the store keeps K; ``body.revision`` evaluates it through ``estimators.intervals``)."""
 
 import json
 
@@ -7,14 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from knowbody_jax.store import (
-    Knowledge,
-    Rule,
-    applicable,
-    canonical_json,
-    evaluate_interval_condition,
-    interval_evaluator,
-)
+from knowbody_jax.body.revision import applicable, evaluate_interval_condition, interval_evaluator
+from knowbody_jax.store import Knowledge, Rule, canonical_json
 
 CFG = "cfg_a"
 BODY = {"C": "C-1", "G": "G-1", "R": "R-1", "D": "D-1", "V": "V-1"}

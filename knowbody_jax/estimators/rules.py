@@ -46,7 +46,7 @@ from knowbody_jax.status import Status, first_reason
 _HI = jax.lax.Precision.HIGHEST
 
 __all__ = [
-    "BodyComponent",
+    "RuleDependency",
     "Feature",
     "FEATURE_DEPENDENCIES",
     "RuleState",
@@ -88,7 +88,7 @@ __all__ = [
 # --------------------------------------------------------------------------
 
 
-class BodyComponent(enum.IntFlag):
+class RuleDependency(enum.IntFlag):
     """Bits of a rule's body-dependency mask D_r (B_k = (C, G, R, D, V)).
 
     Bits 5..30 are free for finer components (e.g. one bit per functional
@@ -111,8 +111,8 @@ class Feature(enum.IntEnum):
 
 
 FEATURE_DEPENDENCIES = {
-    Feature.GAP: int(BodyComponent.CONFIGURATION | BodyComponent.GEOMETRY),
-    Feature.LATERAL_OFFSET: int(BodyComponent.CONFIGURATION | BodyComponent.GEOMETRY),
+    Feature.GAP: int(RuleDependency.CONFIGURATION | RuleDependency.GEOMETRY),
+    Feature.LATERAL_OFFSET: int(RuleDependency.CONFIGURATION | RuleDependency.GEOMETRY),
     Feature.GRIPPER_OPENING: 0,
 }
 
@@ -274,7 +274,7 @@ class RuleCandidate:
     crossing_mask: (n,) sources excluded because x +- x_err crosses tau.
     counterexample_mask: (n,) supporting events whose outcome disagrees with
       their branch's majority (|p_b - y| > 1/2).
-    dep_mask: body-dependency bitmask D_r (``BodyComponent`` bits).
+    dep_mask: body-dependency bitmask D_r (``RuleDependency`` bits).
     revision: 0 at discovery, +1 for each dependency-aware refit.
     state: ``RuleState``; status: ``Status``; reason: ``DiscoveryReason``.
     effect_window_s: static, seconds.

@@ -112,7 +112,7 @@ def _milestone(decision: MotionDecision) -> str | None:
 def _record_observation(E, episode_id: str, obs: dict, oid: str, *, label: str):
     """One ``observation`` record: telemetry as content (what the queries
     read), the wrist RGB + depth and every other view's RGB as blobs."""
-    from knowbody_jax.init_body import observation_content
+    from knowbody_jax.body.codec import observation_content
 
     views = obs.get("views") or {}
     tel = {k: v for k, v in obs.items() if k != "views"}

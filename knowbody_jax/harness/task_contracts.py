@@ -10,6 +10,7 @@ gripper 0..85 mm, base-frame workspace box above the table).
 
 from __future__ import annotations
 
+from knowbody_jax.body import declared
 from knowbody_jax.harness.clocks import REASONING_ROUND_LIMITS
 from knowbody_jax.harness.contracts import MotionLimits, TaskContract
 
@@ -19,7 +20,7 @@ __all__ = ["EVAL_TASKS", "TASK_TEXT", "contract_for", "DEFAULT_LIMITS"]
 EVAL_TASKS = ("duck_box", "push_apple", "marker_write", "pour")
 
 DEFAULT_LIMITS = MotionLimits(max_translation_m=0.6, max_rotation_rad=2.4, max_segments=16,
-                              gripper_opening_m=(0.0, 0.085),
+                              gripper_opening_m=(declared.GRIPPER_CLOSED_M, declared.GRIPPER_STROKE_M),
                               workspace_base_m=((0.15, 0.85), (-0.45, 0.45), (-0.05, 0.80)))
 
 TASK_TEXT = {

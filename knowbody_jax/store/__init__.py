@@ -2,7 +2,8 @@
 
 - ``evidence``: E, append-only, content-addressed, hash-chained (SQLite WAL + blobs).
 - ``state``: M_t, the episode's working state with selective staleness.
-- ``knowledge``: K, rules and their eligibility-before-relevance check.
+- ``knowledge``: K, its rules and their status (applicability is evaluated in
+  ``knowbody_jax.body.revision``).
 - ``registry``: versioned bodies B = (C, G, R, D, V), episode pins, publication
   at episode boundaries.
 - ``facade``: the directory layout (``Store``) and CLI helpers.
@@ -34,15 +35,10 @@ from knowbody_jax.store.evidence import (
 )
 from knowbody_jax.store.facade import Store, StoreReport, list_records, show_record, verify_store
 from knowbody_jax.store.knowledge import (
-    Applicability,
     Knowledge,
     Rule,
     RuleStatus,
-    Selection,
-    applicable,
     changed_components,
-    evaluate_interval_condition,
-    interval_evaluator,
 )
 from knowbody_jax.store.registry import (
     COMPONENTS,
@@ -86,8 +82,7 @@ __all__ = [
     # facade
     "Store", "StoreReport", "list_records", "show_record", "verify_store",
     # knowledge
-    "Applicability", "Knowledge", "Rule", "RuleStatus", "Selection", "applicable", "changed_components",
-    "evaluate_interval_condition", "interval_evaluator",
+    "Knowledge", "Rule", "RuleStatus", "changed_components",
     # registry
     "COMPONENTS", "PROVENANCE_KINDS", "Body", "BodyComponent", "BoundaryReport", "ConfigurationMismatch",
     "EpisodeOpen", "EpisodePin", "NoPublishedBody", "Provenance", "Registry", "RegistryError", "blob_field",

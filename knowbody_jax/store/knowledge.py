@@ -14,11 +14,10 @@ checks: ``config_id``, ``body_dependencies`` (component -> version, e.g.
 ``{"G": "G-3fa2...", "R": "R-91c0..."}``), ``conditions`` and ``status``
 (eligible / withheld / retired, with a reason).
 
-``applicable`` checks, in order and stopping at the first failure:
-status, in-episode suspension (unresolved counterevidence), configuration,
-body dependencies; only an eligible rule has its conditions evaluated,
-three-valued: any false -> not applicable; else any unknown -> undetermined
-(the unknown conditions name the evidence to acquire); else applicable.
+The store keeps K; it does not evaluate it. Applicability (status,
+suspension, configuration, body dependencies, then three-valued conditions
+through ``estimators.intervals``) is ``knowbody_jax.body.revision``'s
+(``applicable``, ``select_rules``); ``Knowledge.select`` calls it.
 
 A ``Knowledge`` snapshot is an immutable set of rules with a content-hash id
 (``kn_...``); withheld and retired rules stay in it, visible with reasons.
@@ -31,19 +30,12 @@ import enum
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
-import numpy as np
-
 from knowbody_jax.store.canonical import content_hash, normalize
 
 __all__ = [
     "RuleStatus",
     "Rule",
-    "Applicability",
-    "Selection",
     "Knowledge",
-    "applicable",
-    "interval_evaluator",
-    "evaluate_interval_condition",
     "changed_components",
 ]
 
@@ -52,9 +44,6 @@ class RuleStatus(str, enum.Enum):
     ELIGIBLE = "eligible"
     WITHHELD = "withheld"
     RETIRED = "retired"
-
-
-ConditionEvaluator = Callable[["Rule", Mapping[str, Any]], "bool | None"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,143 +126,10 @@ class Rule:
         return content_hash(self.to_json())
 
 
-@dataclasses.dataclass(frozen=True)
-class Applicability:
-    """Outcome of ``applicable``.
-
-    ``verdict``: ``ineligible`` (status, suspension, configuration or body
-    dependency; conditions not evaluated), ``not_applicable`` (a condition is
-    false), ``undetermined`` (no condition false, some unknown) or
-    ``applicable`` (all true).
-    """
-
-    rule_id: str
-    eligible: bool
-    verdict: str
-    reason: str
-    false_conditions: tuple[str, ...] = ()
-    unknown_conditions: tuple[str, ...] = ()
-
-    @property
-    def applies(self) -> bool:
-        return self.verdict == "applicable"
-
-    def to_json(self) -> dict:
-        return dataclasses.asdict(self) | {"false_conditions": list(self.false_conditions),
-                                           "unknown_conditions": list(self.unknown_conditions)}
-
-
 def changed_components(dependencies: Mapping[str, str], versions: Mapping[str, str]) -> tuple[str, ...]:
     """Components in ``dependencies`` whose version differs from (or is
     absent in) ``versions``: D_r intersect Delta D of eq:dependency."""
     return tuple(sorted(c for c, v in dependencies.items() if versions.get(c) != v))
-
-
-def applicable(rule: Rule, config_id: str, body_component_versions: Mapping[str, str],
-               condition_evaluator: ConditionEvaluator | None,
-               suspended: Mapping[str, str] | None = None) -> Applicability:
-    """Is ``rule`` eligible under this configuration and body, and do its
-    conditions hold? Eligibility is decided before any condition is evaluated.
-
-    ``condition_evaluator(rule, condition) -> True | False | None`` (None =
-    unknown); a rule with conditions and no evaluator is undetermined.
-    ``suspended``: rule id -> reason for rules with unresolved in-episode
-    counterevidence (``WorkingState.suspended()``).
-    """
-    rid = rule.rule_id
-    if rule.status is not RuleStatus.ELIGIBLE:
-        return Applicability(rid, False, "ineligible", f"{rule.status.value}: {rule.status_reason}")
-    if suspended and rid in suspended:
-        return Applicability(rid, False, "ineligible", f"suspended in this episode: {suspended[rid]}")
-    if rule.config_id != config_id:
-        return Applicability(rid, False, "ineligible",
-                             f"configuration mismatch: rule learned under {rule.config_id}, "
-                             f"current configuration {config_id}")
-    changed = changed_components(rule.body_dependencies, body_component_versions)
-    if changed:
-        parts = [f"{c} {rule.body_dependencies[c]} -> {body_component_versions.get(c, 'absent')}" for c in changed]
-        return Applicability(rid, False, "ineligible",
-                             "body dependency changed (withheld until revalidated): " + ", ".join(parts))
-    false_c, unknown_c = [], []
-    for cond in rule.conditions:
-        v = None if condition_evaluator is None else condition_evaluator(rule, cond)
-        if isinstance(v, np.bool_):
-            v = bool(v)
-        if v is None:
-            unknown_c.append(cond["name"])
-        elif v is False:
-            false_c.append(cond["name"])
-        elif v is not True:
-            raise TypeError(f"condition evaluator returned {v!r} for {rid}/{cond['name']}; "
-                            "expected True, False or None")
-    if false_c:
-        return Applicability(rid, True, "not_applicable", "condition false: " + ", ".join(false_c),
-                             tuple(false_c), tuple(unknown_c))
-    if unknown_c:
-        return Applicability(rid, True, "undetermined", "condition unknown: " + ", ".join(unknown_c),
-                             (), tuple(unknown_c))
-    return Applicability(rid, True, "applicable", "all conditions hold")
-
-
-_OPS = ("<", "<=", ">", ">=", "in")
-
-
-def evaluate_interval_condition(lo: float, hi: float, op: str, threshold) -> bool | None:
-    """Three-valued test of a measured interval [lo, hi] against a condition
-    (paper, "Uncertain conditions"): true when the whole interval satisfies
-    it, false when the interval excludes it, unknown (None) otherwise.
-    ``op`` is one of ``< <= > >=`` (scalar threshold) or ``in`` ([a, b])."""
-    import math
-
-    lo, hi = float(lo), float(hi)
-    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
-        return None
-    if op == "in":
-        a, b = (float(x) for x in threshold)
-        if a <= lo and hi <= b:
-            return True
-        if hi < a or lo > b:
-            return False
-        return None
-    t = float(threshold)
-    if op == "<":
-        return True if hi < t else (False if lo >= t else None)
-    if op == "<=":
-        return True if hi <= t else (False if lo > t else None)
-    if op == ">":
-        return True if lo > t else (False if hi <= t else None)
-    if op == ">=":
-        return True if lo >= t else (False if hi < t else None)
-    raise ValueError(f"op must be one of {_OPS}, got {op!r}")
-
-
-def interval_evaluator(intervals: Mapping[str, tuple[float, float] | None]) -> ConditionEvaluator:
-    """A condition evaluator over measured feature intervals
-    ``{feature: (lo, hi) or None}``; conditions read ``feature``, ``op`` and
-    ``threshold``. A feature that is absent or None is unknown."""
-
-    def evaluate(rule: Rule, cond: Mapping[str, Any]) -> bool | None:
-        feat = cond.get("feature", rule.feature)
-        iv = intervals.get(feat)
-        if iv is None or "op" not in cond or "threshold" not in cond:
-            return None
-        return evaluate_interval_condition(iv[0], iv[1], cond["op"], cond["threshold"])
-
-    return evaluate
-
-
-@dataclasses.dataclass(frozen=True)
-class Selection:
-    """Rules sorted by verdict; ``ineligible`` keeps withheld rules visible."""
-
-    applicable: tuple[Applicability, ...]
-    undetermined: tuple[Applicability, ...]
-    not_applicable: tuple[Applicability, ...]
-    ineligible: tuple[Applicability, ...]
-
-    @property
-    def evidence_to_acquire(self) -> dict[str, tuple[str, ...]]:
-        return {a.rule_id: a.unknown_conditions for a in self.undetermined}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -326,17 +182,14 @@ class Knowledge:
         return tuple(r for r in self.rules if changed_components(r.body_dependencies, component_versions))
 
     def select(self, config_id: str, body_component_versions: Mapping[str, str],
-               condition_evaluator: ConditionEvaluator | None,
-               suspended: Mapping[str, str] | None = None,
-               include_retired: bool = False) -> Selection:
-        groups: dict[str, list[Applicability]] = {
-            "applicable": [], "undetermined": [], "not_applicable": [], "ineligible": []}
-        for r in self.rules:
-            if r.status is RuleStatus.RETIRED and not include_retired:
-                continue
-            a = applicable(r, config_id, body_component_versions, condition_evaluator, suspended)
-            groups[a.verdict].append(a)
-        return Selection(*(tuple(groups[k]) for k in ("applicable", "undetermined", "not_applicable", "ineligible")))
+               condition_evaluator: Callable | None, suspended: Mapping[str, str] | None = None,
+               include_retired: bool = False):
+        """Rules sorted by applicability verdict (``body.revision.select_rules``,
+        which evaluates them; imported here on use: the store sits below body)."""
+        from knowbody_jax.body.revision import select_rules
+
+        return select_rules(self, config_id, body_component_versions, condition_evaluator, suspended,
+                            include_retired)
 
     def to_json(self) -> dict:
         return {"rules": [r.to_json() for r in self.rules]}

@@ -509,7 +509,7 @@ class WorkingState:
 
     def suspended(self) -> dict[str, str]:
         """target id -> reason, for every target with unresolved counterevidence
-        (feed to ``knowledge.applicable(..., suspended=...)``)."""
+        (feed to ``body.revision.applicable(..., suspended=...)``)."""
         out: dict[str, str] = {}
         for c in self.unresolved_counterevidence():
             out.setdefault(c.target_id, f"unresolved counterevidence {c.counter_id}: {c.description}")

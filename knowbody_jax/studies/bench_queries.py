@@ -25,7 +25,7 @@ Each timing block is repeated ``--repeats`` times (the machine is shared):
 figures are the median and p90 over all timed calls, plus the spread of the
 per-repeat medians. The body is the published one of ``--store DIR`` when
 given (e.g. B0 from ``knowbody body init``; the store is only read), else
-``init_body.declared_body`` (declared hardware only); either is published
+``body.init.declared_body`` (declared hardware only); either is published
 into a scratch store for the run. The feasibility eager baseline takes about a
 minute per call on 2 CPU cores; ``--quick`` skips it (reported as null).
 """
@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     from rich.table import Table
 
     from knowbody_jax import feasibility as F
-    from knowbody_jax import init_body
+    from knowbody_jax.body.codec import record_observation
+    from knowbody_jax.body.init import declared_body
     from knowbody_jax import queries as Q
     from knowbody_jax.sim import control
     from knowbody_jax.sim.tasks import TASKS
@@ -131,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             body = src.registry.published_body()
         body_src = "published body of " + args.store
     else:
-        body = init_body.declared_body(model)
+        body = declared_body(model)
         body_src = "declared-hardware body"
     tmp = tempfile.TemporaryDirectory()
     store = Store.open(tmp.name, create=True)
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     store.registry.begin_episode(ep)
     obs = control.observe(model, data, None)
     oid = f"{ep}:o0"
-    init_body.record_observation(store.evidence, ep, obs, oid)
+    record_observation(store.evidence, ep, obs, oid)
     ctx = Q.QueryContext(store, ep, validate_output="jsonschema" if args.jsonschema else True)
     v = ctx.view
     bid = ctx.body_id

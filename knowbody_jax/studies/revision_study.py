@@ -581,7 +581,7 @@ def run_protocol(simulate: Callable[[str, int], Block], r_true, cfg: StudyConfig
                           jnp.ones((cfg.n_tip_meas,), bool))
     geo_new = R.FingertipGeometry(r_j=pooled.point, r_err=pooled.envelope)
     delta_r = pooled.point - geo_old.r_j
-    changed = int(R.BodyComponent.GEOMETRY)
+    changed = int(R.RuleDependency.GEOMETRY)
     marked = bool(R.dependent_rules(rule0.dep_mask, changed))
     rule1 = R.revise_rule(rule0, events, disc.records, geo_new, changed, R.gap_feature, rule_cfg)
     states.append(("revised", R.RuleState(int(rule1.state)).name))

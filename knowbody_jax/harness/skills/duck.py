@@ -66,6 +66,7 @@ from typing import Any, Union
 
 import numpy as np
 
+from knowbody_jax.body import declared
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, down_quat
 
 __all__ = ["DuckSkill", "DuckConfig", "GRASP_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
@@ -73,8 +74,8 @@ __all__ = ["DuckSkill", "DuckConfig", "GRASP_DEPTH_KEY", "SENSED_KEYS", "MILESTO
 GRASP_DEPTH_KEY = "duck.grasp_depth_m"
 SENSED_KEYS = ("held",)
 MILESTONES = ("grasp", "release")
-GRIPPER_OPEN = 0.085
-GRIPPER_CLOSED = 0.0
+GRIPPER_OPEN = declared.GRIPPER_STROKE_M
+GRIPPER_CLOSED = declared.GRIPPER_CLOSED_M
 # At down_quat(0) the fingers close along base (1, -1, 0)/sqrt(2) (the
 # gripper sits at -45 deg about the flange axis); the FR3 ready pose closes
 # them along base y, i.e. down_quat(-pi/4).

@@ -66,6 +66,7 @@ from typing import Any, Union
 
 import numpy as np
 
+from knowbody_jax.body import declared
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, down_quat
 
 __all__ = ["MarkerSkill", "MarkerConfig", "PRESS_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
@@ -73,8 +74,8 @@ __all__ = ["MarkerSkill", "MarkerConfig", "PRESS_DEPTH_KEY", "SENSED_KEYS", "MIL
 PRESS_DEPTH_KEY = "marker.press_depth_m"
 SENSED_KEYS = ("held", "ink_points")
 MILESTONES = ("grasp", "lift", "contact", "stroke", "write")
-GRIPPER_OPEN = 0.085
-GRIPPER_CLOSED = 0.0
+GRIPPER_OPEN = declared.GRIPPER_STROKE_M
+GRIPPER_CLOSED = declared.GRIPPER_CLOSED_M
 # wrist yaws tried in turn when a plan is rejected as infeasible (the marker
 # is round, so the fingers' closing axis is free)
 YAWS = (0.0, 0.5 * math.pi, -0.5 * math.pi)

@@ -62,6 +62,7 @@ from typing import Any, Union
 
 import numpy as np
 
+from knowbody_jax.body import declared
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, mat_to_quat
 
 __all__ = ["PourSkill", "PourConfig", "SENSED_KEYS", "MILESTONES", "KNOWLEDGE_KEYS"]
@@ -75,7 +76,7 @@ MILESTONES = ("grasp", "lift", "poured", "release")
 #: named task parameters the skill learns (``learned()``) and accepts (``knowledge``).
 KNOWLEDGE_KEYS = ("pour.tilt_rad", "pour.empty_tilt_rad")
 
-_OPEN = 0.085
+_OPEN = declared.GRIPPER_STROKE_M
 _R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 # The hand is mounted on the flange turned -45 deg about the flange z (like
 # Franka's own hand; sim_assets/fr3.xml body ``gripper``): the fingers close

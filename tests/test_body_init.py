@@ -1,4 +1,4 @@
-"""B0 = C(tau_0, H) from the recorded off-task trajectory: evidence, per-
+"""B0 = C(tau_0, H) (``body.init``: record -> fit -> publish) from the recorded off-task trajectory: evidence, per-
 component provenance, accuracy against the simulator (response, fingertip,
 held-out image directions), pinning through the registry, and the revision
 pipeline (alg:revision) over these stores."""
@@ -11,14 +11,18 @@ import mujoco
 import numpy as np
 import pytest
 
-from knowbody_jax import init_body, queries as Q, revision as rev
+from knowbody_jax import queries as Q
+from knowbody_jax.body import codec, declared
+from knowbody_jax.body import init as body_init
+from knowbody_jax.body import revision as rev
+from knowbody_jax.body.revision import applicable
 from knowbody_jax.estimators import response as rsp
 from knowbody_jax.sim import control
 from knowbody_jax.sim.correspondences import TrackConfig, track
 from knowbody_jax.sim.render import Renderer
 from knowbody_jax.sim.tasks import TASKS, rot_z
-from knowbody_jax.store import (BodyComponent, EpisodeOpen, Knowledge, Provenance, RuleStatus, Store, applicable,
-                                verify_store)
+from knowbody_jax.sim.survey import true_fingertip_ee
+from knowbody_jax.store import BodyComponent, EpisodeOpen, Knowledge, Provenance, RuleStatus, Store, verify_store
 from knowbody_jax.store.canonical import decode_array
 
 
@@ -27,7 +31,7 @@ def b0(tmp_path_factory):
     """B0 through the CLI entry point (``knowbody body init --store DIR``)."""
     root = tmp_path_factory.mktemp("b0store")
     summary = root.parent / "b0.json"
-    assert init_body.main(["--store", str(root), "--seed", "0", "--json", str(summary)]) == 0
+    assert body_init.main(["--store", str(root), "--seed", "0", "--json", str(summary)]) == 0
     store = Store.open(root)
     body = store.registry.published_body()
     fit = store.evidence.get(body.R.provenance.source_ids[0])
@@ -38,7 +42,7 @@ def b0(tmp_path_factory):
 
 
 def test_cli_init_refuses_a_store_that_has_a_body(b0, capsys):
-    assert init_body.main(["--store", str(b0["root"])]) == 1
+    assert body_init.main(["--store", str(b0["root"])]) == 1
     assert "already has a published body" in " ".join(capsys.readouterr().out.split())
     s = b0["res"]["summary"]
     assert s["body_id"] == b0["res"]["body_id"]
@@ -107,6 +111,31 @@ def test_b0_evidence_and_provenance(b0):
     assert verify_store(b0["root"]).ok
 
 
+def test_fit_is_pure_in_the_evidence_and_is_what_was_published(b0):
+    """fit reads E only: refitting B0's recorded evidence twice gives the same
+    R and G, equal to the published components (so publish used the fit)."""
+    store = b0["store"]
+    body = store.registry.published_body()
+    rec = body_init.recorded_of(store.evidence, body)
+    assert len(rec.correspondence_record_ids) >= 20 and len(rec.reconstruction_record_ids) == 12
+    head = store.evidence.head()
+    f1 = body_init.fit(store.evidence, rec)
+    f2 = body_init.fit(store.evidence, rec)
+    assert store.evidence.head() == head  # nothing written
+    for k in codec.RESPONSE_LEAVES:
+        np.testing.assert_array_equal(np.asarray(getattr(f1.response, k)), np.asarray(getattr(f2.response, k)))
+        np.testing.assert_array_equal(np.asarray(getattr(f1.response, k)), decode_array(body.R.data[k]))
+    assert f1.stats == f2.stats == body.R.data["stats"]
+    part = body.G.data["parts"][declared.FINGERTIP_PART]
+    for k, v in f1.geometry.items():
+        np.testing.assert_array_equal(v, f2.geometry[k])
+        np.testing.assert_array_equal(v, decode_array(part[k]))
+    # the fit depends on the evidence: dropping half the transitions changes R
+    half = dataclasses.replace(rec, correspondence_record_ids=rec.correspondence_record_ids[::2])
+    f3 = body_init.fit(store.evidence, half)
+    assert not np.array_equal(np.asarray(f3.response.a), np.asarray(f1.response.a))
+
+
 def test_b0_response_matches_the_wrist_camera(b0):
     body = b0["store"].registry.published_body()
     R = body.R.data
@@ -123,7 +152,7 @@ def test_b0_response_matches_the_wrist_camera(b0):
 
 def test_b0_fingertip_geometry_covers_the_simulator(b0):
     body = b0["store"].registry.published_body()
-    part = body.G.data["parts"][init_body.FINGERTIP_PART]
+    part = body.G.data["parts"][declared.FINGERTIP_PART]
     o, r, e = (decode_array(part[k]) for k in ("openings", "r_ee", "envelope"))
     model = TASKS["bread_basket"].load_model()
     data = mujoco.MjData(model)
@@ -131,7 +160,7 @@ def test_b0_fingertip_geometry_covers_the_simulator(b0):
     for g, rr, ee in zip(o, r, e):
         control.set_gripper(model, data, g)
         control.step_sim(model, data, 30)
-        truth = init_body.true_fingertip_ee(model, data)
+        truth = true_fingertip_ee(model, data)
         err = np.abs(rr - truth)
         assert np.all(err <= ee), (g, rr, truth, ee)
         assert np.linalg.norm(rr - truth) < 0.003
@@ -163,7 +192,7 @@ def _heldout_errors(store, body_id, n_moves=8, seed=3):
         for k in range(n_moves):
             o = control.observe(model, data, rend)
             oid = f"{ep}:o{k}"
-            init_body.record_observation(store.evidence, ep, o, oid)
+            codec.record_observation(store.evidence, ep, o, oid)
             c = track(o["rgb"], o["rgb"], o["depth"], o["depth"], cfg)  # corners with valid depth
             px = c.px[c.valid & (c.px[:, 1] < 0.45 * 180)]
             pt = px[np.argmin(np.linalg.norm(px - np.array([160.0, 55.0]), axis=1))]
@@ -197,11 +226,11 @@ def _corrected_body(body, delta, envelope=None):
     """A candidate with G corrected by delta (flange frame, m), optionally
     with a stated envelope (m) for every opening."""
     G = body.G.data
-    part = dict(G["parts"][init_body.FINGERTIP_PART])
+    part = dict(G["parts"][declared.FINGERTIP_PART])
     part["r_ee"] = decode_array(part["r_ee"]) + np.asarray(delta)[None, :]
     if envelope is not None:
         part["envelope"] = np.full_like(part["r_ee"], envelope)
-    newG = BodyComponent("G", {**G, "parts": {init_body.FINGERTIP_PART: part}},
+    newG = BodyComponent("G", {**G, "parts": {declared.FINGERTIP_PART: part}},
                          Provenance("independent_measurement", body.G.provenance.source_ids,
                                     "corrected fingertip offset (test)"))
     return body.replace(newG)
@@ -214,7 +243,7 @@ def test_pinning_through_the_registry(b0, tmp_path):
         reg.publish(body, Knowledge())
         pin1 = reg.begin_episode("p1")
         obs = {"q": control.kin.FR3_READY, "opening": 0.085, "R_t": np.eye(3), "p_t": np.array([0.4, 0, 0.4])}
-        init_body.record_observation(store.evidence, "p1", obs, "p1:o0")
+        codec.record_observation(store.evidence, "p1", obs, "p1:o0")
         ctx = Q.QueryContext(store, "p1")
         cand = _corrected_body(body, [0.0, 0.0, -0.004])
         assert cand.body_id != body.body_id and cand.changed_components(body) == ("G",)
@@ -234,7 +263,7 @@ def test_pinning_through_the_registry(b0, tmp_path):
         assert rep.published_body_id == cand.body_id and rep.changed_components == ("G",)
         pin2 = reg.begin_episode("p2")
         assert pin2.body_id == cand.body_id
-        init_body.record_observation(store.evidence, "p2", obs, "p2:o0")
+        codec.record_observation(store.evidence, "p2", obs, "p2:o0")
         r = Q.QueryContext(store, "p2").active_part_relation({"observation_id": "p2:o0", "body_id": cand.body_id,
                                                               "functional_part": "fingertip_center"})
         assert r["status"] == "supported" and r["component_versions"]["G"] == cand.G.version
@@ -243,7 +272,7 @@ def test_pinning_through_the_registry(b0, tmp_path):
 
 
 def body_offset_z(body):
-    part = body.G.data["parts"][init_body.FINGERTIP_PART]
+    part = body.G.data["parts"][declared.FINGERTIP_PART]
     return float(decode_array(part["r_ee"])[-1][2])  # at the widest opening (the measured one above)
 
 
@@ -279,7 +308,7 @@ def test_revision_withholds_the_dependent_rule_and_keeps_the_independent_one(b0,
     # here assumes a fingertip measured to 0.5 mm (e.g. a probe), then corrected by 6 mm
     body = _corrected_body(b0["store"].registry.published_body(), [0.0, 0.0, 0.0], envelope=0.0005)
     delta = np.array([0.0, 0.0, -0.006])  # the corrected fingertip is 6 mm shorter
-    r_b0 = decode_array(body.G.data["parts"][init_body.FINGERTIP_PART]["r_ee"])[-1]
+    r_b0 = decode_array(body.G.data["parts"][declared.FINGERTIP_PART]["r_ee"])[-1]
     rng = np.random.default_rng(0)
     with Store.open(tmp_path / "rev", create=True) as store:
         reg = store.registry

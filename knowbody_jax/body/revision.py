@@ -1,4 +1,5 @@
-"""Dependency-aware cross-episode revision over the stores (alg:revision).
+"""Dependency-aware cross-episode revision over the stores (alg:revision),
+and the one evaluation of K's applicability.
 
 Paper: section "Dependency-Aware Revision" (eq:gap_revision, eq:dependency),
 appendix "Candidate, Validation, and Publication" (algorithm alg:revision)
@@ -36,6 +37,21 @@ module moves them between E, K and the body registry:
   submit it as an eligible candidate; the registry publishes it at the next
   episode boundary.
 
+Applicability (section "Body-Conditioned Interaction": "Rule applicability
+is checked before relevance: a rule must match the current configuration,
+body dependencies, and observed conditions"; appendix "Conditional Rule
+Estimation", *Uncertain conditions*): ``applicable`` checks, in order and
+stopping at the first failure, status, in-episode suspension (unresolved
+counterevidence), configuration and body dependencies (eq:dependency,
+``store.changed_components``); only an eligible rule has its conditions
+evaluated, three-valued through ``estimators.intervals`` (any false -> not
+applicable; else any unknown -> undetermined, the unknown conditions name
+the evidence to acquire; else applicable). ``evaluate_interval_condition``
+is the interval test (``intervals.interval_lt`` / ``_le`` / ``_gt`` /
+``_ge`` / ``_in``), ``interval_evaluator`` a condition evaluator over
+measured feature intervals, ``select_rules`` sorts K by verdict
+(``store.Knowledge.select`` calls it). The store keeps no logic of its own.
+
 Features: ``gap`` (eq:relations h = n^T (x_o - x_j), x_j by
 eq:functional_point with r_j(g) from G at the event's opening; depends on C
 and G) and ``gripper_opening`` (the measured opening; no body dependency).
@@ -46,7 +62,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -54,12 +71,21 @@ import knowbody_jax  # noqa: F401
 import jax
 import jax.numpy as jnp
 
+from knowbody_jax.body.codec import decode_body
+from knowbody_jax.body.snapshot import empty_table
 from knowbody_jax.estimators import functional as fn
 from knowbody_jax.estimators import intervals as iv
 from knowbody_jax.estimators import rules as rl
 from knowbody_jax.status import Status
+from knowbody_jax.store.knowledge import Rule, RuleStatus, changed_components
 
 __all__ = [
+    "Applicability",
+    "Selection",
+    "applicable",
+    "evaluate_interval_condition",
+    "interval_evaluator",
+    "select_rules",
     "FEATURES",
     "COMPONENT_BITS",
     "approach_event",
@@ -78,9 +104,9 @@ __all__ = [
 #: feature name -> (rules.Feature id, components it depends on)
 FEATURES = {"gap": (int(rl.Feature.GAP), ("C", "G")),
             "gripper_opening": (int(rl.Feature.GRIPPER_OPENING), ())}
-COMPONENT_BITS = {"C": int(rl.BodyComponent.CONFIGURATION), "G": int(rl.BodyComponent.GEOMETRY),
-                  "R": int(rl.BodyComponent.RESPONSE), "D": int(rl.BodyComponent.SUPPORT),
-                  "V": int(rl.BodyComponent.VALIDATION)}
+COMPONENT_BITS = {"C": int(rl.RuleDependency.CONFIGURATION), "G": int(rl.RuleDependency.GEOMETRY),
+                  "R": int(rl.RuleDependency.RESPONSE), "D": int(rl.RuleDependency.SUPPORT),
+                  "V": int(rl.RuleDependency.VALIDATION)}
 OPENING_ERR_M = 5e-4  # half-width of a measured gripper opening (tendon length)
 
 
@@ -198,8 +224,6 @@ def _features_jit(records_g, table, feature: str):
 
 
 def _table(body, part: str) -> fn.PartOffsetTable:
-    from knowbody_jax.queries import decode_body
-
     view = decode_body(body)
     if part not in view.parts:
         raise RevisionError(f"body {body.body_id} has no functional part {part!r}")
@@ -208,15 +232,8 @@ def _table(body, part: str) -> fn.PartOffsetTable:
 
 def feature_values(body, records_g, feature: str = "gap", part: str = "fingertip_center"):
     """phi(e; B) for padded events: (x (n,), x_err (n,), ok (n,)) as numpy."""
-    table = _table(body, part) if FEATURES[feature][1] else _empty_table()
+    table = _table(body, part) if FEATURES[feature][1] else empty_table()
     return tuple(np.asarray(a) for a in _features_jit(records_g, table, feature))
-
-
-def _empty_table():
-    from knowbody_jax.queries import _pad_table
-
-    dt = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    return _pad_table([0.0], [[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]], [False], dt)
 
 
 def _events(x, x_err, y, grp, ctx, t, ok):
@@ -308,8 +325,6 @@ def discover_rule(store, event_ids: Sequence[str], body, *, rule_id: str, featur
 
 def _rule_from(rule_id, feature, part, deps, body, cand, event_ids, ev, effect, action_relation, *, version,
                parent, status, reason, extra: Mapping | None = None):
-    from knowbody_jax.store import Rule
-
     thr = float(cand.threshold)
     lo, hi = float(cand.support_lo), float(cand.support_hi)
     payload = {"estimator": "rules.discover (eq:rule_probability)", "feature": feature, "part": part,
@@ -387,7 +402,7 @@ def revise_between_episodes(store, completed_episode_id: str, candidate=None, va
     ``Registry.end_episode`` published from a submitted candidate).
     Raises ``RevisionError`` while an episode is open or before this one ended.
     """
-    from knowbody_jax.store import Knowledge, RuleStatus, changed_components
+    from knowbody_jax.store import Knowledge
 
     reg, ev = store.registry, store.evidence
     pin = reg.pin(completed_episode_id)
@@ -480,7 +495,7 @@ def _revise_one(store, episode_id, rule, B_e, B_next, changed_mask, hit, rule_co
         return withhold(f"depends on changed {','.join(hit)}; a discovery source cannot be read from E, so the "
                         "rule cannot be remeasured under the new body")
     try:
-        table = _table(B_next, part) if FEATURES[feature][1] else _empty_table()
+        table = _table(B_next, part) if FEATURES[feature][1] else empty_table()
     except RevisionError as e:
         return withhold(f"depends on changed {','.join(hit)}; {e}")
     x_old = np.asarray(p.get("features", {}).get("x", []), dtype=object)
@@ -548,8 +563,6 @@ def validate_withheld_rule(store, rule_id: str, block_event_ids: Sequence[Sequen
     """
     import dataclasses as dc
 
-    from knowbody_jax.store import RuleStatus
-
     reg, ev = store.registry, store.evidence
     K = reg.published_knowledge()
     rule = K.get(rule_id)
@@ -594,3 +607,157 @@ def validate_withheld_rule(store, rule_id: str, block_event_ids: Sequence[Sequen
         result["candidate_id"] = reg.submit_rule_candidate(eligible, {"passed": True,
                                                                       "report_record_id": rep_rec.record_id})
     return result
+
+
+# ------------------------------------------------------------ applicability
+ConditionEvaluator = Callable[[Rule, Mapping[str, Any]], "bool | None"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Applicability:
+    """Outcome of ``applicable``.
+
+    ``verdict``: ``ineligible`` (status, suspension, configuration or body
+    dependency; conditions not evaluated), ``not_applicable`` (a condition is
+    false), ``undetermined`` (no condition false, some unknown) or
+    ``applicable`` (all true).
+    """
+
+    rule_id: str
+    eligible: bool
+    verdict: str
+    reason: str
+    false_conditions: tuple[str, ...] = ()
+    unknown_conditions: tuple[str, ...] = ()
+
+    @property
+    def applies(self) -> bool:
+        return self.verdict == "applicable"
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self) | {"false_conditions": list(self.false_conditions),
+                                           "unknown_conditions": list(self.unknown_conditions)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    """Rules sorted by verdict; ``ineligible`` keeps withheld rules visible."""
+
+    applicable: tuple[Applicability, ...]
+    undetermined: tuple[Applicability, ...]
+    not_applicable: tuple[Applicability, ...]
+    ineligible: tuple[Applicability, ...]
+
+    @property
+    def evidence_to_acquire(self) -> dict[str, tuple[str, ...]]:
+        return {a.rule_id: a.unknown_conditions for a in self.undetermined}
+
+
+_TRUTH = {int(iv.TRUE): True, int(iv.FALSE): False}
+
+
+def _truth(code) -> bool | None:
+    return _TRUTH.get(int(np.asarray(code)))
+
+
+def _as_truth(v, rid: str, name: str) -> int:
+    """An evaluator's True / False / None as an intervals truth code."""
+    if isinstance(v, np.bool_):
+        v = bool(v)
+    if v is None:
+        return int(iv.UNKNOWN)
+    if v is True or v is False:
+        return int(iv.TRUE if v else iv.FALSE)
+    raise TypeError(f"condition evaluator returned {v!r} for {rid}/{name}; expected True, False or None")
+
+
+def applicable(rule: Rule, config_id: str, body_component_versions: Mapping[str, str],
+               condition_evaluator: ConditionEvaluator | None,
+               suspended: Mapping[str, str] | None = None) -> Applicability:
+    """Is ``rule`` eligible under this configuration and body, and do its
+    conditions hold (module docstring)? Eligibility is decided before any
+    condition is evaluated.
+
+    ``condition_evaluator(rule, condition) -> True | False | None`` (None =
+    unknown); a rule with conditions and no evaluator is undetermined.
+    ``suspended``: rule id -> reason for rules with unresolved in-episode
+    counterevidence (``WorkingState.suspended()``).
+    """
+    rid = rule.rule_id
+    if rule.status is not RuleStatus.ELIGIBLE:
+        return Applicability(rid, False, "ineligible", f"{rule.status.value}: {rule.status_reason}")
+    if suspended and rid in suspended:
+        return Applicability(rid, False, "ineligible", f"suspended in this episode: {suspended[rid]}")
+    if rule.config_id != config_id:
+        return Applicability(rid, False, "ineligible",
+                             f"configuration mismatch: rule learned under {rule.config_id}, "
+                             f"current configuration {config_id}")
+    changed = changed_components(rule.body_dependencies, body_component_versions)
+    if changed:
+        parts = [f"{c} {rule.body_dependencies[c]} -> {body_component_versions.get(c, 'absent')}" for c in changed]
+        return Applicability(rid, False, "ineligible",
+                             "body dependency changed (withheld until revalidated): " + ", ".join(parts))
+    names = [c["name"] for c in rule.conditions]
+    codes = np.asarray([int(iv.UNKNOWN) if condition_evaluator is None
+                        else _as_truth(condition_evaluator(rule, c), rid, c["name"]) for c in rule.conditions],
+                       np.int8)
+    false_c = tuple(n for n, k in zip(names, codes) if k == iv.FALSE)
+    unknown_c = tuple(n for n, k in zip(names, codes) if k == iv.UNKNOWN)
+    verdict = _truth(iv.kleene_all(codes)) if len(codes) else True  # Kleene conjunction of the conditions
+    if verdict is False:
+        return Applicability(rid, True, "not_applicable", "condition false: " + ", ".join(false_c), false_c,
+                             unknown_c)
+    if verdict is None:
+        return Applicability(rid, True, "undetermined", "condition unknown: " + ", ".join(unknown_c), (),
+                             unknown_c)
+    return Applicability(rid, True, "applicable", "all conditions hold")
+
+
+_OPS = {"<": iv.interval_lt, "<=": iv.interval_le, ">": iv.interval_gt, ">=": iv.interval_ge}
+
+
+def evaluate_interval_condition(lo: float, hi: float, op: str, threshold) -> bool | None:
+    """Three-valued test of a measured interval [lo, hi] against a condition
+    (appendix "Conditional Rule Estimation", *Uncertain conditions*): true
+    when the whole interval satisfies it, false when the interval excludes
+    it, unknown (None) otherwise, and for non-finite bounds or lo > hi.
+    ``op`` is one of ``< <= > >=`` (scalar threshold) or ``in`` ([a, b]).
+    Evaluated by ``estimators.intervals``."""
+    if op != "in" and op not in _OPS:
+        raise ValueError(f"op must be one of {(*_OPS, 'in')}, got {op!r}")
+    lo, hi = float(lo), float(hi)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return None
+    if op == "in":
+        a, b = (float(x) for x in threshold)
+        return _truth(iv.interval_in(lo, hi, a, b))
+    return _truth(_OPS[op](lo, hi, float(threshold)))
+
+
+def interval_evaluator(intervals: Mapping[str, tuple[float, float] | None]) -> ConditionEvaluator:
+    """A condition evaluator over measured feature intervals
+    ``{feature: (lo, hi) or None}``; conditions read ``feature``, ``op`` and
+    ``threshold``. A feature that is absent or None is unknown."""
+
+    def evaluate(rule: Rule, cond: Mapping[str, Any]) -> bool | None:
+        feat = cond.get("feature", rule.feature)
+        v = intervals.get(feat)
+        if v is None or "op" not in cond or "threshold" not in cond:
+            return None
+        return evaluate_interval_condition(v[0], v[1], cond["op"], cond["threshold"])
+
+    return evaluate
+
+
+def select_rules(rules, config_id: str, body_component_versions: Mapping[str, str],
+                 condition_evaluator: ConditionEvaluator | None, suspended: Mapping[str, str] | None = None,
+                 include_retired: bool = False) -> Selection:
+    """K's rules (a ``Knowledge`` or an iterable of rules) sorted by verdict."""
+    groups: dict[str, list[Applicability]] = {
+        "applicable": [], "undetermined": [], "not_applicable": [], "ineligible": []}
+    for r in getattr(rules, "rules", rules):
+        if r.status is RuleStatus.RETIRED and not include_retired:
+            continue
+        a = applicable(r, config_id, body_component_versions, condition_evaluator, suspended)
+        groups[a.verdict].append(a)
+    return Selection(*(tuple(groups[k]) for k in ("applicable", "undetermined", "not_applicable", "ineligible")))

@@ -1,0 +1,562 @@
+"""Initialization B0 = C(tau_0, H): record -> fit -> publish.
+
+Paper: section "Body Representation and Initialization" ("Initialize from
+one off-task trajectory": d_m^eef = R_m^T (p_{m+1} - p_m) paired with the
+actual before/after observations; "Each component records whether it derives
+from the seed trajectory, declared hardware, an independent measurement, or
+a later interaction"), eq:method_projection, appendix "Body Estimation".
+
+The workflow is three steps; only ``record`` touches the robot.
+
+1. ``record(store, config, recorder)`` -> ``Recorded`` (evidence ids): the
+   declared-hardware record (C's data from H), tau_0 with wrist RGB-D
+   (every observation as telemetry content + PNG / ``.npy`` blobs, request
+   and achieved motion, each move's tracked corners as a ``measurement``
+   citing both observations and the achieved motion) and the fingertip
+   survey (third-person RGB-D reconstructions at ``survey_openings`` x
+   ``survey_poses``, one ``measurement`` per camera view). The recorder is
+   the simulated robot by default (``sim.survey.SimRecorder``).
+2. ``fit(evidence, recorded, config)`` -> ``Fitted``: pure in the evidence
+   (reads only the records ``recorded`` names; same records -> same R and
+   G). R: ``estimators.response.fit_response_with_masks`` on the move
+   transitions (gripper actions and the orientation move carry no
+   translation pair). G: per surveyed opening, the declared 2F-85 datasheet
+   fingertip (``body.declared``, half-width ``declared_error_m``) and every
+   visible reconstruction, pooled by ``estimators.offsets.pool_offsets``
+   (componentwise median and envelope).
+3. ``publish(store, recorded, fitted, config)`` -> ``InitResult``: the fit
+   and pooling ``measurement`` records, C (declared hardware), G, R, D
+   (image box, motion range, excitation rank, measured openings), V
+   (sources, the seed fit's whole-transition holdouts), each with its
+   provenance, published into the registry as B0.
+
+``initialize_body`` runs the three. ``declared_body`` is a body from H
+alone (no trajectory), for tests and benchmarks.
+
+Frames: base = world; the end-effector frame is the flange (``R_t``, ``p_t``
+of ``sim.control.observe``). Camera frames in C are OpenCV's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import knowbody_jax  # noqa: F401  (XLA flags before jax)
+from knowbody_jax.body import declared
+from knowbody_jax.body.codec import (decode_value, encode_response, json_number, record_observation,
+                                     response_config_for)
+
+__all__ = [
+    "InitConfig",
+    "Recorded",
+    "Fitted",
+    "InitResult",
+    "record",
+    "recorded_of",
+    "fit",
+    "publish",
+    "initialize_body",
+    "declared_fingertip",
+    "declared_body",
+    "build_transitions",
+    "main",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class InitConfig:
+    """Settings of the B0 workflow (all hashable)."""
+
+    seed: int = 0
+    episode_id: str = "tau0"
+    width: int = declared.WRIST_MODE[0]  # wrist camera mode (px)
+    height: int = declared.WRIST_MODE[1]
+    survey_width: int = declared.SURVEY_MODE[0]  # third-person survey renders (px)
+    survey_height: int = declared.SURVEY_MODE[1]
+    survey_openings: tuple[float, ...] = declared.GRIPPER_OPENINGS_M
+    survey_poses: tuple[tuple[float, float, float, float], ...] = ((0.50, 0.02, 0.30, 1.5708),
+                                                                 (0.56, -0.04, 0.26, 1.25))
+    survey_cameras: tuple[str, ...] = ("left", "right")
+    depth_noise_m: float = 0.0005
+    extrinsic_noise_m: float = 0.001
+    extrinsic_noise_rad: float = 0.001
+    declared_error_m: float = 0.002
+    min_pad_pixels: int = 20
+    max_transitions: int = 64  # padding T of the response fit
+    store_images: bool = True
+    allow_existing: bool = False  # publish even if the registry already has a body
+
+
+@dataclasses.dataclass(frozen=True)
+class Recorded:
+    """What ``record`` wrote to E: the ids ``fit`` reads, and C's data."""
+
+    episode_id: str
+    C_data: Mapping[str, Any]
+    declared_record_id: str
+    observation_ids: tuple[str, ...]
+    correspondence_record_ids: tuple[str, ...]  # one per move transition
+    reconstruction_record_ids: tuple[str, ...]  # one per survey view
+    counts: Mapping[str, int]
+
+
+@dataclasses.dataclass(frozen=True)
+class Fitted:
+    """What ``fit`` computed from the evidence (numpy / JSON only).
+
+    response: the ResponseModel (numpy leaves); response_config; stats (JSON);
+    used: per correspondence record, used by the fit; geometry: G's
+    fingertip table (openings, r_ee, envelope, valid, n_sources);
+    per_opening: the pooled sources per opening (JSON)."""
+
+    response: Any
+    response_config: Any
+    stats: Mapping[str, Any]
+    used: tuple[bool, ...]
+    geometry: Mapping[str, np.ndarray]
+    per_opening: tuple[Mapping[str, Any], ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class InitResult:
+    """What ``initialize_body`` produced."""
+
+    body_id: str
+    knowledge_id: str
+    body: Any  # store.Body
+    provenance: dict
+    response_stats: dict
+    fingertip: dict  # opening -> pooled r_ee, envelope, n_sources
+    record_counts: dict
+    observation_ids: tuple[str, ...]
+    transition_record_ids: tuple[str, ...]  # correspondence records, one per transition
+
+    def summary(self) -> dict:
+        return {"body_id": self.body_id, "knowledge_id": self.knowledge_id,
+                "config_id": self.body.config_id, "component_versions": self.body.component_versions,
+                "provenance": {k: v.to_json() | {"source_ids": f"{len(v.source_ids)} ids"}
+                               for k, v in self.provenance.items()},
+                "response": self.response_stats, "fingertip": self.fingertip, "records": self.record_counts}
+
+
+def _status_word(code) -> str:
+    from knowbody_jax.status import Status
+
+    return Status(int(np.asarray(code))).word
+
+
+def declared_fingertip(C_data: Mapping, opening: float) -> np.ndarray:
+    """Datasheet fingertip centre (flange frame) at ``opening`` (m) under C's
+    declared tcp (``declared.fingertip_from_tcp``)."""
+    return declared.fingertip_from_tcp(decode_value(C_data["tcp"]["R_ee_tcp"]),
+                                       decode_value(C_data["tcp"]["p_ee_tcp"]), opening)
+
+
+def build_transitions(corrs: Sequence, d_ee: Sequence, rotvec_ee: Sequence, groups: Sequence[int],
+                      t_max: int, dtype=None):
+    """Padded ``estimators.response.Transitions`` (T = t_max) from per-move
+    correspondences (objects with ``xi``, ``xi_next``, ``depth_next``, ``valid``)."""
+    import jax.numpy as jnp
+
+    from knowbody_jax.body.snapshot import float_dtype
+    from knowbody_jax.estimators.response import Transitions
+
+    n = len(corrs)
+    if n > t_max:
+        raise ValueError(f"{n} transitions exceed the padding t_max={t_max}")
+    N = corrs[0].xi.shape[0] if n else 1
+    xi = np.full((t_max, N, 2), 0.5)
+    xin = np.full((t_max, N, 2), 0.5)
+    Z = np.ones((t_max, N))
+    cv = np.zeros((t_max, N), bool)
+    d = np.zeros((t_max, 3))
+    rv = np.zeros((t_max, 3))
+    g = np.zeros(t_max, np.int32)
+    valid = np.zeros(t_max, bool)
+    for t, c in enumerate(corrs):
+        xi[t], xin[t], cv[t] = c.xi, c.xi_next, c.valid
+        Z[t] = np.where(c.valid, c.depth_next, 1.0)
+        d[t], rv[t], g[t], valid[t] = d_ee[t], rotvec_ee[t], groups[t], True
+    dt = float_dtype() if dtype is None else dtype
+    f = lambda a: jnp.asarray(a, dt)  # noqa: E731
+    return Transitions(xi=f(xi), xi_next=f(xin), depth_next=f(Z), corr_valid=jnp.asarray(cv), d_ee=f(d),
+                       rotvec_ee=f(rv), group=jnp.asarray(g), valid=jnp.asarray(valid))
+
+
+# ------------------------------------------------------------------ record
+def record(store, config: InitConfig = InitConfig(), recorder=None, *, progress=None) -> Recorded:
+    """Step 1: record H, tau_0 and the fingertip survey into E (module
+    docstring). ``recorder``: ``declared_configuration(config)``,
+    ``trajectory(put, put_obs, config, rng, say)`` and ``survey(put, config,
+    C_data, rng, say)`` (default ``sim.survey.SimRecorder()``). Raises
+    ``RuntimeError`` on a registry that already has a body (unless
+    ``allow_existing``) or an open episode."""
+    reg = store.registry
+    if reg.head() is not None and not config.allow_existing:
+        raise RuntimeError(f"the registry in {store.root} already has a published body {reg.head()[0]}; "
+                           "B0 initializes an empty registry (pass allow_existing to publish anyway)")
+    if reg.open_episode() is not None:
+        raise RuntimeError(f"episode {reg.open_episode().episode_id} is open: B0 is published between episodes")
+    if recorder is None:
+        from knowbody_jax.sim.survey import SimRecorder
+
+        recorder = SimRecorder()
+    say = progress or (lambda stage, k, n: None)
+    ev, ep = store.evidence, config.episode_id
+    rng = np.random.default_rng(config.seed)
+    counts: dict[str, int] = {}
+    obs_ids: list[str] = []
+
+    def put(kind, content, **kw):
+        counts[kind] = counts.get(kind, 0) + 1
+        return ev.append(kind, content, episode_id=ep, **kw)
+
+    def put_obs(o: dict, label: str):
+        oid = f"{ep}:o{len(obs_ids):03d}"
+        counts["observation"] = counts.get("observation", 0) + 1
+        rec = record_observation(ev, ep, o, oid, label=label, store_images=config.store_images)
+        obs_ids.append(oid)
+        return rec, oid
+
+    C_data = recorder.declared_configuration(config)
+    declared_rec = put("measurement", {
+        "what": "declared_hardware", "installation_id": declared.INSTALLATION_ID, "mjcf": C_data["mjcf"],
+        "document": "Robotiq 2F-85 specification (FACTS.md): stroke 0-85 mm; gripper base to fingertip "
+                    "centre about 130 mm fully open, 144 mm closed; coupling plate 6 mm; Franka FR3 DH "
+                    "table and joint limits from Franka's specifications",
+        "tcp": C_data["tcp"], "cameras": C_data["cameras"]})
+    corr = recorder.trajectory(put, put_obs, config, rng, say)
+    recon = recorder.survey(put, config, C_data, rng, say)
+    return Recorded(ep, C_data, declared_rec.record_id, tuple(obs_ids), tuple(r.record_id for r in corr),
+                    tuple(r.record_id for r in recon), counts)
+
+
+def recorded_of(evidence, body) -> Recorded:
+    """The ``Recorded`` of a published B0, read back from its provenance:
+    C's declared-hardware record, R's fit record (citing every
+    correspondence record) and the fingertip reconstructions of G's pooling
+    record's episode, in recording order.
+    ``fit(evidence, recorded_of(evidence, body))`` refits B0 from E alone."""
+    decl_id = body.C.provenance.source_ids[0]
+    corr = tuple(evidence.get(body.R.provenance.source_ids[0]).source_ids)
+    ep = evidence.get(body.G.provenance.source_ids[0]).episode_id
+    recon = tuple(r.record_id for r in evidence.find(kind="measurement", episode=ep)
+                  if r.content.get("what") == "fingertip_reconstruction")
+    obs = tuple(r.observation_id for r in evidence.find(kind="observation", episode=ep)
+                if r.observation_id.startswith(f"{ep}:o"))
+    return Recorded(ep, body.C.data, decl_id, obs, corr, recon, {})
+
+
+# --------------------------------------------------------------------- fit
+@dataclasses.dataclass(frozen=True)
+class _Corr:
+    xi: np.ndarray
+    xi_next: np.ndarray
+    depth_next: np.ndarray
+    valid: np.ndarray
+
+
+def fit(evidence, recorded: Recorded, config: InitConfig = InitConfig()) -> Fitted:
+    """Step 2 (pure in E): fit R from the correspondence records and pool G
+    from the declared-hardware and reconstruction records (module
+    docstring). Reads only; the same records give the same R and G."""
+    import jax
+    import jax.numpy as jnp
+
+    from knowbody_jax.estimators import offsets, response
+
+    corrs, d_ee, rv, groups = [], [], [], []
+    for rid in recorded.correspondence_record_ids:
+        rec = evidence.get(rid)
+        a = {k: np.asarray(evidence.load_array(rec, k)) for k in ("xi", "xi_next", "depth_next", "valid")}
+        corrs.append(_Corr(a["xi"], a["xi_next"], a["depth_next"], a["valid"].astype(bool)))
+        d_ee.append(np.asarray(rec.content["d_ee"], float))
+        rv.append(np.asarray(rec.content["rotvec_ee"], float))
+        groups.append(int(rec.content.get("group", 0)))  # one physical episode: one group
+    rcfg = response_config_for(config.width, config.height)
+    trs = build_transitions(corrs, d_ee, rv, groups, max(config.max_transitions, len(corrs)))
+    model_R, masks = response.fit_response_with_masks(trs, rcfg)
+    model_R = jax.tree_util.tree_map(np.asarray, model_R)
+    stats = {f.name: json_number(getattr(model_R.stats, f.name)) for f in dataclasses.fields(model_R.stats)}
+    used = tuple(bool(u) for u in np.asarray(masks.used)[: len(corrs)])
+
+    tcp = evidence.get(recorded.declared_record_id).content["tcp"]
+    sources: dict[float, list[dict]] = {}
+    for rid in recorded.reconstruction_record_ids:
+        c = evidence.get(rid).content
+        if c.get("visible"):
+            sources.setdefault(float(c["commanded_opening_m"]), []).append(
+                {"kind": "independent_measurement", "source": c["source"], "record_id": rid,
+                 "opening_m": float(c["opening_m"]), "r_ee": np.asarray(c["r_ee"], float),
+                 "err": np.asarray(c["err"], float)})
+    openings, r_tab, env_tab, n_src, valid_tab, per_opening = [], [], [], [], [], []
+    for g_cmd in config.survey_openings:
+        srcs = sources.get(float(g_cmd), [])
+        g_meas = float(np.median([s["opening_m"] for s in srcs])) if srcs else float(g_cmd)
+        decl = {"kind": "declared_hardware", "source": "datasheet:robotiq_2f85",
+                "record_id": recorded.declared_record_id, "opening_m": g_meas,
+                "r_ee": declared_fingertip({"tcp": tcp}, g_meas), "err": np.full(3, config.declared_error_m)}
+        allsrc = [decl] + srcs
+        P = jnp.asarray(np.stack([s["r_ee"] for s in allsrc]))
+        E = jnp.asarray(np.stack([s["err"] for s in allsrc]))
+        pooled = offsets.pool_offsets(P, E, jnp.ones(len(allsrc), bool))
+        ok = int(pooled.status) == 0
+        openings.append(g_meas)
+        r_tab.append(np.asarray(pooled.point) if ok else np.zeros(3))
+        env_tab.append(np.asarray(pooled.envelope) if ok else np.zeros(3))
+        n_src.append(int(pooled.n_sources))
+        valid_tab.append(ok)
+        per_opening.append({"opening_m": g_meas, "status": _status_word(pooled.status),
+                            "r_ee": r_tab[-1].tolist(), "envelope": env_tab[-1].tolist(),
+                            "sources": [{"kind": s["kind"], "source": s["source"], "record_id": s["record_id"],
+                                         "r_ee": np.asarray(s["r_ee"]).tolist(),
+                                         "err": np.asarray(s["err"]).tolist()} for s in allsrc]})
+    geometry = {"openings": np.asarray(openings), "r_ee": np.stack(r_tab), "envelope": np.stack(env_tab),
+                "valid": np.asarray(valid_tab), "n_sources": np.asarray(n_src, np.int64)}
+    return Fitted(model_R, rcfg, stats, used, geometry, tuple(per_opening))
+
+
+# ----------------------------------------------------------------- publish
+def publish(store, recorded: Recorded, fitted: Fitted, config: InitConfig = InitConfig()) -> InitResult:
+    """Step 3: the fit / pooling records, B0's components with provenance,
+    and the publication (module docstring)."""
+    from knowbody_jax.store import Body, BodyComponent, Knowledge, Provenance, config_id_of
+
+    reg, ev, ep = store.registry, store.evidence, recorded.episode_id
+    counts = dict(recorded.counts)
+
+    def put(kind, content, **kw):
+        counts[kind] = counts.get(kind, 0) + 1
+        return ev.append(kind, content, episode_id=ep, **kw)
+
+    model_R, rcfg, stats = fitted.response, fitted.response_config, fitted.stats
+    corr_ids = recorded.correspondence_record_ids
+    fit_rec = put("measurement", {
+        "what": "response_fit", "equation": "eq:method_projection / eq:response_parameterization",
+        "status": _status_word(model_R.status), "reason": int(model_R.reason), "stats": stats,
+        "config": dataclasses.asdict(rcfg), "n_transitions": len(corr_ids),
+        "used_record_ids": [r for r, u in zip(corr_ids, fitted.used) if u]},
+        source_ids=list(corr_ids))
+    per_opening = fitted.per_opening
+    meas_ids = sorted({s["record_id"] for p in per_opening for s in p["sources"]})
+    pool_rec = put("measurement", {"what": "fingertip_pooling", "part": declared.FINGERTIP_PART,
+                                   "frame": declared.EE_FRAME, "unit": "m",
+                                   "estimator": "componentwise median, envelope max(|p - m| + e)",
+                                   "per_opening": list(per_opening)}, source_ids=meas_ids)
+    C_data = dict(recorded.C_data)
+    C = BodyComponent("C", C_data, Provenance("declared_hardware", (recorded.declared_record_id,),
+                                              "declared chain, tcp, gripper and camera models (MJCF, datasheets)",
+                                              {"mjcf": C_data["mjcf"]}))
+    cfg = config_id_of(C)
+    geo = fitted.geometry
+    n_src = [int(n) for n in geo["n_sources"]]
+    openings = [float(o) for o in geo["openings"]]
+    G = BodyComponent("G", {
+        "ee_frame": declared.EE_FRAME, "unit": "m",
+        "parts": {declared.FINGERTIP_PART: dict(geo) | {
+            "description": "midpoint of the two finger pads' fingertip points"}},
+        "pooling_record_id": pool_rec.record_id,
+    }, Provenance("independent_measurement", (pool_rec.record_id, *meas_ids),
+                  "pooled from declared hardware and third-person RGB-D reconstructions",
+                  {"per_opening": [{"opening_m": p["opening_m"], "n_sources": n, "sources":
+                                    [s["source"] for s in p["sources"]]} for p, n in zip(per_opening, n_src)]}))
+    R = BodyComponent("R", encode_response(model_R, rcfg), Provenance(
+        "seed_trajectory", (fit_rec.record_id,), "robust motion-balanced fit on tau_0 wrist correspondences",
+        {"n_transitions": len(corr_ids), "n_used": int(sum(fitted.used))}), bound_config=cfg)
+    D = BodyComponent("D", {
+        "camera": "wrist", "camera_mode": C_data["cameras"]["wrist"]["mode"],
+        "image_box_normalized": np.asarray(model_R.support_box, float),
+        "motion_range_m": np.asarray(model_R.motion_range, float),
+        "excitation_rank": int(model_R.rank),
+        "excited_basis_ee": np.asarray(model_R.U, float),
+        "max_rotation_deg": rcfg.max_rotation_deg,
+        "fingertip_openings_m": [float(min(openings)), float(max(openings))],
+    }, Provenance("seed_trajectory", (fit_rec.record_id, pool_rec.record_id),
+                  "support of the seed fit (inlier image box, motion range, excitation) and surveyed openings"),
+        bound_config=cfg)
+    V = BodyComponent("V", {
+        "initialization": "B0 = C(tau_0, H)",
+        "response_holdout": {"folds": rcfg.holdout_folds, "residual_px": stats["holdout_residual_px"],
+                             "direction_error_deg": stats["holdout_direction_error_deg"],
+                             "n_transitions": stats["n_holdout_transitions"]},
+        "geometry_sources_per_opening": n_src,
+        "independent_validation": "none yet: B0 is the seed; later candidates validate against it",
+        "component_sources": {"C": "declared_hardware", "G": "independent_measurement",
+                              "R": "seed_trajectory", "D": "seed_trajectory"},
+    }, Provenance("seed_trajectory", (fit_rec.record_id, pool_rec.record_id, recorded.declared_record_id),
+                  "sources and seed-fit diagnostics of B0"), bound_config=cfg)
+    body = Body(C, G, R, D, V)
+    bid = reg.publish(body, Knowledge(), note="B0 = C(tau_0, H): off-task trajectory + declared hardware")
+    put("publication", {"what": "B0", "body_id": bid, "config_id": body.config_id,
+                        "component_versions": body.component_versions},
+        source_ids=[fit_rec.record_id, pool_rec.record_id, recorded.declared_record_id])
+    fingertip = {f"{p['opening_m']:.4f}": {"r_ee": p["r_ee"], "envelope": p["envelope"], "n_sources": n,
+                                          "status": p["status"]} for p, n in zip(per_opening, n_src)}
+    return InitResult(bid, reg.head()[1], body, body.provenance, dict(stats), fingertip, counts,
+                      recorded.observation_ids, tuple(corr_ids))
+
+
+def initialize_body(store, config: InitConfig = InitConfig(), *, progress=None, model=None,
+                    recorder=None) -> InitResult:
+    """record -> fit -> publish (module docstring). ``store``: an open
+    ``knowbody_jax.store.Store``; ``model``: the simulator model of the
+    default ``SimRecorder``; ``progress(stage, k, n)`` is called along the way."""
+    if recorder is None and model is not None:
+        from knowbody_jax.sim.survey import SimRecorder
+
+        recorder = SimRecorder(model)
+    rec = record(store, config, recorder, progress=progress)
+    fitted = fit(store.evidence, rec, config)
+    (progress or (lambda *a: None))("fit", 1, 1)
+    return publish(store, rec, fitted, config)
+
+
+# ------------------------------------------------------ declared-only body
+def declared_body(model=None, width: int = declared.WRIST_MODE[0], height: int = declared.WRIST_MODE[1], *,
+                  envelope_m: float = 0.002, support_box=(0.1, 0.1, 0.9, 0.9)):
+    """A body from declared hardware H alone (no trajectory): R is the exact
+    pinhole response of the declared wrist camera (``[a; b; c] = K_n
+    R_cam_ee``, rank 3, negligible covariance, support ``support_box`` in
+    normalized coordinates), G the datasheet fingertip at the closed and
+    open ends of the stroke with ``envelope_m``. Every component's provenance
+    is ``declared_hardware``. For tests, benchmarks and as a reference; B0
+    from ``initialize_body`` is what the harness pins."""
+    import jax.numpy as jnp
+
+    from knowbody_jax.body.snapshot import float_dtype
+    from knowbody_jax.estimators import response as rsp
+    from knowbody_jax.sim import control
+    from knowbody_jax.sim.survey import SCENE_TASK, declared_configuration
+    from knowbody_jax.sim.tasks import TASKS
+    from knowbody_jax.store import Body, BodyComponent, Provenance, config_id_of
+
+    model = TASKS[SCENE_TASK].load_model() if model is None else model
+    chain = control.chain_for(model)
+    C = BodyComponent("C", declared_configuration(model, chain, width, height),
+                      Provenance("declared_hardware", (), "declared chain, tcp, gripper and camera models"))
+    cfg = config_id_of(C)
+    cam = C.data["cameras"]["wrist"]
+    intr = cam["intrinsics"]
+    dt = float_dtype()
+    Kn = rsp.normalized_intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, dt)
+    a, b, c = rsp.response_from_camera(jnp.asarray(np.asarray(decode_value(cam["R_ee_cam"]), float).T, dt), Kn)
+    i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    f = lambda v: jnp.asarray(v, dt)  # noqa: E731
+    stats = rsp.ResponseStats(
+        singular_values=f([1.0, 1.0, 1.0]), excitation_condition=f(1.0), design_condition=f(1.0), sigma_px=f(0.0),
+        inlier_fraction=f(1.0), n_transitions_input=i32(0), n_transitions_used=i32(0), n_groups_used=i32(0),
+        n_rotation_excluded=i32(0), n_static_excluded=i32(0), n_nonfinite_motion=i32(0), n_inconsistent=i32(0),
+        n_corr_valid=i32(0), n_corr_inliers=i32(0), n_masked_nonfinite=i32(0), n_nonpositive_depth=i32(0),
+        holdout_residual_px=f(np.nan), holdout_direction_error_deg=f(np.nan), n_holdout_transitions=i32(0))
+    model_R = rsp.ResponseModel(a=a, b=b, c=c, U=jnp.eye(3, dtype=dt), rank=i32(3),
+                                cov_abc=1e-12 * jnp.eye(9, dtype=dt),
+                                support_box=f(support_box), motion_range=f([0.0, 0.1]), stats=stats, status=i32(0),
+                                reason=i32(0))
+    rcfg = response_config_for(width, height)
+    R = BodyComponent("R", encode_response(model_R, rcfg), Provenance(
+        "declared_hardware", (), "pinhole response of the declared wrist camera model"), bound_config=cfg)
+    o = np.array([declared.GRIPPER_CLOSED_M, declared.GRIPPER_STROKE_M])
+    r = np.stack([declared_fingertip(C.data, g) for g in o])
+    G = BodyComponent("G", {"ee_frame": declared.EE_FRAME, "unit": "m", "parts": {declared.FINGERTIP_PART: {
+        "openings": o, "r_ee": r, "envelope": np.full((2, 3), envelope_m), "valid": np.ones(2, bool),
+        "n_sources": np.array([1, 1])}}}, Provenance("declared_hardware", (), "datasheet fingertip"))
+    D = BodyComponent("D", {"camera": "wrist", "camera_mode": cam["mode"],
+                            "image_box_normalized": np.asarray(support_box, float), "excitation_rank": 3,
+                            "fingertip_openings_m": [declared.GRIPPER_CLOSED_M, declared.GRIPPER_STROKE_M]},
+                      Provenance("declared_hardware", (), "declared support"), bound_config=cfg)
+    V = BodyComponent("V", {"initialization": "declared hardware only", "independent_validation": "none"},
+                      Provenance("declared_hardware", (), "no measurement"), bound_config=cfg)
+    return Body(C, G, R, D, V)
+
+
+# ------------------------------------------------------------------ CLI
+def _print_result(res: InitResult, console) -> None:
+    from rich.table import Table
+
+    console.print(f"[bold]B0 published[/bold]: body id [cyan]{res.body_id}[/cyan]  "
+                  f"(configuration {res.body.config_id}, knowledge {res.knowledge_id})")
+    t = Table(title="components and provenance")
+    for col in ("component", "version", "provenance", "sources", "note"):
+        t.add_column(col)
+    for name, comp in zip("CGRDV", (res.body.C, res.body.G, res.body.R, res.body.D, res.body.V)):
+        p = comp.provenance
+        t.add_row(name, comp.version, p.kind, str(len(p.source_ids)), p.note)
+    console.print(t)
+    s = res.response_stats
+    rank = int(np.asarray(decode_value(res.body.R.data["rank"])))
+    console.print(f"R: {s['n_transitions_used']} transitions used, excitation rank {rank}, "
+                  f"holdout residual {s['holdout_residual_px']} px, holdout direction error "
+                  f"{s['holdout_direction_error_deg']} deg, inlier fraction {s['inlier_fraction']}")
+    for g, v in res.fingertip.items():
+        console.print(f"G {declared.FINGERTIP_PART} @ opening {g} m: r_ee {np.round(v['r_ee'], 4).tolist()} "
+                      f"+- {np.round(v['envelope'], 4).tolist()} ({v['n_sources']} sources, {v['status']})")
+    console.print(f"evidence records: {res.record_counts}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``knowbody body init --store DIR``: record tau_0 in the simulator and
+    publish B0 into the store at DIR (created if absent). Exit 0 on success,
+    1 when the store already holds a body (without --allow-existing) or an
+    episode is open, 2 on a store that cannot be opened."""
+    import json
+
+    from rich.console import Console
+
+    p = argparse.ArgumentParser(prog="knowbody body init", description=(
+        "Record the off-task trajectory (bread into basket) in the simulator, store it as evidence, fit the "
+        "local response, pool the fingertip geometry from independent measurements and publish B0 with "
+        "per-component provenance."))
+    p.add_argument("--store", required=True, help="store directory (created if absent)")
+    p.add_argument("--seed", type=int, default=0, help="scene / trajectory seed (default 0)")
+    p.add_argument("--width", type=int, default=declared.WRIST_MODE[0],
+                   help=f"wrist camera width in px (default {declared.WRIST_MODE[0]})")
+    p.add_argument("--height", type=int, default=declared.WRIST_MODE[1],
+                   help=f"wrist camera height in px (default {declared.WRIST_MODE[1]})")
+    p.add_argument("--episode-id", default="tau0", help="evidence episode id of the seed trajectory")
+    p.add_argument("--allow-existing", action="store_true",
+                   help="publish even if the registry already has a published body")
+    p.add_argument("--no-images", action="store_true", help="do not store wrist images as blobs")
+    p.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
+    a = p.parse_args(argv)
+    console = Console(width=None if sys.stdout.isatty() else 120)
+    from knowbody_jax.store import Store
+
+    try:
+        store = Store.open(a.store, create=True)
+    except Exception as e:  # damaged or foreign directory
+        console.print(f"[red]cannot open store {a.store}: {e}[/red]")
+        return 2
+    cfg = InitConfig(seed=a.seed, width=a.width, height=a.height, episode_id=a.episode_id,
+                     allow_existing=a.allow_existing, store_images=not a.no_images)
+    try:
+        from rich.progress import Progress
+
+        with Progress(console=console, transient=True) as prog:
+            tasks: dict[str, Any] = {}
+
+            def cb(stage, k, n):
+                if stage not in tasks:
+                    tasks[stage] = prog.add_task(stage, total=n)
+                prog.update(tasks[stage], completed=k, total=n)
+
+            res = initialize_body(store, cfg, progress=cb)
+    except RuntimeError as e:
+        console.print(f"[red]{e}[/red]")
+        store.close()
+        return 1
+    _print_result(res, console)
+    if a.json:
+        Path(a.json).write_text(json.dumps(res.summary(), indent=1, default=str) + "\n")
+    store.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
