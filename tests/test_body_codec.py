@@ -89,7 +89,7 @@ def test_observation_record_round_trip(model, tmp_path):
     content = codec.observation_content(obs, label="t")
     assert "rgb" not in content and "depth" not in content and content["image_size"] == [6, 4]
     with Store.open(tmp_path / "s", create=True) as s:
-        rec = codec.record_observation(s.evidence, "ep", obs, "ep:o0")
+        rec = codec.record_observation(s.evidence, "ep", obs, "ep:o0", label="t")
         got = s.evidence.get(rec.record_id)
         assert canonical_json(got.content) == canonical_json(content)
         np.testing.assert_array_equal(np.asarray(got.content["R_t"]), obs["R_t"])

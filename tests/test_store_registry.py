@@ -6,6 +6,7 @@ import sqlite3
 import numpy as np
 import pytest
 
+from knowbody_jax.body.revision import applicable, interval_evaluator
 from knowbody_jax.store import (
     Body,
     BodyComponent,
@@ -18,12 +19,10 @@ from knowbody_jax.store import (
     RegistryError,
     Rule,
     Store,
-    applicable,
     canonical_json,
     config_id_of,
     decode_field,
     encode_array,
-    interval_evaluator,
     verify_store,
 )
 
