@@ -26,11 +26,15 @@ MuJoCo's C kinematics (mj_kinematics + mj_jacSite) and NumPy
 
 PyRoki's published figure is printed for scale only: it was measured on a
 different GPU (RTX 4090) with a different recipe.
+
+Library use: ``summarize(run(Config(quick=True)))``, ``print_report``,
+``plot``; ``main(argv)`` is ``knowbody bench feasibility``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -39,15 +43,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from knowbody_jax.studies import _common as C
+from knowbody_jax.studies import common as C
 
 NAME = "bench_feasibility"
 # FACTS.md, "Peers' figures": for context only (other GPU, other recipe)
 PYROKI_FIGURE = ("PyRoki batched IK, Franka, RTX 4090: about 67 000 solves/s at batch 2000 "
                  "(64 seeds x 6 LM steps, then the best 4 x 10 more); cuRobo about 40 000/s")
 
-
-_device_line = C.device_line
 
 
 def _block(x):
@@ -243,7 +245,7 @@ class MujocoDLS:
         return best[0], best[2]
 
 
-# ---------------------------------------------------------------------- main
+# ---------------------------------------------------------------- command line
 def _parser():
     p = argparse.ArgumentParser(
         prog=NAME,
@@ -274,28 +276,48 @@ def _parser():
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    from rich.table import Table
+# ------------------------------------------------ library: config, run, report
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The benchmark's settings (the command-line flags); None = the default
+    for ``quick`` and the backend."""
 
+    quick: bool = False
+    cold_sizes: tuple | None = None  # (1024 10240 102400 accelerator; 1024 10240 CPU; quick 64)
+    path_sizes: tuple | None = None  # (1024 10240; CPU 1024; quick 64)
+    baseline_n: int | None = None  # 32; quick 8
+    seeds: int = 16
+    ik_iterations: int = 16
+    path_iterations: int = 3
+    waypoints: int = 8
+    per_segment: int = 25
+    unroll: str = "off"  # "auto", "on", "off"
+    float64: bool = False
+    feasible_only: bool = False
+    only: str | None = None  # "cold" or "paths"
+    seed: int = 0
+
+
+def run(config: Config = Config(), progress=None) -> C.StudyResult:
+    """Cold IK and path-feasibility throughput with their baselines (module docstring)."""
+    args = config
+    prog = progress if progress is not None else C.NullProgress()
     if args.float64:
         jax.config.update("jax_enable_x64", True)
     from knowbody_jax import feasibility as F
     from knowbody_jax import kinematics as kin
     from knowbody_jax.sim.assets import default_chain
 
-    con = C.console()
     accel = jax.default_backend() != "cpu"
-    cold_sizes = args.cold_sizes or ([64] if args.quick else ([1024, 10240, 102400] if accel else [1024, 10240]))
-    path_sizes = args.path_sizes or ([64] if args.quick else ([1024, 10240] if accel else [1024]))
+    cold_sizes = list(args.cold_sizes or ([64] if args.quick else ([1024, 10240, 102400] if accel else [1024, 10240])))
+    path_sizes = list(args.path_sizes or ([64] if args.quick else ([1024, 10240] if accel else [1024])))
     cold_sizes = [] if args.only == "paths" else cold_sizes
     path_sizes = [] if args.only == "cold" else path_sizes
     nb = args.baseline_n or (8 if args.quick else 32)
     dtype_name = "float64" if args.float64 else "float32"
     chain = default_chain(dtype_name=dtype_name)
     dt = chain.dtype
-    device = _device_line()
-    con.print(f"[bold]{NAME}[/] on {device}  ({dtype_name})")
+    device = C.device_line()
 
     cold_cfg = F.FeasibilityConfig(n_seeds=args.seeds, ik_iterations=args.ik_iterations)
     path_cfg = F.FeasibilityConfig(n_seeds=args.seeds, ik_iterations=args.ik_iterations,
@@ -310,9 +332,6 @@ def main(argv: list[str] | None = None) -> int:
     cold_base = best_cold = None
     if cold_sizes:
         # ------------------------------------------------------------ cold IK
-        table = Table(title="cold IK (q0 + Halton seeds, saturated LM)")
-        for col in ("batch", "compile s", "solves/s", "success", "p50 pos mm", "p99 pos mm", "p99 rot mrad"):
-            table.add_column(col, justify="right")
         for B in cold_sizes:
             R_t, p_t = reachable_targets(chain, arm, B, args.seed + B, cold_cfg)
             R_t, p_t = jnp.asarray(R_t, dt), jnp.asarray(p_t, dt)
@@ -328,34 +347,23 @@ def main(argv: list[str] | None = None) -> int:
                    "pos_err_p50_m": float(np.percentile(pe, 50)), "pos_err_p99_m": float(np.percentile(pe, 99)),
                    "rot_err_p50_rad": float(np.percentile(re, 50)), "rot_err_p99_rad": float(np.percentile(re, 99))}
             figures["cold"].append(row)
-            table.add_row(str(B), f"{t_compile:.1f}", f"{row['solves_per_s']:.3g}", f"{row['success_rate']:.4f}",
-                          f"{1e3 * row['pos_err_p50_m']:.3g}", f"{1e3 * row['pos_err_p99_m']:.3g}",
-                          f"{1e3 * row['rot_err_p99_rad']:.3g}")
-        con.print(table)
 
         # MuJoCo + NumPy baseline, same algorithm
         base = MujocoDLS(chain, cold_cfg)
         R_b, p_b = reachable_targets(chain, arm, nb, args.seed + 7, cold_cfg)
         okb = []
-        with C.progress(con) as prog:
-            task = prog.add_task("cold IK baseline (MuJoCo C + NumPy)", total=nb)
-            t0 = time.perf_counter()
-            for i in range(nb):
-                okb.append(base.solve(np.asarray(kin.FR3_READY), R_b[i].astype(float), p_b[i].astype(float))[0])
-                prog.advance(task)
-            t_base = time.perf_counter() - t0
+        task = prog.add_task("cold IK baseline (MuJoCo C + NumPy)", total=nb)
+        t0 = time.perf_counter()
+        for i in range(nb):
+            okb.append(base.solve(np.asarray(kin.FR3_READY), R_b[i].astype(float), p_b[i].astype(float))[0])
+            prog.advance(task)
+        t_base = time.perf_counter() - t0
         cold_base = nb / t_base
         best_cold = max(r["solves_per_s"] for r in figures["cold"])
-        con.print(f"cold baseline: {cold_base:.3g} solves/s, success {np.mean(okb):.3f} on {nb} targets; "
-                  f"batched/baseline = {best_cold / cold_base:.3g}x")
 
     loop_paths = ratio = None
     if path_sizes:
         # ------------------------------------------------------------ paths
-        table = Table(title=f"path feasibility ({args.waypoints} waypoints, 5 mm / 0.03 rad samples, "
-                            f"{args.path_iterations} LM steps a sample)")
-        for col in ("batch", "compile s", "samples/path", "sample-solves/s", "paths/s", "feasible"):
-            table.add_column(col, justify="right")
         for B in path_sizes:
             q0, p, quat = smooth_paths(chain, arm, B, args.seed + 3 * B, args.waypoints, args.per_segment, path_cfg)
             cargs = (chain, jnp.asarray(q0, dt), eye, zero, False, jnp.asarray(p, dt), jnp.asarray(quat, dt),
@@ -380,31 +388,24 @@ def main(argv: list[str] | None = None) -> int:
                    "feasible_rate": float(np.asarray(res.path_feasible).mean()),
                    "invalid_rate": float(1 - valid.mean())}
             figures["paths"].append(row)
-            table.add_row(str(B), f"{t_compile:.1f}", f"{row['samples_per_path']:.0f}",
-                          f"{row['sample_solves_per_s']:.3g}", f"{row['paths_per_s']:.3g}",
-                          f"{row['feasible_rate']:.3f}")
-        con.print(table)
 
         # per-path loop over the same jitted single-path function
         q0, p, quat = smooth_paths(chain, arm, nb, args.seed + 11, args.waypoints, args.per_segment, path_cfg)
+
         def one(i):
             return F.check_path(chain, jnp.asarray(q0[i], dt), eye, zero, False, jnp.asarray(p[i], dt),
                                 jnp.asarray(quat[i], dt), jnp.ones(p.shape[1], bool), config=path_cfg)
 
         _block(one(0))
-        with C.progress(con) as prog:
-            task = prog.add_task("path baseline (loop over jitted check_path)", total=nb)
-            t0 = time.perf_counter()
-            for i in range(nb):
-                _block(one(i))
-                prog.advance(task)
-            t_loop = time.perf_counter() - t0
+        task = prog.add_task("path baseline (loop over jitted check_path)", total=nb)
+        t0 = time.perf_counter()
+        for i in range(nb):
+            _block(one(i))
+            prog.advance(task)
+        t_loop = time.perf_counter() - t0
         loop_paths = nb / t_loop
         best_paths = max(r["paths_per_s"] for r in figures["paths"])
         ratio = best_paths / loop_paths
-        con.print(f"path baseline: {loop_paths:.3g} paths/s (Python loop over jitted check_path, {nb} paths); "
-                  f"batched/looped = {ratio:.3g}x")
-    con.print(f"[dim]for scale only (another GPU, another recipe): {PYROKI_FIGURE}[/]")
 
     if cold_sizes:
         best_cold_row = max(figures["cold"], key=lambda r: r["solves_per_s"])
@@ -430,33 +431,109 @@ def main(argv: list[str] | None = None) -> int:
     figures.update({
         "config": {"seeds": args.seeds, "ik_iterations": args.ik_iterations, "path_iterations": args.path_iterations,
                    "waypoints": args.waypoints, "unroll": args.unroll, "feasible_only": args.feasible_only},
+        "baseline_n": nb,
         "pyroki_context": PYROKI_FIGURE,
     })
+    return C.StudyResult(figures)
+
+
+def summarize(result: C.StudyResult) -> dict:
+    """The figures, JSON-ready (non-finite floats as None)."""
+    return C.finite_json(result.figures)
+
+
+def print_report(summary: dict, con=None) -> None:
+    """The cold-IK and path tables and the baseline ratios (from ``summarize``)."""
+    from rich.table import Table
+
+    con = con or C.console()
+    s = summary
+    nb = s["baseline_n"]
+    con.print(f"[bold]{NAME}[/] on {s['device']}  ({s['dtype']})")
+    if s["cold"]:
+        table = Table(title="cold IK (q0 + Halton seeds, saturated LM)")
+        for col in ("batch", "compile s", "solves/s", "success", "p50 pos mm", "p99 pos mm", "p99 rot mrad"):
+            table.add_column(col, justify="right")
+        for row in s["cold"]:
+            table.add_row(str(row["batch"]), f"{row['compile_s']:.1f}", f"{row['solves_per_s']:.3g}",
+                          f"{row['success_rate']:.4f}", f"{1e3 * row['pos_err_p50_m']:.3g}",
+                          f"{1e3 * row['pos_err_p99_m']:.3g}", f"{1e3 * row['rot_err_p99_rad']:.3g}")
+        con.print(table)
+        con.print(f"cold baseline: {s['cold_baseline_solves_per_s']:.3g} solves/s, success "
+                  f"{s['cold_baseline_success_rate']:.3f} on {nb} targets; "
+                  f"batched/baseline = {s['cold_baseline_ratio']:.3g}x")
+    if s["paths"]:
+        c = s["config"]
+        table = Table(title=f"path feasibility ({c['waypoints']} waypoints, 5 mm / 0.03 rad samples, "
+                            f"{c['path_iterations']} LM steps a sample)")
+        for col in ("batch", "compile s", "samples/path", "sample-solves/s", "paths/s", "feasible"):
+            table.add_column(col, justify="right")
+        for row in s["paths"]:
+            table.add_row(str(row["batch"]), f"{row['compile_s']:.1f}", f"{row['samples_per_path']:.0f}",
+                          f"{row['sample_solves_per_s']:.3g}", f"{row['paths_per_s']:.3g}",
+                          f"{row['feasible_rate']:.3f}")
+        con.print(table)
+        con.print(f"path baseline: {s['baseline_paths_per_s']:.3g} paths/s (Python loop over jitted check_path, "
+                  f"{nb} paths); batched/looped = {s['baseline_ratio']:.3g}x")
+    con.print(f"[dim]for scale only (another GPU, another recipe): {s['pyroki_context']}[/]")
+
+
+def plot(result: C.StudyResult, out: str) -> str | None:
+    """throughput.png in ``out`` (needs both halves); returns the path or None."""
+    s = result.figures
+    if not (s["cold"] and s["paths"]):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out, exist_ok=True)
+    best_path_row = max(s["paths"], key=lambda r: r["paths_per_s"])
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax[0].loglog([r["batch"] for r in s["cold"]], [r["solves_per_s"] for r in s["cold"]], "o-", label="batched")
+    ax[0].axhline(s["cold_baseline_solves_per_s"], color="gray", ls="--", label="MuJoCo + NumPy loop")
+    ax[0].set(xlabel="batch", ylabel="cold solves/s", title="cold IK")
+    ax[1].loglog([r["batch"] for r in s["paths"]], [r["sample_solves_per_s"] for r in s["paths"]],
+                 "o-", label="batched")
+    ax[1].axhline(s["baseline_paths_per_s"] * best_path_row["samples_per_path"], color="gray", ls="--",
+                  label="per-path loop")
+    ax[1].set(xlabel="batch", ylabel="sample-solves/s", title="path feasibility")
+    for a in ax:
+        a.legend()
+    fig.suptitle(s["device"], fontsize=8)
+    fig.tight_layout()
+    path = os.path.join(out, "throughput.png")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------- main
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The ``Config`` of parsed command-line flags."""
+    return Config(
+        quick=args.quick, cold_sizes=tuple(args.cold_sizes) if args.cold_sizes else None,
+        path_sizes=tuple(args.path_sizes) if args.path_sizes else None, baseline_n=args.baseline_n,
+        seeds=args.seeds, ik_iterations=args.ik_iterations, path_iterations=args.path_iterations,
+        waypoints=args.waypoints, per_segment=args.per_segment, unroll=args.unroll, float64=args.float64,
+        feasible_only=args.feasible_only, only=args.only, seed=args.seed)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    con = C.console()
+    with C.progress(con) as prog:
+        result = run(config_from_args(args), progress=prog)
+    summary = summarize(result)
+    print_report(summary, con)
     if args.json:
-        C.write_json(args.json, figures)
+        C.write_json(args.json, summary)
         con.print(f"wrote {args.json}")
-    if not args.no_plot and cold_sizes and path_sizes:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        os.makedirs(args.out, exist_ok=True)
-        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
-        ax[0].loglog([r["batch"] for r in figures["cold"]], [r["solves_per_s"] for r in figures["cold"]], "o-",
-                     label="batched")
-        ax[0].axhline(cold_base, color="gray", ls="--", label="MuJoCo + NumPy loop")
-        ax[0].set(xlabel="batch", ylabel="cold solves/s", title="cold IK")
-        ax[1].loglog([r["batch"] for r in figures["paths"]], [r["sample_solves_per_s"] for r in figures["paths"]],
-                     "o-", label="batched")
-        ax[1].axhline(loop_paths * best_path_row["samples_per_path"], color="gray", ls="--", label="per-path loop")
-        ax[1].set(xlabel="batch", ylabel="sample-solves/s", title="path feasibility")
-        for a in ax:
-            a.legend()
-        fig.suptitle(device, fontsize=8)
-        fig.tight_layout()
-        fig.savefig(os.path.join(args.out, "throughput.png"), dpi=120)
-        con.print(f"wrote {os.path.join(args.out, 'throughput.png')}")
+    if not args.no_plot:
+        path = plot(result, args.out)
+        if path:
+            con.print(f"wrote {path}")
     return 0
 
 

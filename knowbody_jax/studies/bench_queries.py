@@ -28,14 +28,16 @@ given (e.g. B0 from ``knowbody body init``; the store is only read), else
 ``init_body.declared_body`` (declared hardware only); either is published
 into a scratch store for the run. The feasibility eager baseline takes about a
 minute per call on 2 CPU cores; ``--quick`` skips it (reported as null).
+
+Library use: ``summarize(run(Config(quick=True)))``, ``print_report``,
+``plot``; ``main(argv)`` is ``knowbody bench queries``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import os
-import platform
 import tempfile
 import time
 
@@ -43,13 +45,9 @@ import knowbody_jax  # noqa: F401  (XLA flags before jax)
 import jax
 import numpy as np
 
+from knowbody_jax.studies import common as C
+
 NAME = "bench_queries"
-
-
-def _device_line() -> str:
-    devs = jax.devices()
-    return (f"{platform.processor() or platform.machine()} | jax {jax.__version__} "
-            f"{jax.default_backend()} x{len(devs)}: {devs[0].device_kind}")
 
 
 def _time(fn, n: int, warm: int = 1) -> np.ndarray:
@@ -99,14 +97,26 @@ def _parser():
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The benchmark's settings (the command-line flags); None = the default for ``quick``."""
+
+    quick: bool = False
+    reps: int | None = None  # timed calls per query and repeat (500; quick 100); feasibility / 2
+    baseline_reps: int | None = None  # timed eager calls (20; quick 5); feasibility 1
+    repeats: int = 3  # timing blocks per measurement
+    store: str | None = None  # benchmark the published body of this store (only read)
+    jsonschema: bool = False  # validate every response with jsonschema
+    float64: bool = False
+
+
+def run(config: Config = Config(), progress=None) -> C.StudyResult:
+    """Warm latency of the three queries (module docstring)."""
+    args = config
+    prog = progress if progress is not None else C.NullProgress()
     if args.float64:
         jax.config.update("jax_enable_x64", True)
     import mujoco
-    from rich.console import Console
-    from rich.progress import Progress
-    from rich.table import Table
 
     from knowbody_jax import feasibility as F
     from knowbody_jax import init_body
@@ -115,13 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     from knowbody_jax.sim.tasks import TASKS
     from knowbody_jax.store import Knowledge, Store
 
-    import sys
-
-    con = Console(width=None if sys.stdout.isatty() else 120)
     reps = args.reps or (100 if args.quick else 500)
     breps = args.baseline_reps or (5 if args.quick else 20)
-    device = _device_line()
-    con.print(f"[bold]{NAME}[/] on {device}; {'float64' if args.float64 else 'float32'}")
+    device = C.device_line()
 
     model = TASKS["bread_basket"].load_model()
     data = mujoco.MjData(model)
@@ -190,45 +196,61 @@ def main(argv: list[str] | None = None) -> int:
     fig: dict = {"device": device, "backend": jax.default_backend(), "float64": bool(args.float64),
                  "body": body_src, "body_id": bid, "validation": "jsonschema" if args.jsonschema else "fast",
                  "repeats": K, "queries": {}}
-    with Progress(console=con, transient=True) as prog:
-        task = prog.add_task("queries", total=3)
-        for name, req in reqs.items():
-            n = reps if name != "motion_feasibility" else max(20, reps // 2)
+    task = prog.add_task("queries", total=3)
+    for name, req in reqs.items():
+        n = reps if name != "motion_feasibility" else max(20, reps // 2)
+        t0 = time.perf_counter()
+        first = Q.query(ctx, name, req)
+        compile_s = time.perf_counter() - t0
+        limitation = None if first["status"] == "supported" else (first.get("limitations") or [None])[0]
+        full, full_b = _repeat(lambda: Q.query(ctx, name, req), n, K)
+        core, core_b = _repeat(cores[name], n, K)
+        comp, comp_b = _repeat(computes[name], n, K)
+        eager = None
+        if name != "motion_feasibility" or not args.quick:
+            with jax.disable_jit():
+                eager = _time(cores[name], breps if name != "motion_feasibility" else 1,
+                              warm=1 if name != "motion_feasibility" else 0)
+        fs, cs, ms, es = _stats(full, full_b), _stats(core, core_b), _stats(comp, comp_b), _stats(eager)
+        row = {"status": first["status"], "first_limitation": limitation, "first_call_s": compile_s, "full": fs,
+               "core": cs, "compute": ms, "python_us": fs["median_us"] - ms["median_us"], "eager_baseline": es,
+               "eager_over_core": None if es is None else es["median_us"] / cs["median_us"],
+               "eager_over_full": None if es is None else es["median_us"] / fs["median_us"]}
+        if name == "motion_feasibility":
             t0 = time.perf_counter()
-            first = Q.query(ctx, name, req)
-            compile_s = time.perf_counter() - t0
-            if first["status"] != "supported":
-                con.print(f"[red]{name} is {first['status']}: {first['limitations'][:1]}[/red]")
-            full, full_b = _repeat(lambda: Q.query(ctx, name, req), n, K)
-            core, core_b = _repeat(cores[name], n, K)
-            comp, comp_b = _repeat(computes[name], n, K)
-            eager = None
-            if name != "motion_feasibility" or not args.quick:
-                with jax.disable_jit():
-                    eager = _time(cores[name], breps if name != "motion_feasibility" else 1,
-                                  warm=1 if name != "motion_feasibility" else 0)
-            fs, cs, ms, es = _stats(full, full_b), _stats(core, core_b), _stats(comp, comp_b), _stats(eager)
-            row = {"status": first["status"], "first_call_s": compile_s, "full": fs, "core": cs, "compute": ms,
-                   "python_us": fs["median_us"] - ms["median_us"], "eager_baseline": es,
-                   "eager_over_core": None if es is None else es["median_us"] / cs["median_us"],
-                   "eager_over_full": None if es is None else es["median_us"] / fs["median_us"]}
-            if name == "motion_feasibility":
-                t0 = time.perf_counter()
-                scan_compute()
-                row["scan_first_call_s"] = time.perf_counter() - t0
-                sc, sc_b = _repeat(scan_compute, n, K)
-                row["scan_compute"] = _stats(sc, sc_b)
-                row["scan_over_compute"] = row["scan_compute"]["median_us"] / ms["median_us"]
-                un = Q.query(ctx, name, far)
-                uf, uf_b = _repeat(lambda: Q.query(ctx, name, far), max(5, n // 10), K)
-                row["unreachable"] = {"status": un["status"], "endpoint_reachable": (un["result"] or {}).get(
-                    "endpoint_reachable"), "first_failed_stage": (un["result"] or {}).get("first_failed_stage"),
-                    "full": _stats(uf, uf_b)}
-            fig["queries"][name] = row
-            prog.advance(task)
+            scan_compute()
+            row["scan_first_call_s"] = time.perf_counter() - t0
+            sc, sc_b = _repeat(scan_compute, n, K)
+            row["scan_compute"] = _stats(sc, sc_b)
+            row["scan_over_compute"] = row["scan_compute"]["median_us"] / ms["median_us"]
+            un = Q.query(ctx, name, far)
+            uf, uf_b = _repeat(lambda: Q.query(ctx, name, far), max(5, n // 10), K)
+            row["unreachable"] = {"status": un["status"], "endpoint_reachable": (un["result"] or {}).get(
+                "endpoint_reachable"), "first_failed_stage": (un["result"] or {}).get("first_failed_stage"),
+                "full": _stats(uf, uf_b)}
+        fig["queries"][name] = row
+        prog.advance(task)
     store.close()
     tmp.cleanup()
+    return C.StudyResult(fig)
 
+
+def summarize(result: C.StudyResult) -> dict:
+    """The figures, JSON-ready (non-finite floats as None)."""
+    return C.finite_json(result.figures)
+
+
+def print_report(summary: dict, con=None) -> None:
+    """The latency table and the feasibility lines (from ``summarize``)."""
+    from rich.table import Table
+
+    fig = summary
+    device, K, body_src = fig["device"], fig["repeats"], fig["body"]
+    con = con or C.console()
+    con.print(f"[bold]{NAME}[/] on {device}; {'float64' if fig['float64'] else 'float32'}")
+    for name, r in fig["queries"].items():
+        if r["status"] != "supported":
+            con.print(f"[red]{name} is {r['status']}: {[r['first_limitation']]}[/red]")
     t = Table(title=f"warm latency (us), median / p90 over {K} repeats - {device}")
     for col in ("query", "full median", "full p90", "compute median", "compute p90", "python", "core median",
                 "eager median", "eager/core", "first call s"):
@@ -248,33 +270,57 @@ def main(argv: list[str] | None = None) -> int:
               f"{mf['scan_over_compute']:.1f}x; unreachable target ({mf['unreachable']['first_failed_stage']}): "
               f"full {mf['unreachable']['full']['median_us']:.0f} us median")
     con.print(f"baseline: the same core, eager (jax.disable_jit), same inputs, same run; body: {body_src}")
+
+
+def plot(result: C.StudyResult, out: str) -> str:
+    """latency.png in ``out``: median full / jitted / eager latency per query; returns the path."""
+    fig = result.figures
+    device = fig["device"]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out, exist_ok=True)
+    names = list(fig["queries"])
+    f, ax = plt.subplots(figsize=(6, 3.4))
+    xs = np.arange(len(names))
+    for k, (lab, key, col) in enumerate((("full query", "full", "tab:blue"), ("jitted core", "core", "tab:green"),
+                                         ("eager core", "eager_baseline", "tab:gray"))):
+        vals = [(fig["queries"][nm][key] or {}).get("median_us", np.nan) for nm in names]
+        ax.bar(xs + (k - 1) * 0.27, vals, 0.27, label=lab, color=col)
+    ax.set_xticks(xs, [nm.replace("_", "\n") for nm in names], fontsize=8)
+    ax.set_yscale("log")
+    ax.set_ylabel("median latency (us)")
+    ax.legend(fontsize=7)
+    ax.set_title(device, fontsize=7)
+    f.tight_layout()
+    f.savefig(os.path.join(out, "latency.png"), dpi=120)
+    plt.close(f)
+    return os.path.join(out, "latency.png")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The ``Config`` of parsed command-line flags."""
+    return Config(quick=args.quick, reps=args.reps, baseline_reps=args.baseline_reps, repeats=args.repeats,
+                  store=args.store, jsonschema=args.jsonschema, float64=args.float64)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    import sys
+
+    from rich.console import Console
+
+    con = Console(width=None if sys.stdout.isatty() else 120)
+    with C.progress(con) as prog:
+        result = run(config_from_args(args), progress=prog)
+    summary = summarize(result)
+    print_report(summary, con)
     if not args.no_plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        os.makedirs(args.out, exist_ok=True)
-        names = list(fig["queries"])
-        f, ax = plt.subplots(figsize=(6, 3.4))
-        xs = np.arange(len(names))
-        for k, (lab, key, col) in enumerate((("full query", "full", "tab:blue"), ("jitted core", "core", "tab:green"),
-                                             ("eager core", "eager_baseline", "tab:gray"))):
-            vals = [(fig["queries"][nm][key] or {}).get("median_us", np.nan) for nm in names]
-            ax.bar(xs + (k - 1) * 0.27, vals, 0.27, label=lab, color=col)
-        ax.set_xticks(xs, [nm.replace("_", "\n") for nm in names], fontsize=8)
-        ax.set_yscale("log")
-        ax.set_ylabel("median latency (us)")
-        ax.legend(fontsize=7)
-        ax.set_title(device, fontsize=7)
-        f.tight_layout()
-        f.savefig(os.path.join(args.out, "latency.png"), dpi=120)
-        plt.close(f)
-        con.print(f"plot -> {args.out}/latency.png")
+        con.print(f"plot -> {plot(result, args.out)}")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(fig, fh, indent=2)
+        C.write_json(args.json, summary)
         con.print(f"figures -> {args.json}")
     return 0
 

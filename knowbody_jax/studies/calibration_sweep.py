@@ -19,6 +19,9 @@ vmapped in one jitted call and sharded over every JAX device present
   bootstrap versus ``scipy.stats.bootstrap`` on the same group aggregates in
   the same run (per-candidate calls, and one batched call per group count).
 
+Library use: ``summarize(run(Config(quick=True)))``, ``print_report``,
+``plot``; ``main(argv)`` is ``knowbody sweep``.
+
 Simulation model (per candidate): groups g have a feature shift a_g ~ N(0,
 0.5^2) and an outcome random effect u_g ~ N(0, group_sd^2) on the logit
 scale; each event has x = a_g + N(0, 1), half-width error U(0, x_err_max),
@@ -48,7 +51,7 @@ import numpy as np
 from knowbody_jax import sharding
 from knowbody_jax.estimators import intervals as iv
 from knowbody_jax.estimators import rules as R
-from knowbody_jax.studies import _common as C
+from knowbody_jax.studies import common as C
 
 NAME = "calibration_sweep"
 
@@ -377,11 +380,255 @@ def throughput(D, gmask, val_cfg: R.ValidationConfig, n_scipy: int, seed: int = 
 
 
 # --------------------------------------------------------------------------
-# main
+# library: config, run, summarize, report, plot
 # --------------------------------------------------------------------------
 
 
-_device_line = C.device_line
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The sweep's settings (the command-line flags); None = the default for ``quick``."""
+
+    quick: bool = False
+    n_candidates: int | None = None  # null candidates reaching validation (10000; quick 1000)
+    resamples: int | None = None  # bootstrap resamples B (1000; quick 500)
+    alpha: float = 0.05  # registered false-publication rate
+    level: float = R.ValidationConfig().level  # nominal one-sided level of the bound
+    margin: float = 0.0
+    plain: bool = False  # plain percentile bound (no small-sample expansion)
+    groups: int = 12
+    slots: int = 3
+    min_groups: int = 8
+    boundary_groups: tuple | None = None  # (5 8 12; full 4 5 6 8 12 16 20 30)
+    seed: int = 0
+    batch: int = 4096
+    power_per_cell: int | None = None  # 400; quick 100
+    boundary_n: int | None = None  # 20000; quick 2000
+    scipy_candidates: int | None = None  # 400; quick 100
+    skip_power: bool = False
+    skip_boundary: bool = False
+    skip_throughput: bool = False
+
+
+def run(config: Config = Config(), progress=None) -> C.StudyResult:
+    """Null publication rate, boundary null, power and throughput (module
+    docstring). ``arrays["null"]``: the per-dataset null-sweep results."""
+    args = config
+    prog = progress if progress is not None else C.NullProgress()
+    q = args.quick
+    n_cand = args.n_candidates or (1000 if q else 10_000)
+    B = args.resamples or (500 if q else 1000)
+    per_cell = args.power_per_cell or (100 if q else 400)
+    nb = args.boundary_n or (2000 if q else 20_000)
+    n_scipy = args.scipy_candidates or (100 if q else 400)
+    sim = SimConfig(
+        n_disc_groups=args.groups,
+        n_val_groups=args.groups,
+        slots_per_group=args.slots,
+        margin=args.margin,
+        min_groups=min(args.min_groups, args.groups),
+    )
+    rule_cfg = R.RuleConfig()
+    val_cfg = R.ValidationConfig(n_resamples=B, level=args.level, expanded=not args.plain)
+    alpha = args.alpha
+    mesh = sharding.batch_mesh()
+    device = C.device_line()
+    fig = {"device": device, "n_devices": mesh.size, "alpha": alpha, "level": args.level, "margin": args.margin,
+           "expanded": val_cfg.expanded, "n_resamples": B, "sim": dataclasses.asdict(sim)}
+
+    t0 = time.perf_counter()
+    null = run_null(n_cand, args.seed, sim, rule_cfg, val_cfg, batch=args.batch, mesh=mesh,
+                    progress=progress)
+    t_null = time.perf_counter() - t0
+    cand = null["candidate"]
+    k = int(null["published"].sum())
+    n = int(cand.sum())
+    rate = k / max(n, 1)
+    fig.update(
+        null_publication_rate=rate,
+        null_publication_ci=list(clopper_pearson(k, n)),
+        null_publication_ci_wilson=list(wilson(k, n)),
+        null_published=k,
+        n_candidates=n,
+        n_datasets=int(cand.size),
+        null_candidate_rate=n / max(cand.size, 1),
+        null_publication_rate_per_dataset=k / max(cand.size, 1),
+        null_published_with_positive_true_gain=int((null["published"] & (null["true_gain"] > args.margin)).sum()),
+        null_val_reasons={R.ValidationReason(c).name: int(((null["val_reason"] == c) & cand).sum())
+                          for c in np.unique(null["val_reason"][cand])},
+        null_sweep_s=t_null,
+    )
+
+    if not args.skip_boundary:
+        ms = list(args.boundary_groups or ([5, 8, 12] if q else [4, 5, 6, 8, 12, 16, 20, 30]))
+        rows = []
+        task = prog.add_task("boundary null", total=len(ms) * len(BOUNDARY_SCENARIOS))
+        for si, scen in enumerate(BOUNDARY_SCENARIOS):
+            for i, m in enumerate(ms):
+                key = jax.random.key(1000 + 100 * si + i)
+                bs = boundary_null_bounds(key, m, scen, max(ms), nb, args.slots, B, alpha, args.level)
+                row = {"scenario": scen, "m": m, "n": nb}
+                for name, b in bs.items():
+                    kk = int((np.asarray(b) > 0.0).sum())
+                    row[name] = {"rate": kk / nb, "ci": list(clopper_pearson(kk, nb))}
+                rows.append(row)
+                prog.update(task, advance=1)
+        fig["boundary_null"] = rows
+        ok = [r for r in rows if r["m"] >= sim.min_groups]
+        worst = max(ok, key=lambda r: r["configured"]["rate"]) if ok else None
+        if worst is not None:
+            fig["boundary_null_worst_configured"] = {"scenario": worst["scenario"], "m": worst["m"],
+                                                     **worst["configured"]}
+
+    if not args.skip_power:
+        gs = [6, 12] if q else [6, 10, 16, 24]
+        effs = [0.0, 0.3, 0.6] if q else [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+        power = []
+        task = prog.add_task("power", total=len(gs) * len(effs) * per_cell)
+        for g in gs:
+            s2 = dataclasses.replace(sim, n_disc_groups=g, n_val_groups=g, min_groups=min(sim.min_groups, g))
+            eff = np.repeat(np.asarray(effs, np.float32), per_cell)
+            r = run_batches(eff.size, eff, args.seed + 7, s2, rule_cfg, val_cfg, batch=args.batch, mesh=mesh,
+                            progress=prog, task=task)
+            for j, e in enumerate(effs):
+                sl = slice(j * per_cell, (j + 1) * per_cell)
+                kk = int(r["published"][sl].sum())
+                power.append({"groups": g, "effect": e, "power": kk / per_cell,
+                              "ci": list(clopper_pearson(kk, per_cell)),
+                              "candidate_rate": float(r["candidate"][sl].mean())})
+        fig["power"] = power
+
+    if not args.skip_throughput:
+        D, gm = null["D"], null["group_mask"]
+        tp = throughput(D, gm, val_cfg, n_scipy, seed=args.seed)
+        fig["throughput"] = tp
+        fig["resamples_per_s"] = tp["resamples_per_s"]
+        fig["scipy_ratio"] = tp["scipy_ratio"]
+        fig["scipy_batched_ratio"] = tp["scipy_batched_ratio"]
+    else:
+        fig["resamples_per_s"] = None
+        fig["scipy_ratio"] = None
+    return C.StudyResult(fig, {"null": null})
+
+
+def summarize(result: C.StudyResult) -> dict:
+    """The figures, JSON-ready (non-finite floats as None)."""
+    return C.finite_json(result.figures)
+
+
+def print_report(summary: dict, con=None) -> None:
+    """Null rate, boundary null, power and throughput lines (from ``summarize``)."""
+    con = con or C.console()
+    fig = summary
+    alpha, level, device = fig["alpha"], fig["level"], fig["device"]
+    con.print(f"[bold]{NAME}[/] on {device}; mesh {fig['n_devices']} device(s)")
+    k, n, rate = fig["null_published"], fig["n_candidates"], fig["null_publication_rate"]
+    ci = fig["null_publication_ci"]
+    if None in ci:
+        verdict = "no candidates"
+    else:
+        verdict = "below alpha" if ci[1] <= alpha else ("ABOVE alpha" if ci[0] > alpha else "consistent with alpha")
+    con.print(
+        f"null: {k}/{n} candidates published = {rate:.4f} (95% CP [{C.fmt(ci[0], '.4f')}, {C.fmt(ci[1], '.4f')}]) "
+        f"vs alpha {alpha:.3f}: {verdict}; {fig['n_datasets']} datasets, {fig['null_sweep_s']:.1f} s "
+        f"(level {level}, expanded {fig['expanded']})"
+    )
+    if "boundary_null" in fig:
+        rows = fig["boundary_null"]
+        con.print(f"boundary null (true gain = margin), rate of bound > margin, n={rows[0]['n']} blocks per cell, "
+                  f"alpha {alpha}:")
+        for r in rows:
+            con.print(
+                f"  {r['scenario']:6s} m={r['m']:2d}: plain@{1 - alpha:.2f} {r['plain']['rate']:.4f}  "
+                f"expanded@{1 - alpha:.2f} {r['expanded']['rate']:.4f}  "
+                f"configured (expanded@{level:.3f}) {r['configured']['rate']:.4f}"
+            )
+        worst = fig.get("boundary_null_worst_configured")
+        if worst is not None:
+            con.print(
+                f"  worst configured rate for m >= min_groups {fig['sim']['min_groups']}: {worst['rate']:.4f}"
+                f" (CP {worst['ci'][0]:.4f}-{worst['ci'][1]:.4f}) at {worst['scenario']} m={worst['m']}"
+            )
+    if "power" in fig:
+        for g in sorted({p["groups"] for p in fig["power"]}):
+            con.print(f"power G={g:2d}: " + "  ".join(f"{p['effect']:.1f}:{p['power']:.2f}" for p in fig["power"]
+                                                      if p["groups"] == g))
+    if "throughput" in fig:
+        tp = fig["throughput"]
+        con.print(
+            f"throughput ({tp['n_candidates']} candidates x {tp['n_resamples']} resamples, G<={tp['n_groups_max']}): "
+            f"jax shared-draws {tp['jax_table_resamples_per_s']:.3g}/s, independent keys "
+            f"{tp['jax_keys_resamples_per_s']:.3g}/s; scipy per-call {tp['scipy_loop_resamples_per_s']:.3g}/s, "
+            f"batched {tp['scipy_batched_resamples_per_s']:.3g}/s"
+        )
+        con.print(
+            f"ratio vs scipy per-call: {tp['scipy_ratio']:.1f}x (independent keys {tp['independent_keys_scipy_ratio']:.1f}x);"
+            f" vs scipy batched: {tp['scipy_batched_ratio']:.1f}x  [{device}]"
+        )
+
+
+def plot(result: C.StudyResult, out: str) -> list[str]:
+    """power.png and boundary_null.png in ``out`` (those computed); returns the paths."""
+    fig = result.figures
+    alpha = fig["alpha"]
+    paths = []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out, exist_ok=True)
+    if "power" in fig:
+        pw = fig["power"]
+        gs = sorted({p["groups"] for p in pw})
+        f, ax = plt.subplots(1, 2, figsize=(10, 4))
+        for g in gs:
+            rows = [p for p in pw if p["groups"] == g]
+            e = [p["effect"] for p in rows]
+            ax[0].errorbar(e, [p["power"] for p in rows],
+                           yerr=np.abs(np.array([p["ci"] for p in rows]).T - [p["power"] for p in rows]),
+                           marker="o", capsize=2, label=f"{g} groups")
+        ax[0].axhline(alpha, color="k", ls=":", lw=1, label=f"alpha {alpha:.2f}")
+        ax[0].set_xlabel("effect: P(y | x >= tau*) - P(y | x < tau*)")
+        ax[0].set_ylabel("publication rate (discover + validate)")
+        ax[0].legend()
+        effs = sorted({p["effect"] for p in pw})
+        for e in effs:
+            rows = [p for p in pw if p["effect"] == e]
+            ax[1].plot([p["groups"] for p in rows], [p["power"] for p in rows], marker="o", label=f"effect {e:.1f}")
+        ax[1].set_xlabel("groups (discovery = validation)")
+        ax[1].set_ylabel("publication rate")
+        ax[1].legend(fontsize=7)
+        f.suptitle("Power of discovery + frozen group-bootstrap validation")
+        f.tight_layout()
+        paths.append(os.path.join(out, "power.png"))
+        f.savefig(paths[-1], dpi=120)
+        plt.close(f)
+    if "boundary_null" in fig:
+        bn = fig["boundary_null"]
+        scens = sorted({r["scenario"] for r in bn})
+        f, axes = plt.subplots(1, len(scens), figsize=(5 * len(scens), 4), squeeze=False)
+        for ax, sc in zip(axes[0], scens):
+            rows = [r for r in bn if r["scenario"] == sc]
+            ms = [r["m"] for r in rows]
+            for kind in ("plain", "expanded", "configured"):
+                rt = np.array([r[kind]["rate"] for r in rows])
+                ci = np.array([r[kind]["ci"] for r in rows]).T
+                ax.errorbar(ms, rt, yerr=np.abs(ci - rt), marker="o", capsize=2, label=kind)
+            ax.axhline(alpha, color="k", ls=":", lw=1, label=f"alpha {alpha:.2f}")
+            ax.set_xlabel("groups m")
+            ax.set_ylabel("P(bound > margin | true gain = margin)")
+            ax.set_title(f"boundary null: {sc} outcome")
+            ax.legend()
+        f.tight_layout()
+        paths.append(os.path.join(out, "boundary_null.png"))
+        f.savefig(paths[-1], dpi=120)
+        plt.close(f)
+    return paths
+
+
+# --------------------------------------------------------------------------
+# command line
+# --------------------------------------------------------------------------
 
 
 def _parser():
@@ -415,199 +662,35 @@ def _parser():
     return p
 
 
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The ``Config`` of parsed command-line flags."""
+    return Config(
+        quick=args.quick, n_candidates=args.n_candidates, resamples=args.resamples, alpha=args.alpha,
+        level=args.level, margin=args.margin, plain=args.plain, groups=args.groups, slots=args.slots,
+        min_groups=args.min_groups, boundary_groups=tuple(args.boundary_groups) if args.boundary_groups else None,
+        seed=args.seed, batch=args.batch, power_per_cell=args.power_per_cell, boundary_n=args.boundary_n,
+        scipy_candidates=args.scipy_candidates, skip_power=args.skip_power, skip_boundary=args.skip_boundary,
+        skip_throughput=args.skip_throughput)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     con = C.console()
-    q = args.quick
-    n_cand = args.n_candidates or (1000 if q else 10_000)
-    B = args.resamples or (500 if q else 1000)
-    per_cell = args.power_per_cell or (100 if q else 400)
-    nb = args.boundary_n or (2000 if q else 20_000)
-    n_scipy = args.scipy_candidates or (100 if q else 400)
-    sim = SimConfig(
-        n_disc_groups=args.groups,
-        n_val_groups=args.groups,
-        slots_per_group=args.slots,
-        margin=args.margin,
-        min_groups=min(args.min_groups, args.groups),
-    )
-    rule_cfg = R.RuleConfig()
-    val_cfg = R.ValidationConfig(n_resamples=B, level=args.level, expanded=not args.plain)
-    alpha = args.alpha
-    mesh = sharding.batch_mesh()
-    device = _device_line()
-    con.print(f"[bold]{NAME}[/] on {device}; mesh {mesh.size} device(s)")
-    fig = {"device": device, "n_devices": mesh.size, "alpha": alpha, "level": args.level, "margin": args.margin,
-           "expanded": val_cfg.expanded, "n_resamples": B, "sim": dataclasses.asdict(sim)}
-
     with C.progress(con) as prog:
-        t0 = time.perf_counter()
-        null = run_null(n_cand, args.seed, sim, rule_cfg, val_cfg, batch=args.batch, mesh=mesh, progress=prog)
-        t_null = time.perf_counter() - t0
-    cand = null["candidate"]
-    k = int(null["published"].sum())
-    n = int(cand.sum())
-    rate = k / max(n, 1)
-    fig.update(
-        null_publication_rate=rate,
-        null_publication_ci=list(clopper_pearson(k, n)),
-        null_publication_ci_wilson=list(wilson(k, n)),
-        null_published=k,
-        n_candidates=n,
-        n_datasets=int(cand.size),
-        null_candidate_rate=n / max(cand.size, 1),
-        null_publication_rate_per_dataset=k / max(cand.size, 1),
-        null_published_with_positive_true_gain=int((null["published"] & (null["true_gain"] > args.margin)).sum()),
-        null_val_reasons={R.ValidationReason(c).name: int(((null["val_reason"] == c) & cand).sum())
-                          for c in np.unique(null["val_reason"][cand])},
-        null_sweep_s=t_null,
-    )
-    ci = fig["null_publication_ci"]
-    verdict = "below alpha" if ci[1] <= alpha else ("ABOVE alpha" if ci[0] > alpha else "consistent with alpha")
-    con.print(
-        f"null: {k}/{n} candidates published = {rate:.4f} (95% CP [{ci[0]:.4f}, {ci[1]:.4f}]) vs alpha {alpha:.3f}:"
-        f" {verdict}; {cand.size} datasets, {t_null:.1f} s (level {args.level}, expanded {val_cfg.expanded})"
-    )
+        result = run(config_from_args(args), progress=prog)
+    summary = summarize(result)
+    print_report(summary, con)
     if args.save_arrays:
-        np.savez(args.save_arrays, **{kk: v for kk, v in null.items()})
-
-    if not args.skip_boundary:
-        ms = args.boundary_groups or ([5, 8, 12] if q else [4, 5, 6, 8, 12, 16, 20, 30])
-        rows = []
-        with C.progress(con) as prog:
-            task = prog.add_task("boundary null", total=len(ms) * len(BOUNDARY_SCENARIOS))
-            for si, scen in enumerate(BOUNDARY_SCENARIOS):
-                for i, m in enumerate(ms):
-                    key = jax.random.key(1000 + 100 * si + i)
-                    bs = boundary_null_bounds(key, m, scen, max(ms), nb, args.slots, B, alpha, args.level)
-                    row = {"scenario": scen, "m": m, "n": nb}
-                    for name, b in bs.items():
-                        kk = int((np.asarray(b) > 0.0).sum())
-                        row[name] = {"rate": kk / nb, "ci": list(clopper_pearson(kk, nb))}
-                    rows.append(row)
-                    prog.update(task, advance=1)
-        fig["boundary_null"] = rows
-        con.print(f"boundary null (true gain = margin), rate of bound > margin, n={nb} blocks per cell, alpha {alpha}:")
-        for r in rows:
-            con.print(
-                f"  {r['scenario']:6s} m={r['m']:2d}: plain@{1 - alpha:.2f} {r['plain']['rate']:.4f}  "
-                f"expanded@{1 - alpha:.2f} {r['expanded']['rate']:.4f}  "
-                f"configured (expanded@{args.level:.3f}) {r['configured']['rate']:.4f}"
-            )
-        ok = [r for r in rows if r["m"] >= sim.min_groups]
-        worst = max(ok, key=lambda r: r["configured"]["rate"]) if ok else None
-        if worst is not None:
-            fig["boundary_null_worst_configured"] = {"scenario": worst["scenario"], "m": worst["m"],
-                                                     **worst["configured"]}
-            con.print(
-                f"  worst configured rate for m >= min_groups {sim.min_groups}: {worst['configured']['rate']:.4f}"
-                f" (CP {worst['configured']['ci'][0]:.4f}-{worst['configured']['ci'][1]:.4f}) at "
-                f"{worst['scenario']} m={worst['m']}"
-            )
-
-    if not args.skip_power:
-        gs = [6, 12] if q else [6, 10, 16, 24]
-        effs = [0.0, 0.3, 0.6] if q else [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
-        power = []
-        with C.progress(con) as prog:
-            task = prog.add_task("power", total=len(gs) * len(effs) * per_cell)
-            for g in gs:
-                s2 = dataclasses.replace(sim, n_disc_groups=g, n_val_groups=g, min_groups=min(sim.min_groups, g))
-                eff = np.repeat(np.asarray(effs, np.float32), per_cell)
-                r = run_batches(eff.size, eff, args.seed + 7, s2, rule_cfg, val_cfg, batch=args.batch, mesh=mesh,
-                                progress=prog, task=task)
-                for j, e in enumerate(effs):
-                    sl = slice(j * per_cell, (j + 1) * per_cell)
-                    kk = int(r["published"][sl].sum())
-                    power.append({"groups": g, "effect": e, "power": kk / per_cell,
-                                  "ci": list(clopper_pearson(kk, per_cell)),
-                                  "candidate_rate": float(r["candidate"][sl].mean())})
-        fig["power"] = power
-        for g in gs:
-            con.print(f"power G={g:2d}: " + "  ".join(f"{p['effect']:.1f}:{p['power']:.2f}" for p in power
-                                                      if p["groups"] == g))
-
-    if not args.skip_throughput:
-        D, gm = null["D"], null["group_mask"]
-        tp = throughput(D, gm, val_cfg, n_scipy, seed=args.seed)
-        fig["throughput"] = tp
-        fig["resamples_per_s"] = tp["resamples_per_s"]
-        fig["scipy_ratio"] = tp["scipy_ratio"]
-        fig["scipy_batched_ratio"] = tp["scipy_batched_ratio"]
-        con.print(
-            f"throughput ({tp['n_candidates']} candidates x {B} resamples, G<={tp['n_groups_max']}): "
-            f"jax shared-draws {tp['jax_table_resamples_per_s']:.3g}/s, independent keys "
-            f"{tp['jax_keys_resamples_per_s']:.3g}/s; scipy per-call {tp['scipy_loop_resamples_per_s']:.3g}/s, "
-            f"batched {tp['scipy_batched_resamples_per_s']:.3g}/s"
-        )
-        con.print(
-            f"ratio vs scipy per-call: {tp['scipy_ratio']:.1f}x (independent keys {tp['independent_keys_scipy_ratio']:.1f}x);"
-            f" vs scipy batched: {tp['scipy_batched_ratio']:.1f}x  [{device}]"
-        )
-    else:
-        fig["resamples_per_s"] = None
-        fig["scipy_ratio"] = None
-
+        np.savez(args.save_arrays, **{kk: v for kk, v in result.arrays["null"].items()})
     if not args.no_plot:
-        _plot(fig, args.out, alpha)
+        plot(result, args.out)
         con.print(f"plots in {args.out}/")
     if args.json:
-        C.write_json(args.json, fig)
+        C.write_json(args.json, summary)
         con.print(f"figures -> {args.json}")
     return 0
 
-
-def _plot(fig, out, alpha):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    os.makedirs(out, exist_ok=True)
-    if "power" in fig:
-        pw = fig["power"]
-        gs = sorted({p["groups"] for p in pw})
-        f, ax = plt.subplots(1, 2, figsize=(10, 4))
-        for g in gs:
-            rows = [p for p in pw if p["groups"] == g]
-            e = [p["effect"] for p in rows]
-            ax[0].errorbar(e, [p["power"] for p in rows],
-                           yerr=np.abs(np.array([p["ci"] for p in rows]).T - [p["power"] for p in rows]),
-                           marker="o", capsize=2, label=f"{g} groups")
-        ax[0].axhline(alpha, color="k", ls=":", lw=1, label=f"alpha {alpha:.2f}")
-        ax[0].set_xlabel("effect: P(y | x >= tau*) - P(y | x < tau*)")
-        ax[0].set_ylabel("publication rate (discover + validate)")
-        ax[0].legend()
-        effs = sorted({p["effect"] for p in pw})
-        for e in effs:
-            rows = [p for p in pw if p["effect"] == e]
-            ax[1].plot([p["groups"] for p in rows], [p["power"] for p in rows], marker="o", label=f"effect {e:.1f}")
-        ax[1].set_xlabel("groups (discovery = validation)")
-        ax[1].set_ylabel("publication rate")
-        ax[1].legend(fontsize=7)
-        f.suptitle("Power of discovery + frozen group-bootstrap validation")
-        f.tight_layout()
-        f.savefig(os.path.join(out, "power.png"), dpi=120)
-        plt.close(f)
-    if "boundary_null" in fig:
-        bn = fig["boundary_null"]
-        scens = sorted({r["scenario"] for r in bn})
-        f, axes = plt.subplots(1, len(scens), figsize=(5 * len(scens), 4), squeeze=False)
-        for ax, sc in zip(axes[0], scens):
-            rows = [r for r in bn if r["scenario"] == sc]
-            ms = [r["m"] for r in rows]
-            for kind in ("plain", "expanded", "configured"):
-                rt = np.array([r[kind]["rate"] for r in rows])
-                ci = np.array([r[kind]["ci"] for r in rows]).T
-                ax.errorbar(ms, rt, yerr=np.abs(ci - rt), marker="o", capsize=2, label=kind)
-            ax.axhline(alpha, color="k", ls=":", lw=1, label=f"alpha {alpha:.2f}")
-            ax.set_xlabel("groups m")
-            ax.set_ylabel("P(bound > margin | true gain = margin)")
-            ax.set_title(f"boundary null: {sc} outcome")
-            ax.legend()
-        f.tight_layout()
-        f.savefig(os.path.join(out, "boundary_null.png"), dpi=120)
-        plt.close(f)
 
 if __name__ == "__main__":
     raise SystemExit(main())
