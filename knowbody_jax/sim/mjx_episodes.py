@@ -321,11 +321,11 @@ def episode_observe(key, fovy_deg, joints, poses, cfg: SimConfig, dtype):
     t = jnp.where(t > 0, t, jnp.full_like(t, 0.6))
     X = c0[None, :] + t[:, None] * ray_w
 
-    xi_all, Z_all = jax.vmap(_project, in_axes=(None, 0, 0, None, None))(X, Rc_t, c_t, f, cfg.image_size)
+    xi_all, Z_all = jax.vmap(project_points, in_axes=(None, 0, 0, None, None))(X, Rc_t, c_t, f, cfg.image_size)
     d_ee = jnp.einsum("tji,tj->ti", Rf_t[:-1], pf_t[1:] - pf_t[:-1], precision=_HI)
     rotvec = jax.vmap(lambda a, b: geo.so3_log(jnp.matmul(a.T, b, precision=_HI)))(Rf_t[:-1], Rf_t[1:])
     sl = slice(T + 1, T + 1 + V)
-    xi_cal, Z_cal = jax.vmap(_project, in_axes=(None, 0, 0, None, None))(X, Rc[sl], cc[sl], f, cfg.image_size)
+    xi_cal, Z_cal = jax.vmap(project_points, in_axes=(None, 0, 0, None, None))(X, Rc[sl], cc[sl], f, cfg.image_size)
     px_cal = xi_cal * jnp.asarray([W, H], dtype)[None, None, :]
 
     # truth

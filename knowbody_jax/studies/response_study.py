@@ -84,7 +84,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import math
 import os
 import time
 
@@ -93,12 +92,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from knowbody_jax import geometry as geo
 from knowbody_jax import sharding as SH
 from knowbody_jax.estimators import calibration as CAL
 from knowbody_jax.estimators import offsets as OFF
 from knowbody_jax.estimators import response as R
-from knowbody_jax.sim.mjx_episodes import (
+from knowbody_jax.sim.mjx_episodes import (  # noqa: F401  (re-exported: the study's simulation API)
     EXCITATIONS,
     SimConfig,
     calib_inputs,
