@@ -1,4 +1,4 @@
-"""Shared study plumbing (``knowbody_jax.studies._common``)."""
+"""Shared study plumbing (``knowbody_jax.studies.common``)."""
 
 import argparse
 import json
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from knowbody_jax.studies import _common as C
+from knowbody_jax.studies import common as C
 
 
 def test_write_json_is_strict_and_keeps_structure(tmp_path):

@@ -72,9 +72,11 @@ EXCITATIONS = ("full", "planar", "single")
 _HI = jax.lax.Precision.HIGHEST
 _FLIP = (1.0, -1.0, -1.0)  # OpenCV camera axes from MuJoCo's (x right, y up, z back)
 
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
-    """Static sizes and randomization ranges of the simulated episodes."""
+    """Static sizes and randomization ranges of the simulated episodes (n_queries:
+    direction queries per episode of the response study's evaluation)."""
 
     n_transitions: int = 30
     n_landmarks: int = 64

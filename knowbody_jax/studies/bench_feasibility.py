@@ -246,7 +246,7 @@ class MujocoDLS:
 
 
 # ---------------------------------------------------------------- command line
-def _parser():
+def build_parser():
     p = argparse.ArgumentParser(
         prog=NAME,
         description="Endpoint IK solves/s and sampled-path checks/s, batched (jit + vmap) vs a per-path "
@@ -521,7 +521,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     con = C.console()
     with C.progress(con) as prog:
         result = run(config_from_args(args), progress=prog)

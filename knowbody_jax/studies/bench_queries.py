@@ -78,7 +78,7 @@ def _repeat(fn, n: int, k: int) -> tuple[np.ndarray, list]:
     return np.concatenate(blocks), blocks
 
 
-def _parser():
+def build_parser():
     p = argparse.ArgumentParser(prog=NAME, description=(
         "Warm latency (median, p90 in us) of image_direction, active_part_relation and motion_feasibility: the "
         "full query, the jitted core, and the same core eager (jax.disable_jit) as the baseline."))
@@ -307,7 +307,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     import sys
 
     from rich.console import Console

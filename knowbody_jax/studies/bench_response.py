@@ -253,7 +253,7 @@ def plot(result: C.StudyResult, out: str) -> str:
 # command line
 
 
-def _parser():
+def build_parser():
     p = argparse.ArgumentParser(
         prog=NAME,
         description="Response-fit throughput: jit(vmap(fit_response)) vs a NumPy per-episode lstsq loop.",
@@ -283,7 +283,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     con = C.console()
     with C.progress(con) as prog:
         result = run(config_from_args(args), progress=prog)

@@ -631,7 +631,7 @@ def plot(result: C.StudyResult, out: str) -> list[str]:
 # --------------------------------------------------------------------------
 
 
-def _parser():
+def build_parser():
     p = argparse.ArgumentParser(
         prog="calibration_sweep",
         description="Calibration, power and throughput of conditional-rule validation (group bootstrap).",
@@ -675,7 +675,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     con = C.console()
     with C.progress(con) as prog:
         result = run(config_from_args(args), progress=prog)

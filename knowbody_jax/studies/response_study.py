@@ -746,7 +746,7 @@ def plot(result: C.StudyResult, out: str) -> list[str]:
 # --------------------------------------------------------------------------
 # command line
 
-def _parser():
+def build_parser():
     p = argparse.ArgumentParser(
         prog=NAME,
         description=("MJX randomized response study: N randomized FR3 episodes (wrist-camera mount, "
@@ -796,7 +796,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     C.setup_cache(args.cache_dir)
     con = C.console(wide=True)
     with C.progress(con) as prog:

@@ -2,6 +2,7 @@
 
 Paper: section "Dependency-Aware Revision" (eq:gap_revision, eq:dependency),
 algorithm alg:revision, appendix "Conditional Rule Estimation".
+
 Episodes: ``knowbody_jax.sim.push_episodes`` (MJX or C MuJoCo push
 episodes: the closed-finger tip approaches a free box's face and stops at a
 commanded gap; outcome y = TRUE when the box shows no discernible
@@ -568,7 +569,7 @@ def plot(result: C.StudyResult, out: str) -> str | None:
 # command line
 
 
-def _parser():
+def build_parser():
     p = argparse.ArgumentParser(
         prog=NAME,
         description="Revision study on MJX push episodes: Brier of an old gap rule reused after a fingertip-offset "
@@ -599,7 +600,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     C.setup_cache(args.cache_dir)
     con = C.console()
     cfg = config_from_args(args)
