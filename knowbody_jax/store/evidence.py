@@ -31,7 +31,10 @@ Hashes
   holds the record count and head chain hash, updated in the same
   transaction, so deleting the tail without also editing meta is detected;
   a fully rewritten suffix is only detectable against a head recorded
-  elsewhere (``verify(expected_head=...)``).
+  elsewhere (``verify(expected_head=...)``; ``knowbody run`` writes the head
+  into ``summary.json`` as ``evidence_head``, and ``knowbody evidence verify
+  --expected-head H`` checks it). The chain has no key: it detects edits, not
+  a forger who rewrites the whole history and every copy of its head.
 
 Appends
 -------
@@ -41,7 +44,15 @@ flight (its blobs become harmless orphans). There is no update or delete API,
 and triggers make the database itself refuse UPDATE/DELETE on records. Every
 cited source id must name an earlier record. ``EvidenceStore.open`` verifies
 the whole log by default and raises ``TamperedEvidence`` naming the first bad
-record.
+record; a dropped trigger fails verification.
+
+Opening
+-------
+A new log is built in a private temporary file and linked into place
+(``atomic.create_sqlite_exclusive``), so concurrent creators never see a
+half-made file. An existing file is never given a schema: an empty, foreign or
+other-format file raises ``NotAnEvidenceStore`` and is left untouched.
+``readonly=True`` opens with SQLite's ``mode=ro`` (verification and listing).
 """
 
 from __future__ import annotations
@@ -58,6 +69,7 @@ from typing import Any
 
 import numpy as np
 
+from knowbody_jax.store.atomic import check_database_file, connect, create_sqlite_exclusive
 from knowbody_jax.store.blobs import BlobRef, BlobStore
 from knowbody_jax.store.canonical import canonical_json, sha256_hex
 
@@ -70,6 +82,7 @@ __all__ = [
     "EvidenceError",
     "MissingSource",
     "RecordNotFound",
+    "NotAnEvidenceStore",
     "KNOWN_KINDS",
     "GENESIS_HASH",
     "FORMAT_VERSION",
@@ -93,6 +106,10 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
 
 class EvidenceError(Exception):
     """Base class of evidence-store errors."""
+
+
+class NotAnEvidenceStore(EvidenceError):
+    """The file is empty, not SQLite, another database, or another format version."""
 
 
 class MissingSource(EvidenceError, ValueError):
@@ -267,6 +284,7 @@ BEGIN SELECT RAISE(ABORT, 'evidence is append-only: citations cannot be updated'
 CREATE TRIGGER IF NOT EXISTS citations_no_delete BEFORE DELETE ON citations
 BEGIN SELECT RAISE(ABORT, 'evidence is append-only: citations cannot be deleted'); END;
 """
+_TABLES = ("meta", "records", "citations")
 _TRIGGERS = ("records_no_update", "records_no_delete", "citations_no_update", "citations_no_delete")
 _COLS = ("seq, record_id, kind, episode_id, observation_id, created_at, content_json, content_sha256, "
          "blobs_json, source_ids_json, record_sha256, prev_chain_hash, chain_hash")
@@ -288,43 +306,35 @@ class EvidenceStore:
     # -- opening ---------------------------------------------------------
     @classmethod
     def open(cls, path: str | os.PathLike, *, create: bool = False, verify: bool | str = True,
-             blob_dir: str | os.PathLike | None = None, timeout_s: float = 30.0) -> EvidenceStore:
+             blob_dir: str | os.PathLike | None = None, timeout_s: float = 30.0,
+             readonly: bool = False) -> EvidenceStore:
         """Open (or with ``create=True`` create) the log at ``path``.
 
         ``verify``: ``True`` / ``"full"`` checks every record, the chain and
         every blob's hash; ``"chain"`` checks records and the chain and that
         blob files exist with the recorded size; ``False`` skips it. Raises
         ``TamperedEvidence`` (naming the first bad record) when a check fails,
-        ``FileNotFoundError`` when the log is absent and ``create`` is false.
+        ``FileNotFoundError`` when the log is absent and ``create`` is false,
+        ``NotAnEvidenceStore`` when the file is empty, not SQLite, another
+        database, or another format version (the file is left untouched:
+        a schema is only ever written into a file this call created).
+        ``readonly``: open with SQLite's ``mode=ro`` (``verify`` / ``show``
+        never write); appends then fail.
         """
         path = Path(path)
-        if not path.exists() and not create:
-            raise FileNotFoundError(f"no evidence store at {path} (pass create=True to make one)")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        conn = sqlite3.connect(str(path), timeout=timeout_s, isolation_level=None)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA synchronous=FULL")
-        conn.execute(f"PRAGMA busy_timeout={int(timeout_s * 1000)}")
-        conn.execute("BEGIN IMMEDIATE")
+        if not path.exists():
+            if not create or readonly:
+                raise FileNotFoundError(f"no evidence store at {path} (pass create=True to make one)")
+            create_sqlite_exclusive(path, _init_schema)
+        check_database_file(path, "evidence store", NotAnEvidenceStore)
         try:
-            exists = conn.execute(
-                "SELECT 1 FROM sqlite_master WHERE type='table' AND name='records'").fetchone()
-            if not exists:
-                for stmt in _split_sql(_SCHEMA):
-                    conn.execute(stmt)
-                conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('format', ?)", (str(FORMAT_VERSION),))
-                conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('count', '0')")
-                conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('head', ?)", (GENESIS_HASH,))
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            conn.close()
-            raise
+            conn = connect(path, readonly=readonly, timeout_s=timeout_s)
+            if not readonly:
+                conn.execute("PRAGMA synchronous=FULL")
+            _check_schema(conn, path)
+        except sqlite3.DatabaseError as e:
+            raise NotAnEvidenceStore(f"{path} is not a knowbody evidence store ({e}); it was left as it is") from e
         store = cls(path, Path(blob_dir) if blob_dir is not None else path.parent / "blobs", conn)
-        fmt = store._meta("format")
-        if fmt != str(FORMAT_VERSION):
-            conn.close()
-            raise EvidenceError(f"{path}: evidence format {fmt!r}, this code reads {FORMAT_VERSION}")
         if verify:
             report = store.verify(mode="full" if verify is True else str(verify))
             if not report.ok:
@@ -502,6 +512,12 @@ class EvidenceStore:
             "JOIN records r ON r.record_id = c.record_id WHERE c.source_id = ? ORDER BY r.seq", (record_id,))
         return [self._row_to_record(r) for r in rows]
 
+    def latest(self, kind: str | None = None) -> Record | None:
+        """The last record (of ``kind`` if given), or None."""
+        sql = f"SELECT {_COLS} FROM records" + (" WHERE kind = ?" if kind is not None else "")
+        row = self._conn.execute(sql + " ORDER BY seq DESC LIMIT 1", () if kind is None else (kind,)).fetchone()
+        return None if row is None else self._row_to_record(row)
+
     def head(self) -> tuple[int, str]:
         """(seq, chain hash) of the last record; (0, GENESIS_HASH) when empty."""
         row = self._conn.execute("SELECT seq, chain_hash FROM records ORDER BY seq DESC LIMIT 1").fetchone()
@@ -524,7 +540,9 @@ class EvidenceStore:
 
         ``mode``: ``"full"`` (hash every blob) or ``"chain"`` (blob presence
         and size only). ``expected_head``: a chain hash recorded elsewhere;
-        the log must end exactly there (detects a rewritten suffix).
+        the log must end exactly there (detects a rewritten, cut or extended
+        history; without it a forger who recomputes every hash from some
+        record on is not detectable: the chain has no key).
         """
         if mode not in ("full", "chain"):
             raise ValueError(f"mode must be 'full' or 'chain', got {mode!r}")
@@ -553,6 +571,7 @@ class EvidenceStore:
         n = 0
         blobs_checked = 0
         last_seq = 0
+        head_at: int | None = 0 if expected_head == GENESIS_HASH else None
         for row in self._conn.execute(f"SELECT {_COLS} FROM records ORDER BY seq"):
             n += 1
             seq, rid = row[0], row[1]
@@ -568,6 +587,8 @@ class EvidenceStore:
                 add(seq, rid, "chain_broken",
                     f"prev_chain_hash {row[11][:16]}... does not continue the chain ({prev[:16]}...)")
             prev = row[12]
+            if prev == expected_head:
+                head_at = seq
             try:
                 srcs = json.loads(row[9])
                 blobs = json.loads(row[8])
@@ -592,8 +613,13 @@ class EvidenceStore:
                 f"meta records {count} records ending at {str(head)[:16]}..., the log has {last_seq} "
                 f"ending at {prev[:16]}... (records removed or meta edited)")
         if expected_head is not None and expected_head != prev:
+            if head_at is not None:
+                why = (f"the expected head is record seq {head_at}: {last_seq - head_at} record(s) were "
+                       "appended after it")
+            else:
+                why = "the expected head is in no record: history was rewritten, cut or replaced"
             add(None, None, "head_mismatch",
-                f"log ends at {prev[:16]}..., expected head {expected_head[:16]}...")
+                f"log ends at seq {last_seq} {prev[:16]}..., expected head {expected_head[:16]}...; {why}")
         stored_cites = set(self._conn.execute("SELECT record_id, source_id FROM citations"))
         if stored_cites != cites:
             extra = sorted(stored_cites - cites)[:3]
@@ -603,10 +629,41 @@ class EvidenceStore:
         have = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='trigger'")}
         for t in _TRIGGERS:
             if t not in have:
-                warnings.append(f"append-only trigger {t} is missing")
+                add(None, None, "trigger_missing",
+                    f"append-only trigger {t} was dropped (the database no longer refuses edits)")
         problems.sort(key=lambda p: (p.seq is None, p.seq or 0))
         return VerifyReport(str(self.path), not problems, n, last_seq, prev, mode, blobs_checked,
                             tuple(problems), tuple(warnings))
+
+
+def _init_schema(conn: sqlite3.Connection) -> None:
+    """The schema and meta rows of a new log (on a private file, see ``atomic``)."""
+    conn.execute("BEGIN IMMEDIATE")
+    for stmt in _split_sql(_SCHEMA):
+        conn.execute(stmt)
+    conn.execute("INSERT INTO meta(key, value) VALUES ('format', ?)", (str(FORMAT_VERSION),))
+    conn.execute("INSERT INTO meta(key, value) VALUES ('count', '0')")
+    conn.execute("INSERT INTO meta(key, value) VALUES ('head', ?)", (GENESIS_HASH,))
+    conn.execute("COMMIT")
+
+
+def _check_schema(conn: sqlite3.Connection, path: Path) -> None:
+    """Refuse a database that is not a knowbody evidence log of this format."""
+    try:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        missing = [t for t in _TABLES if t not in tables]
+        if missing:
+            what = "an empty SQLite database" if not tables else f"a database with tables {sorted(tables)[:6]}"
+            raise NotAnEvidenceStore(f"{path} is {what}, not a knowbody evidence store (no table "
+                                     f"{missing[0]!r}); it was left as it is")
+        row = conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
+        fmt = None if row is None else row[0]
+        if fmt != str(FORMAT_VERSION):
+            raise NotAnEvidenceStore(f"{path}: evidence format {fmt!r}, this code reads format {FORMAT_VERSION}; "
+                                     "open it with the knowbody version that wrote it, or start a new store")
+    except BaseException:
+        conn.close()
+        raise
 
 
 def _row_problem(row) -> tuple[str, str] | None:
