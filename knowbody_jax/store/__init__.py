@@ -27,13 +27,28 @@ from knowbody_jax.store.evidence import (
     EvidenceError,
     EvidenceStore,
     MissingSource,
+    NotAnEvidenceStore,
     Problem,
     Record,
     RecordNotFound,
     TamperedEvidence,
     VerifyReport,
 )
-from knowbody_jax.store.facade import Store, StoreReport, list_records, show_record, verify_store
+from knowbody_jax.store.facade import (
+    STORE_VERSION,
+    NotAStore,
+    Store,
+    StoreError,
+    StoreFormatError,
+    StoreReport,
+    StoreTampered,
+    inspect_records,
+    is_store,
+    list_records,
+    read_marker,
+    show_record,
+    verify_store,
+)
 from knowbody_jax.store.knowledge import (
     Knowledge,
     Rule,
@@ -50,6 +65,7 @@ from knowbody_jax.store.registry import (
     EpisodeOpen,
     EpisodePin,
     NoPublishedBody,
+    NotARegistry,
     Provenance,
     Registry,
     RegistryError,
@@ -80,12 +96,13 @@ __all__ = [
     "GENESIS_HASH", "KNOWN_KINDS", "EvidenceError", "EvidenceStore", "MissingSource", "Problem", "Record",
     "RecordNotFound", "TamperedEvidence", "VerifyReport",
     # facade
-    "Store", "StoreReport", "list_records", "show_record", "verify_store",
+    "STORE_VERSION", "NotAStore", "Store", "StoreError", "StoreFormatError", "StoreReport", "StoreTampered",
+    "inspect_records", "is_store", "list_records", "read_marker", "show_record", "verify_store",
     # knowledge
     "Knowledge", "Rule", "RuleStatus", "changed_components",
     # registry
     "COMPONENTS", "PROVENANCE_KINDS", "Body", "BodyComponent", "BoundaryReport", "ConfigurationMismatch",
-    "EpisodeOpen", "EpisodePin", "NoPublishedBody", "Provenance", "Registry", "RegistryError", "blob_field",
+    "EpisodeOpen", "EpisodePin", "NoPublishedBody", "NotARegistry", "Provenance", "Registry", "RegistryError", "blob_field",
     "config_id_of", "decode_field",
     # state
     "DEPENDENCY_KINDS", "Attachment", "AttachmentStatus", "Counterevidence", "Dependency", "EpistemicStatus",

@@ -31,7 +31,14 @@ Persistence (``DIR/registry.sqlite``, WAL)
 ``publications`` (the published head over time), ``episodes`` (each
 episode's pin), ``candidates`` (body and rule candidates with their
 validation verdict and fate), ``withholds`` (rules withheld, immediately
-visible to the open episode, folded into the next published K).
+visible to the open episode, folded into the next published K), and
+``journal``: one row per write transaction with the statements it ran and a
+hash chain over them. ``verify`` replays the journal and requires it to
+rebuild every table exactly; ``Store`` anchors each journal head in the
+evidence chain (a ``registry_anchor`` record), so a forged, rolled-back or
+deleted registry fails ``verify_store``. A new registry is built in a private
+file and linked into place; an empty, foreign or other-format file raises
+``NotARegistry`` and is left untouched.
 """
 
 from __future__ import annotations
@@ -42,14 +49,22 @@ import json
 import os
 import re
 import sqlite3
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from knowbody_jax.store.atomic import check_database_file, connect, create_sqlite_exclusive
 from knowbody_jax.store.blobs import BlobRef, BlobStore
-from knowbody_jax.store.canonical import canonical_json, content_hash, decode_array, is_encoded_array, normalize
+from knowbody_jax.store.canonical import (
+    canonical_json,
+    content_hash,
+    decode_array,
+    is_encoded_array,
+    normalize,
+    sha256_hex,
+)
 from knowbody_jax.store.knowledge import Knowledge, Rule, RuleStatus
 
 __all__ = [
@@ -62,6 +77,7 @@ __all__ = [
     "BoundaryReport",
     "Registry",
     "RegistryError",
+    "NotARegistry",
     "ConfigurationMismatch",
     "EpisodeOpen",
     "NoPublishedBody",
@@ -78,6 +94,10 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
 
 class RegistryError(Exception):
     pass
+
+
+class NotARegistry(RegistryError):
+    """The file is empty, not SQLite, another database, or another format version."""
 
 
 class ConfigurationMismatch(RegistryError, ValueError):
@@ -297,6 +317,8 @@ class BoundaryReport:
 
 _SCHEMA = [
     """CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)""",
+    """CREATE TABLE IF NOT EXISTS journal (
+        seq INTEGER PRIMARY KEY, ops_json TEXT NOT NULL, prev_hash TEXT NOT NULL, chain_hash TEXT NOT NULL)""",
     """CREATE TABLE IF NOT EXISTS bodies (
         body_id TEXT PRIMARY KEY, config_id TEXT NOT NULL, snapshot_json TEXT NOT NULL,
         created_at TEXT NOT NULL)""",
@@ -322,37 +344,145 @@ _SCHEMA = [
 ]
 
 
-class Registry:
-    """The body registry of one store (``Registry.open(DIR/registry.sqlite)``)."""
+FORMAT_VERSION = "2"  # 2: the write journal
+GENESIS_HASH = "0" * 64
+_TABLES = ("meta", "journal", "bodies", "knowledge", "publications", "episodes", "candidates", "withholds")
+#: Tables rebuilt by replaying the journal, with their ordering key.
+_JOURNALED = (("bodies", "body_id"), ("knowledge", "knowledge_id"), ("publications", "seq"),
+              ("episodes", "episode_id"), ("candidates", "seq"), ("withholds", "seq"))
 
-    def __init__(self, path: Path, blob_dir: Path, conn: sqlite3.Connection):
+
+class Registry:
+    """The body registry of one store (``Registry.open(DIR/registry.sqlite)``).
+
+    Every write transaction appends one row to the ``journal`` table: the
+    statements it executed (with their parameters) and a hash chain over
+    them, ``chain = sha256(prev_chain || sha256(canonical ops))``.
+    ``verify`` replays the journal into an empty database and requires the
+    tables to come out identical, so a row edited, inserted or deleted
+    directly (a forged body, a rewritten pin) is detected unless the journal
+    is rewritten too; a rewritten journal has another head. ``anchor``, if
+    set (``Store`` sets it), is called with ``{"journal_seq", "journal_head"}``
+    inside each write transaction, before it commits, so that the evidence
+    chain records every registry head in commit order.
+    """
+
+    def __init__(self, path: Path, blob_dir: Path, conn: sqlite3.Connection,
+                 anchor: Callable[[dict], Any] | None = None):
         self.path = path
         self.blobs = BlobStore(blob_dir)
         self._conn = conn
+        self.anchor = anchor
+        self._ops: list[list] = []
 
     @classmethod
     def open(cls, path: str | os.PathLike, *, create: bool = False, verify: bool = True,
-             blob_dir: str | os.PathLike | None = None, timeout_s: float = 30.0) -> Registry:
+             blob_dir: str | os.PathLike | None = None, timeout_s: float = 30.0,
+             readonly: bool = False, anchor: Callable[[dict], Any] | None = None) -> Registry:
+        """Open (``create=True``: create) the registry at ``path``.
+
+        Raises ``FileNotFoundError`` when absent and not ``create``;
+        ``NotARegistry`` for an empty, foreign or other-format file (left
+        untouched); ``RegistryError`` when ``verify`` finds a problem.
+        ``readonly`` opens with SQLite's ``mode=ro``.
+        """
         path = Path(path)
-        if not path.exists() and not create:
-            raise FileNotFoundError(f"no body registry at {path} (pass create=True to make one)")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        conn = sqlite3.connect(str(path), timeout=timeout_s, isolation_level=None)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA synchronous=FULL")
-        conn.execute("PRAGMA foreign_keys=ON")
-        conn.execute(f"PRAGMA busy_timeout={int(timeout_s * 1000)}")
-        with _tx(conn):
-            for stmt in _SCHEMA:
-                conn.execute(stmt)
-            conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('format', '1')")
-        reg = cls(path, Path(blob_dir) if blob_dir is not None else path.parent / "blobs", conn)
+        if not path.exists():
+            if not create or readonly:
+                raise FileNotFoundError(f"no body registry at {path} (pass create=True to make one)")
+            create_sqlite_exclusive(path, _init_schema)
+        check_database_file(path, "body registry", NotARegistry)
+        try:
+            conn = connect(path, readonly=readonly, timeout_s=timeout_s)
+            if not readonly:
+                conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            _check_schema(conn, path)
+        except sqlite3.DatabaseError as e:
+            raise NotARegistry(f"{path} is not a knowbody body registry ({e}); it was left as it is") from e
+        reg = cls(path, Path(blob_dir) if blob_dir is not None else path.parent / "blobs", conn, anchor)
         if verify:
             problems = reg.verify()
             if problems:
                 conn.close()
                 raise RegistryError(f"body registry {path} failed verification: {problems[0]}")
         return reg
+
+    # -- the write journal -----------------------------------------------
+    def _tx(self) -> _Transaction:
+        return _Transaction(self._conn, self._seal, self._ops.clear)
+
+    def _w(self, sql: str, params: tuple = ()) -> sqlite3.Cursor:
+        """Execute one write inside a transaction and journal it if it changed a row."""
+        if not self._conn.in_transaction:
+            raise RuntimeError("registry writes run inside a transaction")
+        cur = self._conn.execute(sql, params)
+        if cur.rowcount != 0:
+            self._ops.append([sql, list(params)])
+        return cur
+
+    def _seal(self) -> None:
+        """Before COMMIT: append this transaction's journal row and anchor it."""
+        if not self._ops:
+            return
+        seq, prev = self.journal_head()
+        ops_json = canonical_json(self._ops)
+        chain = _journal_chain(prev, ops_json)
+        self._conn.execute("INSERT INTO journal(seq, ops_json, prev_hash, chain_hash) VALUES (?,?,?,?)",
+                           (seq + 1, ops_json, prev, chain))
+        self._ops.clear()
+        if self.anchor is not None:
+            self.anchor({"journal_seq": seq + 1, "journal_head": chain})
+
+    def journal_head(self) -> tuple[int, str]:
+        """(seq, chain hash) of the last journal row; (0, 64 zeros) when empty."""
+        row = self._conn.execute("SELECT seq, chain_hash FROM journal ORDER BY seq DESC LIMIT 1").fetchone()
+        return (0, GENESIS_HASH) if row is None else (int(row[0]), row[1])
+
+    def journal_hash_at(self, seq: int) -> str | None:
+        if seq == 0:
+            return GENESIS_HASH
+        row = self._conn.execute("SELECT chain_hash FROM journal WHERE seq=?", (int(seq),)).fetchone()
+        return None if row is None else row[0]
+
+    def _journal_problems(self) -> list[str]:
+        """Replay the journal into an empty database; the tables must match."""
+        problems: list[str] = []
+        mem = sqlite3.connect(":memory:", isolation_level=None)
+        try:
+            mem.execute("PRAGMA foreign_keys=ON")
+            for stmt in _SCHEMA:
+                mem.execute(stmt)
+            prev, expect = GENESIS_HASH, 1
+            for seq, ops_json, prev_hash, chain in self._conn.execute(
+                    "SELECT seq, ops_json, prev_hash, chain_hash FROM journal ORDER BY seq"):
+                if seq != expect or prev_hash != prev or _journal_chain(prev, ops_json) != chain:
+                    problems.append(f"journal row {seq}: the journal hash chain is broken (edited or cut)")
+                    return problems
+                prev, expect = chain, seq + 1
+                try:
+                    ops = json.loads(ops_json)
+                    mem.execute("BEGIN")
+                    for sql, params in ops:
+                        if not isinstance(sql, str) or not sql.lstrip().upper().startswith(("INSERT", "UPDATE")):
+                            raise ValueError(f"not a registry write: {str(sql)[:40]!r}")
+                        mem.execute(sql, params)
+                    mem.execute("COMMIT")
+                except (ValueError, TypeError, sqlite3.Error) as e:
+                    problems.append(f"journal row {seq} does not replay ({e})")
+                    return problems
+            for table, key in _JOURNALED:
+                have = list(self._conn.execute(f"SELECT * FROM {table} ORDER BY {key}"))
+                want = list(mem.execute(f"SELECT * FROM {table} ORDER BY {key}"))
+                if have != want:
+                    hs, ws = set(have), set(want)
+                    extra = sorted(str(r[0]) for r in hs - ws)[:3]
+                    lost = sorted(str(r[0]) for r in ws - hs)[:3]
+                    problems.append(f"{table}: rows differ from the write journal (edited on disk: "
+                                    f"unjournaled {extra}, missing or changed {lost})")
+        finally:
+            mem.close()
+        return problems
 
     def close(self) -> None:
         self._conn.close()
@@ -374,8 +504,8 @@ class Registry:
             if not self.blobs.exists(ref["sha256"]):
                 raise RegistryError(f"body refers to blob {ref['sha256']} which is not in {self.blobs.root}")
         bid = body.body_id
-        with _tx(self._conn):
-            self._conn.execute("INSERT OR IGNORE INTO bodies(body_id, config_id, snapshot_json, created_at) "
+        with self._tx():
+            self._w("INSERT OR IGNORE INTO bodies(body_id, config_id, snapshot_json, created_at) "
                                "VALUES (?,?,?,?)", (bid, body.config_id, canonical_json(body.to_json()), _now_iso()))
         return bid
 
@@ -390,7 +520,7 @@ class Registry:
 
     def _put_knowledge(self, k: Knowledge) -> str:
         kid = k.knowledge_id
-        self._conn.execute("INSERT OR IGNORE INTO knowledge(knowledge_id, snapshot_json, created_at) VALUES (?,?,?)",
+        self._w("INSERT OR IGNORE INTO knowledge(knowledge_id, snapshot_json, created_at) VALUES (?,?,?)",
                            (kid, canonical_json(k.to_json()), _now_iso()))
         return kid
 
@@ -450,12 +580,12 @@ class Registry:
         """Publish directly, e.g. B0 at initialization. Only between episodes."""
         self._require_boundary("publish")
         bid = self.put_body(body)
-        with _tx(self._conn):
+        with self._tx():
             k = knowledge if knowledge is not None else self.published_knowledge()
             k = self._fold_withholds(k)
             kid = self._put_knowledge(k)
             h = self.head()
-            self._conn.execute(
+            self._w(
                 "INSERT INTO publications(body_id, knowledge_id, parent_body_id, published_at, boundary, "
                 "candidate_ids_json, note) VALUES (?,?,?,?,?,?,?)",
                 (bid, kid, None if h is None else h[0], _now_iso(),
@@ -471,7 +601,7 @@ class Registry:
         """
         if not isinstance(episode_id, str) or not _ID_RE.match(episode_id):
             raise ValueError(f"episode id must match [A-Za-z0-9_.:-]+, got {episode_id!r}")
-        with _tx(self._conn):
+        with self._tx():
             row = self._conn.execute("SELECT ended_at FROM episodes WHERE episode_id=?", (episode_id,)).fetchone()
             if row is not None:
                 if row[0] is None:
@@ -484,7 +614,7 @@ class Registry:
             if h is None:
                 raise NoPublishedBody("no body is published yet (publish B0 first)")
             cfg = self._conn.execute("SELECT config_id FROM bodies WHERE body_id=?", (h[0],)).fetchone()[0]
-            self._conn.execute("INSERT INTO episodes(episode_id, body_id, knowledge_id, config_id, begun_at) "
+            self._w("INSERT INTO episodes(episode_id, body_id, knowledge_id, config_id, begun_at) "
                                "VALUES (?,?,?,?,?)", (episode_id, h[0], h[1], cfg, _now_iso()))
         return self.pin(episode_id)
 
@@ -520,8 +650,8 @@ class Registry:
         ep = self.open_episode()
         cid = f"cand_{kind}_" + content_hash({"object": obj_json, "parent": parent_id, "validation": v,
                                                "episode": ep.episode_id if ep else None})[:20]
-        with _tx(self._conn):
-            self._conn.execute(
+        with self._tx():
+            self._w(
                 "INSERT OR IGNORE INTO candidates(candidate_id, kind, object_json, parent_id, submitted_episode, "
                 "submitted_at, validation_json, passed, status) VALUES (?,?,?,?,?,?,?,?, 'pending')",
                 (cid, kind, canonical_json(obj_json), parent_id, ep.episode_id if ep else None, _now_iso(),
@@ -564,15 +694,15 @@ class Registry:
         if not reason:
             raise ValueError("a reason is required")
         ep = self.open_episode()
-        with _tx(self._conn):
-            self._conn.execute("INSERT INTO withholds(rule_id, reason, episode_id, at) VALUES (?,?,?,?)",
+        with self._tx():
+            self._w("INSERT INTO withholds(rule_id, reason, episode_id, at) VALUES (?,?,?,?)",
                                (rule_id, reason, ep.episode_id if ep else None, _now_iso()))
         if ep is None and self.head() is not None:  # between episodes: publish the withholding now
-            with _tx(self._conn):
+            with self._tx():
                 body_id, kid = self.head()
                 k = self._fold_withholds(self.get_knowledge(kid))
                 if k.knowledge_id != kid:
-                    self._conn.execute(
+                    self._w(
                         "INSERT INTO publications(body_id, knowledge_id, parent_body_id, published_at, boundary, "
                         "candidate_ids_json, note) VALUES (?,?,?,?,?,?,?)",
                         (body_id, self._put_knowledge(k), body_id, _now_iso(), "between_episodes", "[]",
@@ -584,18 +714,18 @@ class Registry:
             if rule_id in k:
                 k = k.withhold(rule_id, reason)
         if rows:
-            self._conn.execute("UPDATE withholds SET folded=1 WHERE folded=0")
+            self._w("UPDATE withholds SET folded=1 WHERE folded=0")
         return k
 
     def end_episode(self, episode_id: str) -> BoundaryReport:
         """Close the episode and publish pending candidates that passed."""
-        with _tx(self._conn):  # closing and publishing commit together
+        with self._tx():  # closing and publishing commit together
             row = self._conn.execute("SELECT ended_at FROM episodes WHERE episode_id=?", (episode_id,)).fetchone()
             if row is None:
                 raise KeyError(f"no episode {episode_id!r}")
             if row[0] is not None:
                 raise RegistryError(f"episode {episode_id!r} already ended at {row[0]}")
-            self._conn.execute("UPDATE episodes SET ended_at=? WHERE episode_id=?", (_now_iso(), episode_id))
+            self._w("UPDATE episodes SET ended_at=? WHERE episode_id=?", (_now_iso(), episode_id))
             return self._publish_boundary(f"after:{episode_id}")
 
     def publish_pending(self) -> BoundaryReport:
@@ -605,7 +735,7 @@ class Registry:
 
     def _publish_boundary(self, boundary: str) -> BoundaryReport:
         published, rejected, superseded, notes = [], [], [], []
-        with _tx(self._conn):
+        with self._tx():
             h = self.head()
             if h is None:
                 body_id, k = None, Knowledge()
@@ -650,7 +780,7 @@ class Registry:
                 raise NoPublishedBody("cannot publish knowledge before a body is published")
             if body_id != start_body_id or k.knowledge_id != start_k.knowledge_id:
                 kid = self._put_knowledge(k)
-                self._conn.execute(
+                self._w(
                     "INSERT INTO publications(body_id, knowledge_id, parent_body_id, published_at, boundary, "
                     "candidate_ids_json, note) VALUES (?,?,?,?,?,?,?)",
                     (body_id, kid, start_body_id, now, boundary, canonical_json(published), "; ".join(notes)))
@@ -660,13 +790,14 @@ class Registry:
                               (), (), tuple(notes))
 
     def _resolve(self, cid: str, status: str, resolution: str, now: str) -> None:
-        self._conn.execute("UPDATE candidates SET status=?, resolution=?, resolved_at=? WHERE candidate_id=?",
+        self._w("UPDATE candidates SET status=?, resolution=?, resolved_at=? WHERE candidate_id=?",
                            (status, resolution, now, cid))
 
     # -- verification ----------------------------------------------------
     def verify(self) -> list[str]:
-        """Content hashes of every snapshot, references between tables and
-        blob references; returns problems (empty when intact)."""
+        """Content hashes of every snapshot, references between tables, blob
+        references and the write journal (replayed, it must rebuild every
+        table exactly); returns problems (empty when intact)."""
         problems: list[str] = []
         for bid, cfg, snap in self._conn.execute("SELECT body_id, config_id, snapshot_json FROM bodies"):
             try:
@@ -699,14 +830,19 @@ class Registry:
         n_open = self._conn.execute("SELECT COUNT(*) FROM episodes WHERE ended_at IS NULL").fetchone()[0]
         if n_open > 1:
             problems.append(f"{n_open} episodes are open at once")
+        problems.extend(self._journal_problems())
         return problems
 
 
-class _tx:
-    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (re-entrant: inner uses are no-ops)."""
+class _Transaction:
+    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (re-entrant: inner uses are no-ops);
+    ``seal`` runs just before the outer COMMIT, ``reset`` after a ROLLBACK."""
 
-    def __init__(self, conn: sqlite3.Connection):
+    def __init__(self, conn: sqlite3.Connection, seal: Callable[[], None] | None = None,
+                 reset: Callable[[], None] | None = None):
         self.conn = conn
+        self.seal = seal
+        self.reset = reset
         self.outer = False
 
     def __enter__(self):
@@ -718,7 +854,50 @@ class _tx:
     def __exit__(self, exc_type, exc, tb):
         if self.outer:
             if exc_type is None:
+                try:
+                    if self.seal is not None:
+                        self.seal()
+                except BaseException:
+                    self.conn.execute("ROLLBACK")
+                    if self.reset is not None:
+                        self.reset()
+                    raise
                 self.conn.execute("COMMIT")
             else:
                 self.conn.execute("ROLLBACK")
+                if self.reset is not None:
+                    self.reset()
         return False
+
+
+def _journal_chain(prev_hex: str, ops_json: str) -> str:
+    return sha256_hex(bytes.fromhex(prev_hex) + bytes.fromhex(sha256_hex(ops_json)))
+
+
+def _init_schema(conn: sqlite3.Connection) -> None:
+    conn.execute("BEGIN IMMEDIATE")
+    for stmt in _SCHEMA:
+        conn.execute(stmt)
+    conn.execute("INSERT INTO meta(key, value) VALUES ('format', ?)", (FORMAT_VERSION,))
+    conn.execute("COMMIT")
+
+
+def _check_schema(conn: sqlite3.Connection, path: Path) -> None:
+    """Refuse a database that is not a knowbody registry of this format."""
+    try:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        missing = [t for t in _TABLES if t not in tables]
+        if missing:
+            what = "an empty SQLite database" if not tables else f"a database with tables {sorted(tables)[:6]}"
+            if tables >= set(_TABLES) - {"journal"}:
+                what = "a registry of an older format (no write journal)"
+            raise NotARegistry(f"{path} is {what}, not a knowbody body registry of format {FORMAT_VERSION} "
+                               f"(no table {missing[0]!r}); it was left as it is (start a new store)")
+        row = conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
+        fmt = None if row is None else row[0]
+        if fmt != FORMAT_VERSION:
+            raise NotARegistry(f"{path}: registry format {fmt!r}, this code reads format {FORMAT_VERSION}; "
+                               "open it with the knowbody version that wrote it, or start a new store")
+    except BaseException:
+        conn.close()
+        raise
