@@ -112,13 +112,65 @@ def cmd_robot(args) -> int:
 def cmd_evidence_verify(args) -> int:
     from knowbody_jax.store.cli_support import evidence_verify
 
-    return evidence_verify(args.dir)
+    return evidence_verify(args.dir, mode=args.mode, as_json=args.json, expected_head=args.expected_head,
+                           expected_registry_head=args.expected_registry_head)
 
 
 def cmd_evidence_show(args) -> int:
     from knowbody_jax.store.cli_support import evidence_show
 
-    return evidence_show(args.dir, args.id)
+    return evidence_show(args.dir, args.id, kind=args.kind, episode=args.episode, limit=args.limit)
+
+
+def _chain_hash(text: str) -> str:
+    """argparse type: a 64-hex-digit chain hash."""
+    h = text.strip().lower()
+    if len(h) != 64 or any(c not in "0123456789abcdef" for c in h):
+        raise argparse.ArgumentTypeError(f"expected a 64-hex-digit chain hash, got {text!r}")
+    return h
+
+
+def _int_in(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
+        return v
+
+    return parse
+
+
+def _check_args(parser: argparse.ArgumentParser, args) -> None:
+    """Paths and cross-argument checks, before any work (one-line errors, exit 2)."""
+    from knowbody_jax.store.cli_support import writable_dir_problem
+
+    if getattr(args, "func", None) is cmd_robot:
+        why = writable_dir_problem(args.out, "--out")
+        if why:
+            parser.error(why)
+        from knowbody_jax.sim.assets import asset_path
+
+        if not asset_path(args.scene).is_file():
+            parser.error(f"--scene {args.scene}: no such MJCF file ({asset_path(args.scene)})")
+    if getattr(args, "func", None) is cmd_evidence_verify and args.summary is not None:
+        import json
+
+        try:
+            summary = json.loads(Path(args.summary).read_text())
+        except (OSError, ValueError) as e:
+            parser.error(f"--summary {args.summary}: cannot read it as JSON ({e})")
+        if not isinstance(summary, dict) or "evidence_head" not in summary:
+            parser.error(f"--summary {args.summary} holds no evidence_head (written by `knowbody run`)")
+        try:
+            args.expected_head = args.expected_head or _chain_hash(str(summary["evidence_head"]))
+            if summary.get("registry_head") is not None:
+                args.expected_registry_head = (args.expected_registry_head
+                                               or _chain_hash(str(summary["registry_head"])))
+        except argparse.ArgumentTypeError as e:
+            parser.error(f"--summary {args.summary}: {e}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,17 +182,30 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("robot", help="print the FR3 chain and write PNGs of the three camera views")
     r.add_argument("--scene", default="scene.xml", help="MJCF scene (default: sim_assets/scene.xml)")
     r.add_argument("--out", default="out/robot", help="folder for the PNGs (default: out/robot)")
-    r.add_argument("--width", type=int, default=640)
-    r.add_argument("--height", type=int, default=360)
+    r.add_argument("--width", type=_int_in(16, 8192), default=640, help="image width in pixels (16..8192)")
+    r.add_argument("--height", type=_int_in(16, 8192), default=360, help="image height in pixels (16..8192)")
     r.set_defaults(func=cmd_robot)
     ev = sub.add_parser("evidence", help="inspect an evidence store")
     evs = ev.add_subparsers(dest="sub", metavar="NAME")
     v = evs.add_parser("verify", help="check every record's hashes and the hash chain (exit 0 when intact)")
-    v.add_argument("dir", help="store directory (made by `knowbody body init --store DIR`)")
+    v.add_argument("dir", help="store directory (made by `knowbody run` or `knowbody body init --store DIR`)")
+    v.add_argument("--expected-head", type=_chain_hash, default=None, metavar="H",
+                   help="the evidence chain must end exactly at H (the evidence_head in the run's summary.json): "
+                        "fails on any rewritten, cut or extended history")
+    v.add_argument("--expected-registry-head", type=_chain_hash, default=None, metavar="H",
+                   help="the registry journal must end exactly at H (registry_head in summary.json)")
+    v.add_argument("--summary", type=Path, default=None, metavar="FILE",
+                   help="take --expected-head / --expected-registry-head from this summary.json")
+    v.add_argument("--mode", choices=("full", "chain"), default="full",
+                   help="full: hash every blob; chain: blob presence and size only")
+    v.add_argument("--json", action="store_true", help="print the report as JSON")
     v.set_defaults(func=cmd_evidence_verify)
-    sh = evs.add_parser("show", help="list records, or print one")
+    sh = evs.add_parser("show", help="list records (warns when the store fails verification), or print one")
     sh.add_argument("dir", help="store directory")
     sh.add_argument("id", nargs="?", default=None, help="record id (ev_...); omit to list")
+    sh.add_argument("--kind", default=None, help="list only records of this kind")
+    sh.add_argument("--episode", default=None, help="list only records of this episode")
+    sh.add_argument("--limit", type=_int_in(1, 10**9), default=None, help="list at most this many records")
     sh.set_defaults(func=cmd_evidence_show)
     groups: dict[str, argparse._SubParsersAction] = {}
     for (name, subname), (module, help_) in STUDIES.items():
@@ -168,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0 if not argv else 2
+    _check_args(parser, args)
     return int(args.func(args) or 0)
 
 

@@ -19,6 +19,14 @@ parameters are reused by later attempts; rounds per success are reported.
 
 ``--resume``: continue a killed run from its store (finished trials are
 kept, the open episode continues from its last checkpoint).
+
+``run`` deletes nothing it did not make: an existing store (a directory with
+the ``STORE.json`` marker) is refused unless ``--overwrite`` is given, and
+then only the store's own files go; a directory without the marker is never
+deleted. Arguments are checked before any work (exit 2, one line). The
+summary records the evidence chain head (``evidence_head``) and the registry
+journal head (``registry_head``): ``knowbody evidence verify OUT/store
+--summary OUT/summary.json`` fails on any rewritten, cut or extended history.
 """
 
 from __future__ import annotations
@@ -26,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -37,6 +44,8 @@ __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summ
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
+MAX_TRIALS = 10_000  # per task and planner (and --max-attempts): beyond it a run would not finish
+MAX_SEED = 2**31 - 2**16  # derived layout seeds (seed + 1000 * task + 500 + k) stay within int32
 
 
 def make_skill(task: str):
@@ -91,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output directory (strips, summary)")
     p.add_argument("--store", type=Path, default=None, help="evidence store directory (default OUT/store)")
     p.add_argument("--resume", action="store_true", help="continue the run recorded in the store")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing store (only a directory with the STORE.json marker, and only its "
+                        "own files; anything else is refused)")
     p.add_argument("--json", type=Path, default=None, help="write the summary JSON here too")
     p.add_argument("--body", choices=("b0", "declared"), default="b0",
                    help="b0: initialize B0 from the recorded off-task trajectory (~1 min); declared: the "
@@ -104,24 +116,80 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _trial_plan(args) -> list[dict]:
-    from knowbody_jax.harness.task_contracts import EVAL_TASKS
+class TrialPlan:
+    """The run's trials in order, generated on demand (``len`` without
+    materializing them): task x trial x planner (fixed) or task x attempt
+    (continual). Re-iterable."""
 
-    planners = list(args.planners) if args.planner == "scripted" else ["openai"]
-    plan = []
-    for task in args.tasks:
-        ti = EVAL_TASKS.index(task)
-        if args.protocol == "fixed":
-            for k in range(args.trials):
-                for pl in planners:
-                    plan.append({"task": task, "planner": pl, "trial": k, "seed": args.seed + 1000 * ti + k,
-                                 "episode_id": f"{task}.{pl}.t{k:02d}"})
-        else:
-            for k in range(args.max_attempts):
-                pl = planners[0]
-                plan.append({"task": task, "planner": pl, "trial": k, "seed": args.seed + 1000 * ti + 500 + k,
-                             "episode_id": f"{task}.{pl}.c{k:02d}"})
-    return plan
+    def __init__(self, args):
+        from knowbody_jax.harness.task_contracts import EVAL_TASKS
+
+        self.tasks = [(task, EVAL_TASKS.index(task)) for task in args.tasks]
+        self.planners = list(args.planners) if args.planner == "scripted" else ["openai"]
+        self.protocol, self.seed = args.protocol, args.seed
+        self.trials, self.max_attempts = args.trials, args.max_attempts
+
+    def __len__(self) -> int:
+        per_task = self.trials * len(self.planners) if self.protocol == "fixed" else self.max_attempts
+        return len(self.tasks) * per_task
+
+    def __iter__(self):
+        for task, ti in self.tasks:
+            if self.protocol == "fixed":
+                for k in range(self.trials):
+                    for pl in self.planners:
+                        yield {"task": task, "planner": pl, "trial": k, "seed": self.seed + 1000 * ti + k,
+                               "episode_id": f"{task}.{pl}.t{k:02d}"}
+            else:
+                pl = self.planners[0]
+                for k in range(self.max_attempts):
+                    yield {"task": task, "planner": pl, "trial": k, "seed": self.seed + 1000 * ti + 500 + k,
+                           "episode_id": f"{task}.{pl}.c{k:02d}"}
+
+
+def _trial_plan(args) -> TrialPlan:
+    return TrialPlan(args)
+
+
+def _args_problem(args) -> str | None:
+    """Ranges and paths, checked before any work; the first problem as one line."""
+    from knowbody_jax.store.cli_support import writable_dir_problem, writable_file_problem
+
+    for name, v in (("--trials", args.trials), ("--max-attempts", args.max_attempts)):
+        if not 1 <= v <= MAX_TRIALS:
+            return f"{name} must be in [1, {MAX_TRIALS}], got {v}"
+    if not 0 <= args.seed <= MAX_SEED:
+        return f"--seed must be in [0, {MAX_SEED}], got {args.seed}"
+    if args.resume and args.overwrite:
+        return "--resume continues the store and --overwrite replaces it: pass one of them"
+    for why in (writable_dir_problem(args.out, "--out"),
+                None if args.store is None else writable_dir_problem(args.store, "--store"),
+                None if args.json is None else writable_file_problem(args.json, "--json")):
+        if why:
+            return why
+    return None
+
+
+def _prepare_store_dir(store_dir: Path, args) -> str | None:
+    """Refuse or clear ``store_dir`` before the run; returns an error line or None.
+
+    Nothing is deleted unless it carries the store marker and ``--overwrite``
+    was given, and then only the store's own files (``remove_store``).
+    """
+    from knowbody_jax.store import is_store, remove_store
+
+    if args.resume:
+        return None if is_store(store_dir) else f"--resume: no store at {store_dir}"
+    if not store_dir.exists():
+        return None
+    if not is_store(store_dir):
+        return (f"{store_dir} exists and is not a knowbody store (no STORE.json marker): refusing to use or "
+                "delete it; choose another --out or --store")
+    if not args.overwrite:
+        return (f"store {store_dir} holds a previous run: pass --overwrite to replace it, --resume to continue "
+                "it, or choose another --out or --store")
+    remove_store(store_dir)
+    return None
 
 
 def _planner(kind: str, task: str, args):
@@ -255,8 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.quick:
         args.trials, args.max_attempts, args.body = 1, 2, "declared"
-    if args.trials < 1 or args.max_attempts < 1:
-        print("knowbody run: --trials and --max-attempts must be >= 1", file=sys.stderr)
+    why = _args_problem(args)
+    if why:
+        print(f"knowbody run: error: {why}", file=sys.stderr)
         return 2
     import knowbody_jax  # noqa: F401  (XLA flags, GL backend)
     from rich.console import Console
@@ -274,15 +343,9 @@ def main(argv: list[str] | None = None) -> int:
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
     console = Console(stderr=True, quiet=args.quiet)
     store_dir = args.store or (args.out / "store")
-    if store_dir.exists() and not args.resume:
-        if args.store is None:  # our own default output: start over
-            shutil.rmtree(store_dir)
-        else:
-            print(f"knowbody run: store {store_dir} exists; pass --resume to continue it, or choose a new "
-                  "--store", file=sys.stderr)
-            return 2
-    if args.resume and not (store_dir / "STORE.json").exists():
-        print(f"knowbody run: --resume: no store at {store_dir}", file=sys.stderr)
+    why = _prepare_store_dir(store_dir, args)
+    if why:
+        print(f"knowbody run: {why}", file=sys.stderr)
         return 2
     if args.planner == "openai":
         from knowbody_jax.harness.planners import resolve_api_key
@@ -293,7 +356,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"knowbody run: {e}", file=sys.stderr)
             return 2
     t_start = time.perf_counter()
-    store = Store.open(store_dir, create=True)
+    from knowbody_jax.store.cli_support import STORE_ERRORS
+
+    try:
+        store = Store.open(store_dir, create=True)
+    except STORE_ERRORS as e:  # a foreign, damaged or other-version store: one line, no trace
+        print(f"knowbody run: {e}", file=sys.stderr)
+        return 2
     try:
         E = store.evidence
         if args.resume:
@@ -373,6 +442,8 @@ def main(argv: list[str] | None = None) -> int:
 
         out = {"device": device_line(), "protocol": args.protocol, "planner": args.planner, "trials": args.trials, "tasks": args.tasks,
                "seed": args.seed, "summary": summary, "episodes": results, "store": str(store_dir),
+               "evidence_head": E.head()[1], "evidence_seq": E.head()[0],
+               "registry_head": store.registry.journal_head()[1],
                "wall_s": time.perf_counter() - t_start,
                "note": ("simulated FR3 tasks; scripted planners read privileged object poses; body relations "
                         "only through the body queries (KnowBody) or not at all (naive)")}
@@ -384,6 +455,8 @@ def main(argv: list[str] | None = None) -> int:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(text)
         console.print(f"store: {store_dir}   summary: {args.out / 'summary.json'}" + (f"   plot: {png}" if png else ""))
+        console.print(f"evidence head: {out['evidence_head']} (seq {out['evidence_seq']}); check with "
+                      f"`knowbody evidence verify {store_dir} --summary {args.out / 'summary.json'}`")
     finally:
         store.close()
     return 0

@@ -46,6 +46,7 @@ from knowbody_jax.store.facade import (
     is_store,
     list_records,
     read_marker,
+    remove_store,
     show_record,
     verify_store,
 )
@@ -93,11 +94,11 @@ __all__ = [
     "CanonicalJSONError", "canonical_json", "content_hash", "decode_array", "encode_array", "normalize",
     "sha256_hex", "BlobCorrupt", "BlobMissing", "BlobRef", "BlobStore",
     # evidence
-    "GENESIS_HASH", "KNOWN_KINDS", "EvidenceError", "EvidenceStore", "MissingSource", "Problem", "Record",
-    "RecordNotFound", "TamperedEvidence", "VerifyReport",
+    "GENESIS_HASH", "KNOWN_KINDS", "EvidenceError", "EvidenceStore", "MissingSource", "NotAnEvidenceStore", "Problem",
+    "Record", "RecordNotFound", "TamperedEvidence", "VerifyReport",
     # facade
     "STORE_VERSION", "NotAStore", "Store", "StoreError", "StoreFormatError", "StoreReport", "StoreTampered",
-    "inspect_records", "is_store", "list_records", "read_marker", "show_record", "verify_store",
+    "inspect_records", "is_store", "list_records", "read_marker", "remove_store", "show_record", "verify_store",
     # knowledge
     "Knowledge", "Rule", "RuleStatus", "changed_components",
     # registry

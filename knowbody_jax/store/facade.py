@@ -35,7 +35,7 @@ from knowbody_jax.store.registry import Registry, RegistryError
 
 __all__ = ["Store", "StoreReport", "StoreError", "NotAStore", "StoreFormatError", "StoreTampered",
            "verify_store", "list_records", "show_record", "inspect_records", "read_marker",
-           "registry_anchor_problems", "is_store", "STORE_MARKER", "STORE_FORMAT", "STORE_VERSION",
+           "registry_anchor_problems", "is_store", "remove_store", "STORE_MARKER", "STORE_FORMAT", "STORE_VERSION",
            "ANCHOR_KIND", "STORE_FILES"]
 
 STORE_MARKER = "STORE.json"
@@ -105,12 +105,64 @@ def is_store(root: str | os.PathLike) -> bool:
     return isinstance(meta, dict) and meta.get("format") == STORE_FORMAT
 
 
+def remove_store(root: str | os.PathLike) -> list[Path]:
+    """Delete the store at ``root``: only what a store is made of
+    (``STORE_FILES``), and the directory itself if that leaves it empty.
+    Refuses (``NotAStore``) a directory without the marker, so a folder of
+    someone's files is never deleted. Returns what was removed."""
+    import shutil
+
+    root = Path(root)
+    if not is_store(root):
+        raise NotAStore(f"{root} carries no knowbody store marker ({STORE_MARKER}); refusing to delete anything")
+    removed = []
+    for name in STORE_FILES[1:] + STORE_FILES[:1]:  # the marker last: an interrupted removal stays refusable
+        p = root / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+        else:
+            continue
+        removed.append(p)
+    try:
+        root.rmdir()
+        removed.append(root)
+    except OSError:  # other files remain: they are not ours
+        pass
+    return removed
+
+
+def _recover_anchor(ev: EvidenceStore, reg: Registry) -> None:
+    """A crash between a registry write's anchor (appended inside the write
+    transaction) and its COMMIT leaves the registry one write behind its last
+    anchor. Record that openly: a new anchor voids the orphan (both stay in
+    the evidence history) and re-anchors the registry's actual head."""
+    last = ev.latest(ANCHOR_KIND)
+    if last is None or not isinstance(last.content, dict) or "voids" in last.content:
+        return
+    jseq, jhead = reg.journal_head()
+    try:
+        aseq = int(last.content["journal_seq"])
+    except (KeyError, TypeError, ValueError):
+        return
+    prev = ev.find(kind=ANCHOR_KIND, after_seq=0)[-2:-1]
+    prev_ok = (jseq == 0 and not prev) or (bool(prev) and prev[0].content.get("journal_head") == jhead)
+    if aseq == jseq + 1 and prev_ok:
+        ev.append(ANCHOR_KIND, {"journal_seq": jseq, "journal_head": jhead, "voids": last.record_id,
+                                "note": f"registry write {aseq} was anchored but never committed (a crash "
+                                        "between the anchor and the registry commit)"},
+                  source_ids=[last.record_id])
+
+
 def registry_anchor_problems(evidence: EvidenceStore, registry: Registry, *, every: bool = False) -> list[str]:
     """Cross-check the registry's journal against its anchors in the evidence
     chain: the last anchored (seq, head) must be the journal's head (``every``:
     each anchored head must be in the journal)."""
     jseq, _ = registry.journal_head()
     anchors = evidence.find(kind=ANCHOR_KIND) if every else [r for r in [evidence.latest(ANCHOR_KIND)] if r]
+    voided = {r.content.get("voids") for r in anchors if isinstance(r.content, dict)}
+    anchors = [r for r in anchors if r.record_id not in voided]
     if not anchors:
         if jseq:
             return [f"the registry journal has {jseq} write(s) but the evidence anchors none (registry "
@@ -184,6 +236,7 @@ class Store:
             reg = Registry.open(root / REGISTRY_FILE, create=fresh, verify=bool(verify), blob_dir=root / BLOB_DIR,
                                 anchor=lambda c: ev.append(ANCHOR_KIND, c))
             if verify:
+                _recover_anchor(ev, reg)
                 problems = registry_anchor_problems(ev, reg)
                 if problems:
                     raise StoreTampered(f"store {root} failed verification: {problems[0]}")
