@@ -352,11 +352,12 @@ def test_remove_store_refuses_an_unmarked_folder_and_keeps_foreign_files(tmp_pat
 # ----------------------------------------------------------------- concurrency
 
 CREATOR = textwrap.dedent(r"""
-    import sys, time
+    import os, sys, time
     from knowbody_jax.store import Store
-    root, t0, k = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
-    while time.time() < t0:
-        time.sleep(0.001)
+    root, gate, k = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    open(f"{gate}.ready{k}", "w").close()  # imported and waiting
+    while not os.path.exists(gate):
+        time.sleep(0.0005)
     with Store.open(root, create=True) as st:
         st.evidence.append("note", {"creator": k})
     print("ok", k)
@@ -367,13 +368,17 @@ def test_fifty_concurrent_creators_of_one_store_all_succeed(tmp_path):
     script = tmp_path / "creator.py"
     script.write_text(CREATOR)
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    n_rounds, n = 2, 25  # 50 creations: two stores, 25 racing creators each
+    n_rounds, n = 1, 50  # 50 creators racing to create one store (on main: 2-5 of 40 crash)
     failures = []
     for r in range(n_rounds):
-        root = tmp_path / f"store{r}"
-        t0 = time.time() + 6.0  # all processes are up and waiting by then
-        procs = [subprocess.Popen([sys.executable, str(script), str(root), str(t0), str(k)], env=env,
+        root, gate = tmp_path / f"store{r}", tmp_path / f"gate{r}"
+        procs = [subprocess.Popen([sys.executable, str(script), str(root), str(gate), str(k)], env=env,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for k in range(n)]
+        deadline = time.monotonic() + 240
+        while len(list(tmp_path.glob(f"gate{r}.ready*"))) < n:  # every creator is past its imports
+            assert time.monotonic() < deadline and all(p.poll() is None for p in procs)
+            time.sleep(0.01)
+        gate.touch()  # go: all of them race to create the same store
         for p in procs:
             out, err = p.communicate(timeout=240)
             if p.returncode != 0:
