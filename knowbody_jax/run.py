@@ -40,7 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summarize"]
+__all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summarize", "TrialPlan", "args_problem",
+           "store_dir_problem", "MAX_TRIALS", "MAX_SEED"]
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
@@ -151,7 +152,7 @@ def _trial_plan(args) -> TrialPlan:
     return TrialPlan(args)
 
 
-def _args_problem(args) -> str | None:
+def args_problem(args) -> str | None:
     """Ranges and paths, checked before any work; the first problem as one line."""
     from knowbody_jax.store.cli_support import writable_dir_problem, writable_file_problem
 
@@ -170,13 +171,13 @@ def _args_problem(args) -> str | None:
     return None
 
 
-def _prepare_store_dir(store_dir: Path, args) -> str | None:
-    """Refuse or clear ``store_dir`` before the run; returns an error line or None.
-
-    Nothing is deleted unless it carries the store marker and ``--overwrite``
-    was given, and then only the store's own files (``remove_store``).
+def store_dir_problem(store_dir: Path, args) -> str | None:
+    """Why the run cannot use ``store_dir`` (None: it can), checked before any
+    work and without side effects. An existing path is used only when it
+    carries the store marker and ``--resume`` or ``--overwrite`` is given;
+    ``--overwrite`` later removes only the store's own files (``remove_store``).
     """
-    from knowbody_jax.store import is_store, remove_store
+    from knowbody_jax.store import is_store
 
     if args.resume:
         return None if is_store(store_dir) else f"--resume: no store at {store_dir}"
@@ -188,7 +189,6 @@ def _prepare_store_dir(store_dir: Path, args) -> str | None:
     if not args.overwrite:
         return (f"store {store_dir} holds a previous run: pass --overwrite to replace it, --resume to continue "
                 "it, or choose another --out or --store")
-    remove_store(store_dir)
     return None
 
 
@@ -323,7 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.quick:
         args.trials, args.max_attempts, args.body = 1, 2, "declared"
-    why = _args_problem(args)
+    store_dir = args.store or (args.out / "store")
+    why = args_problem(args) or store_dir_problem(store_dir, args)
     if why:
         print(f"knowbody run: error: {why}", file=sys.stderr)
         return 2
@@ -342,11 +343,6 @@ def main(argv: list[str] | None = None) -> int:
 
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
     console = Console(stderr=True, quiet=args.quiet)
-    store_dir = args.store or (args.out / "store")
-    why = _prepare_store_dir(store_dir, args)
-    if why:
-        print(f"knowbody run: {why}", file=sys.stderr)
-        return 2
     if args.planner == "openai":
         from knowbody_jax.harness.planners import resolve_api_key
 
@@ -356,9 +352,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"knowbody run: {e}", file=sys.stderr)
             return 2
     t_start = time.perf_counter()
+    from knowbody_jax.store import is_store, remove_store
     from knowbody_jax.store.cli_support import STORE_ERRORS
 
     try:
+        if args.overwrite and is_store(store_dir):
+            remove_store(store_dir)  # only the store's own files; checked above that it carries the marker
         store = Store.open(store_dir, create=True)
     except STORE_ERRORS as e:  # a foreign, damaged or other-version store: one line, no trace
         print(f"knowbody run: {e}", file=sys.stderr)
