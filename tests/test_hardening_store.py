@@ -23,6 +23,7 @@ from knowbody_jax.store import (
     NotARegistry,
     NotAStore,
     Registry,
+    RegistryError,
     Store,
     StoreError,
     StoreFormatError,
@@ -281,7 +282,7 @@ def test_a_forged_body_in_the_registry_fails_verification(tmp_path, journal_too)
     rep = verify_store(root)  # on main: rc 0
     assert not rep.ok
     assert ("differ from the write journal" if not journal_too else "after its last evidence anchor") in rep.message
-    with pytest.raises((StoreTampered, StoreError, Exception)):
+    with pytest.raises(StoreTampered if journal_too else RegistryError, match="anchor" if journal_too else "journal"):
         Store.open(root)
 
 

@@ -42,6 +42,7 @@ from knowbody_jax.store.facade import (
     StoreFormatError,
     StoreReport,
     StoreTampered,
+    inspect_record,
     inspect_records,
     is_store,
     list_records,
@@ -98,7 +99,7 @@ __all__ = [
     "Record", "RecordNotFound", "TamperedEvidence", "VerifyReport",
     # facade
     "STORE_VERSION", "NotAStore", "Store", "StoreError", "StoreFormatError", "StoreReport", "StoreTampered",
-    "inspect_records", "is_store", "list_records", "read_marker", "remove_store", "show_record", "verify_store",
+    "inspect_record", "inspect_records", "is_store", "list_records", "read_marker", "remove_store", "show_record", "verify_store",
     # knowledge
     "Knowledge", "Rule", "RuleStatus", "changed_components",
     # registry

@@ -25,7 +25,14 @@ from rich.markup import escape
 from rich.table import Table
 
 from knowbody_jax.store.evidence import EvidenceError, RecordNotFound, TamperedEvidence
-from knowbody_jax.store.facade import NotAStore, StoreError, StoreFormatError, inspect_records, show_record, verify_store
+from knowbody_jax.store.facade import (
+    NotAStore,
+    StoreError,
+    StoreFormatError,
+    inspect_record,
+    inspect_records,
+    verify_store,
+)
 from knowbody_jax.store.registry import RegistryError
 
 __all__ = ["evidence_verify", "evidence_show", "STORE_ERRORS", "writable_dir_problem", "writable_file_problem"]
@@ -113,9 +120,9 @@ def evidence_show(root, record_id: str | None = None, console: Console | None = 
     err = err_console or Console(stderr=True)
     try:
         if record_id is not None:
-            rec = show_record(root, record_id)
+            rec, rep = inspect_record(root, record_id)
             console.print_json(json.dumps(rec.to_json()))
-            return 0
+            return _warn_unverified(err, root, rep)
         recs, rep = inspect_records(root, kind=kind, episode=episode, limit=limit)
     except (NotAStore, StoreFormatError) as e:
         err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
@@ -133,9 +140,14 @@ def evidence_show(root, record_id: str | None = None, console: Console | None = 
         table.add_row(str(r.seq), r.record_id, r.kind, escape(r.episode_id or "-"), escape(r.observation_id or "-"),
                       r.created_at, str(len(r.source_ids)), ",".join(sorted(r.blobs)) or "-")
     console.print(table)
-    if not rep.ok:
-        err.print(f"[bold red]WARNING: this store fails verification[/bold red]: {escape(rep.message)} "
-                  f"({len(rep.problems)} problem(s); run `knowbody evidence verify {escape(str(root))}`)",
-                  soft_wrap=True)
-        return 1
-    return 0
+    return _warn_unverified(err, root, rep)
+
+
+def _warn_unverified(err: Console, root, rep) -> int:
+    """A banner on stderr and exit 1 when the log fails its chain check."""
+    if rep.ok:
+        return 0
+    err.print(f"[bold red]WARNING: this store fails verification[/bold red]: {escape(rep.message)} "
+              f"({len(rep.problems)} problem(s); run `knowbody evidence verify {escape(str(root))}`)",
+              soft_wrap=True)
+    return 1

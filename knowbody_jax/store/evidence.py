@@ -332,7 +332,9 @@ class EvidenceStore:
             if not readonly:
                 conn.execute("PRAGMA synchronous=FULL")
             _check_schema(conn, path)
-        except sqlite3.DatabaseError as e:
+        except sqlite3.OperationalError as e:  # locked, unreadable, a read-only folder without -shm ...
+            raise EvidenceError(f"cannot open the evidence store {path}: {e}") from e
+        except sqlite3.DatabaseError as e:  # "file is not a database", malformed
             raise NotAnEvidenceStore(f"{path} is not a knowbody evidence store ({e}); it was left as it is") from e
         store = cls(path, Path(blob_dir) if blob_dir is not None else path.parent / "blobs", conn)
         if verify:

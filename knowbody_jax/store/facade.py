@@ -34,7 +34,7 @@ from knowbody_jax.store.evidence import EvidenceError, EvidenceStore, Record, Ve
 from knowbody_jax.store.registry import Registry, RegistryError
 
 __all__ = ["Store", "StoreReport", "StoreError", "NotAStore", "StoreFormatError", "StoreTampered",
-           "verify_store", "list_records", "show_record", "inspect_records", "read_marker",
+           "verify_store", "list_records", "show_record", "inspect_records", "inspect_record", "read_marker",
            "registry_anchor_problems", "is_store", "remove_store", "STORE_MARKER", "STORE_FORMAT", "STORE_VERSION",
            "ANCHOR_KIND", "STORE_FILES"]
 
@@ -373,6 +373,12 @@ def inspect_records(root: str | os.PathLike, kind: str | None = None, episode: s
     gaps, broken chain, dropped triggers), for listings that must warn."""
     with _open_evidence(root) as ev:
         return ev.find(kind=kind, episode=episode, observation=observation, limit=limit), ev.verify(mode="chain")
+
+
+def inspect_record(root: str | os.PathLike, record_id: str) -> tuple[Record, VerifyReport]:
+    """``show_record`` plus a chain-mode verification of the whole log."""
+    with _open_evidence(root) as ev:
+        return ev.get(record_id), ev.verify(mode="chain")
 
 
 def show_record(root: str | os.PathLike, record_id: str) -> Record:

@@ -398,7 +398,9 @@ class Registry:
                 conn.execute("PRAGMA synchronous=FULL")
             conn.execute("PRAGMA foreign_keys=ON")
             _check_schema(conn, path)
-        except sqlite3.DatabaseError as e:
+        except sqlite3.OperationalError as e:  # locked, unreadable, a read-only folder without -shm ...
+            raise RegistryError(f"cannot open the body registry {path}: {e}") from e
+        except sqlite3.DatabaseError as e:  # "file is not a database", malformed
             raise NotARegistry(f"{path} is not a knowbody body registry ({e}); it was left as it is") from e
         reg = cls(path, Path(blob_dir) if blob_dir is not None else path.parent / "blobs", conn, anchor)
         if verify:
