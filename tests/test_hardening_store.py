@@ -316,6 +316,11 @@ def test_a_crash_between_anchor_and_registry_commit_is_recovered_openly(tmp_path
         last = st.evidence.latest("registry_anchor")
         assert "voids" in last.content and "never committed" in last.content["note"]
     assert verify_store(root).ok
+    # an orphan followed by a further write of the same journal seq (a writer that never reopened)
+    with Store.open(root) as st:
+        st.registry.anchor({"journal_seq": st.registry.journal_head()[0] + 1, "journal_head": "cd" * 32})
+        st.registry.begin_episode("ep_after_crash")
+    assert verify_store(root).ok
 
 
 def test_show_warns_on_a_missing_middle_record(tmp_path, capsys):

@@ -98,7 +98,7 @@ KNOWN_KINDS = frozenset({
     "task", "observation", "request", "plan", "rejection", "achieved_motion",
     "execution_status", "outcome", "review", "claim", "interpretation",
     "measurement", "query", "state_update", "body_candidate", "validation",
-    "publication", "note",
+    "publication", "note", "registry_anchor",
 })
 _KIND_RE = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")

@@ -163,6 +163,12 @@ def registry_anchor_problems(evidence: EvidenceStore, registry: Registry, *, eve
     anchors = evidence.find(kind=ANCHOR_KIND) if every else [r for r in [evidence.latest(ANCHOR_KIND)] if r]
     voided = {r.content.get("voids") for r in anchors if isinstance(r.content, dict)}
     anchors = [r for r in anchors if r.record_id not in voided]
+    # An orphan anchor (its write crashed before COMMIT) is superseded by a
+    # later anchor of the same journal seq: only the last anchor per seq counts.
+    last_per_seq: dict = {}
+    for r in anchors:
+        last_per_seq[r.content.get("journal_seq") if isinstance(r.content, dict) else r.record_id] = r
+    anchors = sorted(last_per_seq.values(), key=lambda r: r.seq)
     if not anchors:
         if jseq:
             return [f"the registry journal has {jseq} write(s) but the evidence anchors none (registry "
