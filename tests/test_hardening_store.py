@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from knowbody_jax.init_body import declared_body
+from knowbody_jax.body.init import declared_body
 from knowbody_jax.store import (
     EvidenceStore,
     Knowledge,
