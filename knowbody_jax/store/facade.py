@@ -191,7 +191,7 @@ def registry_anchor_problems(evidence: EvidenceStore, registry: Registry, *, eve
                             "(registry rewritten)")
             break
     last = anchors[-1].content
-    if not problems and int(last.get("journal_seq", 0)) < jseq:
+    if not problems and isinstance(last, dict) and int(last.get("journal_seq", 0)) < jseq:
         problems.append(f"the registry has {jseq - int(last['journal_seq'])} write(s) after its last evidence "
                         f"anchor (write {last['journal_seq']}) that the evidence does not record (forged, or "
                         "written outside this store)")
