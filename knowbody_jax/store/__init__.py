@@ -27,13 +27,30 @@ from knowbody_jax.store.evidence import (
     EvidenceError,
     EvidenceStore,
     MissingSource,
+    NotAnEvidenceStore,
     Problem,
     Record,
     RecordNotFound,
     TamperedEvidence,
     VerifyReport,
 )
-from knowbody_jax.store.facade import Store, StoreReport, list_records, show_record, verify_store
+from knowbody_jax.store.facade import (
+    STORE_VERSION,
+    NotAStore,
+    Store,
+    StoreError,
+    StoreFormatError,
+    StoreReport,
+    StoreTampered,
+    inspect_record,
+    inspect_records,
+    is_store,
+    list_records,
+    read_marker,
+    remove_store,
+    show_record,
+    verify_store,
+)
 from knowbody_jax.store.knowledge import (
     Knowledge,
     Rule,
@@ -50,6 +67,7 @@ from knowbody_jax.store.registry import (
     EpisodeOpen,
     EpisodePin,
     NoPublishedBody,
+    NotARegistry,
     Provenance,
     Registry,
     RegistryError,
@@ -77,15 +95,16 @@ __all__ = [
     "CanonicalJSONError", "canonical_json", "content_hash", "decode_array", "encode_array", "normalize",
     "sha256_hex", "BlobCorrupt", "BlobMissing", "BlobRef", "BlobStore",
     # evidence
-    "GENESIS_HASH", "KNOWN_KINDS", "EvidenceError", "EvidenceStore", "MissingSource", "Problem", "Record",
-    "RecordNotFound", "TamperedEvidence", "VerifyReport",
+    "GENESIS_HASH", "KNOWN_KINDS", "EvidenceError", "EvidenceStore", "MissingSource", "NotAnEvidenceStore", "Problem",
+    "Record", "RecordNotFound", "TamperedEvidence", "VerifyReport",
     # facade
-    "Store", "StoreReport", "list_records", "show_record", "verify_store",
+    "STORE_VERSION", "NotAStore", "Store", "StoreError", "StoreFormatError", "StoreReport", "StoreTampered",
+    "inspect_record", "inspect_records", "is_store", "list_records", "read_marker", "remove_store", "show_record", "verify_store",
     # knowledge
     "Knowledge", "Rule", "RuleStatus", "changed_components",
     # registry
     "COMPONENTS", "PROVENANCE_KINDS", "Body", "BodyComponent", "BoundaryReport", "ConfigurationMismatch",
-    "EpisodeOpen", "EpisodePin", "NoPublishedBody", "Provenance", "Registry", "RegistryError", "blob_field",
+    "EpisodeOpen", "EpisodePin", "NoPublishedBody", "NotARegistry", "Provenance", "Registry", "RegistryError", "blob_field",
     "config_id_of", "decode_field",
     # state
     "DEPENDENCY_KINDS", "Attachment", "AttachmentStatus", "Counterevidence", "Dependency", "EpistemicStatus",
