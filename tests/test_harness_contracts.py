@@ -239,7 +239,7 @@ def test_binding_checks_ids_and_limits():
     assert parse_decision(motion(), b)[0] is not None
     cases = {
         "stale_observation": motion(observation_id="obs_0006"),
-        "body_mismatch": motion(body_id="body_other"),
+        "body_pin_mismatch": motion(body_id="body_other"),
         "unknown_evidence": motion(cited_evidence_ids=["ev_a", "ev_hallucinated"]),
     }
     for code, d in cases.items():

@@ -40,12 +40,17 @@ command (``{"opening_m": ...}``), the phase, the expected effect,
 ``observe_after`` and a nullable functional contract (grasp or descent, the
 paper's "functional-grasp and descent contracts").
 
+The segment schema is ``knowbody_jax.wire.segment_defs`` (the one the
+``motion_feasibility`` request uses, there with only frame and target
+required).
+
 ``parse_decision`` never raises: it returns ``(decision, [])`` or ``(None,
 errors)``; each error is ``"<code>: <where>: <reason>"`` with code one of
 ``ERROR_CODES``. With a ``DecisionBinding`` it also checks the decision
-against the call: stale observation id, body pin mismatch, evidence ids not
-in E (nor returned by the call's tools) and the task contract's declared
-motion limits.
+against the call: stale observation id, body pin mismatch
+(``wire.binding_errors``, the codes every binding path reports), evidence
+ids not in E (nor returned by the call's tools) and the task contract's
+declared motion limits.
 
 Plain Python (no jax): the harness is the I/O layer.
 """
@@ -56,12 +61,30 @@ import copy
 import dataclasses
 import json
 import math
-import re
 from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, Union
 
 import jsonschema
 from jsonschema import Draft202012Validator
+
+from knowbody_jax import wire
+from knowbody_jax.wire import (
+    FRAMES,
+    FUNCTIONAL_RELATIONS,
+    ID_PATTERN,
+    ID_RE,
+    MAX_SHORT,
+    MAX_TEXT,
+    QUAT_UNIT_TOL,
+    SCHEMA_DIALECT,
+    SKIP,
+    binding_errors,
+    jsonable,
+    segment_defs,
+    strip_annotations,
+)
+from knowbody_jax.wire import id_schema as _id, ids_schema as _ids, nullable as _nullable, obj_schema as _obj
+from knowbody_jax.wire import text_schema as _text, vec as _vec
 
 __all__ = [
     "DECISION_KINDS",
@@ -99,19 +122,13 @@ __all__ = [
 ]
 
 DECISION_KINDS = ("motion", "observe", "done", "give_up")
-FRAMES = ("base", "ee", "tip")
 EPISTEMIC_STATUSES = ("model_assessed", "hypothesis", "unknown")
-FUNCTIONAL_RELATIONS = ("grasp", "descent")
-#: Error codes of ``parse_decision`` (the first word of every error string).
-ERROR_CODES = ("json", "non_finite", "schema", "stale_observation", "body_mismatch", "unknown_evidence",
-               "limit", "geometry")
+#: Error codes of ``parse_decision`` (the first word of every error string); the
+#: binding codes are ``wire.BINDING_CODES``, the same on every path.
+ERROR_CODES = ("json", "non_finite", "schema", wire.STALE_OBSERVATION, wire.BODY_PIN_MISMATCH,
+               wire.UNKNOWN_OBSERVATION, "unknown_evidence", "limit", "geometry")
 
-SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
-MAX_TEXT = 2000
-MAX_SHORT = 200
 MAX_DECISION_CHARS = 100_000
-_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,128}$"
-_QUAT_UNIT_TOL = 1e-2
 _MAX_ERROR = 400  # characters per error message
 
 
@@ -124,82 +141,16 @@ class ContractError(ValueError):
 
 
 # ---------------------------------------------------------------- schema parts
-def _id() -> dict:
-    return {"type": "string", "pattern": _ID_PATTERN}
-
-
-def _text(max_len: int = MAX_TEXT) -> dict:
-    return {"type": "string", "minLength": 1, "maxLength": max_len}
-
-
-def _nullable(schema: dict) -> dict:
-    # "x-nullable" lets the error explainer pick the non-null branch.
-    return {"oneOf": [schema, {"type": "null"}], "x-nullable": True}
-
-
-def _vec(n: int) -> dict:
-    return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
-
-
-def _ids(max_items: int = 64) -> dict:
-    return {"type": "array", "items": _id(), "maxItems": max_items, "uniqueItems": True}
-
-
-def _obj(properties: dict, required: Sequence[str] | None = None, **extra) -> dict:
-    return {"type": "object", "properties": properties,
-            "required": list(properties if required is None else required),
-            "additionalProperties": False, **extra}
-
-
+# The segment and its parts are the wire's (``wire.segment_defs``), the same
+# definition the motion_feasibility request uses.
 _DEFS: dict[str, dict] = {
-    "orientation": {
-        "oneOf": [
-            _obj({"quaternion_wxyz": _vec(4)}),
-            _obj({"rotation_vector_rad": _vec(3)}),
-        ],
-        "x-discriminator": {"keys": {"quaternion_wxyz": 0, "rotation_vector_rad": 1}},
-        "description": "Unit quaternion [w, x, y, z] or rotation vector (axis * angle, rad).",
-    },
-    "pose_target": _obj({
-        "kind": {"const": "pose"},
-        "position_m": _vec(3),
-        "orientation": _nullable({"$ref": "#/$defs/orientation"}),
-    }, description="Pose target (m): frame base = flange origin in base coordinates; tip = the "
-                   "functional part in base coordinates (flange orientation in base axes); ee = relative "
-                   "to the segment-start flange frame. Orientation null keeps the current one."),
-    "displacement": _obj({
-        "kind": {"const": "displacement"},
-        "translation_m": _vec(3),
-        "rotation": _nullable({"$ref": "#/$defs/orientation"}),
-    }, description="Relative motion expressed in `frame` (m, rad); rotation null = none."),
-    "target": {
-        "oneOf": [{"$ref": "#/$defs/pose_target"}, {"$ref": "#/$defs/displacement"}],
-        "x-discriminator": {"property": "kind", "mapping": {"pose": 0, "displacement": 1}},
-    },
-    "gripper_command": _obj({"opening_m": {"type": "number", "minimum": 0}},
-                            description="Commanded finger opening (m)."),
-    "functional_contract": _obj({
-        "relation": {"enum": list(FUNCTIONAL_RELATIONS)},
-        "functional_part": _text(MAX_SHORT),
-        "target_ref": _text(MAX_SHORT),
-        "clearance_m": _nullable({"type": "number"}),
-        "source_ids": _ids(),
-    }, description="Functional-grasp or descent contract: the functional part, its target and the "
-                   "supporting query / evidence ids."),
-    "segment": _obj({
-        "frame": {"enum": list(FRAMES)},
-        "target": {"$ref": "#/$defs/target"},
-        "gripper": _nullable({"$ref": "#/$defs/gripper_command"}),
-        "phase": _text(64),
-        "expected_effect": _text(),
-        "observe_after": {"type": "boolean"},
-        "functional_contract": _nullable({"$ref": "#/$defs/functional_contract"}),
-    }),
+    **segment_defs(complete=True),
     "motion_plan": _obj({
         "plan_id": _id(),
         "source_observation_id": _id(),
         "strategy": _text(500),
-        "segments": {"type": "array", "items": {"$ref": "#/$defs/segment"}, "minItems": 1, "maxItems": 16},
+        "segments": {"type": "array", "items": {"$ref": "#/$defs/segment"}, "minItems": 1,
+                     "maxItems": wire.MAX_SEGMENTS},
     }),
     "evidence_request": _obj({
         "question": _text(),
@@ -320,21 +271,13 @@ _EVIDENCE_VALIDATOR = Draft202012Validator(_EVIDENCE_SCHEMA)
 _EVIDENCE_REQUEST_VALIDATOR = Draft202012Validator(_EVIDENCE_REQUEST_SCHEMA)
 
 
-def _strip_annotations(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _strip_annotations(v) for k, v in obj.items() if not k.startswith("x-")}
-    if isinstance(obj, list):
-        return [_strip_annotations(v) for v in obj]
-    return obj
-
-
 def decision_schema(for_model: bool = False) -> dict:
     """The decision contract as a JSON Schema (draft 2020-12), a fresh copy.
 
     ``for_model=True`` drops the ``x-`` annotations the local error explainer
     uses (for sending as a structured-output schema).
     """
-    return _strip_annotations(_DECISION_SCHEMA) if for_model else copy.deepcopy(_DECISION_SCHEMA)
+    return strip_annotations(_DECISION_SCHEMA) if for_model else copy.deepcopy(_DECISION_SCHEMA)
 
 
 def task_contract_schema() -> dict:
@@ -407,15 +350,6 @@ def _non_finite_paths(obj: Any, parts=()) -> list[str]:
     return []
 
 
-def _plain(obj: Any) -> Any:
-    """Mappings -> dicts and tuples -> lists, so jsonschema sees JSON types."""
-    if isinstance(obj, Mapping):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj
-
-
 def _load(text_or_obj: Any) -> tuple[Any, list[str]]:
     if isinstance(text_or_obj, (str, bytes, bytearray)):
         if len(text_or_obj) > MAX_DECISION_CHARS:
@@ -438,7 +372,10 @@ def _load(text_or_obj: Any) -> tuple[Any, list[str]]:
                       for b in bad]
     if not isinstance(obj, Mapping):
         return None, [f"json: $: the top level must be a JSON object, got {type(obj).__name__}"]
-    return _plain(obj), []
+    try:  # JSON types only, so jsonschema sees what a model could have sent
+        return jsonable(obj, nan="raise", unknown="raise"), []
+    except (TypeError, ValueError) as exc:
+        return None, [f"json: {exc}"]
 
 
 # ------------------------------------------------------------ schema errors
@@ -605,8 +542,12 @@ class EvidenceRecord:
 
     def __post_init__(self):
         object.__setattr__(self, "source_ids", _t(self.source_ids))
-        errors = _schema_errors(_EVIDENCE_VALIDATOR, _plain(self.to_json())) or \
-            [f"non_finite: {b}" for b in _non_finite_paths(self.value)]
+        errors = [f"non_finite: {b}" for b in _non_finite_paths(self.value)]
+        if not errors:
+            try:
+                errors = _schema_errors(_EVIDENCE_VALIDATOR, jsonable(self.to_json(), nan="raise", unknown="raise"))
+            except (TypeError, ValueError) as exc:
+                errors = [f"json: {exc}"]
         if errors:
             raise ContractError("evidence record", errors)
 
@@ -940,10 +881,10 @@ def _check_geometry(d: Decision) -> list[str]:
             ori = s.target.orientation if isinstance(s.target, PoseTarget) else s.target.rotation
             if ori is not None and ori.quaternion_wxyz is not None:
                 n = math.sqrt(sum(v * v for v in ori.quaternion_wxyz))
-                if abs(n - 1.0) > _QUAT_UNIT_TOL:
+                if abs(n - 1.0) > QUAT_UNIT_TOL:
                     key = "orientation" if isinstance(s.target, PoseTarget) else "rotation"
                     out.append(f"geometry: $.plan.segments[{j}].target.{key}.quaternion_wxyz: norm {_fmt(n)} is "
-                               f"not a unit quaternion (tolerance {_QUAT_UNIT_TOL})")
+                               f"not a unit quaternion (tolerance {QUAT_UNIT_TOL})")
     return out
 
 
@@ -991,16 +932,13 @@ def _check_limits(d: Decision, lim: MotionLimits) -> list[str]:
 
 
 def _check_binding(d: Decision, b: DecisionBinding) -> list[str]:
-    out = []
-    if b.observation_id is not None:
-        if d.observation_id != b.observation_id:
-            out.append(f"stale_observation: $.observation_id: {d.observation_id!r} is not the current "
-                       f"observation {b.observation_id!r} this call is bound to")
-        if isinstance(d, MotionDecision) and d.plan.source_observation_id != b.observation_id:
-            out.append(f"stale_observation: $.plan.source_observation_id: {d.plan.source_observation_id!r} is not "
-                       f"the current observation {b.observation_id!r}")
-    if b.body_id is not None and d.body_id != b.body_id:
-        out.append(f"body_mismatch: $.body_id: {d.body_id!r} is not the episode's body pin {b.body_id!r}")
+    latest = SKIP if b.observation_id is None else b.observation_id
+    pin = SKIP if b.body_id is None else b.body_id
+    errs = [("$." + e.field, e) for e in binding_errors(d.observation_id, d.body_id, latest, pin)]
+    if isinstance(d, MotionDecision):
+        errs += [("$.plan.source_observation_id", e)
+                 for e in binding_errors(d.plan.source_observation_id, None, latest, SKIP)]
+    out = [f"{e.code}: {where}: {e.detail}" for where, e in errs]
     if b.known_evidence is not None:
         cited: list[tuple[str, str]] = [(f"$.cited_evidence_ids[{j}]", e) for j, e in enumerate(d.cited_evidence_ids)]
         for j, u in enumerate(d.state_updates):
@@ -1047,6 +985,3 @@ def parse_decision(text_or_obj: Any, binding: DecisionBinding | None = None) -> 
         return None, [f"schema: $: could not validate the decision ({type(exc).__name__}: {exc})"]
 
 
-# keep the id pattern importable for the tool schemas
-ID_PATTERN = _ID_PATTERN
-ID_RE = re.compile(_ID_PATTERN)
