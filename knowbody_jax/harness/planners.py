@@ -15,7 +15,11 @@ Tools
 ``motion_feasibility`` (the three body queries), ``read_evidence`` and
 ``measure_depth``. Each call goes through the caller's ``ToolBox``, bound to
 the call's observation id and body pin: arguments are validated against the
-tool's JSON schema; a call naming another observation or body id, an
+tool's JSON schema, which is the query's own request schema
+(``wire.REQUEST_SCHEMAS``; ``tool_parameters`` makes the harness-bound
+``observation_id`` / ``body_id`` optional), so a tool call accepts exactly
+what the query accepts; a call naming another observation or body id
+(``wire.check_binding``: ``stale_observation`` / ``body_pin_mismatch``), an
 unknown evidence id, an unknown tool name, malformed arguments or a tool
 that fails get an ``invalid`` tool result (never an exception); every
 result has the common body-query shape (listing ``lst:body_query``) with
@@ -61,9 +65,9 @@ from typing import Any, Protocol, runtime_checkable
 
 from jsonschema import Draft202012Validator
 
+from knowbody_jax import wire
 from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.contracts import (
-    ID_PATTERN,
     Decision,
     EvidenceRecord,
     _non_finite_paths,
@@ -78,6 +82,8 @@ __all__ = [
     "READ_ONLY_TOOLS",
     "TOOL_SPECS",
     "tool_specs",
+    "tool_parameters",
+    "HARNESS_BOUND",
     "query_response",
     "ToolBox",
     "DictToolBox",
@@ -97,63 +103,43 @@ _QUERY_STATUSES = ("supported", "unknown", "invalid")
 
 
 # ------------------------------------------------------------------ tool specs
-def _bind_props() -> dict:
-    return {
-        "observation_id": {"type": "string", "pattern": ID_PATTERN,
-                           "description": "Optional; must equal this call's observation id."},
-        "body_id": {"type": "string", "pattern": ID_PATTERN,
-                    "description": "Optional; must equal this call's body pin."},
-    }
+#: What each tool does (the function description); the parameters are the
+#: wire's request schemas (``wire.REQUEST_SCHEMAS``, ``READ_REQUEST_SCHEMAS``).
+_TOOL_DESCRIPTIONS: dict[str, str] = {
+    "image_direction": "Map a desired direction in the wrist image to a unit end-effector translation direction "
+                       "within the excited response subspace of the pinned body (read-only).",
+    "active_part_relation": "Relate a functional part (fingertip centre, held tool tip, ...) through the current "
+                            "attachment to a target: gap, lateral offset and the control target (read-only).",
+    "motion_feasibility": "Check endpoint reachability and sampled-path feasibility of proposed segments with the "
+                          "pinned chain, measured joints and attachment revision (read-only; execution is checked "
+                          "again by the gates).",
+    "read_evidence": "Read one stored evidence record by its stable id (read-only).",
+    "measure_depth": "Camera-frame 3-D point of a pixel from the current depth measurement (read-only; not a body "
+                     "component).",
+}
+#: Request fields the harness fills itself: every tool call is bound to the
+#: planner call's observation and body pin, so the model may omit them (if
+#: it sends them they must match, ``wire.check_binding``).
+HARNESS_BOUND = ("observation_id", "body_id")
+_BOUND_DOC = {"observation_id": "Optional; the harness binds the call to this call's observation id (if given it "
+                                "must equal it).",
+              "body_id": "Optional; the harness binds the call to this call's body pin (if given it must equal it)."}
 
 
-def _vec(n: int) -> dict:
-    return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
+def tool_parameters(request_schema: Mapping[str, Any]) -> dict:
+    """A tool's parameters from a wire request schema: the same schema
+    without annotations, with the harness-bound fields optional."""
+    p = wire.strip_annotations(dict(request_schema))
+    p.pop("$schema", None)
+    p["required"] = [k for k in p["required"] if k not in HARNESS_BOUND]
+    p["properties"] = {**p["properties"],
+                       **{k: {**p["properties"][k], "description": _BOUND_DOC[k]} for k in HARNESS_BOUND}}
+    return p
 
 
-def _params(props: dict, required: Sequence[str], defs: dict | None = None) -> dict:
-    out = {"type": "object", "properties": {**props, **_bind_props()}, "required": list(required),
-           "additionalProperties": False}
-    if defs:
-        out["$defs"] = defs
-    return out
-
-
-def _segment_defs() -> dict:
-    return decision_schema(for_model=True)["$defs"]
-
-
-_TOOL_DEFS: tuple[tuple[str, str, dict], ...] = (
-    ("image_direction",
-     "Map a desired direction in the wrist image to a unit end-effector translation direction within the "
-     "excited response subspace of the pinned body (read-only).",
-     _params({"direction_image": dict(_vec(2), description="Desired image-plane direction (du, dv): u right, "
-                                                            "v down."),
-              "camera_role": {"type": "string", "minLength": 1, "maxLength": 64,
-                              "description": "Camera whose image the direction is in (default wrist)."}},
-             ["direction_image"])),
-    ("active_part_relation",
-     "Relate a functional part (fingertip centre, held tool tip, ...) through the current attachment to a "
-     "target: gap, lateral offset and the control target (read-only).",
-     _params({"functional_part": {"type": "string", "minLength": 1, "maxLength": 128},
-              "target": {"oneOf": [{"type": "null"}, {
-                  "type": "object", "additionalProperties": False, "required": ["frame", "point_m"],
-                  "properties": {"frame": {"enum": ["base", "camera"]}, "camera_role": {"type": "string"},
-                                 "point_m": _vec(3)}}]},
-              "target_evidence_id": {"oneOf": [{"type": "null"}, {"type": "string", "pattern": ID_PATTERN}]}},
-             ["functional_part"])),
-    ("motion_feasibility",
-     "Check endpoint reachability and sampled-path feasibility of proposed segments with the pinned chain, "
-     "measured joints and attachment revision (read-only; execution is checked again by the gates).",
-     _params({"segments": {"type": "array", "items": {"$ref": "#/$defs/segment"}, "minItems": 1, "maxItems": 16}},
-             ["segments"], defs=_segment_defs())),
-    ("read_evidence",
-     "Read one stored evidence record by its stable id (read-only).",
-     _params({"evidence_id": {"type": "string", "pattern": ID_PATTERN}}, ["evidence_id"])),
-    ("measure_depth",
-     "Camera-frame 3-D point of a pixel from the current depth measurement (read-only; not a body component).",
-     _params({"camera_role": {"type": "string", "minLength": 1, "maxLength": 64}, "pixel_uv": _vec(2)},
-             ["camera_role", "pixel_uv"])),
-)
+_TOOL_DEFS: tuple[tuple[str, str, dict], ...] = tuple(
+    (name, _TOOL_DESCRIPTIONS[name], tool_parameters({**wire.REQUEST_SCHEMAS, **wire.READ_REQUEST_SCHEMAS}[name]))
+    for name in READ_ONLY_TOOLS)
 _TOOL_SCHEMAS: dict[str, dict] = {name: params for name, _, params in _TOOL_DEFS}
 for _p in _TOOL_SCHEMAS.values():
     Draft202012Validator.check_schema(_p)
@@ -382,11 +368,9 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
         return _invalid(name, obs, body, "invalid arguments: " + "; ".join(errors), bundle)
     args = dict(args)
     a_obs, a_body = args.pop("observation_id", obs), args.pop("body_id", body)
-    if a_obs != obs:
-        return _invalid(name, obs, body, f"stale observation id {a_obs!r}: this call is bound to observation "
-                        f"{obs!r}", bundle)
-    if a_body != body:
-        return _invalid(name, obs, body, f"body id {a_body!r} is not this call's body pin {body!r}", bundle)
+    unbound = wire.check_binding(a_obs, a_body, obs, body)
+    if unbound is not None:
+        return _invalid(name, obs, body, str(unbound), bundle)
     if name == "read_evidence":
         eid = args["evidence_id"]
         known = False
@@ -406,7 +390,7 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
     if bad:
         return _invalid(name, obs, body, "tool returned non-finite numbers: " + "; ".join(bad[:4]), bundle)
     try:
-        res = json.loads(json.dumps(raw, allow_nan=False))
+        res = wire.jsonable(raw, nan="raise", unknown="raise")
     except (TypeError, ValueError) as exc:
         return _invalid(name, obs, body, f"tool returned a non-JSON result: {exc}", bundle)
     if res.get("observation_id", obs) != obs or res.get("body_id", body) != body:
