@@ -29,14 +29,18 @@ Every response is validated against ``RESPONSE_SCHEMA`` (JSON Schema
 functions never raise on bad input: a malformed request (wrong shape, NaN,
 missing field, unknown field, bad id) is ``invalid`` with the schema errors;
 an observation id that is not the latest observation of the episode in E is
-``invalid`` ("stale"); a body id that is not the episode's pin is
-``invalid``; a well-formed request outside the recorded support (image point
+``invalid`` (``stale_observation``; ``unknown_observation`` when the episode
+has none); a body id that is not the episode's pin is ``invalid``
+(``body_pin_mismatch``) - the reason starts with the code of
+``wire.check_binding``, the one binding check of every path; a well-formed request outside the recorded support (image point
 outside the fitted region, opening outside the measured table, unknown
 functional part, camera without a response, unsupported model component) is
 ``unknown``.
 
 Request contracts (``REQUEST_SCHEMAS``)
 --------------------------------------
+Defined in ``knowbody_jax.wire`` (re-exported here), with a description on
+every field; the planner's tool specs are generated from them.
 ``image_direction``: ``direction_image`` [du, dv] desired wrist-image
 direction in pixels (u right, v down; only the direction matters);
 ``point_image`` [u, v] optional pixel (continuous coordinates, pixel centres
@@ -56,7 +60,8 @@ opening g* of the control target; default the measured one). Result: x_j
 (eq:relations) with intervals, and the control target p* placing the part on
 the target at the current orientation (eq:functional_inverse).
 
-``motion_feasibility``: ``segments`` (1..16), the planner's segment shape:
+``motion_feasibility``: ``segments`` (1..16), the decision contract's segment
+(``wire.segment_defs``; here only ``frame`` and ``target`` are required):
 ``frame`` "base" (the flange origin, base axes), "ee" (relative to the
 segment-start flange frame) or "tip" (the functional tip - fingertip centre
 at the opening in effect, or the attached tool's tip - whose pose maps to
@@ -64,7 +69,8 @@ the flange by eq:functional_inverse); ``target`` {kind "pose", position_m,
 orientation} or {kind "displacement", translation_m, rotation}, orientation
 {quaternion_wxyz} or {rotation_vector_rad} or null (keep); optional
 ``gripper`` {opening_m} (acts at the segment's end), phase,
-expected_effect, observe_after, functional_contract (not used). A segment
+expected_effect, observe_after, functional_contract (checked, not used).
+A quaternion within ``wire.QUAT_UNIT_TOL`` of unit norm is normalised. A segment
 longer than the feasibility sample cap is split into collinear pieces (the
 same straight-line / slerp path), so length alone never makes it invalid.
 Result: endpoint reachability apart from path feasibility, the first failed
@@ -113,6 +119,8 @@ from typing import Any
 import numpy as np
 
 from knowbody_jax._host import mat_to_quat as _mat_to_quat, quat_to_mat as _quat_to_mat, slerp as _slerp
+from knowbody_jax import wire
+from knowbody_jax.wire import QUERY_TYPES, REQUEST_SCHEMAS
 
 import knowbody_jax  # noqa: F401  (XLA flags before jax)
 import jax
@@ -145,10 +153,8 @@ __all__ = [
     "trace_counts",
 ]
 
-QUERY_TYPES = ("image_direction", "active_part_relation", "motion_feasibility")
 STATUSES = ("supported", "unknown", "invalid")
 PART_TABLE_SIZE = 8
-_ID = r"^[A-Za-z0-9_.:-]{1,128}$"
 _TRACES = {"image_direction": 0, "active_part": 0}
 READ_ONLY = ("read-only: nothing was executed; the executor re-checks IK, joint limits, workspace, "
              "modeled self-collision and retiming against fresh telemetry before any dispatch")
@@ -160,8 +166,9 @@ def trace_counts() -> dict[str, int]:
 
 
 # ------------------------------------------------------------------ schemas
-def _vec(n: int) -> dict:
-    return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
+# The request schemas are the wire's (``wire.REQUEST_SCHEMAS``, re-exported
+# here): the planner's tool specs are generated from the same objects.
+_vec = wire.vec
 
 
 _STR_MAP = {"type": "object", "additionalProperties": {"type": "string"}}
@@ -226,58 +233,6 @@ RESPONSE_SCHEMA: dict = {
     ],
 }
 
-_BIND = {"observation_id": {"type": "string", "pattern": _ID}, "body_id": {"type": "string", "pattern": _ID}}
-_ORIENT = {"oneOf": [
-    {"type": "object", "required": ["quaternion_wxyz"], "additionalProperties": False,
-     "properties": {"quaternion_wxyz": _vec(4)}},
-    {"type": "object", "required": ["rotation_vector_rad"], "additionalProperties": False,
-     "properties": {"rotation_vector_rad": _vec(3)}},
-]}
-_NULLABLE_ORIENT = {"oneOf": [_ORIENT, {"type": "null"}]}
-_SEGMENT = {
-    "type": "object", "required": ["frame", "target"], "additionalProperties": False,
-    "properties": {
-        "frame": {"enum": ["base", "ee", "tip"]},
-        "target": {"oneOf": [
-            {"type": "object", "required": ["kind", "position_m"], "additionalProperties": False,
-             "properties": {"kind": {"const": "pose"}, "position_m": _vec(3), "orientation": _NULLABLE_ORIENT}},
-            {"type": "object", "required": ["kind", "translation_m"], "additionalProperties": False,
-             "properties": {"kind": {"const": "displacement"}, "translation_m": _vec(3),
-                            "rotation": _NULLABLE_ORIENT}},
-        ]},
-        "gripper": {"oneOf": [{"type": "null"}, {
-            "type": "object", "required": ["opening_m"], "additionalProperties": False,
-            "properties": {"opening_m": {"type": "number", "minimum": 0}}}]},
-        "phase": {"type": "string"}, "expected_effect": {"type": "string"}, "observe_after": {"type": "boolean"},
-        "functional_contract": {"type": ["object", "null"]},
-    },
-}
-
-
-def _req(props: dict, required: Sequence[str]) -> dict:
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "type": "object",
-            "properties": {**_BIND, **props}, "required": ["observation_id", "body_id", *required],
-            "additionalProperties": False}
-
-
-REQUEST_SCHEMAS: dict[str, dict] = {
-    "image_direction": _req({
-        "direction_image": _vec(2), "point_image": _vec(2),
-        "camera_role": {"type": "string", "minLength": 1, "maxLength": 64}}, ["direction_image"]),
-    "active_part_relation": _req({
-        "functional_part": {"type": "string", "minLength": 1, "maxLength": 128},
-        "target": {"oneOf": [{"type": "null"}, {
-            "type": "object", "required": ["frame", "point_m"], "additionalProperties": False,
-            "properties": {"frame": {"enum": ["base", "camera"]},
-                           "camera_role": {"type": "string", "minLength": 1, "maxLength": 64},
-                           "point_m": _vec(3), "error_m": _vec(3)}}]},
-        "target_evidence_id": {"oneOf": [{"type": "null"}, {"type": "string", "pattern": _ID}]},
-        "approach_base": _vec(3),
-        "gripper_opening_m": {"type": "number", "minimum": 0}}, ["functional_part"]),
-    "motion_feasibility": _req({
-        "segments": {"type": "array", "items": _SEGMENT, "minItems": 1, "maxItems": 16}}, ["segments"]),
-}
-
 for _s in (RESPONSE_SCHEMA, *REQUEST_SCHEMAS.values()):
     Draft202012Validator.check_schema(_s)
 _RESPONSE_VALIDATOR = Draft202012Validator(RESPONSE_SCHEMA)
@@ -295,9 +250,7 @@ def validate_response(resp: Any) -> list[str]:
     return errs
 
 
-import re as _re
-
-_ID_RE = _re.compile(_ID)
+_ID_RE = wire.ID_RE
 _TOP_KEYS = frozenset(RESPONSE_SCHEMA["required"])
 
 
@@ -354,7 +307,9 @@ def _fast_request_ok(qtype: str, r: Mapping) -> bool:
     return False
 
 
-_SEG_KEYS = frozenset(_SEGMENT["properties"])
+_SEG_DEFS = REQUEST_SCHEMAS["motion_feasibility"]["$defs"]
+_SEG_KEYS = frozenset(_SEG_DEFS["segment"]["properties"])
+_FC_KEYS = frozenset(_SEG_DEFS["functional_contract"]["properties"])
 
 
 def _fast_orientation_ok(o) -> bool:
@@ -385,14 +340,23 @@ def _fast_segment_ok(x) -> bool:
     if g is not None and not (type(g) is dict and set(g) == {"opening_m"} and _num(g["opening_m"])
                               and g["opening_m"] >= 0):
         return False
-    for k, typ in (("phase", str), ("expected_effect", str)):
-        if k in x and not isinstance(x[k], typ):
+    for k, hi in (("phase", 64), ("expected_effect", wire.MAX_TEXT)):
+        if k in x and not _short(x[k], hi):
             return False
     if "observe_after" in x and not isinstance(x["observe_after"], bool):
         return False
-    if "functional_contract" in x and not (x["functional_contract"] is None or type(x["functional_contract"]) is dict):
+    return ok and _fast_functional_contract_ok(x.get("functional_contract"))
+
+
+def _fast_functional_contract_ok(fc) -> bool:
+    if fc is None:
+        return True
+    if type(fc) is not dict or set(fc) != _FC_KEYS:
         return False
-    return ok
+    ids = fc["source_ids"]
+    return (fc["relation"] in wire.FUNCTIONAL_RELATIONS and _short(fc["functional_part"], wire.MAX_SHORT)
+            and _short(fc["target_ref"], wire.MAX_SHORT) and (fc["clearance_m"] is None or _num(fc["clearance_m"]))
+            and type(ids) is list and len(ids) <= 64 and all(_sid(i) for i in ids) and len(set(ids)) == len(ids))
 
 
 _RESULT_REQUIRED = {q: (s["required"], s["properties"]) for q, s in _RESULT_SCHEMAS.items()}
@@ -660,11 +624,14 @@ def _finite_tree(x, path: str = "$") -> list[str]:
 
 
 def _lst(a, nd: int = 6) -> list:
-    return [round(float(v), nd) for v in np.asarray(a, float).reshape(-1)]
+    """A flat list of rounded floats for a response (``wire.jsonable``; a
+    non-finite number in a response is a bug: it raises, and the guard
+    answers invalid)."""
+    return wire.jsonable(np.asarray(a, float).reshape(-1), nan="raise", digits=nd)
 
 
 def _f(x, nd: int = 6) -> float:
-    return round(float(x), nd)
+    return wire.jsonable(float(x), nan="raise", digits=nd)
 
 
 
@@ -679,7 +646,7 @@ def _rotvec_to_mat(r) -> np.ndarray:
     return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * (K @ K)
 
 
-_QUAT_TOL = 1e-3
+_QUAT_TOL = wire.QUAT_UNIT_TOL  # the decision contract's tolerance (a quaternion within it is normalised)
 
 
 def _orientation(o) -> tuple[np.ndarray | None, str | None]:
@@ -850,15 +817,10 @@ def _bind(ctx: QueryContext, qtype: str, request: Any) -> tuple[_Bound | None, d
         return None, _invalid(ctx, qtype, request, "malformed request: " + "; ".join(msgs))
     req = dict(request)
     latest = ctx.latest_observation()
-    if latest is None:
-        return None, _invalid(ctx, qtype, req, f"stale observation id {req['observation_id']!r}: episode "
-                              f"{ctx.episode_id!r} has no observation in E")
-    if req["observation_id"] != latest.observation_id:
-        return None, _invalid(ctx, qtype, req, f"stale observation id {req['observation_id']!r}: the latest "
-                              f"observation of episode {ctx.episode_id!r} is {latest.observation_id!r}")
-    if req["body_id"] != ctx.pin.body_id:
-        return None, _invalid(ctx, qtype, req, f"body id {req['body_id']!r} is not the pin of episode "
-                              f"{ctx.episode_id!r} ({ctx.pin.body_id!r})")
+    unbound = wire.check_binding(req["observation_id"], req["body_id"],
+                                 None if latest is None else latest.observation_id, ctx.pin.body_id)
+    if unbound is not None:
+        return None, _invalid(ctx, qtype, req, f"{unbound} (episode {ctx.episode_id!r})")
     return _Bound(qtype, req, latest, ctx.view, ctx), None
 
 
@@ -1337,10 +1299,10 @@ def _measure_depth(ctx: QueryContext, req: dict) -> dict:
     base = dict(observation_id=req["observation_id"], body_id=req["body_id"], bundle_id=ctx.bundle_id)
     try:
         latest = ctx.latest_observation()
-        if latest is None or req["observation_id"] != latest.observation_id:
-            return response(qt, "invalid", limitations=[f"stale observation id {req['observation_id']!r}"], **base)
-        if req["body_id"] != ctx.body_id:
-            return response(qt, "invalid", limitations=[f"body id {req['body_id']!r} is not the pin"], **base)
+        unbound = wire.check_binding(req["observation_id"], req["body_id"],
+                                     None if latest is None else latest.observation_id, ctx.body_id)
+        if unbound is not None:
+            return response(qt, "invalid", limitations=[str(unbound)], **base)
         cam, uv = req.get("camera_role", "wrist"), req.get("pixel_uv")
         if cam != "wrist" or "wrist_depth" not in latest.blobs:
             return response(qt, "unknown", limitations=[f"no depth image from camera {cam!r} in the current "

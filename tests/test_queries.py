@@ -115,7 +115,7 @@ def test_stale_observation_and_wrong_body_are_invalid(world, ctx):
                      ("motion_feasibility", {"segments": [{"frame": "base", "target": {
                          "kind": "displacement", "translation_m": [0, 0, 0.01], "rotation": None}}]})):
         r = _check(Q.query(ctx, q, {"observation_id": _latest(ctx), "body_id": "body_notthepin", **extra}))
-        assert r["status"] == "invalid" and "not the pin" in r["limitations"][0]
+        assert r["status"] == "invalid" and r["limitations"][0].startswith("body_pin_mismatch: ")
     r = _check(Q.query(ctx, "teleport", _req(ctx)))
     assert r["status"] == "invalid"
 
