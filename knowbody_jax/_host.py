@@ -1,38 +1,22 @@
 """Small host-side (NumPy, no jax) helpers shared by the harness, the
-queries' Python boundary and the skills: JSON-able copies of records and
-unit-quaternion arithmetic (wxyz, base-frame conventions of ``geometry``)."""
+queries' Python boundary and the skills: unit-quaternion arithmetic (wxyz,
+base-frame conventions of ``geometry``) and the pinhole projection. JSON-able
+copies are ``knowbody_jax.wire.jsonable`` (``plain`` is its old name)."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
+
+from knowbody_jax.wire import jsonable
 
 __all__ = ["plain", "quat_to_mat", "mat_to_quat", "slerp"]
 
 
-def plain(x: Any) -> Any:
-    """JSON-able copy: NumPy arrays -> lists, NumPy scalars -> Python,
-    non-finite floats -> None (so ``json.dumps(allow_nan=False)`` holds),
-    unknown objects -> their ``repr``."""
-    if isinstance(x, Mapping):
-        return {str(k): plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return plain(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer, int)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if x is None or isinstance(x, str):
-        return x
-    return repr(x)
+#: Deprecated name of ``wire.jsonable`` with its defaults (non-finite -> null,
+#: unknown objects -> repr); new code calls ``wire.jsonable``.
+plain = jsonable
 
 
 def quat_to_mat(q) -> np.ndarray:

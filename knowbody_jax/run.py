@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from knowbody_jax.wire import jsonable
+
 __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summarize"]
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
@@ -377,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
                "note": ("simulated FR3 tasks; scripted planners read privileged object poses; body relations "
                         "only through the body queries (KnowBody) or not at all (naive)")}
         args.out.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(out, indent=1, allow_nan=False, default=str)
+        text = json.dumps(jsonable(out, nan="null", unknown="str"), indent=1, allow_nan=False)
         (args.out / "summary.json").write_text(text)
         png = plot_summary(summary, args.protocol, args.out / "summary.png")
         if args.json is not None:

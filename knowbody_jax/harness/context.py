@@ -33,13 +33,13 @@ import base64
 import dataclasses
 import hashlib
 import json
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from knowbody_jax.harness.contracts import DecisionBinding, EvidenceRecord, MotionLimits, TaskContract
+from knowbody_jax.wire import NonFiniteError, jsonable
 
 __all__ = [
     "BLOCKS",
@@ -350,29 +350,15 @@ class CompiledContext:
 
 # ------------------------------------------------------------------ rendering
 def _dumps(obj: Any, where: str) -> str:
+    """Canonical text of a context block (``wire.jsonable``: a non-finite
+    number or a non-JSON object in what the model reads is an error)."""
     try:
-        return json.dumps(_jsonable(obj, where), sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                          allow_nan=False)
+        return json.dumps(jsonable(obj, nan="raise", unknown="raise"), sort_keys=True, separators=(",", ":"),
+                          ensure_ascii=False, allow_nan=False)
+    except NonFiniteError as exc:
+        raise ContextError(f"{where}: {exc}; write an unknown value explicitly") from None
     except (TypeError, ValueError) as exc:
         raise ContextError(f"{where}: not JSON-serialisable: {exc}") from None
-
-
-def _jsonable(obj: Any, where: str) -> Any:
-    if isinstance(obj, EvidenceRecord):
-        return _jsonable(obj.to_json(), where)
-    if hasattr(obj, "to_json") and callable(obj.to_json):
-        return _jsonable(obj.to_json(), where)
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v, where) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v, where) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist(), where)
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item(), where)
-    if isinstance(obj, float) and not math.isfinite(obj):
-        raise ContextError(f"{where}: non-finite number {obj!r}; write an unknown value explicitly")
-    return obj
 
 
 def _item_id(item: Any) -> str | None:
@@ -584,9 +570,9 @@ def compile_context(inputs: PlannerInputs, config: ContextConfig = ContextConfig
     for b in blocks:
         if b.items is not None:
             shown.update(i for i in b.ids[: b.kept] if i)
-            _collect_ids([_jsonable(x, b.spec.name) for x in b.objs[: b.kept]], shown)
+            _collect_ids([jsonable(x, nan="raise", unknown="raise") for x in b.objs[: b.kept]], shown)
         elif not b.omitted:
-            _collect_ids(_jsonable(b.objs[0], b.spec.name), shown)
+            _collect_ids(jsonable(b.objs[0], nan="raise", unknown="raise"), shown)
     for im in images:
         if im.evidence_id:
             shown.add(im.evidence_id)

@@ -73,6 +73,7 @@ import numpy as np
 from knowbody_jax._host import plain as _plain, slerp as _slerp
 from knowbody_jax.harness.contracts import Displacement, MotionDecision, MotionLimits, PoseTarget
 from knowbody_jax.harness.robot import Robot, mat_to_quat_wxyz, quat_wxyz_to_mat
+from knowbody_jax.wire import check_binding
 
 __all__ = ["Executor", "ExecutionRecord", "RetimingConfig", "FR3_VELOCITY_LIMITS", "STATUSES", "STAGES"]
 
@@ -269,18 +270,14 @@ class Executor:
                          "source_observation_id": d.plan.source_observation_id,
                          "segments": [s.to_json() for s in segs]}
         latest = self.ctx.latest_observation()
-        if latest is None:
-            return self._reject(rec, "binding", "stale observation: the episode has no observation in E")
+        latest_id = None if latest is None else latest.observation_id
         for name, oid in (("observation_id", d.observation_id),
                           ("plan.source_observation_id", d.plan.source_observation_id)):
-            if oid != latest.observation_id:
-                gates["binding"] = {"passed": False, "latest_observation_id": latest.observation_id}
-                return self._reject(rec, "binding", f"stale observation: {name} {oid!r} is not the latest "
-                                    f"observation {latest.observation_id!r}")
-        if d.body_id != self.ctx.body_id:
-            gates["binding"] = {"passed": False, "body_id": self.ctx.body_id}
-            return self._reject(rec, "binding", f"body pin mismatch: {d.body_id!r} is not the episode's pin "
-                                f"{self.ctx.body_id!r}")
+            unbound = check_binding(oid, d.body_id, latest_id, self.ctx.body_id)
+            if unbound is not None:
+                gates["binding"] = {"passed": False, "code": unbound.code, "field": name,
+                                    "latest_observation_id": latest_id, "body_id": self.ctx.body_id}
+                return self._reject(rec, "binding", f"{unbound} ({name})")
         gates["binding"] = {"passed": True, "observation_id": latest.observation_id}
         obs_tel, why = _obs_telemetry(latest)
         if why:

@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax._host import plain as _plain
+from knowbody_jax.wire import jsonable
 from knowbody_jax.sim import tasks as T
 
 __all__ = ["Verdict", "Verification", "ScriptedVerifier", "EVENTS"]
@@ -104,7 +104,7 @@ class Verification:
 
     def to_json(self) -> dict:
         return {"verdict": self.verdict.value, "scope": self.scope, "reason": self.reason,
-                "details": _plain(self.details)}
+                "details": jsonable(self.details)}
 
 
 class ScriptedVerifier:
