@@ -176,6 +176,7 @@ _REQUESTS = {q: st.booleans().flatmap(lambda ok, g=good, b=bad: g if ok else b) 
              for q, (good, bad) in _REQUEST_SPECS.items()}
 
 
+@pytest.mark.filterwarnings("ignore:Generating overly large repr")  # the strategies' repr, not the data
 @pytest.mark.parametrize("q", sorted(_REQUESTS))
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
@@ -189,9 +190,9 @@ def test_generated_requests_cover_both_verdicts():
         seen = set()
 
         @settings(max_examples=300, deadline=None, database=None)
-        @given(strat)
-        def run(args):
-            seen.add(_agree(q, args))
+        @given(st.data())
+        def run(data):
+            seen.add(_agree(q, data.draw(strat)))
 
         run()
         assert seen == {True, False}, q
