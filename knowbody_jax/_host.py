@@ -11,7 +11,7 @@ import numpy as np
 
 from knowbody_jax.wire import jsonable
 
-__all__ = ["plain", "quat_to_mat", "mat_to_quat", "slerp"]
+__all__ = ["plain", "quat_to_mat", "mat_to_quat", "slerp", "project_pinhole", "back_project"]
 
 
 #: Deprecated name of ``wire.jsonable`` with its defaults (non-finite -> null,
@@ -56,3 +56,22 @@ def mat_to_quat(R) -> np.ndarray:
     q = np.asarray(q) / (2.0 * math.sqrt(c[k]))
     q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
+
+
+def project_pinhole(p_cam, focal_px, principal_px, min_depth: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy twin of ``geometry.project_pinhole``: camera-frame points (..., 3)
+    in OpenCV axes -> pixels (..., 2) ``f * (x, y) / z + c`` and depth z
+    (...,); ``|z| <= min_depth`` gives a finite, meaningless pixel."""
+    p = np.asarray(p_cam, float)
+    z = p[..., 2]
+    zs = np.where(np.abs(z) > min_depth, z, 1.0)
+    return np.asarray(focal_px, float) * p[..., :2] / zs[..., None] + np.asarray(principal_px, float), z
+
+
+def back_project(px, depth, focal_px, principal_px) -> np.ndarray:
+    """Inverse of ``project_pinhole`` at a known depth: pixels (..., 2)
+    (continuous coordinates) and depths z (...,) -> camera-frame points
+    (..., 3), OpenCV axes: ``(x, y) = (px - c) / f * z``."""
+    px, z = np.asarray(px, float), np.asarray(depth, float)
+    xy = (px - np.asarray(principal_px, float)) / np.asarray(focal_px, float) * z[..., None]
+    return np.concatenate([xy, z[..., None]], axis=-1)

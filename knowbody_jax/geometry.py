@@ -149,3 +149,18 @@ def slerp(q0, q1, t):
 def transform_point(R, p, x):
     """Apply pose (R (3,3), p (3,)) to point x (3,)."""
     return jnp.matmul(R, x, precision=HIGHEST) + p
+
+
+def project_pinhole(p_cam, focal_px, principal_px, min_depth: float = 1e-9):
+    """Pinhole projection of camera-frame points (..., 3), OpenCV axes (x
+    right, y down, z forward), to pixels (..., 2): ``u = f_x x / z + c_x``,
+    ``v = f_y y / z + c_y`` (continuous coordinates, pixel centres at index
+    + 0.5). Returns (px, z). focal_px (2,) = (f_x, f_y), principal_px (2,) =
+    (c_x, c_y), both in pixels of the image mode used. A depth with
+    ``|z| <= min_depth`` gives a finite but meaningless pixel (mask by z).
+    ``_host.project_pinhole`` is the NumPy twin."""
+    z = p_cam[..., 2]
+    zs = jnp.where(jnp.abs(z) > min_depth, z, jnp.ones_like(z))
+    lead = (1,) * (p_cam.ndim - 1)  # explicit broadcasting (rank promotion may be an error)
+    f, c = jnp.reshape(focal_px, lead + (2,)), jnp.reshape(principal_px, lead + (2,))
+    return f * p_cam[..., :2] / zs[..., None] + c, z

@@ -77,6 +77,7 @@ from typing import Any
 import numpy as np
 
 import knowbody_jax  # noqa: F401  (XLA flags, GL backend before jax / mujoco)
+from knowbody_jax._host import back_project
 
 __all__ = [
     "InitConfig",
@@ -376,9 +377,7 @@ def _reconstruct_fingertip(model, data, cam: str, rgb, depth, seg, R_cv_cal, p_c
     for m in masks:
         r, c = np.nonzero(m)
         Z = depth[r, c].astype(float) + rng.normal(0.0, cfg.depth_noise_m, r.size)
-        X = ((c + 0.5) - K.cx) / K.fx * Z
-        Y = ((r + 0.5) - K.cy) / K.fy * Z
-        P_cam = np.stack([X, Y, Z], 1)
+        P_cam = back_project(np.stack([c + 0.5, r + 0.5], 1), Z, (K.fx, K.fy), (K.cx, K.cy))
         P_base = p_cal[None, :] + P_cam @ R_cv_cal.T
         pts_t.append((P_base - p_bt[None, :]) @ R_bt)  # tcp-frame points
         zs.append(Z)

@@ -118,6 +118,7 @@ from typing import Any
 
 import numpy as np
 
+from knowbody_jax._host import back_project as _back_project
 from knowbody_jax._host import mat_to_quat as _mat_to_quat, quat_to_mat as _quat_to_mat, slerp as _slerp
 from knowbody_jax import wire
 from knowbody_jax.wire import QUERY_TYPES, REQUEST_SCHEMAS
@@ -1322,9 +1323,7 @@ def _measure_depth(ctx: QueryContext, req: dict) -> dict:
                                                         "discontinuity)"], **base)
         intr = ctx.view.cameras["wrist"]["intrinsics"]
         sx, sy = W / float(intr["width"]), H / float(intr["height"])
-        X = (u - intr["cx"] * sx) / (intr["fx"] * sx) * Z
-        Y = (v - intr["cy"] * sy) / (intr["fy"] * sy) * Z
-        p_cam = np.array([X, Y, Z])
+        p_cam = _back_project([u, v], Z, (intr["fx"] * sx, intr["fy"] * sy), (intr["cx"] * sx, intr["cy"] * sy))
         c_ = latest.content
         R_t, p_t = np.asarray(c_["R_t"], float), np.asarray(c_["p_t"], float)
         p_base = p_t + R_t @ (ctx.view.p_ee_cam + ctx.view.R_ee_cam @ p_cam)

@@ -222,10 +222,7 @@ def project_px(X, R_wc, c, focal_px, principal_px):
     Depth <= 0 gives a finite but meaningless pixel (mask by z).
     """
     P = jnp.matmul(X - c[None, :], R_wc, precision=_HI)  # rows: R_wc^T (X - c)
-    z = P[:, 2]
-    zs = jnp.where(jnp.abs(z) > 1e-9, z, jnp.ones_like(z))
-    px = focal_px[None, :] * P[:, :2] / zs[:, None] + principal_px[None, :]
-    return px, z
+    return geo.project_pinhole(P, focal_px, principal_px)
 
 
 def rotation_from_response(a, b, c, principal_n=(0.5, 0.5)):

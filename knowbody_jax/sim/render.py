@@ -12,6 +12,10 @@ import dataclasses
 
 import numpy as np
 
+from knowbody_jax._host import project_pinhole
+
+_MJ_TO_CV = np.array([1.0, -1.0, -1.0])  # MuJoCo camera axes (y up, z backward) -> OpenCV (y down, z forward)
+
 CAMERAS = ("wrist", "left", "right")
 
 
@@ -101,7 +105,4 @@ def project(points_world, R_world_cam, p_world_cam, K: Intrinsics):
     Camera frame point = (P - c) @ R; depth Z = -z; pixel u = cx + fx x/Z,
     v = cy - fy y/Z (image v grows downward)."""
     pc = (np.asarray(points_world) - p_world_cam) @ R_world_cam
-    Z = -pc[:, 2]
-    u = K.cx + K.fx * pc[:, 0] / Z
-    v = K.cy - K.fy * pc[:, 1] / Z
-    return np.stack([u, v], axis=1), Z
+    return project_pinhole(pc * _MJ_TO_CV, (K.fx, K.fy), (K.cx, K.cy))

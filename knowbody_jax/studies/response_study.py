@@ -257,12 +257,10 @@ def _mjx_poses(mx, scene: Scene, qpos):
 def _project(X, R_mj, c, f, image_size):
     """Normalized (u, v) (N, 2) and optical depth Z (N,) of world points."""
     W, H = image_size
-    pc = jnp.matmul(X - c[None, :], R_mj, precision=_HI)
-    Z = -pc[:, 2]
-    Zs = jnp.where(jnp.abs(Z) > 1e-9, Z, jnp.ones_like(Z))
-    u = (f * pc[:, 0] / Zs + 0.5 * W) / W
-    v = (0.5 * H - f * pc[:, 1] / Zs) / H
-    return jnp.stack([u, v], -1), Z
+    dt = X.dtype
+    pc = jnp.matmul(X - c[None, :], R_mj, precision=_HI) * jnp.asarray([1.0, -1.0, -1.0], dt)  # MuJoCo -> OpenCV
+    px, Z = geo.project_pinhole(pc, jnp.stack([f, f]).astype(dt), jnp.asarray([0.5 * W, 0.5 * H], dt))
+    return px / jnp.asarray([W, H], dt), Z
 
 
 def _in_view(xi, Z, cfg):

@@ -62,6 +62,7 @@ from typing import Any, Union
 
 import numpy as np
 
+from knowbody_jax._host import quat_to_mat, slerp
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, mat_to_quat
 
 __all__ = ["PourSkill", "PourConfig", "SENSED_KEYS", "MILESTONES", "KNOWLEDGE_KEYS"]
@@ -134,19 +135,8 @@ def _grip_R(yaw: float) -> np.ndarray:
 
 
 def _slerp(R0: np.ndarray, R1: np.ndarray, u: float) -> np.ndarray:
-    """Rotation a fraction ``u`` of the way from R0 to R1 (geodesic)."""
-    M = R1 @ R0.T
-    w = np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
-    s, c = 0.5 * np.linalg.norm(w), 0.5 * (np.trace(M) - 1.0)
-    ang = math.atan2(s, c)
-    if ang < 1e-9:
-        return R1.copy()
-    if s < 1e-6:  # half turn: axis from the symmetric part
-        B = 0.5 * (M + np.eye(3))
-        axis = B[:, int(np.argmax(np.diag(B)))]
-    else:
-        axis = w
-    return _rot(axis, u * ang) @ R0
+    """Rotation a fraction ``u`` of the way from R0 to R1 (geodesic; ``_host.slerp``)."""
+    return quat_to_mat(slerp(mat_to_quat(R0), mat_to_quat(R1), u))
 
 
 def _wrap(a: float) -> float:
