@@ -258,9 +258,9 @@ def _project(X, R_mj, c, f, image_size):
     """Normalized (u, v) (N, 2) and optical depth Z (N,) of world points."""
     W, H = image_size
     dt = X.dtype
-    pc = jnp.matmul(X - c[None, :], R_mj, precision=_HI) * jnp.asarray([1.0, -1.0, -1.0], dt)  # MuJoCo -> OpenCV
+    pc = jnp.matmul(X - c[None, :], R_mj, precision=_HI) * jnp.asarray([[1.0, -1.0, -1.0]], dt)  # MuJoCo -> OpenCV
     px, Z = geo.project_pinhole(pc, jnp.stack([f, f]).astype(dt), jnp.asarray([0.5 * W, 0.5 * H], dt))
-    return px / jnp.asarray([W, H], dt), Z
+    return px / jnp.asarray([[W, H]], dt), Z
 
 
 def _in_view(xi, Z, cfg):
