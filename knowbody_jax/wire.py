@@ -369,6 +369,8 @@ def jsonable(x: Any, *, nan: str = "null", unknown: str = "repr", digits: int | 
         raise ValueError(f"nan must be one of {NAN_POLICIES}, got {nan!r}")
     if unknown not in _UNKNOWN_POLICIES:
         raise ValueError(f"unknown must be one of {_UNKNOWN_POLICIES}, got {unknown!r}")
+    if type(x) is float and math.isfinite(x):  # fast path: a response's scalars
+        return x if digits is None else round(x, digits)
     return _jsonable(x, nan, unknown, digits, ())
 
 
@@ -380,6 +382,23 @@ def _float(v: float, nan: str, digits: int | None, path: tuple) -> Any:
     if nan == "string":
         return _NON_FINITE_WORDS[repr(v)]
     raise NonFiniteError(f"{_where(path)}: non-finite number {v!r}")
+
+
+def _array(a: np.ndarray, nan: str, unknown: str, digits: int | None, path: tuple) -> Any:
+    # fast paths (responses convert many small arrays): finite floats, bools, ints
+    if a.dtype.kind == "f" and bool(np.isfinite(a).all()):
+        return a.tolist() if digits is None else _rounded(a.tolist(), a.ndim, digits)
+    if a.dtype.kind in "biu":
+        return a.tolist()
+    return _jsonable(a.tolist(), nan, unknown, digits, path)
+
+
+def _rounded(x: Any, ndim: int, digits: int) -> Any:
+    if ndim == 0:
+        return round(x, digits)
+    if ndim == 1:
+        return [round(v, digits) for v in x]
+    return [_rounded(v, ndim - 1, digits) for v in x]
 
 
 def _jsonable(x: Any, nan: str, unknown: str, digits: int | None, path: tuple) -> Any:
@@ -400,14 +419,14 @@ def _jsonable(x: Any, nan: str, unknown: str, digits: int | None, path: tuple) -
     if isinstance(x, (list, tuple)):
         return [_jsonable(v, nan, unknown, digits, (*path, j)) for j, v in enumerate(x)]
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist(), nan, unknown, digits, path)
+        return _array(x, nan, unknown, digits, path)
     if isinstance(x, np.generic):
         return _jsonable(x.item(), nan, unknown, digits, path)
     to_json = getattr(x, "to_json", None)
     if callable(to_json) and not isinstance(x, type):
         return _jsonable(to_json(), nan, unknown, digits, path)
     if hasattr(x, "__array__") and hasattr(x, "shape") and hasattr(x, "dtype"):  # jax arrays
-        return _jsonable(np.asarray(x).tolist(), nan, unknown, digits, path)
+        return _array(np.asarray(x), nan, unknown, digits, path)
     if unknown == "raise":
         raise TypeError(f"{_where(path)}: {type(x).__name__} is not JSON-serialisable")
     return str(x) if unknown == "str" else repr(x)
