@@ -386,8 +386,11 @@ def _float(v: float, nan: str, digits: int | None, path: tuple) -> Any:
 
 def _array(a: np.ndarray, nan: str, unknown: str, digits: int | None, path: tuple) -> Any:
     # fast paths (responses convert many small arrays): finite floats, bools, ints
-    if a.dtype.kind == "f" and bool(np.isfinite(a).all()):
-        return a.tolist() if digits is None else _rounded(a.tolist(), a.ndim, digits)
+    if a.dtype.kind == "f":
+        lst = a.tolist()
+        if all(map(math.isfinite, lst)) if a.ndim == 1 else bool(np.isfinite(a).all()):
+            return lst if digits is None else _rounded(lst, a.ndim, digits)
+        return _jsonable(lst, nan, unknown, digits, path)
     if a.dtype.kind in "biu":
         return a.tolist()
     return _jsonable(a.tolist(), nan, unknown, digits, path)
