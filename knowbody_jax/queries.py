@@ -32,10 +32,10 @@ an observation id that is not the latest observation of the episode in E is
 ``invalid`` (``stale_observation``; ``unknown_observation`` when the episode
 has none); a body id that is not the episode's pin is ``invalid``
 (``body_pin_mismatch``) - the reason starts with the code of
-``wire.check_binding``, the one binding check of every path; a well-formed request outside the recorded support (image point
-outside the fitted region, opening outside the measured table, unknown
-functional part, camera without a response, unsupported model component) is
-``unknown``.
+``wire.check_binding``, the one binding check of every path; a well-formed
+request outside the recorded support (image point outside the fitted
+region, opening outside the measured table, unknown functional part, camera
+without a response, unsupported model component) is ``unknown``.
 
 Request contracts (``REQUEST_SCHEMAS``)
 --------------------------------------
@@ -70,8 +70,8 @@ orientation} or {kind "displacement", translation_m, rotation}, orientation
 {quaternion_wxyz} or {rotation_vector_rad} or null (keep); optional
 ``gripper`` {opening_m} (acts at the segment's end), phase,
 expected_effect, observe_after, functional_contract (checked, not used).
-A quaternion within ``wire.QUAT_UNIT_TOL`` of unit norm is normalised. A segment
-longer than the feasibility sample cap is split into collinear pieces (the
+A quaternion within ``wire.QUAT_UNIT_TOL`` of unit norm is normalised. A
+segment longer than the feasibility sample cap is split into collinear pieces (the
 same straight-line / slerp path), so length alone never makes it invalid.
 Result: endpoint reachability apart from path feasibility, the first failed
 stage and its segment, errors and clearances (scene clearance always

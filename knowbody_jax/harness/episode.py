@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax.wire import jsonable
+from knowbody_jax.wire import jsonable as _jsonable  # non-finite -> null (stored records)
 from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.context import BodyPin, ImageInput, PlannerInputs, compile_context
 from knowbody_jax.harness.contracts import (
@@ -78,7 +78,7 @@ class EpisodeResult:
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("final_views")
-        return jsonable(d)
+        return _jsonable(d)
 
 
 def experience_for(evidence, task: str) -> tuple[dict, list[str]]:
@@ -207,8 +207,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         inputs = PlannerInputs(
             task=contract, observation_id=oid, captured_at=captured, pin=body_pin, images=images,
             scene={"observation_record": rec.record_id, "telemetry": {
-                "q_rad": jsonable(obs["q"]), "opening_m": float(obs["opening"]),
-                "flange_p_base_m": jsonable(obs["p_t"])}},
+                "q_rad": _jsonable(obs["q"]), "opening_m": float(obs["opening"]),
+                "flange_p_base_m": _jsonable(obs["p_t"])}},
             body_state={"attachments": [a.to_json() for a in M.attachments]},
             retrieved_evidence=retrieved, causal_memory=causal[:6],
             remaining=budget.summary(), mode="recovery" if fb.verdict == "NEEDS_WORK" else "nominal",
@@ -218,7 +218,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         if hasattr(planner, "set_feedback"):
             planner.set_feedback(dataclasses.replace(fb, round_index=res.rounds))
         out = planner.decide(context, ctx, budget=budget)
-        drec = E.append("decision", jsonable(out.to_json()) | {"context": context.summary()},
+        drec = E.append("decision", _jsonable(out.to_json()) | {"context": context.summary()},
                         episode_id=episode_id, observation_id=oid, source_ids=[rec.record_id])
         if out.status == "exhausted":
             res.reason = f"budget: {out.reason}"
@@ -235,7 +235,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             d = out.decision
             if isinstance(d, MotionDecision):
                 er = executor.execute(d)
-                erec = E.append("execution", jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
+                erec = E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
                                 source_ids=[drec.record_id])
                 # skills read "ok" | "rejected: <why>" | "failed: <why>" (skills.base.Feedback)
                 execution = "ok" if er.status == "executed" else f"{er.status}: {er.reason}"
@@ -246,7 +246,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 if ms is not None:
                     v = verifier.verify(ms)
                     verdict = v.verdict.value
-                    E.append("verification", jsonable(v.to_json()), episode_id=episode_id,
+                    E.append("verification", _jsonable(v.to_json()), episode_id=episode_id,
                              observation_id=oid, source_ids=[erec.record_id])
                     res.verdicts.append((res.rounds, ms, verdict))
                     M, held_tool = _update_attachments(M, E, robot, ms, verdict, attach_tools or {}, held_tool,
@@ -259,7 +259,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             elif isinstance(d, DoneDecision):
                 v = verifier.verify("completion")
                 verdict = v.verdict.value
-                E.append("verification", jsonable(v.to_json()), episode_id=episode_id, observation_id=oid,
+                E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid,
                          source_ids=[drec.record_id])
                 res.verdicts.append((res.rounds, "completion", verdict))
                 if verdict == "PASS":
@@ -268,13 +268,13 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 res.reason = f"gave up: {d.blocker}"
         if not res.success and budget.stagnant:
             v = verifier.verify("stagnation")
-            E.append("verification", jsonable(v.to_json()), episode_id=episode_id, observation_id=oid)
+            E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid)
             budget.note_progress()
         fb = Feedback(privileged=robot.privileged(), execution=execution, verdict=verdict, sensed=robot.sensed(),
                       round_index=res.rounds)
         E.append("progress", {"episode_id": episode_id, "rounds": res.rounds, "t": t,
                               "budget": budget.to_json(), "working_state": M.to_json(),
-                              "sim_state": jsonable(_sim_snapshot(robot)), "privileged_sim_state": True},
+                              "sim_state": _jsonable(_sim_snapshot(robot)), "privileged_sim_state": True},
                  episode_id=episode_id, source_ids=[drec.record_id])
         if res.success or res.reason.startswith("gave up"):
             break
@@ -290,10 +290,10 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     except Exception:  # views are for the strip only
         res.final_views = None
     summary = E.append("episode_summary", res.to_json() | {"simulator_success": bool(ok),
-                                                            "simulator_details": jsonable(details)},
+                                                            "simulator_details": _jsonable(details)},
                        episode_id=episode_id)
     if record_experience and res.learned:
-        E.append("experience", {"task": contract.task_id, "parameters": jsonable(res.learned),
+        E.append("experience", {"task": contract.task_id, "parameters": _jsonable(res.learned),
                                 "success": res.success, "episode_id": episode_id,
                                 "applicability": "same robot configuration and task family"},
                  episode_id=episode_id, source_ids=[summary.record_id])
