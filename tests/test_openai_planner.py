@@ -220,7 +220,7 @@ def test_tool_calls_bound_to_another_observation_or_body_are_invalid(context):
     reasons = [t.result["limitations"][0] for t in res.tool_calls]
     assert all(t.status == "invalid" for t in res.tool_calls)
     assert "stale observation id 'obs_0001'" in reasons[0]
-    assert reasons[1].startswith("body_pin_mismatch: body id 'body_old' is not the episode's body pin")
+    assert reasons[1].startswith("body_pin_mismatch: body id 'body_old' is not the pin")
     assert "invalid arguments" in reasons[2] and "extra" in reasons[2]
     assert "non-finite" in reasons[3] and "malformed arguments" in reasons[4]
     assert tb.calls == []

@@ -68,7 +68,7 @@ import jsonschema
 from jsonschema import Draft202012Validator
 
 from knowbody_jax import wire
-from knowbody_jax.wire import (
+from knowbody_jax.wire import (  # FRAMES, FUNCTIONAL_RELATIONS, ID_PATTERN, ID_RE: re-exported (they lived here)
     FRAMES,
     FUNCTIONAL_RELATIONS,
     ID_PATTERN,

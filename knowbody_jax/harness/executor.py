@@ -275,9 +275,10 @@ class Executor:
                           ("plan.source_observation_id", d.plan.source_observation_id)):
             unbound = check_binding(oid, d.body_id, latest_id, self.ctx.body_id)
             if unbound is not None:
-                gates["binding"] = {"passed": False, "code": unbound.code, "field": name,
+                where = name if unbound.field == "observation_id" else "body_id"
+                gates["binding"] = {"passed": False, "code": unbound.code, "field": where,
                                     "latest_observation_id": latest_id, "body_id": self.ctx.body_id}
-                return self._reject(rec, "binding", f"{unbound} ({name})")
+                return self._reject(rec, "binding", f"{unbound} ({where})")
         gates["binding"] = {"passed": True, "observation_id": latest.observation_id}
         obs_tel, why = _obs_telemetry(latest)
         if why:
