@@ -316,7 +316,7 @@ def binding_errors(observation_id: Any, body_id: Any, latest_observation_id: Any
                                     f"{latest_observation_id!r}"))
     if pinned_body_id is not SKIP and body_id != pinned_body_id:
         out.append(BindingError(BODY_PIN_MISMATCH, "body_id",
-                                f"body id {body_id!r} is not the pin {pinned_body_id!r} of this episode"))
+                                f"body id {body_id!r} is not the pin {pinned_body_id!r} (the episode's body pin)"))
     return out
 
 
