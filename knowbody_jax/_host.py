@@ -1,38 +1,22 @@
 """Small host-side (NumPy, no jax) helpers shared by the harness, the
-queries' Python boundary and the skills: JSON-able copies of records and
-unit-quaternion arithmetic (wxyz, base-frame conventions of ``geometry``)."""
+queries' Python boundary and the skills: unit-quaternion arithmetic (wxyz,
+base-frame conventions of ``geometry``) and the pinhole projection. JSON-able
+copies are ``knowbody_jax.wire.jsonable`` (``plain`` is its old name)."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 
-__all__ = ["plain", "quat_to_mat", "mat_to_quat", "slerp"]
+from knowbody_jax.wire import jsonable
+
+__all__ = ["plain", "quat_to_mat", "mat_to_quat", "slerp", "project_pinhole", "back_project"]
 
 
-def plain(x: Any) -> Any:
-    """JSON-able copy: NumPy arrays -> lists, NumPy scalars -> Python,
-    non-finite floats -> None (so ``json.dumps(allow_nan=False)`` holds),
-    unknown objects -> their ``repr``."""
-    if isinstance(x, Mapping):
-        return {str(k): plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return plain(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer, int)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if x is None or isinstance(x, str):
-        return x
-    return repr(x)
+#: Deprecated name of ``wire.jsonable`` with its defaults (non-finite -> null,
+#: unknown objects -> repr); new code calls ``wire.jsonable``.
+plain = jsonable
 
 
 def quat_to_mat(q) -> np.ndarray:
@@ -72,3 +56,22 @@ def mat_to_quat(R) -> np.ndarray:
     q = np.asarray(q) / (2.0 * math.sqrt(c[k]))
     q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
+
+
+def project_pinhole(p_cam, focal_px, principal_px, min_depth: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy twin of ``geometry.project_pinhole``: camera-frame points (..., 3)
+    in OpenCV axes -> pixels (..., 2) ``f * (x, y) / z + c`` and depth z
+    (...,); ``|z| <= min_depth`` gives a finite, meaningless pixel."""
+    p = np.asarray(p_cam, float)
+    z = p[..., 2]
+    zs = np.where(np.abs(z) > min_depth, z, 1.0)
+    return np.asarray(focal_px, float) * p[..., :2] / zs[..., None] + np.asarray(principal_px, float), z
+
+
+def back_project(px, depth, focal_px, principal_px) -> np.ndarray:
+    """Inverse of ``project_pinhole`` at a known depth: pixels (..., 2)
+    (continuous coordinates) and depths z (...,) -> camera-frame points
+    (..., 3), OpenCV axes: ``(x, y) = (px - c) / f * z``."""
+    px, z = np.asarray(px, float), np.asarray(depth, float)
+    xy = (px - np.asarray(principal_px, float)) / np.asarray(focal_px, float) * z[..., None]
+    return np.concatenate([xy, z[..., None]], axis=-1)

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax._host import plain as _jsonable
+from knowbody_jax.wire import jsonable as _jsonable  # non-finite -> null (stored records)
 from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.context import BodyPin, ImageInput, PlannerInputs, compile_context
 from knowbody_jax.harness.contracts import (
