@@ -149,3 +149,11 @@ def slerp(q0, q1, t):
 def transform_point(R, p, x):
     """Apply pose (R (3,3), p (3,)) to point x (3,)."""
     return jnp.matmul(R, x, precision=HIGHEST) + p
+
+
+def is_rotation(R, tol):
+    """Whether R (3, 3) is a rotation: ``max |R^T R - I| <= tol`` and det > 0
+    (orthonormal, so det = +1 to first order in tol). False for NaN/inf or
+    overflowing entries; a traced bool, usable inside jit."""
+    err = jnp.max(jnp.abs(jnp.matmul(R.T, R, precision=HIGHEST) - jnp.eye(3, dtype=R.dtype)))
+    return (err <= tol) & (jnp.linalg.det(R) > 0)

@@ -43,9 +43,27 @@ def first_reason(conditions_and_codes, default: int = 0):
     return out
 
 
+# Reason names shared by the estimators' own ``Reason`` enums (issue #16,
+# hardening). Codes stay per module (each enum numbers its own); a member
+# with one of these names means the same thing everywhere, and ``describe``
+# appends the sentence to the name.
+REASON_TEXT = {
+    "NOT_A_ROTATION": "a rotation input is not orthonormal with determinant +1 within the configured tolerance",
+    "NON_FINITE_INPUT": "an input is NaN or infinite",
+    "OVERFLOW": "an input or the result is too large to represent in this dtype",
+    "EMPTY_INPUT": "the input holds no elements (zero transitions, points, sources or landmarks)",
+    "TOO_FEW_POINTS": "fewer input points than the estimator's minimum",
+    "HOLDOUT_ERROR_EXCEEDS_BOUND": "the held-out prediction error exceeds the configured bound",
+    "HOLDOUT_UNAVAILABLE": "no held-out error could be computed, so the fit is not validated",
+}
+
+
 def describe(enum_cls: type[enum.IntEnum], code: int) -> str:
-    """Human-readable reason: lower-case name with spaces."""
+    """Human-readable reason: lower-case name with spaces, plus the shared
+    sentence of ``REASON_TEXT`` for the names listed there."""
     try:
-        return enum_cls(int(code)).name.lower().replace("_", " ")
+        name = enum_cls(int(code)).name
     except ValueError:
         return f"unrecognised reason code {int(code)}"
+    text = name.lower().replace("_", " ")
+    return f"{text}: {REASON_TEXT[name]}" if name in REASON_TEXT else text

@@ -78,8 +78,13 @@ mount may be 10 degrees off), then a Cauchy stage with a tight gate.
 Optimizer: ``optax.lbfgs`` (zoom line search) or ``optax.adam``, inside
 ``lax.fori_loop`` under jit; vmap over episodes.
 
-Status. INVALID: no finite observation, or a non-finite result. UNKNOWN: too
-few views or landmarks (seen in >= 2 views), rotation excitation below the
+Status. INVALID: a nominal input (mount, focal length, principal point)
+NaN/inf or a focal length <= 0 (NON_FINITE_INPUT), a nominal mount rotation
+that is not a rotation (NOT_A_ROTATION, ``rotation_tol``), no finite
+observation, zero views or zero landmarks (EMPTY_INPUT, answered at trace
+time without running the optimizer), or a non-finite result. UNKNOWN: too
+few views or landmarks (seen in >= 2 views; a single view is padded with an
+empty one so the pair search has a pair), rotation excitation below the
 threshold, inlier fraction or inlier RMS outside the configured bounds.
 Reported: final RMS over all valid observations of used landmarks and
 over inliers (``|r| <= inlier_px``), the same at the start (nominal
@@ -115,6 +120,9 @@ class Reason(enum.IntEnum):
     FIT_NONFINITE = 5  # invalid: the optimizer produced NaN/inf
     LOW_INLIER_FRACTION = 6  # unknown: inliers below min_inlier_fraction
     HIGH_RESIDUAL = 7  # unknown: inlier RMS above max_rms_px
+    NON_FINITE_INPUT = 8  # invalid: nominal mount / focal / principal point NaN/inf, or focal <= 0
+    NOT_A_ROTATION = 9  # invalid: R_flange_cam0 not orthonormal with det +1 (rotation_tol)
+    EMPTY_INPUT = 10  # invalid: zero views (V = 0) or zero landmarks (N = 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,6 +161,7 @@ class MountConfig:
     min_inlier_fraction: float = 0.5
     max_rms_px: float = 3.0
     min_depth_m: float = 0.02
+    rotation_tol: float = 1e-3  # max |R^T R - I| of the nominal mount rotation
 
     def __post_init__(self):
         if self.optimizer not in ("lbfgs", "adam"):
@@ -418,7 +427,20 @@ def calibrate_mount(chain: kin.Chain, q, px, valid, R_flange_cam0, p_flange_cam0
     p0 = jnp.asarray(p_flange_cam0, dtype)
     f0 = jnp.asarray(focal_px, dtype)
     pp = jnp.asarray(principal_px, dtype)
+    if R0.shape != (3, 3) or p0.shape != (3,) or f0.shape != (2,) or pp.shape != (2,):
+        raise ValueError(f"expected R_flange_cam0 (3, 3), p_flange_cam0 (3,), focal_px (2,), principal_px (2,); "
+                         f"got {R0.shape}, {p0.shape}, {f0.shape}, {pp.shape}")
     i32 = jnp.int32
+    if V == 0 or N == 0:
+        return _empty_calibration(R0, p0, N, dtype)
+    if V == 1:  # one view: pad an empty one, so the pair search has a pair (TOO_FEW_VIEWS)
+        q = jnp.concatenate([q, q], 0)
+        px = jnp.concatenate([px, px], 0)
+        valid = jnp.concatenate([valid, jnp.zeros_like(valid)], 0)
+        V = 2
+    nominal_bad = ~(jnp.all(jnp.isfinite(R0)) & jnp.all(jnp.isfinite(p0)) & jnp.all(jnp.isfinite(f0))
+                    & jnp.all(jnp.isfinite(pp)) & jnp.all(f0 > 0))
+    not_rot = ~geo.is_rotation(R0, config.rotation_tol)
 
     finite = jnp.all(jnp.isfinite(px), -1) & jnp.all(jnp.isfinite(q), -1)[:, None]
     n_nonfinite = jnp.sum(valid & ~finite, dtype=i32)
@@ -543,6 +565,8 @@ def calibrate_mount(chain: kin.Chain, q, px, valid, R_flange_cam0, p_flange_cam0
            & jnp.all(jnp.isfinite(X)) & jnp.isfinite(rms))
     min_rot = jnp.deg2rad(jnp.asarray(config.min_rotation_deg, dtype))
     reason = first_reason([
+        (nominal_bad, Reason.NON_FINITE_INPUT),
+        (not_rot, Reason.NOT_A_ROTATION),
         (jnp.sum(ok) == 0, Reason.NO_VALID_OBSERVATIONS),
         (n_views < config.min_views, Reason.TOO_FEW_VIEWS),
         (~(exc[1] >= min_rot), Reason.NO_ROTATION_EXCITATION),
@@ -551,7 +575,8 @@ def calibrate_mount(chain: kin.Chain, q, px, valid, R_flange_cam0, p_flange_cam0
         (~(inl_frac >= config.min_inlier_fraction), Reason.LOW_INLIER_FRACTION),
         (~(irms <= config.max_rms_px), Reason.HIGH_RESIDUAL),
     ])
-    invalid = (reason == Reason.NO_VALID_OBSERVATIONS) | (reason == Reason.FIT_NONFINITE)
+    invalid = ((reason == Reason.NO_VALID_OBSERVATIONS) | (reason == Reason.FIT_NONFINITE)
+               | (reason == Reason.NON_FINITE_INPUT) | (reason == Reason.NOT_A_ROTATION))
     status = jnp.where(reason == 0, i32(Status.SUPPORTED), jnp.where(invalid, i32(Status.INVALID), i32(Status.UNKNOWN)))
     safe = lambda x, fill: jnp.where(fin, x, fill)  # noqa: E731
     R_out = safe(R_fc, R0)
@@ -562,6 +587,25 @@ def calibrate_mount(chain: kin.Chain, q, px, valid, R_flange_cam0, p_flange_cam0
         initial_inlier_rms_px=irms0, grad_norm=gnorm, rotation_excitation_deg=jnp.rad2deg(exc),
         n_views=n_views, n_observations=n_obs, n_masked_nonfinite=n_nonfinite,
         status=status.astype(i32), reason=reason.astype(i32),
+    )
+
+
+def _empty_calibration(R0, p0, N: int, dtype) -> MountCalibration:
+    """INVALID / EMPTY_INPUT result for zero views or landmarks (nominal
+    mount echoed where finite, zeros elsewhere: NaN-free, fixed structure)."""
+    i32 = jnp.int32
+    fin_R = jnp.all(jnp.isfinite(R0))
+    R_out = jnp.where(fin_R, R0, jnp.eye(3, dtype=dtype))
+    rv = geo.so3_log(R_out)
+    fin_rv = jnp.all(jnp.isfinite(rv))
+    z = jnp.zeros((), dtype)
+    return MountCalibration(
+        R_flange_cam=R_out, p_flange_cam=jnp.where(jnp.isfinite(p0), p0, jnp.zeros_like(p0)),
+        rotvec_flange_cam=jnp.where(fin_rv, rv, jnp.zeros_like(rv)), focal_scale=jnp.ones((), dtype),
+        landmarks_base=jnp.zeros((N, 3), dtype), landmark_used=jnp.zeros((N,), bool),
+        rms_px=z, inlier_rms_px=z, inlier_fraction=z, initial_rms_px=z, initial_inlier_rms_px=z, grad_norm=z,
+        rotation_excitation_deg=jnp.zeros((3,), dtype), n_views=i32(0), n_observations=i32(0),
+        n_masked_nonfinite=i32(0), status=i32(Status.INVALID), reason=i32(Reason.EMPTY_INPUT),
     )
 
 

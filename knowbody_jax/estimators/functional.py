@@ -26,6 +26,13 @@ order (exact for the linear parts):
   e_perp = 0, where first-order gradients are undefined).
 - p*: ``err = x_err + |R*| env_r + rot_err |r|``.
 
+Hardening (issue #16): rotation inputs (R_base_ee, R*) must be rotations
+(``geometry.is_rotation`` with ``rotation_tol``), else INVALID /
+NOT_A_ROTATION; norms are scale-aware (max-abs rescaled), so large finite
+inputs do not overflow, and any answer that is still not finite is INVALID /
+OVERFLOW (never an inf point labelled supported); an empty table (G = 0) is
+UNKNOWN / EMPTY_INPUT.
+
 Three-valued conditions use ``knowbody_jax.estimators.intervals`` (Kleene
 encoding FALSE = 0, TRUE = 1, UNKNOWN = 2).
 """
@@ -42,6 +49,7 @@ import jax.numpy as jnp
 
 from knowbody_jax._pytree import pytree_dataclass
 from knowbody_jax.estimators import intervals
+from knowbody_jax.geometry import is_rotation
 from knowbody_jax.status import Status, first_reason
 
 _HI = jax.lax.Precision.HIGHEST
@@ -52,11 +60,15 @@ class Reason(enum.IntEnum):
     INVALID_INPUT = 1  # invalid: NaN/inf input, negative error, zero n
     EMPTY_TABLE = 2  # unknown: no valid offset entry
     OPENING_OUTSIDE_TABLE = 3  # unknown: g outside the measured openings
+    NOT_A_ROTATION = 4  # invalid: R not orthonormal with det +1 (rotation_tol)
+    OVERFLOW = 5  # invalid: finite inputs, but the answer is not finite in this dtype
+    EMPTY_INPUT = 6  # unknown: the offset table has no entries (G = 0)
 
 
 @dataclasses.dataclass(frozen=True)
 class FunctionalConfig:
     opening_tol: float = 1e-3  # m beyond the table ends still accepted
+    rotation_tol: float = 1e-3  # max |R^T R - I| of a rotation input
 
 
 @pytree_dataclass
@@ -106,9 +118,19 @@ def table_from_pooled(openings, pooled) -> PartOffsetTable:
 
 
 def _status(reason):
+    invalid = (reason == Reason.INVALID_INPUT) | (reason == Reason.NOT_A_ROTATION) | (reason == Reason.OVERFLOW)
     return jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
-                     jnp.where(reason == Reason.INVALID_INPUT, jnp.int32(Status.INVALID),
-                               jnp.int32(Status.UNKNOWN)))
+                     jnp.where(invalid, jnp.int32(Status.INVALID), jnp.int32(Status.UNKNOWN)))
+
+
+def _norm(x):
+    """Euclidean norm of a vector without overflow or underflow of the
+    squares (rescaled by max |x|); 0 for x = 0 (safe gradient there)."""
+    m = jnp.max(jnp.abs(x))
+    pos = m > 0
+    y = x / jnp.where(pos, m, jnp.ones_like(m))
+    sq = jnp.sum(y * y)
+    return jnp.where(pos, m * jnp.sqrt(jnp.where(pos, sq, jnp.ones_like(sq))), jnp.zeros_like(m))
 
 
 def _finite(*xs):
@@ -126,6 +148,12 @@ def offset_at(table: PartOffsetTable, g, config: FunctionalConfig = FunctionalCo
     G = o.shape[0]
     if table.r_ee.shape != (G, 3) or table.envelope.shape != (G, 3) or table.valid.shape != (G,):
         raise ValueError("table: openings (G,), r_ee (G, 3), envelope (G, 3), valid (G,)")
+    if G == 0:  # no entries: one masked slot keeps the structure
+        one = PartOffsetTable(openings=jnp.zeros((1,), o.dtype), r_ee=jnp.zeros((1, 3), dtype),
+                              envelope=jnp.zeros((1, 3), dtype), valid=jnp.zeros((1,), bool))
+        out = offset_at(one, g, config)
+        reason = jnp.where(out.reason == Reason.EMPTY_TABLE, jnp.int32(Reason.EMPTY_INPUT), out.reason)
+        return out.replace(reason=reason, status=_status(reason))
     g = jnp.asarray(g, dtype)
     entry_ok = (table.valid.astype(bool) & jnp.isfinite(o) & jnp.all(jnp.isfinite(table.r_ee), -1)
                 & jnp.all(jnp.isfinite(table.envelope), -1) & jnp.all(table.envelope >= 0, -1))
@@ -151,6 +179,7 @@ def offset_at(table: PartOffsetTable, g, config: FunctionalConfig = FunctionalCo
         (~jnp.isfinite(g), Reason.INVALID_INPUT),
         (n == 0, Reason.EMPTY_TABLE),
         ((g < omin - tol) | (g > omax + tol), Reason.OPENING_OUTSIDE_TABLE),
+        (~_finite(r, e), Reason.OVERFLOW),
     ])
     status = _status(reason)
     good = status == Status.SUPPORTED
@@ -161,6 +190,17 @@ def offset_at(table: PartOffsetTable, g, config: FunctionalConfig = FunctionalCo
 
 def _abs_map(R, w):
     return jnp.matmul(jnp.abs(R), w, precision=_HI)
+
+
+def _point_reason(offset_reason, config, R, x, err, bad):
+    """Reason of functional_point / functional_inverse, in priority order:
+    bad input, not a rotation, the offset's own reason, non-finite answer."""
+    return first_reason([
+        (bad, Reason.INVALID_INPUT),
+        (~is_rotation(R, config.rotation_tol), Reason.NOT_A_ROTATION),
+        (offset_reason != Reason.OK, offset_reason),
+        (~_finite(x, err), Reason.OVERFLOW),
+    ])
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -183,9 +223,8 @@ def functional_point(p_base, R_base_ee, table: PartOffsetTable, g, p_err=None, r
     r = jnp.where(jnp.isfinite(off.r_ee), off.r_ee, jnp.zeros_like(off.r_ee))
     env = jnp.where(jnp.isfinite(off.envelope), off.envelope, jnp.zeros_like(off.envelope))
     x = p + jnp.matmul(R, r, precision=_HI)
-    err = pe + _abs_map(R, env) + re * jnp.linalg.norm(r)
-    bad = ~_finite(p, R, pe, re) | jnp.any(pe < 0) | (re < 0)
-    reason = jnp.where(bad, jnp.int32(Reason.INVALID_INPUT), off.reason)
+    err = pe + _abs_map(R, env) + re * _norm(r)
+    reason = _point_reason(off.reason, config, R, x, err, bad=~_finite(p, R, pe, re) | jnp.any(pe < 0) | (re < 0))
     status = _status(reason)
     good = status == Status.SUPPORTED
     nan3 = jnp.full((3,), jnp.nan, dtype)
@@ -208,9 +247,8 @@ def functional_inverse(x_star, R_star, table: PartOffsetTable, g_star, x_err=Non
     r = jnp.where(jnp.isfinite(off.r_ee), off.r_ee, jnp.zeros_like(off.r_ee))
     env = jnp.where(jnp.isfinite(off.envelope), off.envelope, jnp.zeros_like(off.envelope))
     p = xs - jnp.matmul(R, r, precision=_HI)
-    err = xe + _abs_map(R, env) + re * jnp.linalg.norm(r)
-    bad = ~_finite(xs, R, xe, re) | jnp.any(xe < 0) | (re < 0)
-    reason = jnp.where(bad, jnp.int32(Reason.INVALID_INPUT), off.reason)
+    err = xe + _abs_map(R, env) + re * _norm(r)
+    reason = _point_reason(off.reason, config, R, p, err, bad=~_finite(xs, R, xe, re) | jnp.any(xe < 0) | (re < 0))
     status = _status(reason)
     good = status == Status.SUPPORTED
     nan3 = jnp.full((3,), jnp.nan, dtype)
@@ -226,29 +264,35 @@ def relations(x_o, x_o_err, x_j, x_j_err, n) -> Relations:
     """eq:relations: axial gap h and lateral offset e_perp with intervals.
 
     x_o (3,) target, x_j (3,) functional point, n (3,) approach direction
-    (normalized here), all in one base frame; *_err (3,) half-widths.
+    (normalized here, scale-free), all in one base frame; *_err (3,)
+    half-widths. Invalid for NaN/inf, negative errors or n = 0
+    (INVALID_INPUT) and for an answer that is not finite (OVERFLOW, e.g.
+    points at +-1e308 whose difference is not representable).
     """
     x_o, x_o_err, x_j, x_j_err, n = (jnp.asarray(v) for v in (x_o, x_o_err, x_j, x_j_err, n))
     dtype = x_o.dtype
     for name, v in (("x_o", x_o), ("x_o_err", x_o_err), ("x_j", x_j), ("x_j_err", x_j_err), ("n", n)):
         if v.shape != (3,):
             raise ValueError(f"relations: {name} must be (3,), got {v.shape}")
-    nn = jnp.linalg.norm(jnp.where(jnp.isfinite(n), n, jnp.zeros_like(n)))
+    nn = _norm(jnp.where(jnp.isfinite(n), n, jnp.zeros_like(n)))
     bad = (~_finite(x_o, x_o_err, x_j, x_j_err, n) | ~(nn > 0)
            | jnp.any(x_o_err < 0) | jnp.any(x_j_err < 0))
-    nu = jnp.where(bad, jnp.asarray([0.0, 0.0, 1.0], dtype), n / jnp.where(nn > 0, nn, 1))
+    n_s = jnp.where(bad, jnp.asarray([0.0, 0.0, 1.0], dtype), n)
+    nu = n_s / _norm(n_s)
     delta = x_o - x_j
     w = x_o_err + x_j_err
     P = jnp.eye(3, dtype=dtype) - nu[:, None] * nu[None, :]
     h = jnp.dot(nu, delta, precision=_HI)
     h_err = jnp.dot(jnp.abs(nu), w, precision=_HI)
     pd = jnp.matmul(P, delta, precision=_HI)
-    sq = jnp.sum(pd * pd)
-    e = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, jnp.ones_like(sq))), jnp.zeros_like(sq))
+    e = _norm(pd)
     V = jnp.asarray(_VERTICES, dtype) * w[None, :]  # (8, 3)
     PV = jnp.matmul(V, P, precision=_HI)  # P symmetric
-    E = jnp.sqrt(jnp.max(jnp.sum(PV * PV, -1)))
-    reason = jnp.where(bad, jnp.int32(Reason.INVALID_INPUT), jnp.int32(Reason.OK))
+    E = jnp.max(jax.vmap(_norm)(PV))
+    reason = first_reason([
+        (bad, Reason.INVALID_INPUT),
+        (~_finite(h, h_err, e, E), Reason.OVERFLOW),
+    ])
     status = _status(reason)
     good = status == Status.SUPPORTED
     nan = jnp.asarray(jnp.nan, dtype)

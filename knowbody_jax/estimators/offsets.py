@@ -16,6 +16,14 @@ half-width (|p_ik - t_k| <= e_ik), then |m_k - t_k| <= |m_k - p_ik| + e_ik
 <= E_k, so the envelope covers the truth. It is the observed disagreement
 (max |p - m|) plus input error, evaluated jointly per source, and never
 exceeds ``max_i |p_ik - m_k| + max_i e_ik``.
+
+Numerics: the sources are divided by a power of two s >= max_i(|p_i|, e_i)
+/ 2 (exact), pooled in [-2, 2] (the median as 0.5 a + 0.5 b, so no sum
+overflows) and multiplied back, so any finite input whose pooled point and
+envelope are representable gives them; a result that is not (e.g. sources
+at +-1e308, whose disagreement is 2e308) is INVALID / OVERFLOW, never an
+inf point labelled supported. Zero sources (n = 0) are UNKNOWN /
+EMPTY_INPUT, answered at trace time.
 """
 
 from __future__ import annotations
@@ -35,6 +43,8 @@ class Reason(enum.IntEnum):
     OK = 0
     TOO_FEW_SOURCES = 1  # unknown: fewer than min_sources valid estimates
     NO_VALID_SOURCES = 2  # unknown: nothing valid (all masked or flagged off)
+    OVERFLOW = 3  # invalid: finite sources, but the point or envelope is not finite in this dtype
+    EMPTY_INPUT = 4  # unknown: zero sources (n = 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +72,7 @@ def _masked_median(x, mask):
     n = jnp.sum(mask, dtype=jnp.int32)
     lo = jnp.maximum((n - 1) // 2, 0)
     hi = jnp.maximum(n // 2, 0)
-    med = 0.5 * (xs[lo] + xs[hi])
+    med = 0.5 * xs[lo] + 0.5 * xs[hi]  # no overflow of the sum
     return jnp.where(n > 0, med, jnp.full_like(med, jnp.nan))
 
 
@@ -77,7 +87,9 @@ def pool_offsets(points, errors, valid, config: PoolConfig = PoolConfig()) -> Po
     Returns:
       PooledOffset; status unknown when fewer than ``config.min_sources``
       valid sources remain after masking NaN/inf points or errors and
-      negative errors (those are counted in ``n_masked``).
+      negative errors (those are counted in ``n_masked``), or when n = 0
+      (EMPTY_INPUT); invalid when the pooled point or envelope is not
+      representable (OVERFLOW; module docstring).
     """
     points = jnp.asarray(points)
     errors = jnp.asarray(errors, points.dtype)
@@ -88,6 +100,10 @@ def pool_offsets(points, errors, valid, config: PoolConfig = PoolConfig()) -> Po
             f"expected points (n, 3), errors (n, 3), valid (n,); got "
             f"{points.shape}, {errors.shape}, {valid.shape}"
         )
+    if n == 0:  # nothing to pool: one masked slot keeps the structure
+        out = pool_offsets(jnp.zeros((1, 3), points.dtype), jnp.zeros((1, 3), points.dtype),
+                           jnp.zeros((1,), bool), config)
+        return out.replace(reason=jnp.int32(Reason.EMPTY_INPUT))
     good = (jnp.all(jnp.isfinite(points), -1) & jnp.all(jnp.isfinite(errors), -1)
             & jnp.all(errors >= 0, -1))
     ok = valid & good
@@ -95,14 +111,24 @@ def pool_offsets(points, errors, valid, config: PoolConfig = PoolConfig()) -> Po
     n_masked = jnp.sum(valid & ~good, dtype=jnp.int32)
     p = jnp.where(ok[:, None], points, jnp.zeros_like(points))
     e = jnp.where(ok[:, None], errors, jnp.zeros_like(errors))
+    # scale-aware: pool in units of a power of two >= half of every |p|, e
+    # (exact; 2^(ex - 1) stays finite even for top near the dtype's max)
+    top = jnp.maximum(jnp.max(jnp.abs(p)), jnp.max(e))
+    _, ex = jnp.frexp(top)
+    unit = jnp.ldexp(jnp.ones((), points.dtype), ex - 1)
+    p, e = p / unit, e / unit
     med = _masked_median(p, ok)
     dev = jnp.abs(p - jnp.where(jnp.isfinite(med), med, jnp.zeros_like(med))[None, :]) + e
     env = jnp.max(jnp.where(ok[:, None], dev, jnp.zeros_like(dev)), axis=0)
+    med, env = med * unit, env * unit
+    fin = jnp.all(jnp.isfinite(med)) & jnp.all(jnp.isfinite(env))
     reason = first_reason([
         (n_ok == 0, Reason.NO_VALID_SOURCES),
         (n_ok < config.min_sources, Reason.TOO_FEW_SOURCES),
+        (~fin, Reason.OVERFLOW),
     ])
-    status = jnp.where(reason == 0, jnp.int32(Status.SUPPORTED), jnp.int32(Status.UNKNOWN))
+    status = jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
+                       jnp.where(reason == Reason.OVERFLOW, jnp.int32(Status.INVALID), jnp.int32(Status.UNKNOWN)))
     good_out = status == Status.SUPPORTED
     nan3 = jnp.full((3,), jnp.nan, points.dtype)
     return PooledOffset(

@@ -102,6 +102,16 @@ Estimation (fit_response)
    transition we take the RMS pixel residual and the median angle between
    predicted and observed pixel flow over its consistency inliers; the stats
    are the medians over held-out transitions (NaN when unavailable).
+7. Validated bound (the paper's "supported only inside D with a validated
+   error bound"): with holdouts on (``holdout_folds`` > 0) a fit is
+   supported only if its median holdout direction error is at most
+   ``max_holdout_direction_error_deg`` (else unknown,
+   HOLDOUT_ERROR_EXCEEDS_BOUND; HOLDOUT_UNAVAILABLE when no held-out
+   transition could be scored, e.g. every fold is singular). With holdouts
+   off the fit is not validated by this rule (the caller's choice).
+
+Empty inputs (T = 0 or N = 0, static shapes) are answered INVALID /
+EMPTY_INPUT at trace time without running the core on zero-size arrays.
 
 Derivatives. U (a structural choice of the identifiable subspace) and the
 robust weights are held fixed (stop_gradient): gradients are those of the
@@ -119,6 +129,7 @@ import jax
 import jax.numpy as jnp
 
 from knowbody_jax._pytree import pytree_dataclass
+from knowbody_jax.geometry import is_rotation
 from knowbody_jax.status import Status, first_reason
 
 _HI = jax.lax.Precision.HIGHEST
@@ -142,6 +153,11 @@ class Reason(enum.IntEnum):
     NOT_REACHABLE = 12  # query: s not in the image of J(xi) U (within tol)
     OUT_OF_SUBSPACE = 13  # query: d has a component outside U
     QUERY_ILL_CONDITIONED = 14  # query: J(xi) U numerically zero
+    HOLDOUT_ERROR_EXCEEDS_BOUND = 15  # unknown: holdout direction error > max_holdout_direction_error_deg
+    HOLDOUT_UNAVAILABLE = 16  # unknown: holdouts on, but no held-out transition could be scored
+    NOT_A_ROTATION = 17  # query: invalid, R_t not orthonormal with det +1 (rotation_tol)
+    OVERFLOW = 18  # invalid: finite inputs, but the result is not finite in this dtype
+    EMPTY_INPUT = 19  # fit: invalid, zero transitions (T = 0) or zero correspondences (N = 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,6 +186,11 @@ class ResponseConfig:
     query_rtol: float = 0.01  # numerical rank of J(xi) U in the query
     reach_tol_deg: float = 2.0  # s vs. the achievable image direction, px
     subspace_tol: float = 0.05  # |d - P_U d| / |d| allowed in queries
+    # validated error bound of a supported fit: median holdout direction
+    # error (deg). Pure-noise data scores ~90 deg; real fits score 1.15 deg
+    # (B0) and a 13 deg p95 at 4 px noise (MJX study), so 30 deg accepts them.
+    max_holdout_direction_error_deg: float = 30.0
+    rotation_tol: float = 1e-3  # max |R^T R - I| of a rotation input (R_t)
 
     def __post_init__(self):
         if self.weighting not in ("tukey", "hard"):
@@ -599,7 +620,8 @@ def _excitation(d_used, rank_rtol):
 
 
 def _fit(tr: Transitions, config: ResponseConfig):
-    xi, xi1, Z, cv = tr.xi, tr.xi_next, tr.depth_next, tr.corr_valid
+    """Shape checks (trace time), the empty-input answer, then the core."""
+    xi = tr.xi
     if xi.ndim != 3 or xi.shape[-1] != 2:
         raise ValueError(f"xi must be (T, N, 2), got {xi.shape}")
     T, Nc, _ = xi.shape
@@ -608,9 +630,30 @@ def _fit(tr: Transitions, config: ResponseConfig):
     for name, shp in expect.items():
         if getattr(tr, name).shape != shp:
             raise ValueError(f"{name} must be {shp}, got {getattr(tr, name).shape}")
-    dtype = xi.dtype
-    if not jnp.issubdtype(dtype, jnp.floating):
+    if not jnp.issubdtype(xi.dtype, jnp.floating):
         raise ValueError("xi must be floating point")
+    if T > 0 and Nc > 0:
+        return _fit_core(tr, config)
+    # zero transitions or zero correspondences: run the core on one masked
+    # slot (fixed output structure), answer EMPTY_INPUT, slice the masks back
+    T1, N1 = max(T, 1), max(Nc, 1)
+    dtype = xi.dtype
+    pad = Transitions(
+        xi=jnp.full((T1, N1, 2), 0.5, dtype), xi_next=jnp.full((T1, N1, 2), 0.5, dtype),
+        depth_next=jnp.ones((T1, N1), dtype), corr_valid=jnp.zeros((T1, N1), bool),
+        d_ee=jnp.zeros((T1, 3), dtype), rotvec_ee=jnp.zeros((T1, 3), dtype),
+        group=jnp.zeros((T1,), jnp.int32), valid=jnp.zeros((T1,), bool))
+    model, masks = _fit_core(pad, config)
+    model = model.replace(status=jnp.int32(Status.INVALID), reason=jnp.int32(Reason.EMPTY_INPUT))
+    masks = FitMasks(used=masks.used[:T], consistent=masks.consistent[:T], inlier=masks.inlier[:T, :Nc],
+                     weight=masks.weight[:T, :Nc], q_px=masks.q_px[:T])
+    return model, masks
+
+
+def _fit_core(tr: Transitions, config: ResponseConfig):
+    xi, xi1, Z, cv = tr.xi, tr.xi_next, tr.depth_next, tr.corr_valid
+    T = xi.shape[0]
+    dtype = xi.dtype
     scale = _scale_vec(config, dtype)
     i32 = jnp.int32
 
@@ -759,6 +802,11 @@ def _fit(tr: Transitions, config: ResponseConfig):
         (~(design_cond <= config.max_condition), Reason.ILL_CONDITIONED),
         (~(inl_frac >= config.min_inlier_fraction), Reason.LOW_INLIER_FRACTION),
     ]
+    if K > 0:  # step 7: the validated error bound
+        conds += [
+            (n_hold == 0, Reason.HOLDOUT_UNAVAILABLE),
+            (~(hold_ang <= config.max_holdout_direction_error_deg), Reason.HOLDOUT_ERROR_EXCEEDS_BOUND),
+        ]
     reason = first_reason(conds)
     invalid_codes = (Reason.NONPOSITIVE_DEPTH, Reason.NONFINITE_INPUT,
                      Reason.NO_VALID_CORRESPONDENCES, Reason.FIT_NONFINITE)
@@ -809,6 +857,18 @@ def fit_response_with_masks(transitions: Transitions, config: ResponseConfig = R
 # queries
 
 
+_QUERY_INVALID = (Reason.INVALID_REQUEST, Reason.NOT_A_ROTATION, Reason.OVERFLOW)
+
+
+def _query_status(reason):
+    """Status of a query reason: invalid for bad requests, else unknown."""
+    invalid = jnp.zeros((), bool)
+    for code in _QUERY_INVALID:
+        invalid = invalid | (reason == code)
+    return jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
+                     jnp.where(invalid, jnp.int32(Status.INVALID), jnp.int32(Status.UNKNOWN)))
+
+
 def _in_support(model, xi, config):
     m = config.support_margin
     bx = model.support_box
@@ -846,7 +906,11 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
 
     Status: unknown if the model is not supported, xi is outside the support
     box (plus ``support_margin``), M is numerically zero, or s is not
-    reachable; invalid if xi, s or R_t are non-finite or s is zero.
+    reachable; invalid if xi, s or R_t are non-finite or s is zero
+    (INVALID_REQUEST), if R_t is not a rotation (max |R_t^T R_t - I| >
+    ``rotation_tol`` or det <= 0: NOT_A_ROTATION), or if a supported answer
+    would not be finite (OVERFLOW). s is rescaled by its largest entry
+    first, so a huge but finite s does not overflow.
     """
     dtype = model.a.dtype
     xi = jnp.asarray(xi, dtype)
@@ -856,10 +920,12 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
         raise ValueError("direction_query expects xi (2,), s (2,), R_t (3, 3)")
     scale = _scale_vec(config, dtype)
     bad_req = ~(jnp.all(jnp.isfinite(xi)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(R_t)))
-    bad_req = bad_req | ~(_safe_norm(s) > 0)
+    s_max = jnp.max(jnp.abs(s))
+    bad_req = bad_req | ~(s_max > 0)
     xi_s = jnp.where(jnp.isfinite(xi), xi, jnp.zeros_like(xi))
-    s_s = jnp.where(bad_req, jnp.asarray([1.0, 0.0], dtype), s)
-    R_s = jnp.where(jnp.isfinite(R_t), R_t, jnp.eye(3, dtype=dtype))
+    s_s = jnp.where(bad_req, jnp.asarray([1.0, 0.0], dtype), s / jnp.where(bad_req, 1, s_max))
+    not_rot = ~is_rotation(R_t, config.rotation_tol)
+    R_s = jnp.where(jnp.isfinite(R_t) & ~not_rot, R_t, jnp.eye(3, dtype=dtype))
     Ur = model.U
     rtol = config.query_rtol
 
@@ -890,19 +956,20 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
     tr = jnp.trace(cov_d)
     unc = jnp.rad2deg(jnp.where(tr > 0, jnp.sqrt(jnp.where(tr > 0, tr, jnp.ones_like(tr))),
                                 jnp.zeros_like(tr)))
+    d_base = jnp.matmul(R_s, unit, precision=_HI)
+    out_fin = jnp.all(jnp.isfinite(d_base)) & jnp.all(jnp.isfinite(unit)) & jnp.isfinite(unc)
     reason = first_reason([
         (bad_req, Reason.INVALID_REQUEST),
+        (not_rot, Reason.NOT_A_ROTATION),
         (model.status != Status.SUPPORTED, Reason.MODEL_NOT_SUPPORTED),
         (~_in_support(model, xi_s, config), Reason.OUTSIDE_SUPPORT),
         ((m == 0) | ~okd | ~jnp.all(jnp.isfinite(d0)), Reason.QUERY_ILL_CONDITIONED),
         (~(reach <= config.reach_tol_deg), Reason.NOT_REACHABLE),
+        (~out_fin, Reason.OVERFLOW),
     ])
-    status = jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
-                       jnp.where(reason == Reason.INVALID_REQUEST, jnp.int32(Status.INVALID),
-                                 jnp.int32(Status.UNKNOWN)))
+    status = _query_status(reason)
     good = status == Status.SUPPORTED
     nanv = jnp.full((3,), jnp.nan, dtype)
-    d_base = jnp.matmul(R_s, unit, precision=_HI)
     return DirectionResult(
         d_base=jnp.where(good, d_base, nanv), d_ee=jnp.where(good, unit, nanv),
         uncertainty_deg=jnp.where(good, unc, jnp.asarray(jnp.nan, dtype)),
@@ -918,20 +985,25 @@ def translation_response(model: ResponseModel, xi, d, config: ResponseConfig = R
     translation (m). Unknown when d has a relative component outside the
     excited subspace above ``subspace_tol`` (the response there was never
     observed), when xi is outside support, or when the model is not
-    supported; invalid for non-finite xi / d or d = 0. ``cov`` (2, 2) is the
-    exact linear propagation of ``cov_abc`` (z_dxi is linear in a, b, c).
+    supported; invalid for non-finite xi / d or d = 0 (INVALID_REQUEST) and
+    when finite inputs give a non-finite answer (OVERFLOW; the subspace test
+    is scale-free, so a huge d is only refused if J d itself overflows).
+    ``cov`` (2, 2) is the exact linear propagation of ``cov_abc`` (z_dxi is
+    linear in a, b, c).
     """
     dtype = model.a.dtype
     xi = jnp.asarray(xi, dtype)
     d = jnp.asarray(d, dtype)
     if xi.shape != (2,) or d.shape != (3,):
         raise ValueError("translation_response expects xi (2,), d (3,)")
-    bad = ~(jnp.all(jnp.isfinite(xi)) & jnp.all(jnp.isfinite(d))) | ~(_safe_norm(d) > 0)
+    d_max = jnp.max(jnp.abs(d))
+    bad = ~(jnp.all(jnp.isfinite(xi)) & jnp.all(jnp.isfinite(d))) | ~(d_max > 0)
     xi_s = jnp.where(jnp.isfinite(xi), xi, jnp.zeros_like(xi))
     d_s = jnp.where(bad, jnp.asarray([1.0, 0.0, 0.0], dtype), d)
     Ur = model.U
-    Pd = jnp.matmul(Ur, jnp.matmul(Ur.T, d_s, precision=_HI), precision=_HI)
-    out = _safe_norm(d_s - Pd) / _safe_norm(d_s)
+    d_u = d_s / jnp.where(bad, 1, d_max)  # scale-free subspace test
+    Pd = jnp.matmul(Ur, jnp.matmul(Ur.T, d_u, precision=_HI), precision=_HI)
+    out = _safe_norm(d_u - Pd) / _safe_norm(d_u)
     J = jacobian_at(model.a, model.b, model.c, xi_s)
     z_dxi = jnp.matmul(J, d_s, precision=_HI)
     zero = jnp.zeros((3,), dtype)
@@ -940,15 +1012,15 @@ def translation_response(model: ResponseModel, xi, d, config: ResponseConfig = R
         jnp.concatenate([zero, -d_s, xi_s[1] * d_s]),
     ])  # (2, 9): z_dxi = X theta
     cov = jnp.matmul(jnp.matmul(X, model.cov_abc, precision=_HI), X.T, precision=_HI)
+    out_fin = jnp.all(jnp.isfinite(z_dxi)) & jnp.all(jnp.isfinite(cov))
     reason = first_reason([
         (bad, Reason.INVALID_REQUEST),
         (model.status != Status.SUPPORTED, Reason.MODEL_NOT_SUPPORTED),
         (~_in_support(model, xi_s, config), Reason.OUTSIDE_SUPPORT),
         (~(out <= config.subspace_tol), Reason.OUT_OF_SUBSPACE),
+        (~out_fin, Reason.OVERFLOW),
     ])
-    status = jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
-                       jnp.where(reason == Reason.INVALID_REQUEST, jnp.int32(Status.INVALID),
-                                 jnp.int32(Status.UNKNOWN)))
+    status = _query_status(reason)
     good = status == Status.SUPPORTED
     return TranslationResponse(
         z_dxi=jnp.where(good, z_dxi, jnp.full((2,), jnp.nan, dtype)), cov=cov,
