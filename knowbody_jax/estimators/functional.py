@@ -49,7 +49,7 @@ import jax.numpy as jnp
 
 from knowbody_jax._pytree import pytree_dataclass
 from knowbody_jax.estimators import intervals
-from knowbody_jax.geometry import is_rotation
+from knowbody_jax.geometry import is_rotation, pow2_scale, safe_norm, scaled_norm
 from knowbody_jax.status import Status, first_reason
 
 _HI = jax.lax.Precision.HIGHEST
@@ -121,16 +121,6 @@ def _status(reason):
     invalid = (reason == Reason.INVALID_INPUT) | (reason == Reason.NOT_A_ROTATION) | (reason == Reason.OVERFLOW)
     return jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
                      jnp.where(invalid, jnp.int32(Status.INVALID), jnp.int32(Status.UNKNOWN)))
-
-
-def _norm(x):
-    """Euclidean norm of a vector without overflow or underflow of the
-    squares (rescaled by max |x|); 0 for x = 0 (safe gradient there)."""
-    m = jnp.max(jnp.abs(x))
-    pos = m > 0
-    y = x / jnp.where(pos, m, jnp.ones_like(m))
-    sq = jnp.sum(y * y)
-    return jnp.where(pos, m * jnp.sqrt(jnp.where(pos, sq, jnp.ones_like(sq))), jnp.zeros_like(m))
 
 
 def _finite(*xs):
@@ -223,7 +213,7 @@ def functional_point(p_base, R_base_ee, table: PartOffsetTable, g, p_err=None, r
     r = jnp.where(jnp.isfinite(off.r_ee), off.r_ee, jnp.zeros_like(off.r_ee))
     env = jnp.where(jnp.isfinite(off.envelope), off.envelope, jnp.zeros_like(off.envelope))
     x = p + jnp.matmul(R, r, precision=_HI)
-    err = pe + _abs_map(R, env) + re * _norm(r)
+    err = pe + _abs_map(R, env) + re * scaled_norm(r)
     reason = _point_reason(off.reason, config, R, x, err, bad=~_finite(p, R, pe, re) | jnp.any(pe < 0) | (re < 0))
     status = _status(reason)
     good = status == Status.SUPPORTED
@@ -247,7 +237,7 @@ def functional_inverse(x_star, R_star, table: PartOffsetTable, g_star, x_err=Non
     r = jnp.where(jnp.isfinite(off.r_ee), off.r_ee, jnp.zeros_like(off.r_ee))
     env = jnp.where(jnp.isfinite(off.envelope), off.envelope, jnp.zeros_like(off.envelope))
     p = xs - jnp.matmul(R, r, precision=_HI)
-    err = xe + _abs_map(R, env) + re * _norm(r)
+    err = xe + _abs_map(R, env) + re * scaled_norm(r)
     reason = _point_reason(off.reason, config, R, p, err, bad=~_finite(xs, R, xe, re) | jnp.any(xe < 0) | (re < 0))
     status = _status(reason)
     good = status == Status.SUPPORTED
@@ -274,21 +264,22 @@ def relations(x_o, x_o_err, x_j, x_j_err, n) -> Relations:
     for name, v in (("x_o", x_o), ("x_o_err", x_o_err), ("x_j", x_j), ("x_j_err", x_j_err), ("n", n)):
         if v.shape != (3,):
             raise ValueError(f"relations: {name} must be (3,), got {v.shape}")
-    nn = _norm(jnp.where(jnp.isfinite(n), n, jnp.zeros_like(n)))
+    nn = scaled_norm(jnp.where(jnp.isfinite(n), n, jnp.zeros_like(n)))
     bad = (~_finite(x_o, x_o_err, x_j, x_j_err, n) | ~(nn > 0)
            | jnp.any(x_o_err < 0) | jnp.any(x_j_err < 0))
     n_s = jnp.where(bad, jnp.asarray([0.0, 0.0, 1.0], dtype), n)
-    nu = n_s / _norm(n_s)
+    n_u = n_s * pow2_scale(jnp.max(jnp.abs(n_s)))[1]  # exact, entries in [-4, 4]
+    nu = n_u / safe_norm(n_u)
     delta = x_o - x_j
     w = x_o_err + x_j_err
     P = jnp.eye(3, dtype=dtype) - nu[:, None] * nu[None, :]
     h = jnp.dot(nu, delta, precision=_HI)
     h_err = jnp.dot(jnp.abs(nu), w, precision=_HI)
     pd = jnp.matmul(P, delta, precision=_HI)
-    e = _norm(pd)
+    e = scaled_norm(pd)
     V = jnp.asarray(_VERTICES, dtype) * w[None, :]  # (8, 3)
     PV = jnp.matmul(V, P, precision=_HI)  # P symmetric
-    E = jnp.max(jax.vmap(_norm)(PV))
+    E = jnp.max(scaled_norm(PV, axis=-1))
     reason = first_reason([
         (bad, Reason.INVALID_INPUT),
         (~_finite(h, h_err, e, E), Reason.OVERFLOW),

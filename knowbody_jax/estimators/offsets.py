@@ -17,9 +17,9 @@ half-width (|p_ik - t_k| <= e_ik), then |m_k - t_k| <= |m_k - p_ik| + e_ik
 (max |p - m|) plus input error, evaluated jointly per source, and never
 exceeds ``max_i |p_ik - m_k| + max_i e_ik``.
 
-Numerics: the sources are divided by a power of two s >= max_i(|p_i|, e_i)
-/ 2 (exact), pooled in [-2, 2] (the median as 0.5 a + 0.5 b, so no sum
-overflows) and multiplied back, so any finite input whose pooled point and
+Numerics: the sources are divided by a power of two s near max_i(|p_i|,
+e_i) (``geometry.pow2_scale``: exact), pooled in [-4, 4] (the median as
+0.5 a + 0.5 b, so no sum overflows) and multiplied back, so any finite input whose pooled point and
 envelope are representable gives them; a result that is not (e.g. sources
 at +-1e308, whose disagreement is 2e308) is INVALID / OVERFLOW, never an
 inf point labelled supported. Zero sources (n = 0) are UNKNOWN /
@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from knowbody_jax._pytree import pytree_dataclass
+from knowbody_jax.geometry import pow2_scale
 from knowbody_jax.status import Status, first_reason
 
 
@@ -111,12 +112,9 @@ def pool_offsets(points, errors, valid, config: PoolConfig = PoolConfig()) -> Po
     n_masked = jnp.sum(valid & ~good, dtype=jnp.int32)
     p = jnp.where(ok[:, None], points, jnp.zeros_like(points))
     e = jnp.where(ok[:, None], errors, jnp.zeros_like(errors))
-    # scale-aware: pool in units of a power of two >= half of every |p|, e
-    # (exact; 2^(ex - 1) stays finite even for top near the dtype's max)
-    top = jnp.maximum(jnp.max(jnp.abs(p)), jnp.max(e))
-    _, ex = jnp.frexp(top)
-    unit = jnp.ldexp(jnp.ones((), points.dtype), ex - 1)
-    p, e = p / unit, e / unit
+    # scale-aware: pool in units of a power of two near max |p|, e (exact)
+    unit, inv = pow2_scale(jnp.maximum(jnp.max(jnp.abs(p)), jnp.max(e)))
+    p, e = p * inv, e * inv
     med = _masked_median(p, ok)
     dev = jnp.abs(p - jnp.where(jnp.isfinite(med), med, jnp.zeros_like(med))[None, :]) + e
     env = jnp.max(jnp.where(ok[:, None], dev, jnp.zeros_like(dev)), axis=0)

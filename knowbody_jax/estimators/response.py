@@ -129,7 +129,7 @@ import jax
 import jax.numpy as jnp
 
 from knowbody_jax._pytree import pytree_dataclass
-from knowbody_jax.geometry import is_rotation
+from knowbody_jax.geometry import is_rotation, pow2_scale
 from knowbody_jax.status import Status, first_reason
 
 _HI = jax.lax.Precision.HIGHEST
@@ -909,8 +909,8 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
     reachable; invalid if xi, s or R_t are non-finite or s is zero
     (INVALID_REQUEST), if R_t is not a rotation (max |R_t^T R_t - I| >
     ``rotation_tol`` or det <= 0: NOT_A_ROTATION), or if a supported answer
-    would not be finite (OVERFLOW). s is rescaled by its largest entry
-    first, so a huge but finite s does not overflow.
+    would not be finite (OVERFLOW). s is rescaled by a power of two near its
+    largest entry first, so a huge but finite s does not overflow.
     """
     dtype = model.a.dtype
     xi = jnp.asarray(xi, dtype)
@@ -923,7 +923,7 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
     s_max = jnp.max(jnp.abs(s))
     bad_req = bad_req | ~(s_max > 0)
     xi_s = jnp.where(jnp.isfinite(xi), xi, jnp.zeros_like(xi))
-    s_s = jnp.where(bad_req, jnp.asarray([1.0, 0.0], dtype), s / jnp.where(bad_req, 1, s_max))
+    s_s = jnp.where(bad_req, jnp.asarray([1.0, 0.0], dtype), s * pow2_scale(jnp.where(bad_req, 1, s_max))[1])
     not_rot = ~is_rotation(R_t, config.rotation_tol)
     R_s = jnp.where(jnp.isfinite(R_t) & ~not_rot, R_t, jnp.eye(3, dtype=dtype))
     Ur = model.U
@@ -1001,7 +1001,7 @@ def translation_response(model: ResponseModel, xi, d, config: ResponseConfig = R
     xi_s = jnp.where(jnp.isfinite(xi), xi, jnp.zeros_like(xi))
     d_s = jnp.where(bad, jnp.asarray([1.0, 0.0, 0.0], dtype), d)
     Ur = model.U
-    d_u = d_s / jnp.where(bad, 1, d_max)  # scale-free subspace test
+    d_u = d_s * pow2_scale(jnp.where(bad, 1, d_max))[1]  # exact rescale: scale-free subspace test
     Pd = jnp.matmul(Ur, jnp.matmul(Ur.T, d_u, precision=_HI), precision=_HI)
     out = _safe_norm(d_u - Pd) / _safe_norm(d_u)
     J = jacobian_at(model.a, model.b, model.c, xi_s)
