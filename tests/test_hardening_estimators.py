@@ -99,6 +99,44 @@ def test_response_fit_on_pure_noise_is_not_supported(getkey):
     assert int(fit(_noise_transitions(getkey()), R.ResponseConfig(image_size=IMG, holdout_folds=0)).status) == 0
 
 
+def test_a_100_m_motion_record_is_excluded_not_fitted(getkey):
+    """main: one transition whose recorded d_ee is 100 m (a unit mix-up)
+    dominated the motion-balanced fit: (a, b, c) off by ~0.8 (unit-scale
+    entries), SUPPORTED."""
+    tr, good = _good_model(getkey())
+    bad = tr.replace(d_ee=tr.d_ee.at[0].set(100.0))
+    loose = R.ResponseConfig(image_size=IMG, holdout_folds=4, max_translation_m=1e3)  # main's behaviour
+    m = fit(bad, loose)
+    assert np.abs(np.stack([m.a, m.b, m.c]) - np.stack([good.a, good.b, good.c])).max() > 0.1
+    m = fit(bad, CFG)  # max_translation_m = 10 m: excluded and counted, the rest fits
+    assert int(m.status) == Status.SUPPORTED and int(m.stats.n_nonfinite_motion) == 1
+    assert int(m.stats.n_transitions_used) == int(good.stats.n_transitions_used) - 1
+    np.testing.assert_allclose(np.stack([m.a, m.b, m.c]), np.stack([good.a, good.b, good.c]), atol=0.02)
+
+
+def test_out_of_range_correspondences_are_masked_not_overflowed(getkey):
+    """main (float32): five correspondences at u' = 1e20 (a tracker glitch)
+    or Z' = 1e-20 overflowed the pixel arithmetic and the whole fit was
+    INVALID (FIT_NONFINITE); in float64 the same happened at 1e200."""
+    R_cam = random_rotation(getkey(), 2.5).astype(jnp.float32)
+    K_n = R.normalized_intrinsics(640.0, 620.0, 655.0, 350.0, IMG[0], IMG[1], dtype=jnp.float32)
+    tr = synth(getkey(), R_cam, K_n, jnp.eye(3, dtype=jnp.float32), 1.0, 0.2, 0.0, n_transitions=T,
+               n_landmarks=N, image_size=IMG)
+    truth = np.stack(R.response_from_camera(R_cam, K_n))
+    clean = fit(tr, CFG)
+    assert int(clean.status) == Status.SUPPORTED
+    for bad in (tr.replace(xi_next=tr.xi_next.at[0, :5, 0].set(1e20)),
+                tr.replace(depth_next=tr.depth_next.at[0, :5].set(1e-20))):
+        m = fit(bad, CFG)
+        assert int(m.status) == Status.SUPPORTED and int(m.stats.n_masked_nonfinite) == 5
+        np.testing.assert_allclose(np.stack([m.a, m.b, m.c]), truth, atol=0.03)
+    # every correspondence out of range: invalid, and the reason says so
+    m = fit(tr.replace(xi=tr.xi * 1e20), CFG)
+    assert int(m.status) == Status.INVALID and int(m.reason) == R.Reason.OVERFLOW
+    m = fit(tr.replace(xi=tr.xi.at[0, 0, 0].set(jnp.nan) * 1e20), CFG)  # one NaN among them
+    assert int(m.status) == Status.INVALID and int(m.reason) == R.Reason.NONFINITE_INPUT
+
+
 def test_holdouts_that_cannot_be_scored_are_not_a_validation(getkey):
     """3 transitions, rank 3, leave-one-out: every training fold has 2
     transitions (singular), so no holdout value exists (main: SUPPORTED)."""

@@ -46,11 +46,17 @@ with norms fx/W, fy/H, 1 (a row-scaled rotation). J is evaluated at the
 
 Estimation (fit_response)
 -------------------------
-1. Masking. Correspondences with NaN/inf in xi, xi' or Z' are masked and
-   counted; finite Z' <= 0 is invalid for that correspondence (counted). If no
-   valid correspondence remains, status INVALID. Transitions with non-finite
-   motion, |rotation| > ``max_rotation_deg`` (rotation leakage: counted,
-   excluded) or |d_ee| < ``min_translation_m`` are excluded.
+1. Masking. Correspondences with NaN/inf in xi, xi' or Z', or out of the
+   range where the pixel arithmetic cannot overflow (|u|, |v| >
+   ``coord_limit`` before or after, or positive Z' outside [``min_depth_m``,
+   ``max_depth_m``]), are masked and counted (``n_masked_nonfinite``); finite
+   Z' <= 0 is invalid for that correspondence (counted). If no valid
+   correspondence remains, status INVALID (NONFINITE_INPUT, or OVERFLOW when
+   every masked one was finite but out of range). Transitions with
+   non-finite motion or |d_ee| > ``max_translation_m`` (counted in
+   ``n_nonfinite_motion``), |rotation| > ``max_rotation_deg`` (rotation
+   leakage: counted, excluded) or |d_ee| < ``min_translation_m`` are
+   excluded.
 2. Correspondence consistency, model-free 3-parameter test. Under any pure
    translation the whole flow field of a transition is fixed by three
    numbers ``q = (A, B, C) = [a; b; c] d_ee``: ``Z' du = -A + u C``,
@@ -156,7 +162,7 @@ class Reason(enum.IntEnum):
     HOLDOUT_ERROR_EXCEEDS_BOUND = 15  # unknown: holdout direction error > max_holdout_direction_error_deg
     HOLDOUT_UNAVAILABLE = 16  # unknown: holdouts on, but no held-out transition could be scored
     NOT_A_ROTATION = 17  # query: invalid, R_t not orthonormal with det +1 (rotation_tol)
-    OVERFLOW = 18  # invalid: finite inputs, but the result is not finite in this dtype
+    OVERFLOW = 18  # invalid: finite inputs out of range (fit) or a non-finite answer (queries)
     EMPTY_INPUT = 19  # fit: invalid, zero transitions (T = 0) or zero correspondences (N = 0)
 
 
@@ -174,6 +180,10 @@ class ResponseConfig:
     min_transition_inlier_fraction: float = 0.5
     max_rotation_deg: float = 1.0  # rotation leakage threshold per transition
     min_translation_m: float = 1e-4  # shorter motions carry no pair
+    max_translation_m: float = 10.0  # longer recorded motions are corrupt (excluded, counted)
+    coord_limit: float = 10.0  # |u|, |v| beyond this (10 image widths) are masked as out of range
+    min_depth_m: float = 1e-4  # positive Z' outside [min, max] is masked as out of range
+    max_depth_m: float = 1e4
     rank_rtol: float = 0.01  # excitation rank threshold (condition <= 100)
     robust_iters: int = 5  # global reweighting steps before the final solve
     weighting: str = "tukey"  # "tukey" or "hard"
@@ -231,11 +241,11 @@ class ResponseStats:
     n_groups_used: jax.Array  # int32 distinct group ids in use
     n_rotation_excluded: jax.Array  # int32 rotation leakage
     n_static_excluded: jax.Array  # int32 |d_ee| < min_translation_m
-    n_nonfinite_motion: jax.Array  # int32 transitions with NaN/inf motion
+    n_nonfinite_motion: jax.Array  # int32 transitions with NaN/inf or > max_translation_m motion
     n_inconsistent: jax.Array  # int32 failed the consistency test
     n_corr_valid: jax.Array  # int32 finite, Z' > 0, flagged valid
     n_corr_inliers: jax.Array  # int32 inliers in used transitions
-    n_masked_nonfinite: jax.Array  # int32 correspondences with NaN/inf
+    n_masked_nonfinite: jax.Array  # int32 correspondences with NaN/inf or out of range (step 1)
     n_nonpositive_depth: jax.Array  # int32 finite Z' <= 0
     holdout_residual_px: jax.Array  # median over held-out transitions
     holdout_direction_error_deg: jax.Array  # median over held-out transitions
@@ -661,10 +671,14 @@ def _fit_core(tr: Transitions, config: ResponseConfig):
     tvalid = tr.valid.astype(bool)
     cv = cv.astype(bool) & tvalid[:, None]
     finite = jnp.all(jnp.isfinite(xi), -1) & jnp.all(jnp.isfinite(xi1), -1) & jnp.isfinite(Z)
-    pos = finite & (Z > 0)
+    lim = config.coord_limit
+    in_range = (finite & jnp.all(jnp.abs(xi) <= lim, -1) & jnp.all(jnp.abs(xi1) <= lim, -1)
+                & ((Z <= 0) | ((Z >= config.min_depth_m) & (Z <= config.max_depth_m))))
+    pos = in_range & (Z > 0)
     ok = cv & pos
-    n_nonfinite = jnp.sum(cv & ~finite, dtype=i32)
-    n_nonpos = jnp.sum(cv & finite & ~(Z > 0), dtype=i32)
+    n_nonfinite = jnp.sum(cv & ~in_range, dtype=i32)
+    n_out_of_range = jnp.sum(cv & finite & ~in_range, dtype=i32)
+    n_nonpos = jnp.sum(cv & in_range & ~(Z > 0), dtype=i32)
     n_corr_valid = jnp.sum(ok, dtype=i32)
     half = jnp.asarray(0.5, dtype)
     xi = jnp.where(ok[..., None], xi, half)
@@ -674,7 +688,8 @@ def _fit_core(tr: Transitions, config: ResponseConfig):
 
     d = tr.d_ee.astype(dtype)
     rv = tr.rotvec_ee.astype(dtype)
-    mfin = jnp.all(jnp.isfinite(d), -1) & jnp.all(jnp.isfinite(rv), -1)
+    mfin = (jnp.all(jnp.isfinite(d), -1) & jnp.all(jnp.isfinite(rv), -1)
+            & jnp.all(jnp.abs(d) <= config.max_translation_m, -1))
     d = jnp.where(mfin[:, None], d, jnp.zeros_like(d))
     rv = jnp.where(mfin[:, None], rv, jnp.zeros_like(rv))
     n_nonfinite_motion = jnp.sum(tvalid & ~mfin, dtype=i32)
@@ -794,6 +809,7 @@ def _fit_core(tr: Transitions, config: ResponseConfig):
     none_valid = n_corr_valid == 0
     conds = [
         (none_valid & (n_nonpos > 0), Reason.NONPOSITIVE_DEPTH),
+        (none_valid & (n_out_of_range > 0) & (n_out_of_range == n_nonfinite), Reason.OVERFLOW),
         (none_valid & (n_nonfinite > 0), Reason.NONFINITE_INPUT),
         (none_valid, Reason.NO_VALID_CORRESPONDENCES),
         (n_used < config.min_transitions, Reason.TOO_FEW_TRANSITIONS),
@@ -808,7 +824,7 @@ def _fit_core(tr: Transitions, config: ResponseConfig):
             (~(hold_ang <= config.max_holdout_direction_error_deg), Reason.HOLDOUT_ERROR_EXCEEDS_BOUND),
         ]
     reason = first_reason(conds)
-    invalid_codes = (Reason.NONPOSITIVE_DEPTH, Reason.NONFINITE_INPUT,
+    invalid_codes = (Reason.NONPOSITIVE_DEPTH, Reason.NONFINITE_INPUT, Reason.OVERFLOW,
                      Reason.NO_VALID_CORRESPONDENCES, Reason.FIT_NONFINITE)
     is_invalid = jnp.zeros((), bool)
     for code in invalid_codes:
