@@ -163,7 +163,9 @@ def pow2_scale(top):
     """Power-of-two scale ``(s, 1/s)`` for data with max magnitude ``top`` >= 0:
     ``x * (1/s)`` is exact and within [-4, 4] for |x| <= top, and both s and
     1/s are normal numbers (XLA's CPU flushes subnormals, so dividing by a
-    huge s directly would give 0). ``(1, 1)`` for top = 0."""
+    huge s directly would give 0). ``(1, 1)`` for top = 0. A constant under
+    differentiation (stop_gradient)."""
+    top = jax.lax.stop_gradient(jnp.asarray(top))
     fi = jnp.finfo(top.dtype)
     _, ex = jnp.frexp(top)
     k = jnp.clip(ex, fi.minexp + 2, fi.maxexp - 2)
@@ -175,6 +177,6 @@ def scaled_norm(x, axis: int = -1):
     """Euclidean norm along ``axis`` without overflow or underflow of the
     squares (rescaled by a power of two near max |x|); 0 for x = 0, with a
     zero gradient there."""
-    top = jax.lax.stop_gradient(jnp.max(jnp.abs(x), axis=axis, keepdims=True))
+    top = jnp.max(jnp.abs(x), axis=axis, keepdims=True)
     s, inv = pow2_scale(jnp.where(jnp.isfinite(top), top, jnp.zeros_like(top)))
     return jnp.squeeze(s, axis) * safe_norm(x * inv, axis=axis)

@@ -338,3 +338,24 @@ def test_mount_calibration_empty_one_view_and_non_rotation(chain):
     assert int(out.status) == Status.INVALID and int(out.reason) == CAL.Reason.NON_FINITE_INPUT
     with pytest.raises(ValueError, match=r"R_flange_cam0 \(3, 3\)"):
         cal(chain, q1, px1, v1, jnp.eye(2), p0, f0, pp)
+
+
+# ------------------------------------------------------------ shared checks
+
+
+def test_rotation_check_and_scale_aware_norm():
+    from knowbody_jax.geometry import is_rotation, pow2_scale, scaled_norm
+
+    Rt = random_rotation(jax.random.key(3), 3.0)
+    assert bool(is_rotation(Rt, 1e-3)) and bool(is_rotation(Rt.astype(jnp.float32), 1e-3))
+    for bad in (10 * Rt, -Rt, Rt.at[0, 0].add(0.01), Rt.at[1, 2].set(jnp.nan), jnp.full((3, 3), 1e200)):
+        assert not bool(is_rotation(bad, 1e-3))
+    for x, want in (([3.0, 4.0, 0.0], 5.0), ([3e200, 4e200, 0.0], 5e200), ([3e-200, -4e-200, 0.0], 5e-200),
+                    ([1.7e308, 0.0, 0.0], 1.7e308)):
+        np.testing.assert_allclose(float(scaled_norm(jnp.array(x))), want, rtol=1e-15)
+    assert not np.isfinite(float(jnp.linalg.norm(jnp.array([3e200, 4e200, 0.0]))))  # the naive norm overflows
+    assert float(scaled_norm(jnp.zeros(3))) == 0
+    np.testing.assert_array_equal(jax.grad(lambda v: scaled_norm(v))(jnp.zeros(3)), np.zeros(3))
+    s, inv = pow2_scale(jnp.asarray(1.7e308))
+    assert np.isfinite(float(s)) and float(inv) > 0 and float(s) * float(inv) == 1.0
+    assert 1 <= 1.7e308 * float(inv) < 4
