@@ -336,6 +336,8 @@ def test_mount_calibration_empty_one_view_and_non_rotation(chain):
     assert int(out.status) == Status.INVALID and int(out.reason) == CAL.Reason.NOT_A_ROTATION
     out = cal(chain, q1, px1, v1, R0, p0, jnp.array([640.0, jnp.nan]), pp)
     assert int(out.status) == Status.INVALID and int(out.reason) == CAL.Reason.NON_FINITE_INPUT
+    out = cal(chain, q1, px1, v1, R0, p0, jnp.array([640.0, -640.0]), pp)
+    assert int(out.status) == Status.INVALID and int(out.reason) == CAL.Reason.NONPOSITIVE_FOCAL
     with pytest.raises(ValueError, match=r"R_flange_cam0 \(3, 3\)"):
         cal(chain, q1, px1, v1, jnp.eye(2), p0, f0, pp)
 

@@ -79,7 +79,8 @@ Optimizer: ``optax.lbfgs`` (zoom line search) or ``optax.adam``, inside
 ``lax.fori_loop`` under jit; vmap over episodes.
 
 Status. INVALID: a nominal input (mount, focal length, principal point)
-NaN/inf or a focal length <= 0 (NON_FINITE_INPUT), a nominal mount rotation
+NaN/inf (NON_FINITE_INPUT) or a focal length <= 0 (NONPOSITIVE_FOCAL), a
+nominal mount rotation
 that is not a rotation (NOT_A_ROTATION, ``rotation_tol``), no finite
 observation, zero views or zero landmarks (EMPTY_INPUT, answered at trace
 time without running the optimizer), or a non-finite result. UNKNOWN: too
@@ -120,9 +121,10 @@ class Reason(enum.IntEnum):
     FIT_NONFINITE = 5  # invalid: the optimizer produced NaN/inf
     LOW_INLIER_FRACTION = 6  # unknown: inliers below min_inlier_fraction
     HIGH_RESIDUAL = 7  # unknown: inlier RMS above max_rms_px
-    NON_FINITE_INPUT = 8  # invalid: nominal mount / focal / principal point NaN/inf, or focal <= 0
+    NON_FINITE_INPUT = 8  # invalid: nominal mount / focal / principal point NaN/inf
     NOT_A_ROTATION = 9  # invalid: R_flange_cam0 not orthonormal with det +1 (rotation_tol)
     EMPTY_INPUT = 10  # invalid: zero views (V = 0) or zero landmarks (N = 0)
+    NONPOSITIVE_FOCAL = 11  # invalid: a nominal focal length <= 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -439,7 +441,7 @@ def calibrate_mount(chain: kin.Chain, q, px, valid, R_flange_cam0, p_flange_cam0
         valid = jnp.concatenate([valid, jnp.zeros_like(valid)], 0)
         V = 2
     nominal_bad = ~(jnp.all(jnp.isfinite(R0)) & jnp.all(jnp.isfinite(p0)) & jnp.all(jnp.isfinite(f0))
-                    & jnp.all(jnp.isfinite(pp)) & jnp.all(f0 > 0))
+                    & jnp.all(jnp.isfinite(pp)))
     not_rot = ~geo.is_rotation(R0, config.rotation_tol)
 
     finite = jnp.all(jnp.isfinite(px), -1) & jnp.all(jnp.isfinite(q), -1)[:, None]
@@ -567,6 +569,7 @@ def calibrate_mount(chain: kin.Chain, q, px, valid, R_flange_cam0, p_flange_cam0
     reason = first_reason([
         (nominal_bad, Reason.NON_FINITE_INPUT),
         (not_rot, Reason.NOT_A_ROTATION),
+        (~jnp.all(f0 > 0), Reason.NONPOSITIVE_FOCAL),
         (jnp.sum(ok) == 0, Reason.NO_VALID_OBSERVATIONS),
         (n_views < config.min_views, Reason.TOO_FEW_VIEWS),
         (~(exc[1] >= min_rot), Reason.NO_ROTATION_EXCITATION),
@@ -576,7 +579,8 @@ def calibrate_mount(chain: kin.Chain, q, px, valid, R_flange_cam0, p_flange_cam0
         (~(irms <= config.max_rms_px), Reason.HIGH_RESIDUAL),
     ])
     invalid = ((reason == Reason.NO_VALID_OBSERVATIONS) | (reason == Reason.FIT_NONFINITE)
-               | (reason == Reason.NON_FINITE_INPUT) | (reason == Reason.NOT_A_ROTATION))
+               | (reason == Reason.NON_FINITE_INPUT) | (reason == Reason.NOT_A_ROTATION)
+               | (reason == Reason.NONPOSITIVE_FOCAL))
     status = jnp.where(reason == 0, i32(Status.SUPPORTED), jnp.where(invalid, i32(Status.INVALID), i32(Status.UNKNOWN)))
     safe = lambda x, fill: jnp.where(fin, x, fill)  # noqa: E731
     R_out = safe(R_fc, R0)

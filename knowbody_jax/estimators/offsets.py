@@ -19,11 +19,12 @@ exceeds ``max_i |p_ik - m_k| + max_i e_ik``.
 
 Numerics: the sources are divided by a power of two s near max_i(|p_i|,
 e_i) (``geometry.pow2_scale``: exact), pooled in [-4, 4] (the median as
-0.5 a + 0.5 b, so no sum overflows) and multiplied back, so any finite input whose pooled point and
-envelope are representable gives them; a result that is not (e.g. sources
-at +-1e308, whose disagreement is 2e308) is INVALID / OVERFLOW, never an
-inf point labelled supported. Zero sources (n = 0) are UNKNOWN /
-EMPTY_INPUT, answered at trace time.
+0.5 a + 0.5 b, so no sum overflows) and multiplied back, so any finite
+input whose pooled point and envelope are representable gives them, to the
+last bit of the unscaled computation; a result that is not (e.g. sources at
++-1e308, whose disagreement is 2e308) is INVALID / OVERFLOW, never an inf
+point labelled supported. Zero sources (n = 0) are UNKNOWN / EMPTY_INPUT,
+answered at trace time.
 """
 
 from __future__ import annotations
