@@ -164,3 +164,34 @@ def project_pinhole(p_cam, focal_px, principal_px, min_depth: float = 1e-9):
     lead = (1,) * (p_cam.ndim - 1)  # explicit broadcasting (rank promotion may be an error)
     f, c = jnp.reshape(focal_px, lead + (2,)), jnp.reshape(principal_px, lead + (2,))
     return f * p_cam[..., :2] / zs[..., None] + c, z
+
+
+def is_rotation(R, tol):
+    """Whether R (3, 3) is a rotation: ``max |R^T R - I| <= tol`` and det > 0
+    (orthonormal, so det = +1 to first order in tol). False for NaN/inf or
+    overflowing entries; a traced bool, usable inside jit."""
+    err = jnp.max(jnp.abs(jnp.matmul(R.T, R, precision=HIGHEST) - jnp.eye(3, dtype=R.dtype)))
+    return (err <= tol) & (jnp.linalg.det(R) > 0)
+
+
+def pow2_scale(top):
+    """Power-of-two scale ``(s, 1/s)`` for data with max magnitude ``top`` >= 0:
+    ``x * (1/s)`` is exact and within [-4, 4] for |x| <= top, and both s and
+    1/s are normal numbers (XLA's CPU flushes subnormals, so dividing by a
+    huge s directly would give 0). ``(1, 1)`` for top = 0. A constant under
+    differentiation (stop_gradient)."""
+    top = jax.lax.stop_gradient(jnp.asarray(top))
+    fi = jnp.finfo(top.dtype)
+    _, ex = jnp.frexp(top)
+    k = jnp.clip(ex, fi.minexp + 2, fi.maxexp - 2)
+    one = jnp.ones_like(top)
+    return jnp.ldexp(one, k), jnp.ldexp(one, -k)
+
+
+def scaled_norm(x, axis: int = -1):
+    """Euclidean norm along ``axis`` without overflow or underflow of the
+    squares (rescaled by a power of two near max |x|); 0 for x = 0, with a
+    zero gradient there."""
+    top = jnp.max(jnp.abs(x), axis=axis, keepdims=True)
+    s, inv = pow2_scale(jnp.where(jnp.isfinite(top), top, jnp.zeros_like(top)))
+    return jnp.squeeze(s, axis) * safe_norm(x * inv, axis=axis)

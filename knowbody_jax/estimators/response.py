@@ -46,11 +46,17 @@ with norms fx/W, fy/H, 1 (a row-scaled rotation). J is evaluated at the
 
 Estimation (fit_response)
 -------------------------
-1. Masking. Correspondences with NaN/inf in xi, xi' or Z' are masked and
-   counted; finite Z' <= 0 is invalid for that correspondence (counted). If no
-   valid correspondence remains, status INVALID. Transitions with non-finite
-   motion, |rotation| > ``max_rotation_deg`` (rotation leakage: counted,
-   excluded) or |d_ee| < ``min_translation_m`` are excluded.
+1. Masking. Correspondences with NaN/inf in xi, xi' or Z', or out of the
+   range where the pixel arithmetic cannot overflow (|u|, |v| >
+   ``coord_limit`` before or after, or positive Z' outside [``min_depth_m``,
+   ``max_depth_m``]), are masked and counted (``n_masked_nonfinite``); finite
+   Z' <= 0 is invalid for that correspondence (counted). If no valid
+   correspondence remains, status INVALID (NONFINITE_INPUT, or OVERFLOW when
+   every masked one was finite but out of range). Transitions with
+   non-finite motion or |d_ee| > ``max_translation_m`` (counted in
+   ``n_nonfinite_motion``), |rotation| > ``max_rotation_deg`` (rotation
+   leakage: counted, excluded) or |d_ee| < ``min_translation_m`` are
+   excluded.
 2. Correspondence consistency, model-free 3-parameter test. Under any pure
    translation the whole flow field of a transition is fixed by three
    numbers ``q = (A, B, C) = [a; b; c] d_ee``: ``Z' du = -A + u C``,
@@ -102,6 +108,16 @@ Estimation (fit_response)
    transition we take the RMS pixel residual and the median angle between
    predicted and observed pixel flow over its consistency inliers; the stats
    are the medians over held-out transitions (NaN when unavailable).
+7. Validated bound (the paper's "supported only inside D with a validated
+   error bound"): with holdouts on (``holdout_folds`` > 0) a fit is
+   supported only if its median holdout direction error is at most
+   ``max_holdout_direction_error_deg`` (else unknown,
+   HOLDOUT_ERROR_EXCEEDS_BOUND; HOLDOUT_UNAVAILABLE when no held-out
+   transition could be scored, e.g. every fold is singular). With holdouts
+   off the fit is not validated by this rule (the caller's choice).
+
+Empty inputs (T = 0 or N = 0, static shapes) are answered INVALID /
+EMPTY_INPUT at trace time without running the core on zero-size arrays.
 
 Derivatives. U (a structural choice of the identifiable subspace) and the
 robust weights are held fixed (stop_gradient): gradients are those of the
@@ -119,6 +135,7 @@ import jax
 import jax.numpy as jnp
 
 from knowbody_jax._pytree import pytree_dataclass
+from knowbody_jax.geometry import is_rotation, pow2_scale
 from knowbody_jax.status import Status, first_reason
 
 _HI = jax.lax.Precision.HIGHEST
@@ -142,6 +159,11 @@ class Reason(enum.IntEnum):
     NOT_REACHABLE = 12  # query: s not in the image of J(xi) U (within tol)
     OUT_OF_SUBSPACE = 13  # query: d has a component outside U
     QUERY_ILL_CONDITIONED = 14  # query: J(xi) U numerically zero
+    HOLDOUT_ERROR_EXCEEDS_BOUND = 15  # unknown: holdout direction error > max_holdout_direction_error_deg
+    HOLDOUT_UNAVAILABLE = 16  # unknown: holdouts on, but no held-out transition could be scored
+    NOT_A_ROTATION = 17  # query: invalid, R_t not orthonormal with det +1 (rotation_tol)
+    OVERFLOW = 18  # invalid: finite inputs out of range (fit) or a non-finite answer (queries)
+    EMPTY_INPUT = 19  # fit: invalid, zero transitions (T = 0) or zero correspondences (N = 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,6 +180,10 @@ class ResponseConfig:
     min_transition_inlier_fraction: float = 0.5
     max_rotation_deg: float = 1.0  # rotation leakage threshold per transition
     min_translation_m: float = 1e-4  # shorter motions carry no pair
+    max_translation_m: float = 10.0  # longer recorded motions are corrupt (excluded, counted)
+    coord_limit: float = 10.0  # |u|, |v| beyond this (10 image widths) are masked as out of range
+    min_depth_m: float = 1e-4  # positive Z' outside [min, max] is masked as out of range
+    max_depth_m: float = 1e4
     rank_rtol: float = 0.01  # excitation rank threshold (condition <= 100)
     robust_iters: int = 5  # global reweighting steps before the final solve
     weighting: str = "tukey"  # "tukey" or "hard"
@@ -170,6 +196,11 @@ class ResponseConfig:
     query_rtol: float = 0.01  # numerical rank of J(xi) U in the query
     reach_tol_deg: float = 2.0  # s vs. the achievable image direction, px
     subspace_tol: float = 0.05  # |d - P_U d| / |d| allowed in queries
+    # validated error bound of a supported fit: median holdout direction
+    # error (deg). Pure-noise data scores ~90 deg; real fits score 1.15 deg
+    # (B0) and a 13 deg p95 at 4 px noise (MJX study), so 30 deg accepts them.
+    max_holdout_direction_error_deg: float = 30.0
+    rotation_tol: float = 1e-3  # max |R^T R - I| of a rotation input (R_t)
 
     def __post_init__(self):
         if self.weighting not in ("tukey", "hard"):
@@ -210,11 +241,11 @@ class ResponseStats:
     n_groups_used: jax.Array  # int32 distinct group ids in use
     n_rotation_excluded: jax.Array  # int32 rotation leakage
     n_static_excluded: jax.Array  # int32 |d_ee| < min_translation_m
-    n_nonfinite_motion: jax.Array  # int32 transitions with NaN/inf motion
+    n_nonfinite_motion: jax.Array  # int32 transitions with NaN/inf or > max_translation_m motion
     n_inconsistent: jax.Array  # int32 failed the consistency test
     n_corr_valid: jax.Array  # int32 finite, Z' > 0, flagged valid
     n_corr_inliers: jax.Array  # int32 inliers in used transitions
-    n_masked_nonfinite: jax.Array  # int32 correspondences with NaN/inf
+    n_masked_nonfinite: jax.Array  # int32 correspondences with NaN/inf or out of range (step 1)
     n_nonpositive_depth: jax.Array  # int32 finite Z' <= 0
     holdout_residual_px: jax.Array  # median over held-out transitions
     holdout_direction_error_deg: jax.Array  # median over held-out transitions
@@ -599,7 +630,8 @@ def _excitation(d_used, rank_rtol):
 
 
 def _fit(tr: Transitions, config: ResponseConfig):
-    xi, xi1, Z, cv = tr.xi, tr.xi_next, tr.depth_next, tr.corr_valid
+    """Shape checks (trace time), the empty-input answer, then the core."""
+    xi = tr.xi
     if xi.ndim != 3 or xi.shape[-1] != 2:
         raise ValueError(f"xi must be (T, N, 2), got {xi.shape}")
     T, Nc, _ = xi.shape
@@ -608,9 +640,30 @@ def _fit(tr: Transitions, config: ResponseConfig):
     for name, shp in expect.items():
         if getattr(tr, name).shape != shp:
             raise ValueError(f"{name} must be {shp}, got {getattr(tr, name).shape}")
-    dtype = xi.dtype
-    if not jnp.issubdtype(dtype, jnp.floating):
+    if not jnp.issubdtype(xi.dtype, jnp.floating):
         raise ValueError("xi must be floating point")
+    if T > 0 and Nc > 0:
+        return _fit_core(tr, config)
+    # zero transitions or zero correspondences: run the core on one masked
+    # slot (fixed output structure), answer EMPTY_INPUT, slice the masks back
+    T1, N1 = max(T, 1), max(Nc, 1)
+    dtype = xi.dtype
+    pad = Transitions(
+        xi=jnp.full((T1, N1, 2), 0.5, dtype), xi_next=jnp.full((T1, N1, 2), 0.5, dtype),
+        depth_next=jnp.ones((T1, N1), dtype), corr_valid=jnp.zeros((T1, N1), bool),
+        d_ee=jnp.zeros((T1, 3), dtype), rotvec_ee=jnp.zeros((T1, 3), dtype),
+        group=jnp.zeros((T1,), jnp.int32), valid=jnp.zeros((T1,), bool))
+    model, masks = _fit_core(pad, config)
+    model = model.replace(status=jnp.int32(Status.INVALID), reason=jnp.int32(Reason.EMPTY_INPUT))
+    masks = FitMasks(used=masks.used[:T], consistent=masks.consistent[:T], inlier=masks.inlier[:T, :Nc],
+                     weight=masks.weight[:T, :Nc], q_px=masks.q_px[:T])
+    return model, masks
+
+
+def _fit_core(tr: Transitions, config: ResponseConfig):
+    xi, xi1, Z, cv = tr.xi, tr.xi_next, tr.depth_next, tr.corr_valid
+    T = xi.shape[0]
+    dtype = xi.dtype
     scale = _scale_vec(config, dtype)
     i32 = jnp.int32
 
@@ -618,10 +671,14 @@ def _fit(tr: Transitions, config: ResponseConfig):
     tvalid = tr.valid.astype(bool)
     cv = cv.astype(bool) & tvalid[:, None]
     finite = jnp.all(jnp.isfinite(xi), -1) & jnp.all(jnp.isfinite(xi1), -1) & jnp.isfinite(Z)
-    pos = finite & (Z > 0)
+    lim = config.coord_limit
+    in_range = (finite & jnp.all(jnp.abs(xi) <= lim, -1) & jnp.all(jnp.abs(xi1) <= lim, -1)
+                & ((Z <= 0) | ((Z >= config.min_depth_m) & (Z <= config.max_depth_m))))
+    pos = in_range & (Z > 0)
     ok = cv & pos
-    n_nonfinite = jnp.sum(cv & ~finite, dtype=i32)
-    n_nonpos = jnp.sum(cv & finite & ~(Z > 0), dtype=i32)
+    n_nonfinite = jnp.sum(cv & ~in_range, dtype=i32)
+    n_out_of_range = jnp.sum(cv & finite & ~in_range, dtype=i32)
+    n_nonpos = jnp.sum(cv & in_range & ~(Z > 0), dtype=i32)
     n_corr_valid = jnp.sum(ok, dtype=i32)
     half = jnp.asarray(0.5, dtype)
     xi = jnp.where(ok[..., None], xi, half)
@@ -631,7 +688,8 @@ def _fit(tr: Transitions, config: ResponseConfig):
 
     d = tr.d_ee.astype(dtype)
     rv = tr.rotvec_ee.astype(dtype)
-    mfin = jnp.all(jnp.isfinite(d), -1) & jnp.all(jnp.isfinite(rv), -1)
+    mfin = (jnp.all(jnp.isfinite(d), -1) & jnp.all(jnp.isfinite(rv), -1)
+            & jnp.all(jnp.abs(d) <= config.max_translation_m, -1))
     d = jnp.where(mfin[:, None], d, jnp.zeros_like(d))
     rv = jnp.where(mfin[:, None], rv, jnp.zeros_like(rv))
     n_nonfinite_motion = jnp.sum(tvalid & ~mfin, dtype=i32)
@@ -751,6 +809,7 @@ def _fit(tr: Transitions, config: ResponseConfig):
     none_valid = n_corr_valid == 0
     conds = [
         (none_valid & (n_nonpos > 0), Reason.NONPOSITIVE_DEPTH),
+        (none_valid & (n_out_of_range > 0) & (n_out_of_range == n_nonfinite), Reason.OVERFLOW),
         (none_valid & (n_nonfinite > 0), Reason.NONFINITE_INPUT),
         (none_valid, Reason.NO_VALID_CORRESPONDENCES),
         (n_used < config.min_transitions, Reason.TOO_FEW_TRANSITIONS),
@@ -759,8 +818,13 @@ def _fit(tr: Transitions, config: ResponseConfig):
         (~(design_cond <= config.max_condition), Reason.ILL_CONDITIONED),
         (~(inl_frac >= config.min_inlier_fraction), Reason.LOW_INLIER_FRACTION),
     ]
+    if K > 0:  # step 7: the validated error bound
+        conds += [
+            (n_hold == 0, Reason.HOLDOUT_UNAVAILABLE),
+            (~(hold_ang <= config.max_holdout_direction_error_deg), Reason.HOLDOUT_ERROR_EXCEEDS_BOUND),
+        ]
     reason = first_reason(conds)
-    invalid_codes = (Reason.NONPOSITIVE_DEPTH, Reason.NONFINITE_INPUT,
+    invalid_codes = (Reason.NONPOSITIVE_DEPTH, Reason.NONFINITE_INPUT, Reason.OVERFLOW,
                      Reason.NO_VALID_CORRESPONDENCES, Reason.FIT_NONFINITE)
     is_invalid = jnp.zeros((), bool)
     for code in invalid_codes:
@@ -809,6 +873,18 @@ def fit_response_with_masks(transitions: Transitions, config: ResponseConfig = R
 # queries
 
 
+_QUERY_INVALID = (Reason.INVALID_REQUEST, Reason.NOT_A_ROTATION, Reason.OVERFLOW)
+
+
+def _query_status(reason):
+    """Status of a query reason: invalid for bad requests, else unknown."""
+    invalid = jnp.zeros((), bool)
+    for code in _QUERY_INVALID:
+        invalid = invalid | (reason == code)
+    return jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
+                     jnp.where(invalid, jnp.int32(Status.INVALID), jnp.int32(Status.UNKNOWN)))
+
+
 def _in_support(model, xi, config):
     m = config.support_margin
     bx = model.support_box
@@ -846,7 +922,11 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
 
     Status: unknown if the model is not supported, xi is outside the support
     box (plus ``support_margin``), M is numerically zero, or s is not
-    reachable; invalid if xi, s or R_t are non-finite or s is zero.
+    reachable; invalid if xi, s or R_t are non-finite or s is zero
+    (INVALID_REQUEST), if R_t is not a rotation (max |R_t^T R_t - I| >
+    ``rotation_tol`` or det <= 0: NOT_A_ROTATION), or if a supported answer
+    would not be finite (OVERFLOW). s is rescaled by a power of two near its
+    largest entry first, so a huge but finite s does not overflow.
     """
     dtype = model.a.dtype
     xi = jnp.asarray(xi, dtype)
@@ -856,10 +936,12 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
         raise ValueError("direction_query expects xi (2,), s (2,), R_t (3, 3)")
     scale = _scale_vec(config, dtype)
     bad_req = ~(jnp.all(jnp.isfinite(xi)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(R_t)))
-    bad_req = bad_req | ~(_safe_norm(s) > 0)
+    s_max = jnp.max(jnp.abs(s))
+    bad_req = bad_req | ~(s_max > 0)
     xi_s = jnp.where(jnp.isfinite(xi), xi, jnp.zeros_like(xi))
-    s_s = jnp.where(bad_req, jnp.asarray([1.0, 0.0], dtype), s)
-    R_s = jnp.where(jnp.isfinite(R_t), R_t, jnp.eye(3, dtype=dtype))
+    s_s = jnp.where(bad_req, jnp.asarray([1.0, 0.0], dtype), s * pow2_scale(jnp.where(bad_req, 1, s_max))[1])
+    not_rot = ~is_rotation(R_t, config.rotation_tol)
+    R_s = jnp.where(jnp.isfinite(R_t) & ~not_rot, R_t, jnp.eye(3, dtype=dtype))
     Ur = model.U
     rtol = config.query_rtol
 
@@ -890,19 +972,20 @@ def direction_query(model: ResponseModel, xi, s, R_t, config: ResponseConfig = R
     tr = jnp.trace(cov_d)
     unc = jnp.rad2deg(jnp.where(tr > 0, jnp.sqrt(jnp.where(tr > 0, tr, jnp.ones_like(tr))),
                                 jnp.zeros_like(tr)))
+    d_base = jnp.matmul(R_s, unit, precision=_HI)
+    out_fin = jnp.all(jnp.isfinite(d_base)) & jnp.all(jnp.isfinite(unit)) & jnp.isfinite(unc)
     reason = first_reason([
         (bad_req, Reason.INVALID_REQUEST),
+        (not_rot, Reason.NOT_A_ROTATION),
         (model.status != Status.SUPPORTED, Reason.MODEL_NOT_SUPPORTED),
         (~_in_support(model, xi_s, config), Reason.OUTSIDE_SUPPORT),
         ((m == 0) | ~okd | ~jnp.all(jnp.isfinite(d0)), Reason.QUERY_ILL_CONDITIONED),
         (~(reach <= config.reach_tol_deg), Reason.NOT_REACHABLE),
+        (~out_fin, Reason.OVERFLOW),
     ])
-    status = jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
-                       jnp.where(reason == Reason.INVALID_REQUEST, jnp.int32(Status.INVALID),
-                                 jnp.int32(Status.UNKNOWN)))
+    status = _query_status(reason)
     good = status == Status.SUPPORTED
     nanv = jnp.full((3,), jnp.nan, dtype)
-    d_base = jnp.matmul(R_s, unit, precision=_HI)
     return DirectionResult(
         d_base=jnp.where(good, d_base, nanv), d_ee=jnp.where(good, unit, nanv),
         uncertainty_deg=jnp.where(good, unc, jnp.asarray(jnp.nan, dtype)),
@@ -918,20 +1001,25 @@ def translation_response(model: ResponseModel, xi, d, config: ResponseConfig = R
     translation (m). Unknown when d has a relative component outside the
     excited subspace above ``subspace_tol`` (the response there was never
     observed), when xi is outside support, or when the model is not
-    supported; invalid for non-finite xi / d or d = 0. ``cov`` (2, 2) is the
-    exact linear propagation of ``cov_abc`` (z_dxi is linear in a, b, c).
+    supported; invalid for non-finite xi / d or d = 0 (INVALID_REQUEST) and
+    when finite inputs give a non-finite answer (OVERFLOW; the subspace test
+    is scale-free, so a huge d is only refused if J d itself overflows).
+    ``cov`` (2, 2) is the exact linear propagation of ``cov_abc`` (z_dxi is
+    linear in a, b, c).
     """
     dtype = model.a.dtype
     xi = jnp.asarray(xi, dtype)
     d = jnp.asarray(d, dtype)
     if xi.shape != (2,) or d.shape != (3,):
         raise ValueError("translation_response expects xi (2,), d (3,)")
-    bad = ~(jnp.all(jnp.isfinite(xi)) & jnp.all(jnp.isfinite(d))) | ~(_safe_norm(d) > 0)
+    d_max = jnp.max(jnp.abs(d))
+    bad = ~(jnp.all(jnp.isfinite(xi)) & jnp.all(jnp.isfinite(d))) | ~(d_max > 0)
     xi_s = jnp.where(jnp.isfinite(xi), xi, jnp.zeros_like(xi))
     d_s = jnp.where(bad, jnp.asarray([1.0, 0.0, 0.0], dtype), d)
     Ur = model.U
-    Pd = jnp.matmul(Ur, jnp.matmul(Ur.T, d_s, precision=_HI), precision=_HI)
-    out = _safe_norm(d_s - Pd) / _safe_norm(d_s)
+    d_u = d_s * pow2_scale(jnp.where(bad, 1, d_max))[1]  # exact rescale: scale-free subspace test
+    Pd = jnp.matmul(Ur, jnp.matmul(Ur.T, d_u, precision=_HI), precision=_HI)
+    out = _safe_norm(d_u - Pd) / _safe_norm(d_u)
     J = jacobian_at(model.a, model.b, model.c, xi_s)
     z_dxi = jnp.matmul(J, d_s, precision=_HI)
     zero = jnp.zeros((3,), dtype)
@@ -940,15 +1028,15 @@ def translation_response(model: ResponseModel, xi, d, config: ResponseConfig = R
         jnp.concatenate([zero, -d_s, xi_s[1] * d_s]),
     ])  # (2, 9): z_dxi = X theta
     cov = jnp.matmul(jnp.matmul(X, model.cov_abc, precision=_HI), X.T, precision=_HI)
+    out_fin = jnp.all(jnp.isfinite(z_dxi)) & jnp.all(jnp.isfinite(cov))
     reason = first_reason([
         (bad, Reason.INVALID_REQUEST),
         (model.status != Status.SUPPORTED, Reason.MODEL_NOT_SUPPORTED),
         (~_in_support(model, xi_s, config), Reason.OUTSIDE_SUPPORT),
         (~(out <= config.subspace_tol), Reason.OUT_OF_SUBSPACE),
+        (~out_fin, Reason.OVERFLOW),
     ])
-    status = jnp.where(reason == 0, jnp.int32(Status.SUPPORTED),
-                       jnp.where(reason == Reason.INVALID_REQUEST, jnp.int32(Status.INVALID),
-                                 jnp.int32(Status.UNKNOWN)))
+    status = _query_status(reason)
     good = status == Status.SUPPORTED
     return TranslationResponse(
         z_dxi=jnp.where(good, z_dxi, jnp.full((2,), jnp.nan, dtype)), cov=cov,
