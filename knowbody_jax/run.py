@@ -332,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       console=console, disable=args.quiet) as prog:
             bar = prog.add_task("trials", total=len(plan), completed=len(results))
+            from knowbody_jax.harness.checkpoint import ResumeError, last_checkpoint
+
             for p in plan:
                 if p["episode_id"] in done:
                     continue
@@ -342,8 +344,7 @@ def main(argv: list[str] | None = None) -> int:
                 robot = MujocoRobot(task, p["seed"])
                 resume = None
                 if open_pin is not None and open_pin.episode_id == p["episode_id"]:
-                    prog_recs = E.find(kind="progress", episode=p["episode_id"])
-                    resume = prog_recs[-1].content if prog_recs else None
+                    resume = last_checkpoint(E, p["episode_id"])  # None: killed in its first round
                 knowledge, kids = ({}, [])
                 if args.protocol == "continual":
                     knowledge, kids = experience_for(E, task)
@@ -357,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
                                       attach_tools=ATTACH_TOOLS.get(task), rng=np.random.default_rng(p["seed"]),
                                       resume=resume, with_images=not args.no_images,
                                       record_experience=True)
+                except ResumeError as e:  # the checkpoint cannot be continued exactly: say so, change nothing
+                    print(f"knowbody run: --resume: episode {p['episode_id']}: {e}", file=sys.stderr)
+                    return 2
                 finally:
                     robot.close()
                 if not args.no_strips:

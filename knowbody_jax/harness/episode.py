@@ -19,8 +19,12 @@ Per round (one planner decision):
    grip-to-tip offset, ``attachment_measurement`` in E); a release
    releases it;
 6. a ``progress`` record checkpoints the round (budget, clocks, M, the
-   simulator state), so a killed process continues the same episode group
-   from E (``resume``).
+   simulator state and, under ``checkpoint``, the planner's skill state
+   machine, the verifier's references, the previous outcome and verdict,
+   the held tool and the RNG; ``harness.checkpoint``), so a killed process
+   continues the same episode from E (``resume``) in the same skill phase,
+   holding the same tool; a checkpoint this code cannot continue from is
+   refused (``ResumeError``), never silently restarted.
 
 Experience (continual protocol): at the end the skill's learned task
 parameters go to E as an ``experience`` record citing the episode; the next
@@ -135,7 +139,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 knowledge_ids: tuple[str, ...] = (), cameras=("wrist", "left", "right"),
                 attach_tools: Mapping[str, str] | None = None, rng=None, resume: Mapping | None = None,
                 on_round: Callable[[int, str], None] | None = None, with_images: bool = True,
-                record_experience: bool = True) -> EpisodeResult:
+                record_experience: bool = True, on_checkpoint: Callable[[int], None] | None = None) -> EpisodeResult:
     """Run one episode to success, give-up or budget exhaustion (module docstring).
 
     ``store``: open ``knowbody_jax.store.Store`` with B published;
@@ -146,8 +150,11 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     caller decides the protocol); ``attach_tools``: grasped object name ->
     functional part recorded as an attachment after a verified grasp (e.g.
     ``{"marker": "marker_tip"}``); ``resume``: the last ``progress`` record's
-    content when continuing a killed process.
+    content when continuing a killed process (``checkpoint.last_checkpoint``;
+    raises ``checkpoint.ResumeError`` when it cannot be continued exactly);
+    ``on_checkpoint(rounds)``: called after each round's ``progress`` record.
     """
+    from knowbody_jax.harness import checkpoint as ckpt
     from knowbody_jax.harness.executor import Executor
     from knowbody_jax.queries import QueryContext
     from knowbody_jax.store.state import WorkingState
@@ -155,6 +162,9 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     t0 = time.perf_counter()
     E = store.evidence
     rng = np.random.default_rng(0) if rng is None else rng
+    loop = ckpt.LoopState()
+    if resume is not None:  # refuse a checkpoint that cannot be continued before anything changes
+        loop = ckpt.restore_checkpoint(resume, planner=planner, verifier=verifier, rng=rng)
     pin = store.registry.begin_episode(episode_id)  # the same pin when continuing
     budget = budget or Budget.for_task(contract, contract.task_id)
     M = WorkingState.fresh(episode_id)
@@ -167,26 +177,32 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         t = int(resume["t"])
         res.rounds = int(resume["rounds"])
         res.resumed = True
+        res.verdicts, res.executions, res.rejections = list(loop.verdicts), dict(loop.executions), loop.rejections
         restore = getattr(robot, "restore", None)
         if resume.get("sim_state") is not None and callable(restore):
             restore(resume["sim_state"])
+        held_now = ckpt.check_held(resume, robot, M, loop.held_tool)
         E.append("resume", {"episode_id": episode_id, "from_round": res.rounds, "t": t,
-                            "note": "process restarted; continuing the same episode group from E"},
+                            "skill_phase": (resume["checkpoint"] or {}).get("skill_phase"), "held": held_now,
+                            "last_execution": loop.execution, "last_verdict": loop.verdict,
+                            "note": "process restarted; continuing the same episode from its last checkpoint "
+                                    "(simulator state, M, the skill's state machine, the held tool)"},
                  episode_id=episode_id)
     else:
         E.append("task_contract", contract.to_json(), episode_id=episode_id,
                  source_ids=[i for i in knowledge_ids if i in E])
     skill = getattr(planner, "skill", None)
-    if skill is not None and hasattr(skill, "reset"):  # after any restore: the skill plans from the current state
+    if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
         skill.reset(robot.privileged(), dict(knowledge or {}))
     ctx = QueryContext(store, episode_id, state=M)
     executor = Executor(robot, ctx, contract.motion_limits)
     body_pin = BodyPin.from_episode_pin(pin)
-    fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds)
-    causal: list[dict] = []
+    fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds,
+                  execution=loop.execution, verdict=loop.verdict)
+    causal: list[dict] = list(loop.causal)
     retrieved = [{"evidence_id": i, "kind": "experience", "value": {"parameters": dict(knowledge or {})}}
                  for i in knowledge_ids][:1]
-    held_tool: str | None = None
+    held_tool: str | None = loop.held_tool
 
     while True:
         spent, why = budget.exhausted
@@ -272,10 +288,17 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             budget.note_progress()
         fb = Feedback(privileged=robot.privileged(), execution=execution, verdict=verdict, sensed=robot.sensed(),
                       round_index=res.rounds)
+        state = ckpt.checkpoint_state(
+            planner=planner, verifier=verifier, rng=rng, robot=robot, M=M,
+            loop=ckpt.LoopState(execution, verdict, held_tool, tuple(causal), tuple(res.verdicts), res.executions,
+                                res.rejections))
         E.append("progress", {"episode_id": episode_id, "rounds": res.rounds, "t": t,
                               "budget": budget.to_json(), "working_state": M.to_json(),
-                              "sim_state": _jsonable(_sim_snapshot(robot)), "privileged_sim_state": True},
+                              "sim_state": _jsonable(_sim_snapshot(robot)), "privileged_sim_state": True,
+                              "checkpoint": state},
                  episode_id=episode_id, source_ids=[drec.record_id])
+        if on_checkpoint is not None:
+            on_checkpoint(res.rounds)
         if res.success or res.reason.startswith("gave up"):
             break
 

@@ -28,6 +28,12 @@ The episode runner hands the planner its feedback (privileged poses,
 previous execution and verdict, sensed task state) through
 ``set_feedback`` before each call; it is not part of the compiled context,
 because a VLM planner must not see privileged simulator state.
+
+``state_dict()`` / ``load_state_dict(d)``: the planner's mode and its
+skill's whole state machine (``skills.base.StatefulSkill``), versioned
+(``STATE_VERSION``); the episode checkpoint saves it, and a resume with a
+state of another planner mode, skill or version is refused
+(``SkillStateError``), never silently restarted.
 """
 
 from __future__ import annotations
@@ -42,7 +48,9 @@ from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.context import CompiledContext
 from knowbody_jax.harness.contracts import parse_decision
 from knowbody_jax.harness.planners import PlannerResult, Rejection, ToolBox, ToolCallRecord, _CallState, run_tool
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Skill, Step
+from knowbody_jax.harness.skills.base import (
+    Done, Feedback, GiveUp, Round, Skill, SkillStateError, Step, check_state_header, decode_state, encode_state,
+)
 
 __all__ = ["ScriptedPlanner", "PRIVILEGED_NOTE", "milestone_phase", "MODES"]
 
@@ -63,6 +71,8 @@ def milestone_phase(milestone: str | None) -> str | None:
 class ScriptedPlanner:
     """A scripted planner over a task skill (see the module docstring)."""
 
+    STATE_VERSION = 1
+
     def __init__(self, skill: Skill, *, mode: str = "knowbody", max_replans: int = 3):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -76,6 +86,32 @@ class ScriptedPlanner:
     # -- runner interface ---------------------------------------------------
     def set_feedback(self, feedback: Feedback) -> None:
         self._feedback = feedback
+
+    def _header(self) -> dict:
+        return {"planner": type(self).__name__, "version": self.STATE_VERSION, "mode": self.mode,
+                "max_replans": self.max_replans}
+
+    def state_dict(self) -> dict:
+        """JSON-able planner state: mode, the skill's ``state_dict()`` and the
+        last skill output (``last_round``, informational). The feedback is not
+        saved: the runner sets it before every decision."""
+        sd = getattr(self.skill, "state_dict", None)
+        if not callable(sd):
+            raise SkillStateError(f"skill {type(self.skill).__name__} has no state_dict(); its episode cannot "
+                                  "be checkpointed for resume")
+        return self._header() | {"skill": sd(), "last_round": encode_state(self.last_round, "$.last_round")}
+
+    def load_state_dict(self, d) -> None:
+        """Restore ``state_dict()``'s output; raises ``SkillStateError`` for a
+        state of another planner, mode, version or skill (nothing is changed
+        then)."""
+        check_state_header(d, what=type(self).__name__, expect=self._header())
+        last = decode_state(d.get("last_round"), "$.last_round")
+        load = getattr(self.skill, "load_state_dict", None)
+        if not callable(load):
+            raise SkillStateError(f"skill {type(self.skill).__name__} has no load_state_dict()")
+        load(d.get("skill"))
+        self.last_round = last
 
     # -- planner protocol ---------------------------------------------------
     def decide(self, context: CompiledContext, tools: ToolBox, *, budget: Budget | None = None) -> PlannerResult:

@@ -145,6 +145,30 @@ class ScriptedVerifier:
                 self._initial_z[b] = float(p[2]) if p is not None else float(self._origin(b)[2])
         self._progress_ref = self._progress()
 
+    # -------------------------------------------------------------- resume
+    STATE_VERSION = 1
+
+    def state_dict(self) -> dict:
+        """The references later checks compare against (ink at the last ink
+        check, object positions at the last contact check, progress at the
+        last stagnation check), JSON-able, for the episode checkpoint."""
+        return {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.robot.task.name,
+                "ink_ref": int(self._ink_ref),
+                "contact_ref": {k: [float(x) for x in v] for k, v in self._contact_ref.items()},
+                "progress_ref": [float(self._progress_ref[0]), float(self._progress_ref[1]), str(self._progress_ref[2])]}
+
+    def load_state_dict(self, d) -> None:
+        """Restore ``state_dict()``; a state of another verifier, version or
+        task raises ``ValueError`` (nothing is changed then)."""
+        want = {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.robot.task.name}
+        bad = [f"{k} {d.get(k)!r} (expected {v!r})" for k, v in want.items() if d.get(k) != v]
+        if bad:
+            raise ValueError("verifier state does not fit: " + "; ".join(bad))
+        ref = d["progress_ref"]
+        self._ink_ref = int(d["ink_ref"])
+        self._contact_ref = {str(k): np.asarray(v, float) for k, v in d["contact_ref"].items()}
+        self._progress_ref = (float(ref[0]), float(ref[1]), str(ref[2]))
+
     # -------------------------------------------------------------- public
     def verify(self, event: str, *, scope: str | None = None) -> Verification:
         """Judge ``event`` (see ``EVENTS``) within ``scope``; never raises."""

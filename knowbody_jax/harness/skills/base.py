@@ -35,6 +35,17 @@ parameter missing spends rounds finding it (probing) and reports what it
 found through ``learned()``, so that later episodes (continual protocol)
 need fewer rounds.
 
+Saved state (resume): every skill is a ``StatefulSkill``: ``state_dict()``
+returns its whole state machine (phase, counters, probed parameter values,
+targets, the snapshot it replans from after a rejection) as JSON-able data,
+tagged with the skill's class, task, ``STATE_VERSION`` and config;
+``load_state_dict(d)`` puts it back or raises ``SkillStateError`` (another
+skill, task, version or config: refused, never a silent restart). The
+episode checkpoint (``harness.checkpoint``) stores it with the simulator
+snapshot, so a resumed episode continues in the same phase. ``encode_state``
+/ ``decode_state`` are the exact codec (arrays keep dtype and shape, tuples
+stay tuples, non-finite floats and ``Feedback`` / ``Round`` values survive).
+
 ``execute_round_oracle`` runs a round directly in C MuJoCo with the
 simulator's true acting-part geometry: the reference the skills are tested
 against, independent of the harness. Plain numpy + mujoco, no jax traced.
@@ -55,6 +66,7 @@ __all__ = [
     "Step", "Round", "Done", "GiveUp", "Feedback", "Skill",
     "DOWN_QUAT", "down_quat", "quat_to_mat", "mat_to_quat",
     "true_part_offset_ee", "execute_round_oracle", "OracleOutcome",
+    "StatefulSkill", "SkillStateError", "encode_state", "decode_state", "check_state_header", "STATE_TAG",
 ]
 
 
@@ -145,6 +157,160 @@ class Skill(Protocol):
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]: ...
 
     def learned(self) -> dict[str, float]: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, d: Mapping[str, Any]) -> None: ...
+
+
+# ------------------------------------------------------------ saved state
+
+STATE_TAG = "__t__"
+_JSON_INT_MAX = 2 ** 53  # larger ints are saved as text (JSON readers may round them)
+
+
+class SkillStateError(ValueError):
+    """A saved planner / skill state that cannot be used: another skill,
+    task, version or config, missing fields, or a value the codec does not
+    know. The message says which."""
+
+
+def _state_classes() -> dict[str, type]:
+    return {c.__name__: c for c in (Feedback, Step, Round, Done, GiveUp)}
+
+
+def encode_state(x: Any, path: str = "$") -> Any:
+    """JSON-able, exactly invertible form of a skill-state value
+    (``decode_state(encode_state(x))`` equals ``x``).
+
+    Plain JSON values pass through; tuples, arrays (dtype, shape), non-finite
+    floats, ints beyond 2**53 and the skill dataclasses (``Feedback``,
+    ``Step``, ``Round``, ``Done``, ``GiveUp``) become ``{"__t__": kind, ...}``.
+    NumPy scalars become Python scalars. Anything else raises
+    ``SkillStateError`` naming the path."""
+    if x is None or isinstance(x, (bool, str)):
+        return x
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        v = int(x)
+        return v if abs(v) <= _JSON_INT_MAX else {STATE_TAG: "int", "v": str(v)}
+    if isinstance(x, (float, np.floating)):
+        v = float(x)
+        return v if math.isfinite(v) else {STATE_TAG: "float", "v": repr(v)}
+    if isinstance(x, np.ndarray):
+        if x.dtype.kind not in "biuf":
+            raise SkillStateError(f"{path}: array of dtype {x.dtype} cannot be saved")
+        return {STATE_TAG: "ndarray", "dtype": x.dtype.name, "shape": list(x.shape),
+                "v": encode_state(x.ravel().tolist(), path)}
+    if isinstance(x, tuple):
+        return {STATE_TAG: "tuple", "v": [encode_state(v, f"{path}[{i}]") for i, v in enumerate(x)]}
+    if isinstance(x, list):
+        return [encode_state(v, f"{path}[{i}]") for i, v in enumerate(x)]
+    if isinstance(x, Mapping):
+        out = {}
+        for k, v in x.items():
+            if not isinstance(k, str) or k == STATE_TAG:
+                raise SkillStateError(f"{path}: mapping key {k!r} cannot be saved")
+            out[k] = encode_state(v, f"{path}.{k}")
+        return out
+    cls = _state_classes().get(type(x).__name__)
+    if cls is not None and type(x) is cls:
+        return {STATE_TAG: cls.__name__, "v": {f.name: encode_state(getattr(x, f.name), f"{path}.{f.name}")
+                                              for f in dataclasses.fields(cls)}}
+    raise SkillStateError(f"{path}: a {type(x).__name__} cannot be saved in a skill state")
+
+
+def decode_state(x: Any, path: str = "$") -> Any:
+    """Inverse of ``encode_state``."""
+    if isinstance(x, list):
+        return [decode_state(v, f"{path}[{i}]") for i, v in enumerate(x)]
+    if not isinstance(x, Mapping):
+        return x
+    if STATE_TAG not in x:
+        return {k: decode_state(v, f"{path}.{k}") for k, v in x.items()}
+    kind, v = x[STATE_TAG], x.get("v")
+    if kind == "int":
+        return int(v)
+    if kind == "float":
+        return float(v)
+    if kind == "tuple":
+        return tuple(decode_state(e, f"{path}[{i}]") for i, e in enumerate(v))
+    if kind == "ndarray":
+        return np.asarray(decode_state(v, path), dtype=np.dtype(x["dtype"])).reshape(tuple(x["shape"]))
+    cls = _state_classes().get(kind)
+    if cls is None:
+        raise SkillStateError(f"{path}: unknown saved kind {kind!r}")
+    return cls(**{k: decode_state(e, f"{path}.{k}") for k, e in v.items()})
+
+
+def check_state_header(d: Any, *, what: str, expect: Mapping[str, Any]) -> None:
+    """Refuse a saved state whose header differs from ``expect`` (e.g.
+    ``{"skill": "MarkerSkill", "task": "marker_write", "version": 1}``)."""
+    if not isinstance(d, Mapping):
+        raise SkillStateError(f"{what}: the saved state is a {type(d).__name__}, not a mapping")
+    diff = [f"{k} {d.get(k)!r} (this code: {v!r})" for k, v in expect.items() if d.get(k) != v]
+    if diff:
+        raise SkillStateError(f"{what}: the saved state does not fit this code: " + "; ".join(diff)
+                              + "; refusing to resume (start the episode over, or resume with the code that "
+                                "saved it)")
+
+
+class StatefulSkill:
+    """``state_dict`` / ``load_state_dict`` for a skill whose whole state is
+    the instance attributes named in ``STATE_FIELDS`` (plus ``config``, a
+    frozen dataclass, saved for comparison only).
+
+    ``state_dict`` refuses an undeclared attribute (a state field nobody
+    saves would be lost on resume) and a declared one that is missing (the
+    skill was not ``reset``). Bump ``STATE_VERSION`` whenever the fields or
+    their meaning change: an older state is then refused on load.
+    ``PHASE_FIELD`` names the attribute that says where the state machine
+    is (reported as ``phase``, ``current_phase()``)."""
+
+    task: str = ""
+    STATE_VERSION: int = 1
+    STATE_FIELDS: tuple[str, ...] = ()
+    PHASE_FIELD: str | None = None
+
+    def _header(self) -> dict:
+        return {"skill": type(self).__name__, "task": self.task, "version": self.STATE_VERSION}
+
+    def current_phase(self) -> Any:
+        """Where the state machine is (the ``PHASE_FIELD`` attribute; None if undeclared)."""
+        return None if self.PHASE_FIELD is None else getattr(self, self.PHASE_FIELD, None)
+
+    def state_dict(self) -> dict:
+        name = type(self).__name__
+        have = set(vars(self)) - {"config"}
+        extra = sorted(have - set(self.STATE_FIELDS))
+        if extra:
+            raise SkillStateError(f"{name}: attributes {extra} are not in STATE_FIELDS (declare them and bump "
+                                  "STATE_VERSION, or they are lost on resume)")
+        missing = sorted(set(self.STATE_FIELDS) - have)
+        if missing:
+            raise SkillStateError(f"{name}: no {missing} yet; reset() the skill before saving its state")
+        return self._header() | {
+            "phase": encode_state(self.current_phase()),
+            "config": encode_state(dataclasses.asdict(self.config), "$.config"),
+            "state": {k: encode_state(getattr(self, k), f"$.{k}") for k in self.STATE_FIELDS}}
+
+    def load_state_dict(self, d: Mapping[str, Any]) -> None:
+        name = type(self).__name__
+        check_state_header(d, what=name, expect=self._header())
+        cfg = decode_state(d.get("config"))
+        mine = dataclasses.asdict(self.config)
+        if cfg != mine:
+            keys = sorted(k for k in set(mine) | set(cfg or {}) if (cfg or {}).get(k) != mine.get(k))
+            raise SkillStateError(f"{name}: the saved state was made with another config (differs in {keys}); "
+                                  "refusing to resume")
+        state = d.get("state")
+        if not isinstance(state, Mapping) or set(state) != set(self.STATE_FIELDS):
+            got = sorted(state) if isinstance(state, Mapping) else state
+            raise SkillStateError(f"{name}: saved fields {got} are not STATE_FIELDS {sorted(self.STATE_FIELDS)}")
+        values = {k: decode_state(state[k], f"$.{k}") for k in self.STATE_FIELDS}  # all decoded before any is set
+        for k, v in values.items():
+            setattr(self, k, v)
 
 
 # ---------------------------------------------------------------- geometry

@@ -66,7 +66,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, down_quat
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat
 
 __all__ = ["DuckSkill", "DuckConfig", "GRASP_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
 
@@ -129,10 +129,16 @@ class DuckConfig:
     carry_speed_m_s: float = 0.12
 
 
-class DuckSkill:
-    """Duck into the paper box (see the module docstring)."""
+class DuckSkill(StatefulSkill):
+    """Duck into the paper box (see the module docstring). ``state_dict()`` /
+    ``load_state_dict()``: ``skills.base.StatefulSkill`` (phase: the
+    milestone of the round in flight)."""
 
     task = "duck_box"
+    STATE_VERSION = 1
+    STATE_FIELDS = ("_known", "_depth", "_probe", "_found", "_pending", "_last_depth", "_hang", "_rest_z",
+                    "_failures", "_grasps", "history")
+    PHASE_FIELD = "_pending"
 
     def __init__(self, config: DuckConfig = DuckConfig()):
         self.config = config

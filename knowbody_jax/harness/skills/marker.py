@@ -66,7 +66,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, down_quat
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat
 
 __all__ = ["MarkerSkill", "MarkerConfig", "PRESS_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
 
@@ -120,15 +120,23 @@ def _digit_from(privileged: Mapping[str, Any]) -> str | None:
     return m.group(1) if m else None
 
 
-class MarkerSkill:
+class MarkerSkill(StatefulSkill):
     """Scripted writer for ``marker_write`` (see the module docstring).
 
     ``reset(privileged, knowledge)`` then ``next_round(feedback)`` until
     ``Done`` / ``GiveUp``; ``learned()`` -> ``{"marker.press_depth_m": m}``
     once contact was established in the episode. ``stats`` counts rounds per
-    phase, probes and re-strokes."""
+    phase, probes and re-strokes. ``state_dict()`` / ``load_state_dict()``
+    save and restore the whole state machine (``skills.base.StatefulSkill``;
+    ``_state`` is the phase)."""
 
     task = "marker_write"
+    STATE_VERSION = 1
+    STATE_FIELDS = ("digit", "_marker_xy", "_marker_top_z", "_paper_p", "_top_z", "_right", "_up", "_known",
+                    "_press", "_strokes", "_chunks", "_chunk", "_restrokes", "_failures", "_probe_z",
+                    "_ink_before", "_expected_ink", "_yaw_index", "_grasp_tries", "_rejections", "_snapshot",
+                    "_state", "stats")
+    PHASE_FIELD = "_state"
 
     def __init__(self, config: MarkerConfig = MarkerConfig()):
         self.config = config

@@ -62,7 +62,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, mat_to_quat
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, mat_to_quat
 
 __all__ = ["PourSkill", "PourConfig", "SENSED_KEYS", "MILESTONES", "KNOWLEDGE_KEYS"]
 
@@ -157,10 +157,19 @@ def _q(R: np.ndarray) -> tuple[float, float, float, float]:
     return tuple(float(x) for x in mat_to_quat(R))
 
 
-class PourSkill:
-    """Scripted pouring (see the module docstring). ``task = "pour"``."""
+class PourSkill(StatefulSkill):
+    """Scripted pouring (see the module docstring). ``task = "pour"``.
+    ``state_dict()`` / ``load_state_dict()``: ``skills.base.StatefulSkill``
+    (``phase`` is the phase)."""
 
     task = "pour"
+    STATE_VERSION = 1
+    STATE_FIELDS = ("knowledge", "_learned", "phase", "grasp_tries", "rounds", "tilt", "flow_seen", "n_water",
+                    "src_start", "last_R", "last_p", "T_cb", "spout_b", "pour_plan", "known_mode", "history",
+                    "reach_rad", "_plan", "_last_kind", "_start_p", "_start_R", "_known_done", "_fallback",
+                    "prev_ok", "variant", "_snap", "_rejected_goal", "_goal", "grasp_yaw", "grasp_p", "grasp_R",
+                    "pour_result")
+    PHASE_FIELD = "phase"
 
     def __init__(self, config: PourConfig | None = None):
         self.config = config or PourConfig()
@@ -195,6 +204,9 @@ class PourSkill:
         self.variant = 0  # replan variant after a rejection (see next_round)
         self._snap = None
         self._rejected_goal = self._goal = None  # tilt plans: the rejected one's and the current one's final tilt
+        self.grasp_yaw = None  # hand yaw of the grasp (set by the approach)
+        self.grasp_p = self.grasp_R = None  # commanded grasp pose
+        self.pour_result = None  # water counts when the tilting ended
 
     def learned(self) -> dict[str, float]:
         """Parameters found by probing in this episode (flow-onset tilt

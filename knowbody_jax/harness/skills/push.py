@@ -55,7 +55,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, Step, down_quat
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat
 from knowbody_jax.harness.skills.duck import execution_ok, grasp_yaw
 
 __all__ = ["PushSkill", "PushConfig", "OVERSHOOT_KEY", "SENSED_KEYS", "MILESTONES"]
@@ -91,10 +91,15 @@ class PushConfig:
     max_pushes: int = 6
 
 
-class PushSkill:
-    """Apple onto the paper region (see the module docstring)."""
+class PushSkill(StatefulSkill):
+    """Apple onto the paper region (see the module docstring). ``state_dict()``
+    / ``load_state_dict()``: ``skills.base.StatefulSkill`` (phase: the
+    milestone of the push in flight)."""
 
     task = "push_apple"
+    STATE_VERSION = 1
+    STATE_FIELDS = ("_known", "_pending", "_push", "_measured", "_failures", "_pushes", "history")
+    PHASE_FIELD = "_pending"
 
     def __init__(self, config: PushConfig = PushConfig()):
         self.config = config
