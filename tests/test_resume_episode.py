@@ -26,7 +26,9 @@ import numpy as np
 import pytest
 
 from knowbody_jax import init_body
-from knowbody_jax.harness.checkpoint import ResumeError, last_checkpoint, restore_checkpoint
+from knowbody_jax.harness.checkpoint import (
+    LoopState, ResumeError, checkpoint_state, last_checkpoint, restore_checkpoint,
+)
 from knowbody_jax.harness.episode import run_episode
 from knowbody_jax.harness.robot import MujocoRobot
 from knowbody_jax.harness.scripted import ScriptedPlanner
@@ -40,6 +42,7 @@ from knowbody_jax.harness.verifier import ScriptedVerifier
 from knowbody_jax.run import ATTACH_TOOLS, make_skill
 from knowbody_jax.store import Knowledge, Store
 from knowbody_jax.store.canonical import canonical_json
+from knowbody_jax.store.state import WorkingState
 
 SEED = 0
 EPISODE = "resume.ep"
@@ -230,6 +233,14 @@ def test_old_or_foreign_checkpoints_are_refused_before_anything_changes(privileg
         restore_checkpoint(old | {"checkpoint": ck}, planner=ScriptedPlanner(PourSkill()), verifier=None, rng=None)
     with pytest.raises(ResumeError, match="no planner state"):
         restore_checkpoint(old | {"checkpoint": ck | {"planner": None}}, planner=planner, verifier=None, rng=None)
+    # a skill state that cannot be saved does not stop the episode; its checkpoint says why and is refused
+    m.undeclared = 1
+    ck = checkpoint_state(planner=ScriptedPlanner(m), verifier=None, rng=np.random.default_rng(0), loop=LoopState(),
+                          robot=None, M=WorkingState.fresh("e"))
+    assert ck["planner"] is None and "not in STATE_FIELDS" in ck["unsaved"]["planner"]
+    assert decode_state(ck["loop"]["rng"]) == np.random.default_rng(0).bit_generator.state
+    with pytest.raises(ResumeError, match="no planner state .*undeclared"):
+        restore_checkpoint(old | {"checkpoint": ck}, planner=planner, verifier=None, rng=None)
 
 
 def test_a_checkpoint_whose_held_tool_the_simulator_does_not_hold_is_refused(tmp_path):

@@ -74,20 +74,31 @@ def held_record(robot, M, held_tool: str | None) -> dict:
 
 
 def checkpoint_state(*, planner, verifier, rng, loop: LoopState, robot, M) -> dict:
-    """The ``checkpoint`` entry of a ``progress`` record (JSON-able)."""
-    from knowbody_jax.harness.skills.base import encode_state
+    """The ``checkpoint`` entry of a ``progress`` record (JSON-able). A
+    planner whose state cannot be saved (``SkillStateError``, e.g. a skill
+    without ``state_dict``) does not stop the episode: its state is None,
+    ``unsaved`` says why, and a resume from this checkpoint is refused."""
+    from knowbody_jax.harness.skills.base import SkillStateError, encode_state
 
-    def saved(obj):
+    unsaved = {}
+
+    def saved(obj, what: str):
         sd = getattr(obj, "state_dict", None)
-        return sd() if callable(sd) else None
+        if not callable(sd):
+            return None
+        try:
+            return sd()
+        except SkillStateError as e:
+            unsaved[what] = str(e)
+            return None
 
     skill = getattr(planner, "skill", None)
     phase = getattr(skill, "current_phase", None)
     return {
         "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-        "planner_class": type(planner).__name__, "planner": saved(planner),
+        "planner_class": type(planner).__name__, "planner": saved(planner, "planner"),
         "skill_phase": encode_state(phase()) if callable(phase) else None,
-        "verifier_class": type(verifier).__name__, "verifier": saved(verifier),
+        "verifier_class": type(verifier).__name__, "verifier": saved(verifier, "verifier"), "unsaved": unsaved,
         "loop": {"execution": loop.execution, "verdict": loop.verdict, "held_tool": loop.held_tool,
                  "causal": list(loop.causal), "verdicts": [list(v) for v in loop.verdicts],
                  "executions": dict(loop.executions), "rejections": int(loop.rejections),
@@ -103,12 +114,13 @@ def last_checkpoint(evidence, episode_id: str) -> dict | None:
     return dict(recs[-1].content) if recs else None
 
 
-def _load(obj, what: str, cls_saved: str | None, state) -> None:
+def _load(obj, what: str, cls_saved: str | None, state, why_unsaved: str | None = None) -> None:
     load = getattr(obj, "load_state_dict", None)
     mine = type(obj).__name__
     if state is None and callable(load):
-        raise ResumeError(f"the checkpoint has no {what} state (saved with a {cls_saved}); this {mine} needs one "
-                          "to continue; refusing to resume")
+        why = f": {why_unsaved}" if why_unsaved else ""
+        raise ResumeError(f"the checkpoint has no {what} state (saved with a {cls_saved}{why}); this {mine} needs "
+                          "one to continue; refusing to resume")
     if state is not None and not callable(load):
         raise ResumeError(f"the checkpoint holds a {cls_saved} {what} state, but this {what} ({mine}) cannot load "
                           "one; refusing to resume")
@@ -139,8 +151,9 @@ def restore_checkpoint(resume: Mapping[str, Any], *, planner, verifier, rng) -> 
                           f"this code reads {CHECKPOINT_FORMAT!r} version {CHECKPOINT_VERSION}; refusing to resume")
     loop = ck.get("loop") or {}
     rng_state = decode_state(loop["rng"]) if loop.get("rng") is not None else None
-    _load(planner, "planner", ck.get("planner_class"), ck.get("planner"))
-    _load(verifier, "verifier", ck.get("verifier_class"), ck.get("verifier"))
+    unsaved = ck.get("unsaved") or {}
+    _load(planner, "planner", ck.get("planner_class"), ck.get("planner"), unsaved.get("planner"))
+    _load(verifier, "verifier", ck.get("verifier_class"), ck.get("verifier"), unsaved.get("verifier"))
     if rng is not None and rng_state is not None:
         rng.bit_generator.state = rng_state
     return LoopState(execution=loop.get("execution"), verdict=loop.get("verdict"), held_tool=loop.get("held_tool"),
