@@ -127,8 +127,8 @@ def _load(obj, what: str, cls_saved: str | None, state, why_unsaved: str | None 
     if state is not None:
         try:
             load(state)
-        except ValueError as e:  # SkillStateError and the verifier's refusals
-            raise ResumeError(f"cannot resume the {what}: {e}") from e
+        except (ValueError, KeyError, TypeError) as e:  # SkillStateError, the verifier's refusals, missing fields
+            raise ResumeError(f"cannot resume the {what}: {type(e).__name__}: {e}") from e
 
 
 def restore_checkpoint(resume: Mapping[str, Any], *, planner, verifier, rng) -> LoopState:
@@ -157,7 +157,8 @@ def restore_checkpoint(resume: Mapping[str, Any], *, planner, verifier, rng) -> 
     if rng is not None and rng_state is not None:
         rng.bit_generator.state = rng_state
     return LoopState(execution=loop.get("execution"), verdict=loop.get("verdict"), held_tool=loop.get("held_tool"),
-                     causal=tuple(loop.get("causal") or ()), verdicts=tuple(tuple(v) for v in loop.get("verdicts") or ()),
+                     causal=tuple(loop.get("causal") or ()),
+                     verdicts=tuple(tuple(v) for v in loop.get("verdicts") or ()),
                      executions=dict(loop.get("executions") or {}), rejections=int(loop.get("rejections") or 0))
 
 

@@ -155,7 +155,8 @@ class ScriptedVerifier:
         return {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.robot.task.name,
                 "ink_ref": int(self._ink_ref),
                 "contact_ref": {k: [float(x) for x in v] for k, v in self._contact_ref.items()},
-                "progress_ref": [float(self._progress_ref[0]), float(self._progress_ref[1]), str(self._progress_ref[2])]}
+                "progress_ref": [float(self._progress_ref[0]), float(self._progress_ref[1]),
+                                 str(self._progress_ref[2])]}
 
     def load_state_dict(self, d) -> None:
         """Restore ``state_dict()``; a state of another verifier, version or
