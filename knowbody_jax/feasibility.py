@@ -77,6 +77,24 @@ from knowbody_jax.status import Status, describe
 
 HIGHEST = jax.lax.Precision.HIGHEST
 
+# the solver's arm and IK live in ``kinematics`` (one kinematics, one IK
+# solver); these names stay here for callers of the old module layout
+Arm = kin.Arm
+arm_from_chain = kin.arm_from_chain
+arm_tip = kin.arm_tip
+arm_tip_jacobian = kin.arm_tip_jacobian
+arm_collision_distances = kin.arm_collision_distances
+tip_pose = kin.tip_pose
+halton = kin.halton
+
+
+def _mm(A, B):
+    return jnp.matmul(A, B, precision=HIGHEST)
+
+
+def _mv(A, x):
+    return jnp.matmul(A, x, precision=HIGHEST)
+
 
 class Stage(enum.IntEnum):
     """First failed stage of a path (``NONE`` = feasible)."""
@@ -234,247 +252,20 @@ class FeasibilityResult:
         }
 
 
-# ------------------------------------------------------------ arm kinematics
-def tip_pose(chain: kin.Chain, q, R_flange_tip, p_flange_tip, site: str = "flange"):
-    """Tip pose (R (3,3), p (3,)) in the base frame: site pose composed with
-    the attachment (R_flange_tip (3,3), p_flange_tip (3,)). Reference
-    implementation through ``kinematics.fk_site``."""
-    R_f, p_f = kin.fk_site(chain, q, site)
-    return (jnp.matmul(R_f, R_flange_tip, precision=HIGHEST),
-            p_f + jnp.matmul(R_f, p_flange_tip, precision=HIGHEST))
-
-
-def _mm(A, B):
-    return jnp.matmul(A, B, precision=HIGHEST)
-
-
-def _mv(A, x):
-    return jnp.matmul(A, x, precision=HIGHEST)
-
-
-@pytree_dataclass
-class Arm:
-    """The chain C with the attachment folded in, in joint frames: what the
-    solver's inner loop needs, built once per call (``arm_from_chain``).
-
-    Frame 0 is the world; frame f >= 1 is the f-th jointed body after its
-    joint rotation. Leaves: R_loc (nj, 3, 3), p_loc (nj, 3): pose of jointed
-    body f before its joint, in its parent frame; axis, anchor (nj, 3): joint
-    axis and anchor in that body; R_tip (3, 3), p_tip (3,): tip (site composed
-    with the attachment) in frame ``tip_frame``; cap_c0, cap_c1 (nc, 3):
-    capsule segments in frame ``cap_frame``; cap_radius (nc,); q_min, q_max.
-    Static: parent_frame, q_index (joint of each frame), tip_frame,
-    tip_ancestors (frames whose joints move the tip), cap_frame, pair_i, pair_j.
-    """
-
-    R_loc: jax.Array
-    p_loc: jax.Array
-    axis: jax.Array
-    anchor: jax.Array
-    R_tip: jax.Array
-    p_tip: jax.Array
-    cap_c0: jax.Array
-    cap_c1: jax.Array
-    cap_radius: jax.Array
-    q_min: jax.Array
-    q_max: jax.Array
-    parent_frame: tuple = static_field()
-    q_index: tuple = static_field()
-    tip_frame: int = static_field()
-    tip_ancestors: tuple = static_field()
-    cap_frame: tuple = static_field()
-    pair_i: tuple = static_field()
-    pair_j: tuple = static_field()
-
-    @property
-    def nq(self) -> int:
-        return len(self.q_index)
-
-
-def arm_from_chain(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flange") -> Arm:
-    """Fold fixed bodies, the site and the attachment into per-joint frames."""
-    dt = chain.dtype
-    eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
-    frame_of, fixed = [], []  # per body: frame index, pose in that frame
-    parent_frame, q_index, R_loc, p_loc, axis, anchor = [], [], [], [], [], []
-    for k, par in enumerate(chain.body_parent):
-        Rl, pl = geo.quat_to_mat(chain.body_quat[k]), chain.body_pos[k]
-        if par < 0:
-            fp, Rp, pp = 0, eye, zero
-        else:
-            fp, (Rp, pp) = frame_of[par], fixed[par]
-        Rk, pk = _mm(Rp, Rl), pp + _mv(Rp, pl)
-        if chain.body_q[k] >= 0:
-            parent_frame.append(fp)
-            q_index.append(chain.body_q[k])
-            R_loc.append(Rk)
-            p_loc.append(pk)
-            axis.append(chain.jnt_axis[k])
-            anchor.append(chain.jnt_pos[k])
-            frame_of.append(len(q_index))
-            fixed.append((eye, zero))
-        else:
-            frame_of.append(fp)
-            fixed.append((Rk, pk))
-    s = chain.site_index(site)
-    b = chain.site_body[s]
-    Rb, pb = fixed[b]
-    R_site, p_site = _mm(Rb, geo.quat_to_mat(chain.site_quat[s])), pb + _mv(Rb, chain.site_pos[s])
-    tip_frame = frame_of[b]
-    anc, f = [], tip_frame
-    while f > 0:
-        anc.append(f)
-        f = parent_frame[f - 1]
-    caps_f = tuple(frame_of[cb] for cb in chain.cap_body)
-    c0 = jnp.stack([fixed[cb][1] + _mv(fixed[cb][0], chain.cap_p0[i]) for i, cb in enumerate(chain.cap_body)])
-    c1 = jnp.stack([fixed[cb][1] + _mv(fixed[cb][0], chain.cap_p1[i]) for i, cb in enumerate(chain.cap_body)])
-    return Arm(
-        R_loc=jnp.stack(R_loc), p_loc=jnp.stack(p_loc), axis=jnp.stack(axis), anchor=jnp.stack(anchor),
-        R_tip=_mm(R_site, R_flange_tip), p_tip=p_site + _mv(R_site, p_flange_tip),
-        cap_c0=c0, cap_c1=c1, cap_radius=chain.cap_radius, q_min=chain.q_min, q_max=chain.q_max,
-        parent_frame=tuple(parent_frame), q_index=tuple(q_index), tip_frame=tip_frame,
-        tip_ancestors=tuple(sorted(anc)), cap_frame=caps_f, pair_i=chain.pair_i, pair_j=chain.pair_j,
-    )
-
-
-def _rodrigues(a, c, s):
-    C = 1.0 - c
-    x, y, z = a[0], a[1], a[2]
-    return jnp.stack([
-        jnp.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s]),
-        jnp.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s]),
-        jnp.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C]),
-    ])
-
-
-def _frame_lists(arm: Arm, q):
-    """World poses of all frames as lists of (3, 3) and (3,) arrays (frame 0
-    = world), plus lists of the world joint axes z and anchors o (nj of
-    each, (3,)). Lists, not stacks: every intermediate stays a small buffer
-    (see ``_check_one_sequential``)."""
-    dt = q.dtype
-    Rs, ps, zs, os_ = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dt)], [], []
-    cq, sq = jnp.cos(q), jnp.sin(q)
-    for f in range(arm.nq):
-        pf, qi = arm.parent_frame[f], arm.q_index[f]
-        R_pre = _mm(Rs[pf], arm.R_loc[f])
-        p_pre = ps[pf] + _mv(Rs[pf], arm.p_loc[f])
-        Rj = _rodrigues(arm.axis[f], cq[qi], sq[qi])
-        o = p_pre + _mv(R_pre, arm.anchor[f])
-        Rs.append(_mm(R_pre, Rj))
-        ps.append(o - _mv(Rs[-1], arm.anchor[f]))
-        zs.append(_mv(R_pre, arm.axis[f]))
-        os_.append(o)
-    return Rs, ps, zs, os_
-
-
-def _frames(arm: Arm, q):
-    """World poses of all frames, (nf, 3, 3) and (nf, 3), plus the world joint
-    axes z (nj, 3) and anchors o (nj, 3)."""
-    Rs, ps, zs, os_ = _frame_lists(arm, q)
-    return jnp.stack(Rs), jnp.stack(ps), zs, os_
-
-
-def arm_tip(arm: Arm, q):
-    """Tip pose (R (3,3), p (3,)) from the arm frames."""
-    Rs, ps, _, _ = _frame_lists(arm, q)
-    return _mm(Rs[arm.tip_frame], arm.R_tip), ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-
-
-def arm_tip_jacobian(arm: Arm, q):
-    """Tip pose and geometric Jacobian (6, nq), rows linear then angular, world
-    frame (the ``kinematics.site_jacobian`` convention, composed with the
-    attachment: column = [z x (p_tip - o); z])."""
-    Rs, ps, zs, os_ = _frame_lists(arm, q)
+def _sample_checks_small(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg):
+    """``_sample_checks`` through ``kin.collision_distances_small``."""
+    Rs, ps, _, _ = kin.frame_lists(arm, q)
     R = _mm(Rs[arm.tip_frame], arm.R_tip)
     p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-    zero = jnp.zeros(6, q.dtype)
-    cols = [zero] * arm.nq
-    for f in arm.tip_ancestors:
-        z, o = zs[f - 1], os_[f - 1]
-        cols[arm.q_index[f - 1]] = jnp.concatenate([jnp.cross(z, p - o), z])
-    return R, p, jnp.stack(cols, axis=1)
-
-
-def _segment_distances(P0, P1, Q0, Q1):
-    """Distances between segments [P0, P1] and [Q0, Q1], given component-major
-    as (3, n) arrays or as lists of 3 (n,) rows (vectorised along the n
-    pairs): the clamped
-    closest-point parameters of ``kinematics.segment_distance`` (Ericson 5.1.9),
-    with one reciprocal per denominator."""
-    if isinstance(P0, (list, tuple)):  # rows: lists of 3 (n,) arrays
-        sub = lambda u, v: [u[k] - v[k] for k in range(3)]  # noqa: E731
-        axpy = lambda u, d, x: [u[k] + d[k] * x for k in range(3)]  # noqa: E731
-    else:
-        sub = lambda u, v: u - v  # noqa: E731
-        axpy = lambda u, d, x: u + d * x[None, :]  # noqa: E731
-    d1, d2, r = sub(P1, P0), sub(Q1, Q0), sub(P0, Q0)
-    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
-    a, e, b, c, f = dot(d1, d1), dot(d2, d2), dot(d1, d2), dot(d1, r), dot(d2, r)
-    tiny = 1e-12
-    denom = a * e - b * b
-    inv_a, inv_e = 1.0 / jnp.maximum(a, tiny), 1.0 / jnp.maximum(e, tiny)
-    s = jnp.where(denom > tiny * (a * e + tiny), (b * f - c * e) / jnp.maximum(denom, tiny), 0.0)
-    s = jnp.clip(s, 0.0, 1.0)
-    t = (b * s + f) * inv_e
-    s = jnp.where(t < 0, jnp.clip(-c * inv_a, 0.0, 1.0), s)
-    s = jnp.where(t > 1, jnp.clip((b - c) * inv_a, 0.0, 1.0), s)
-    t = jnp.clip(t, 0.0, 1.0)
-    dv = sub(axpy(P0, d1, s), axpy(Q0, d2, t))
-    return jnp.sqrt(jnp.maximum(dot(dv, dv), 0.0))
-
-
-def arm_collision_distances(arm: Arm, q, Rs=None, ps=None):
-    """Signed capsule surface distances (npairs,) of the checked pairs."""
-    if Rs is None:
-        Rs, ps, _, _ = _frames(arm, q)
-    idx = np.asarray(arm.cap_frame, dtype=np.int32)
-    w0 = ps[idx] + jnp.einsum("cij,cj->ci", Rs[idx], arm.cap_c0, precision=HIGHEST)
-    w1 = ps[idx] + jnp.einsum("cij,cj->ci", Rs[idx], arm.cap_c1, precision=HIGHEST)
-    i = np.asarray(arm.pair_i, dtype=np.int32)
-    j = np.asarray(arm.pair_j, dtype=np.int32)
-    d = _segment_distances(w0[i].T, w1[i].T, w0[j].T, w1[j].T)
-    return d - arm.cap_radius[i] - arm.cap_radius[j]
-
-
-def _tip_and_distance(arm: Arm, q):
-    """Tip pose and smallest capsule distance from one frame pass."""
-    Rs, ps, _, _ = _frames(arm, q)
-    R = _mm(Rs[arm.tip_frame], arm.R_tip)
-    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-    return R, p, jnp.min(arm_collision_distances(arm, q, Rs, ps))
-
-
-def _collision_distances_small(arm: Arm, Rs, ps):
-    """``arm_collision_distances`` from frame lists (``_frame_lists``) with
-    every intermediate one coordinate row: capsule endpoints as 3 rows of
-    (nc,), pairs as rows of (npairs,), never an (npairs, 3) block. Same
-    arithmetic per pair (``_segment_distances``)."""
-    w0, w1 = [], []
-    for c, f in enumerate(arm.cap_frame):
-        w0.append(ps[f] + _mv(Rs[f], arm.cap_c0[c]))
-        w1.append(ps[f] + _mv(Rs[f], arm.cap_c1[c]))
-    i = np.asarray(arm.pair_i, dtype=np.int32)
-    j = np.asarray(arm.pair_j, dtype=np.int32)
-    rows = lambda w, idx: [jnp.stack([x[k] for x in w])[idx] for k in range(3)]  # noqa: E731
-    d = _segment_distances(rows(w0, i), rows(w1, i), rows(w0, j), rows(w1, j))
-    return d - arm.cap_radius[i] - arm.cap_radius[j]
-
-
-def _sample_checks_small(arm: Arm, q, R_t, p_t, lo, hi, cfg):
-    """``_sample_checks`` through ``_collision_distances_small``."""
-    Rs, ps, _, _ = _frame_lists(arm, q)
-    R = _mm(Rs[arm.tip_frame], arm.R_tip)
-    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-    dist = jnp.min(_collision_distances_small(arm, Rs, ps))
+    dist = jnp.min(kin.collision_distances_small(arm, Rs, ps))
     return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
 
 
 def _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg):
     """(converged, at_bound, in_limits, in_ws, dist, pos_err, rot_err) of a
     solved sample with tip pose (R, p) and min capsule distance ``dist``."""
-    eps = _bound_eps(q.dtype)
-    pe, re = _residual(R_t, p_t, R, p)
+    eps = kin.bound_eps(q.dtype)
+    pe, re = kin.residual(R_t, p_t, R, p)
     conv = (pe <= cfg.tol_pos) & (re <= cfg.tol_rot)
     at_bound = jnp.any((q >= hi - 10 * eps) | (q <= lo + 10 * eps))
     in_lim = jnp.all((q >= lo - 10 * eps) & (q <= hi + 10 * eps))
@@ -484,136 +275,15 @@ def _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg):
     return conv, at_bound, in_lim, in_ws, dist, pe, re
 
 
-def _pose_error(R_t, p_t, R, p):
-    """6D error (position, world-frame rotation vector so3_log(R_t R^T))."""
-    e_r = geo.so3_log(jnp.matmul(R_t, R.T, precision=HIGHEST))
-    return jnp.concatenate([p_t - p, e_r])
 
-
-def _cholesky_solve(A, b):
-    """Solve A x = b for a small SPD A given as nested lists of scalars
-    (A[i][j], b[i]), by an unrolled Cholesky factorisation. Scalar form: under
-    vmap every entry is one contiguous batch vector, so XLA emits flat
-    vectorised loops (small batched dots and LAPACK calls are slow on CPU and
-    GPU alike). Returns a list of scalars."""
-    n = len(b)
-    L = [[None] * n for _ in range(n)]
-    inv = [None] * n
-    for j in range(n):
-        s = A[j][j]
-        for k in range(j):
-            s = s - L[j][k] * L[j][k]
-        d = jnp.sqrt(jnp.maximum(s, jnp.finfo(s.dtype).tiny))
-        L[j][j], inv[j] = d, 1.0 / d
-        for i in range(j + 1, n):
-            s = A[i][j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            L[i][j] = s * inv[j]
-    y = [None] * n
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s = s - L[i][k] * y[k]
-        y[i] = s * inv[i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = y[i]
-        for k in range(i + 1, n):
-            s = s - L[k][i] * x[k]
-        x[i] = s * inv[i]
-    return x
-
-
-def _bound_eps(dtype) -> float:
-    return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
-
-
-def _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg: FeasibilityConfig):
-    """One saturated LM step. Returns (q_new, outward_new).
-
-    Joints at a bound whose previous step pushed outward are pinned (their
-    Jacobian column removed); the step is capped to ``max_iteration_step``
-    and then scaled by the largest alpha in [0, 1] keeping q in [lo, hi].
-    """
-    eps = _bound_eps(q.dtype)
-    e = _pose_error(R_t, p_t, R, p)
-    g = jnp.matmul(J.T, e, precision=HIGHEST)  # steepest-descent direction
-    pinned = outward
-    Jm = jnp.where(pinned[None, :], jnp.zeros_like(J), J)
-    lam = cfg.damping + 0.5 * jnp.sum(e * e)
-    A = _mm(Jm, Jm.T) + lam * jnp.eye(6, dtype=q.dtype)
-    dq = _mv(Jm.T, jnp.stack(_cholesky_solve([[A[i, j] for j in range(6)] for i in range(6)],
-                                             [e[i] for i in range(6)])))
-    big = jnp.max(jnp.abs(dq))
-    dq = dq * jnp.minimum(1.0, cfg.max_iteration_step / jnp.maximum(big, 1e-30))
-    # saturation: largest alpha in [0, 1] with lo <= q + alpha dq <= hi
-    room = jnp.where(dq > 0, hi - q, lo - q)
-    moving = jnp.abs(dq) > 0
-    ratio = jnp.where(moving, room / jnp.where(moving, dq, jnp.ones_like(dq)), jnp.full_like(dq, jnp.inf))
-    alpha = jnp.clip(jnp.min(ratio), 0.0, 1.0)
-    # the clip only absorbs the rounding of q + alpha dq (alpha already saturates)
-    q_new = jnp.clip(q + alpha * dq, lo, hi)
-    # pin for the next step: at a bound and pushing out (by this step, or,
-    # for a pinned joint, by the descent direction)
-    at_hi, at_lo = q_new >= hi - eps, q_new <= lo + eps
-    out_hi = (dq > 0) | (pinned & (g > 0))
-    out_lo = (dq < 0) | (pinned & (g < 0))
-    return q_new, (at_hi & out_hi) | (at_lo & out_lo)
-
-
-def _lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg: FeasibilityConfig, unroll: bool = False):
-    """``iters`` saturated LM iterations from q_init (kinematics evaluated at
-    the top of each iteration, so the loop body holds one copy); returns q."""
-
-    def body(_, c):
-        q, outward = c
-        R, p, J = arm_tip_jacobian(arm, q)
-        return _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg)
-
-    q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)), unroll=bool(unroll))
-    return q
-
-
-def _residual(R_t, p_t, R, p):
-    return geo.safe_norm(p_t - p), geo.rotation_angle(R, R_t)
-
-
-def halton(n: int, dim: int) -> np.ndarray:
-    """First ``n`` points (index 1..n) of the Halton sequence in [0, 1)^dim
-    (radical inverse in the first ``dim`` primes); deterministic."""
-    primes, c = [], 2
-    while len(primes) < dim:
-        if all(c % p for p in primes):
-            primes.append(c)
-        c += 1
-    out = np.zeros((n, dim))
-    for d, b in enumerate(primes):
-        for i in range(n):
-            f, r, k = 1.0, 0.0, i + 1
-            while k > 0:
-                f /= b
-                r += f * (k % b)
-                k //= b
-            out[i, d] = r
-    return out
-
-
-def _seeds(q0, lo, hi, n_seeds: int):
-    """(n_seeds, nq): q0 (saturated into [lo, hi]) then Halton restarts."""
-    h = jnp.asarray(halton(n_seeds - 1, q0.shape[0]), q0.dtype).reshape(n_seeds - 1, q0.shape[0])
-    rest = lo[None, :] + h * (hi - lo)[None, :]
-    return jnp.concatenate([jnp.clip(q0, lo, hi)[None, :], rest], axis=0)
-
-
-def _sample_checks(arm: Arm, q, R_t, p_t, lo, hi, cfg):
+def _sample_checks(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg):
     """Checks at a solved sample: (converged, at_bound, in_limits, in_ws,
     min capsule distance, pos_err, rot_err)."""
-    R, p, dist = _tip_and_distance(arm, q)
+    R, p, dist = kin.tip_and_distance(arm, q)
     return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
 
 
-def cold_solve(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+def cold_solve(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     """Multi-seed IK of one tip target (R_t (3,3), p_t (3,)).
 
     Seeds: q0 first, then Halton restarts; each runs ``ik_iterations`` LM
@@ -624,10 +294,10 @@ def cold_solve(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     """
     m = cfg.joint_limit_margin
     lo, hi = arm.q_min + m, arm.q_max - m
-    seeds = _seeds(q0, lo, hi, cfg.n_seeds)
+    seeds = kin.seeds(q0, lo, hi, cfg.n_seeds)
 
     def one(qs):
-        q = _lm_iterations(arm, qs, R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
+        q = kin.lm_iterations(arm, qs, R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
         conv, _, in_lim, in_ws, dist, pe, re = _sample_checks(arm, q, R_t, p_t, lo, hi, cfg)
         ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
         return ok, q, pe, re
@@ -743,7 +413,7 @@ def _attachment_ok(R_ft, p_ft):
     return fin, fin & orth & (jnp.linalg.det(R_s) > 0)
 
 
-def _path_inputs(arm: Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _path_inputs(arm: kin.Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
     """Input validity of one path (no exceptions: codes) and the sanitised
     inputs, so that invalid paths never poison the arithmetic. Returns a dict:
     lo, hi (nq,) margin limits, q0_s (nq,), safe_mask (W,), p_wp_s (W, 3),
@@ -766,7 +436,7 @@ def _path_inputs(arm: Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: Feasib
     quat_wp_s = jnp.where((fin_wp & unit_wp)[:, None], quat_wp / jnp.maximum(qn, 1e-12)[:, None], quat_id)
     q0_s = jnp.where(fin_q0, q0, 0.5 * (lo + hi))
 
-    R0, p0 = arm_tip(arm, q0_s)
+    R0, p0 = kin.arm_tip(arm, q0_s)
     quat0 = geo.mat_to_quat(R0)
     p_a, quat_a, n_seg = _segments(p0, quat0, p_wp_s, quat_wp_s, safe_mask, cfg)
     too_many = safe_mask & (n_seg > S)
@@ -795,11 +465,11 @@ def _path_inputs(arm: Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: Feasib
                 invalid=reason_invalid != 0, bad_w=jnp.where(bad_w < W, bad_w, jnp.int32(-1)))
 
 
-def _sample_code(arm: Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, small: bool = False):
+def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, small: bool = False):
     """Solve one path sample from the previous sample's joints q and check
     it: (q_new, Stage code, pos_err, rot_err, min capsule distance, |dq|).
     ``small``: checks through ``_sample_checks_small``."""
-    qn_ = _lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
+    qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
     checks = _sample_checks_small if small else _sample_checks
     conv, at_bound, in_lim, in_ws, dist, pe, re = checks(arm, qn_, R_t, p_t, lo, hi, cfg)
     dq = jnp.max(jnp.abs(qn_ - q_prev))
@@ -818,7 +488,7 @@ def _unroll(cfg: FeasibilityConfig) -> bool:
     return jax.default_backend() != "cpu" if u is None else bool(u)
 
 
-def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _scan_one(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
     """Validity and the sequential solve of one path; returns what the cold
     solves and ``_finish_one`` need (arm built by the caller from the
     sanitised attachment; att_fin / att_ok flag the raw one)."""
@@ -925,7 +595,7 @@ def _finish_one(d, ok_c, q_c, pe_c, re_c, cfg: FeasibilityConfig) -> Feasibility
     )
 
 
-def _check_batch(arm: Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
     """All paths: vmapped scans, then the cold solves (endpoint and flip
     classification) only where some path of the batch needs them: a path that
     is feasible already has its endpoint solution, and an invalid one gets no
@@ -949,20 +619,8 @@ def _check_batch(arm: Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg:
     return jax.vmap(_finish_one, in_axes=(0, 0, 0, 0, 0, None))(inter, ok_c, q_c, pe_c, re_c, cfg)
 
 
-def _seed(q0, lo, hi, k, n_seeds: int):
-    """Seed k (int32 scalar) of ``_seeds`` (same arithmetic) without building
-    the (n_seeds, nq) table: the Halton table is held as one (n_seeds - 1,)
-    constant per joint, so no buffer exceeds a few hundred bytes."""
-    nq = q0.shape[0]
-    if n_seeds == 1:
-        return jnp.clip(q0, lo, hi)
-    h = halton(n_seeds - 1, nq)
-    kk = jnp.clip(k - 1, 0, n_seeds - 2)
-    row = jnp.stack([jnp.asarray(h[:, d], q0.dtype)[kk] for d in range(nq)])
-    return jnp.where(k == 0, jnp.clip(q0, lo, hi), lo + row * (hi - lo))
 
-
-def cold_solve_seeded(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     """``cold_solve`` for one target with the seeds tried one at a time, q0
     first, stopping at the first valid one: the Halton restarts run only when
     q0 (and the restarts before them) fail. Same ``valid`` verdict as
@@ -979,7 +637,7 @@ def cold_solve_seeded(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
 
     def body(c):
         k = c["k"]
-        q = _lm_iterations(arm, _seed(q0, lo, hi, k, cfg.n_seeds), R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
+        q = kin.lm_iterations(arm, kin.seed(q0, lo, hi, k, cfg.n_seeds), R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
         conv, _, in_lim, in_ws, dist, pe, re = _sample_checks_small(arm, q, R_t, p_t, lo, hi, cfg)
         ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
         score = jnp.maximum(pe / cfg.tol_pos, re / cfg.tol_rot)
@@ -995,7 +653,7 @@ def cold_solve_seeded(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     return c["ok"], c["q"], c["pe"], c["re"]
 
 
-def _check_one_sequential(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask,
+def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask,
                           cfg: FeasibilityConfig, with_path: bool = True) -> FeasibilityResult:
     """One path, unbatched, for latency: the same samples, per-sample solve,
     checks and verdicts as ``_scan_one`` + ``_finish_one``, but
@@ -1128,7 +786,7 @@ def _arm_and_attachment(chain, R_ft, p_ft, site):
     att_fin, att_ok = _attachment_ok(R_ft, p_ft)
     R_s = jnp.where(att_ok, R_ft, jnp.eye(3, dtype=R_ft.dtype))
     p_s = jnp.where(att_ok, p_ft, jnp.zeros_like(p_ft))
-    return arm_from_chain(chain, R_s, p_s, site), att_fin, att_ok
+    return kin.arm_from_chain(chain, R_s, p_s, site), att_fin, att_ok
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -1171,7 +829,7 @@ def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_know
 
 @functools.partial(jax.jit, static_argnames=("site",))
 def prepare_arm(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flange"):
-    """(arm, att_fin, att_ok): the solver's ``Arm`` of chain C with the
+    """(arm, att_fin, att_ok): the solver's ``kin.Arm`` of chain C with the
     attachment (R_flange_tip (3, 3), p_flange_tip (3,)) folded in (a bad
     attachment is replaced by the identity and flagged: att_fin finite,
     att_ok finite and a proper rotation). Build once per body and attachment
@@ -1180,7 +838,7 @@ def prepare_arm(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flang
     return _arm_and_attachment(chain, jnp.asarray(R_flange_tip, dt), jnp.asarray(p_flange_tip, dt), site)
 
 
-def check_path_arm(arm: Arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
+def check_path_arm(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
                    config: FeasibilityConfig = FeasibilityConfig(), with_path: bool = True) -> FeasibilityResult:
     """``check_path`` from a prebuilt ``prepare_arm`` (traceable; jit it or
     call it inside a jit): skips rebuilding the arm on every query.
@@ -1202,7 +860,7 @@ def solve_ik_batch(chain: kin.Chain, q0, R_t, p_t, R_flange_tip, p_flange_tip,
     """Cold multi-seed IK of a batch of tip targets: q0 (nq,) or (B, nq),
     R_t (B, 3, 3), p_t (B, 3). Returns (valid (B,), q (B, nq), pos_err (B,),
     rot_err (B,)); valid = converged, in limits, in workspace, collision-free."""
-    arm = arm_from_chain(chain, jnp.asarray(R_flange_tip, chain.dtype), jnp.asarray(p_flange_tip, chain.dtype),
+    arm = kin.arm_from_chain(chain, jnp.asarray(R_flange_tip, chain.dtype), jnp.asarray(p_flange_tip, chain.dtype),
                          config.site)
     q_axis = 0 if jnp.ndim(q0) == 2 else None
     return jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None))(arm, q0, R_t, p_t, config)
