@@ -24,8 +24,14 @@ step is scaled so q stays in [q_min + m, q_max - m]; joints pinned at a bound
 whose last step pushed outward are removed from the Jacobian), never by
 clamping a solution after the fact.
 
-Scene clearance is never measured here: ``scene_clearance_status`` is always
-``Status.UNKNOWN``. ``attachment_clearance_status`` is ``UNKNOWN`` unless the
+Declared scene geometry (``DeclaredScene``: support planes such as the table
+top z = 0, axis-aligned boxes; padded and masked, so one compile serves every
+scene) is checked at every sample against the moving capsules, fingers
+included (``scene_margin``; ``finger_scene_depth`` for the fingers folded at
+the closed pose): a contact is ``Stage.SCENE_CONTACT``, and a feasible path
+has ``scene_clearance_status`` SUPPORTED (clear of what was declared). With
+no declared scene it is ``Status.UNKNOWN``: geometry nothing declared is
+never assumed clear. ``attachment_clearance_status`` is ``UNKNOWN`` unless the
 caller asserts ``attachment_known`` (the held tool, if any, is covered by the
 chain's capsules), and never reported clear for an invalid path.
 
@@ -106,6 +112,7 @@ class Stage(enum.IntEnum):
     SELF_COLLISION = 4
     DISCONTINUITY = 5
     INVALID_INPUT = 6
+    SCENE_CONTACT = 7
 
 
 class Reason(enum.IntEnum):
@@ -138,7 +145,17 @@ class FeasibilityConfig:
     max_iteration_step (rad): trust region, max |dq| of one LM iteration.
     n_seeds: cold-solve seeds (q0 + n_seeds - 1 Halton restarts).
     max_joint_step (rad): continuity bound on max |dq| between samples.
-    workspace_lo / workspace_hi (m): box the tip position must stay in.
+    workspace_lo / workspace_hi (m): box the tip position must stay in (the
+      declared workspace; its floor lies below the table top, which is a
+      declared support surface of the scene, checked as SCENE_CONTACT).
+    scene_margin (m): smallest allowed distance of a moving capsule to a
+      declared scene surface (``DeclaredScene``); less is SCENE_CONTACT.
+    finger_capsules / finger_scene_depth (m): the capsules of the fingers,
+      which C folds at the closed-finger pose, and how far each may reach
+      past ``scene_margin`` into a declared surface: the closed-pose capsule
+      reaches 20 mm below the pads of the open 2F-85-like gripper (14 mm of
+      finger travel back plus the 6 mm round end past the pads, fr3.xml), and
+      the fingertips are the acting part that touches what it grasps.
     collision_margin (m): smallest allowed capsule surface distance.
     joint_limit_margin (rad): the solver keeps q in [q_min + m, q_max - m].
     quat_tol: allowed | |quat| - 1 | of an input quaternion.
@@ -162,9 +179,12 @@ class FeasibilityConfig:
     max_iteration_step: float = 0.5
     n_seeds: int = 16
     max_joint_step: float = 0.3
-    workspace_lo: tuple = (-1.0, -1.0, 0.0)
+    workspace_lo: tuple = (-1.0, -1.0, -0.1)
     workspace_hi: tuple = (1.0, 1.0, 1.3)
     collision_margin: float = 0.01
+    scene_margin: float = 0.005
+    finger_capsules: tuple = ("sc_finger_left", "sc_finger_right")
+    finger_scene_depth: float = 0.02
     joint_limit_margin: float = 0.02
     quat_tol: float = 1e-3
     classify_flips: bool = True
@@ -189,6 +209,179 @@ class FeasibilityConfig:
             raise ValueError("FeasibilityConfig.workspace_lo must be below workspace_hi on every axis")
         if self.joint_limit_margin < 0 or self.collision_margin < -1:
             raise ValueError("joint_limit_margin must be >= 0")
+        for name in ("scene_margin", "finger_scene_depth"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"FeasibilityConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.finger_capsules, tuple) and all(isinstance(x, str) for x in self.finger_capsules)):
+            raise ValueError("FeasibilityConfig.finger_capsules must be a tuple of capsule names")
+
+
+# ------------------------------------------------------------ declared scene
+#: Padded sizes of ``DeclaredScene`` (one compile serves every scene).
+MAX_PLANES = 4
+MAX_BOXES = 4
+#: The project's scenes put the table top at z = 0 in the base frame
+#: (sim_assets/scene.xml): normal +z, offset 0.
+TABLE_TOP = ((0.0, 0.0, 1.0), 0.0)
+
+
+@pytree_dataclass
+class DeclaredScene:
+    """Static scene geometry the scene / task declares, padded and masked, so
+    that every scene shares one compile (sec:interaction, "Expose full-arm
+    feasibility": gates S check what is declared; what nothing declared stays
+    ``unknown``).
+
+    plane_n (MAX_PLANES, 3) unit normals toward the free side, plane_d
+    (MAX_PLANES,) offsets: the free half-space is n . x >= d (m);
+    plane_mask (MAX_PLANES,) bool. box_lo, box_hi (MAX_BOXES, 3): axis-aligned
+    boxes in the base frame (m); box_mask (MAX_BOXES,) bool.
+    """
+
+    plane_n: jax.Array
+    plane_d: jax.Array
+    plane_mask: jax.Array
+    box_lo: jax.Array
+    box_hi: jax.Array
+    box_mask: jax.Array
+
+    @property
+    def n_declared(self) -> int:
+        return int(np.sum(np.asarray(self.plane_mask))) + int(np.sum(np.asarray(self.box_mask)))
+
+
+def declared_scene(planes=(), boxes=(), dtype=None) -> DeclaredScene:
+    """Host-side builder: ``planes`` [((nx, ny, nz), d), ...] (normal
+    normalised here), ``boxes`` [((x0, y0, z0), (x1, y1, z1)), ...].
+    ValueError on more than MAX_PLANES / MAX_BOXES, a zero normal, a
+    non-finite number or an empty box."""
+    dt = np.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
+    planes, boxes = list(planes), list(boxes)
+    if len(planes) > MAX_PLANES or len(boxes) > MAX_BOXES:
+        raise ValueError(f"a declared scene holds at most {MAX_PLANES} planes and {MAX_BOXES} boxes, got "
+                         f"{len(planes)} and {len(boxes)}")
+    n = np.zeros((MAX_PLANES, 3))
+    n[:, 2] = 1.0
+    d, pm = np.zeros(MAX_PLANES), np.zeros(MAX_PLANES, bool)
+    for k, (nk, dk) in enumerate(planes):
+        nk = np.asarray(nk, float).reshape(3)
+        if not (np.all(np.isfinite(nk)) and math.isfinite(float(dk)) and np.linalg.norm(nk) > 1e-9):
+            raise ValueError(f"plane {k}: normal {nk.tolist()} / offset {dk!r} must be finite and non-zero")
+        n[k], d[k], pm[k] = nk / np.linalg.norm(nk), float(dk), True
+    lo, hi, bm = np.zeros((MAX_BOXES, 3)), np.zeros((MAX_BOXES, 3)), np.zeros(MAX_BOXES, bool)
+    for k, (a, b) in enumerate(boxes):
+        a, b = np.asarray(a, float).reshape(3), np.asarray(b, float).reshape(3)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.all(a < b)):
+            raise ValueError(f"box {k}: corners {a.tolist()} / {b.tolist()} must be finite with lo < hi")
+        lo[k], hi[k], bm[k] = a, b, True
+    return DeclaredScene(plane_n=jnp.asarray(n, dt), plane_d=jnp.asarray(d, dt), plane_mask=jnp.asarray(pm),
+                         box_lo=jnp.asarray(lo, dt), box_hi=jnp.asarray(hi, dt), box_mask=jnp.asarray(bm))
+
+
+def table_scene(dtype=None) -> DeclaredScene:
+    """The table top of the project's scenes (``TABLE_TOP``) as the one
+    declared support surface."""
+    return declared_scene(planes=[TABLE_TOP], dtype=dtype)
+
+
+def scene_from_mjmodel(model, robot_root: str = "link0", dtype=None) -> DeclaredScene:
+    """The static, colliding geometry of a MuJoCo scene: planes and
+    axis-aligned boxes attached to the world body (no joint moves them;
+    contype or conaffinity set), outside the robot's subtree; the tops of
+    boxes are support surfaces like the table. ValueError when the scene
+    declares more than the padded sizes."""
+    import mujoco
+
+    planes, boxes = [], []
+    for g in range(model.ngeom):
+        if model.geom_bodyid[g] != 0 or not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        R = _np_quat_mat(model.geom_quat[g])
+        pos = np.asarray(model.geom_pos[g], float)
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+            planes.append((R[:, 2], float(R[:, 2] @ pos)))
+        elif model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX and np.allclose(np.abs(R), np.round(np.abs(R))):
+            half = np.abs(R) @ np.asarray(model.geom_size[g], float)
+            boxes.append((pos - half, pos + half))
+    del robot_root  # world-body geoms are never part of the robot's subtree
+    return declared_scene(planes, boxes, dtype)
+
+
+def _np_quat_mat(q):
+    w, x, y, z = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _empty_scene_like(dt) -> DeclaredScene:
+    return DeclaredScene(plane_n=jnp.zeros((MAX_PLANES, 3), dt).at[:, 2].set(1.0), plane_d=jnp.zeros(MAX_PLANES, dt),
+                         plane_mask=jnp.zeros(MAX_PLANES, bool), box_lo=jnp.zeros((MAX_BOXES, 3), dt),
+                         box_hi=jnp.ones((MAX_BOXES, 3), dt), box_mask=jnp.zeros(MAX_BOXES, bool))
+
+
+def _scene_or_empty(scene, dt) -> DeclaredScene:
+    if scene is None:
+        return _empty_scene_like(dt)
+    return jax.tree_util.tree_map(lambda x: x if x.dtype == jnp.bool_ else jnp.asarray(x, dt), scene)
+
+
+_GOLDEN = 0.5 * (math.sqrt(5.0) - 1.0)
+
+
+def _box_sdf_rows(p, lo, hi):
+    """Signed distance (n,) of points given as 3 rows of (n,) to the box
+    [lo, hi] (3,): negative inside. Convex in p."""
+    c = [0.5 * (lo[k] + hi[k]) for k in range(3)]
+    h = [0.5 * (hi[k] - lo[k]) for k in range(3)]
+    q = [jnp.abs(p[k] - c[k]) - h[k] for k in range(3)]
+    out = jnp.sqrt(sum(jnp.maximum(qk, 0.0) ** 2 for qk in q))
+    return out + jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+
+
+def scene_slack(arm: kin.Arm, Rs, ps, scene: DeclaredScene, cfg: FeasibilityConfig):
+    """Smallest (capsule surface distance to a declared scene surface) minus
+    the capsule's allowed margin over the moving capsules: < 0 is
+    SCENE_CONTACT; +inf when the scene declares nothing. Rs, ps: frame lists
+    (``kinematics.frame_lists``). Capsules fixed to the world frame (the base
+    link, mounted on the table) are not checked. Plane: exact (the lower end
+    point); box: exact up to the golden-section tolerance (the distance of a
+    segment point to a box is convex along the segment)."""
+    dt = ps[0].dtype
+    moving = [c for c, f in enumerate(arm.cap_frame) if f > 0]
+    inf = jnp.asarray(jnp.inf, dt)
+    if not moving:
+        return inf
+    w0, w1 = [], []
+    for c in moving:
+        f = arm.cap_frame[c]
+        w0.append(ps[f] + _mv(Rs[f], arm.cap_c0[c]))
+        w1.append(ps[f] + _mv(Rs[f], arm.cap_c1[c]))
+    r0 = [jnp.stack([x[k] for x in w0]) for k in range(3)]
+    r1 = [jnp.stack([x[k] for x in w1]) for k in range(3)]
+    credit = np.array([cfg.finger_scene_depth if arm.cap_names[c] in cfg.finger_capsules else 0.0 for c in moving])
+    rad = arm.cap_radius[np.asarray(moving, np.int32)] + jnp.asarray(cfg.scene_margin - credit, dt)
+    best = jnp.full((len(moving),), jnp.inf, dt)
+    for k in range(MAX_PLANES):
+        n, d = scene.plane_n[k], scene.plane_d[k]
+        h0 = n[0] * r0[0] + n[1] * r0[1] + n[2] * r0[2] - d
+        h1 = n[0] * r1[0] + n[1] * r1[1] + n[2] * r1[2] - d
+        best = jnp.minimum(best, jnp.where(scene.plane_mask[k], jnp.minimum(h0, h1), inf))
+    for k in range(MAX_BOXES):
+        lo, hi = scene.box_lo[k], scene.box_hi[k]
+        at = lambda t: _box_sdf_rows([r0[i] + t * (r1[i] - r0[i]) for i in range(3)], lo, hi)  # noqa: E731
+
+        def gs(_, c):
+            a, b = c
+            x1, x2 = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
+            left = at(x1) <= at(x2)
+            return jnp.where(left, a, x1), jnp.where(left, x2, b)
+
+        a, b = jax.lax.fori_loop(0, 24, gs, (jnp.zeros_like(best), jnp.ones_like(best)))
+        dk = jnp.minimum(jnp.minimum(at(0.5 * (a + b)), at(jnp.zeros_like(best))), at(jnp.ones_like(best)))
+        best = jnp.minimum(best, jnp.where(scene.box_mask[k], dk, inf))
+    return jnp.min(best - rad)
 
 
 @pytree_dataclass
@@ -252,18 +445,19 @@ class FeasibilityResult:
         }
 
 
-def _sample_checks_small(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg):
+def _sample_checks_small(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg, scene):
     """``_sample_checks`` through ``kin.collision_distances_small``."""
     Rs, ps, _, _ = kin.frame_lists(arm, q)
     R = _mm(Rs[arm.tip_frame], arm.R_tip)
     p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
     dist = jnp.min(kin.collision_distances_small(arm, Rs, ps))
-    return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
+    return _verdicts(q, R, p, dist, scene_slack(arm, Rs, ps, scene, cfg), R_t, p_t, lo, hi, cfg)
 
 
-def _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg):
-    """(converged, at_bound, in_limits, in_ws, dist, pos_err, rot_err) of a
-    solved sample with tip pose (R, p) and min capsule distance ``dist``."""
+def _verdicts(q, R, p, dist, slack, R_t, p_t, lo, hi, cfg):
+    """(converged, at_bound, in_limits, in_ws, dist, pos_err, rot_err,
+    scene_ok) of a solved sample with tip pose (R, p), min capsule distance
+    ``dist`` and scene slack ``slack`` (``scene_slack``)."""
     eps = kin.bound_eps(q.dtype)
     pe, re = kin.residual(R_t, p_t, R, p)
     conv = (pe <= cfg.tol_pos) & (re <= cfg.tol_rot)
@@ -272,34 +466,39 @@ def _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg):
     wlo = jnp.asarray(cfg.workspace_lo, q.dtype)
     whi = jnp.asarray(cfg.workspace_hi, q.dtype)
     in_ws = jnp.all((p >= wlo) & (p <= whi))
-    return conv, at_bound, in_lim, in_ws, dist, pe, re
+    return conv, at_bound, in_lim, in_ws, dist, pe, re, slack >= 0
 
 
 
-def _sample_checks(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg):
+def _sample_checks(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg, scene):
     """Checks at a solved sample: (converged, at_bound, in_limits, in_ws,
-    min capsule distance, pos_err, rot_err)."""
-    R, p, dist = kin.tip_and_distance(arm, q)
-    return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
+    min capsule distance, pos_err, rot_err, scene_ok)."""
+    Rs, ps, _, _ = kin.frame_lists(arm, q)
+    R = _mm(Rs[arm.tip_frame], arm.R_tip)
+    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
+    dist = jnp.min(kin.arm_collision_distances(arm, q, jnp.stack(Rs), jnp.stack(ps)))
+    return _verdicts(q, R, p, dist, scene_slack(arm, Rs, ps, scene, cfg), R_t, p_t, lo, hi, cfg)
 
 
-def cold_solve(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+def cold_solve(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig, scene: DeclaredScene | None = None):
     """Multi-seed IK of one tip target (R_t (3,3), p_t (3,)).
 
     Seeds: q0 first, then Halton restarts; each runs ``ik_iterations`` LM
     iterations; a seed is valid when converged, inside the margin limits, in
-    the workspace and collision-free (>= collision_margin). Returns (valid,
+    the workspace, collision-free (>= collision_margin) and clear of the
+    declared scene (``scene``, None = nothing declared). Returns (valid,
     q (nq,), pos_err, rot_err) of the best seed: valid ones first, then the
     smallest normalised residual max(pos/tol_pos, rot/tol_rot).
     """
     m = cfg.joint_limit_margin
     lo, hi = arm.q_min + m, arm.q_max - m
     seeds = kin.seeds(q0, lo, hi, cfg.n_seeds)
+    scene = _scene_or_empty(scene, q0.dtype)
 
     def one(qs):
         q = kin.lm_iterations(arm, qs, R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
-        conv, _, in_lim, in_ws, dist, pe, re = _sample_checks(arm, q, R_t, p_t, lo, hi, cfg)
-        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
+        conv, _, in_lim, in_ws, dist, pe, re, clear = _sample_checks(arm, q, R_t, p_t, lo, hi, cfg, scene)
+        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin) & clear
         return ok, q, pe, re
 
     ok, q, pe, re = jax.vmap(one)(seeds)
@@ -465,21 +664,25 @@ def _path_inputs(arm: kin.Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: Fe
                 invalid=reason_invalid != 0, bad_w=jnp.where(bad_w < W, bad_w, jnp.int32(-1)))
 
 
-def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, small: bool = False):
+def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, scene,
+                 small: bool = False):
     """Solve one path sample from the previous sample's joints q and check
     it: (q_new, Stage code, pos_err, rot_err, min capsule distance, |dq|).
     ``small``: checks through ``_sample_checks_small``."""
     qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
     checks = _sample_checks_small if small else _sample_checks
-    conv, at_bound, in_lim, in_ws, dist, pe, re = checks(arm, qn_, R_t, p_t, lo, hi, cfg)
+    conv, at_bound, in_lim, in_ws, dist, pe, re, clear = checks(arm, qn_, R_t, p_t, lo, hi, cfg, scene)
     dq = jnp.max(jnp.abs(qn_ - q_prev))
+    # a declared surface is named before the workspace box (a target below
+    # the table is a scene contact, not a workspace exit)
     code = jnp.where(
         ~conv,
         jnp.where(at_bound, jnp.int32(Stage.JOINT_LIMIT), jnp.int32(Stage.IK)),
         jnp.where(~in_lim, jnp.int32(Stage.JOINT_LIMIT),
+        jnp.where(~clear, jnp.int32(Stage.SCENE_CONTACT),
         jnp.where(~in_ws, jnp.int32(Stage.WORKSPACE),
         jnp.where(dist < cfg.collision_margin, jnp.int32(Stage.SELF_COLLISION),
-        jnp.where(dq > cfg.max_joint_step, jnp.int32(Stage.DISCONTINUITY), jnp.int32(Stage.NONE))))))
+        jnp.where(dq > cfg.max_joint_step, jnp.int32(Stage.DISCONTINUITY), jnp.int32(Stage.NONE)))))))
     return qn_, code, pe, re, dist, dq
 
 
@@ -488,7 +691,8 @@ def _unroll(cfg: FeasibilityConfig) -> bool:
     return jax.default_backend() != "cpu" if u is None else bool(u)
 
 
-def _scan_one(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _scan_one(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig,
+              scene):
     """Validity and the sequential solve of one path; returns what the cold
     solves and ``_finish_one`` need (arm built by the caller from the
     sanitised attachment; att_fin / att_ok flag the raw one)."""
@@ -506,7 +710,7 @@ def _scan_one(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp
     def step(carry, x):
         q, q_prev = carry
         R_t, p_t, v = x
-        qn_, code, pe, re, dist, dq = _sample_code(arm, q, q_prev, R_t, p_t, lo, hi, cfg, unroll)
+        qn_, code, pe, re, dist, dq = _sample_code(arm, q, q_prev, R_t, p_t, lo, hi, cfg, unroll, scene)
         code = jnp.where(v, code, jnp.int32(Stage.NONE))
         q_keep = jnp.where(v, qn_, q)
         return (q_keep, jnp.where(v, qn_, q_prev)), (qn_, code, pe, re, dist, dq)
@@ -536,6 +740,7 @@ def _scan_one(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp
         tgt_R=tgt_R, tgt_p=tgt_p, q0_s=q0_s, invalid=invalid, any_fail=any_fail, stage=stage, q_path=q_path,
         pes=pes, res=res, dists=dists, dqs=dqs, k_end=k_end, k_fail=k_fail, checked=checked,
         reason_invalid=reason_invalid, bad_w=bad_w, n_total=n_total, known=attachment_known,
+        declared=jnp.any(scene.plane_mask) | jnp.any(scene.box_mask),
     )
     return inter
 
@@ -590,25 +795,35 @@ def _finish_one(d, ok_c, q_c, pe_c, re_c, cfg: FeasibilityConfig) -> Feasibility
         worst_rot_err=jnp.where(none_checked, nan, jnp.max(jnp.where(chk, res, neg))),
         min_collision_distance=jnp.where(none_checked, nan, jnp.min(jnp.where(chk, dists, -neg))),
         max_joint_step=jnp.where(none_checked, nan, jnp.max(jnp.where(chk, dqs, neg))),
-        scene_clearance_status=jnp.where(invalid, jnp.int32(Status.INVALID), unknown),
+        scene_clearance_status=_scene_status(invalid, path_ok, d["declared"]),
         attachment_clearance_status=att_status,
     )
 
 
-def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _scene_status(invalid, path_ok, declared):
+    """INVALID for invalid input; SUPPORTED (clear of every declared
+    surface) on a feasible path when the scene declares something; else
+    UNKNOWN."""
+    return jnp.where(invalid, jnp.int32(Status.INVALID),
+                     jnp.where(path_ok & declared, jnp.int32(Status.SUPPORTED), jnp.int32(Status.UNKNOWN)))
+
+
+def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg: FeasibilityConfig,
+                 scene: DeclaredScene):
     """All paths: vmapped scans, then the cold solves (endpoint and flip
     classification) only where some path of the batch needs them: a path that
     is feasible already has its endpoint solution, and an invalid one gets no
     verdict. The branch is taken once for the whole batch (``lax.cond``
     outside the vmap), so an all-feasible batch skips the cold solves."""
     q_axis = 0 if q0.ndim == 2 else None
-    inter = jax.vmap(_scan_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None))(
-        arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg)
+    inter = jax.vmap(_scan_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None, None))(
+        arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg, scene)
     need = ~inter["invalid"] & inter["any_fail"]
-    cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None)), in_axes=(None, 0, 0, 0, None))
+    cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None, None)),
+                      in_axes=(None, 0, 0, 0, None, None))
 
     def run(_):
-        return cold_b(arm, inter["q0_s"], inter["tgt_R"], inter["tgt_p"], cfg)
+        return cold_b(arm, inter["q0_s"], inter["tgt_R"], inter["tgt_p"], cfg, scene)
 
     def skip(_):
         K = inter["tgt_p"].shape[:2]
@@ -620,7 +835,7 @@ def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, 
 
 
 
-def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig, scene: DeclaredScene | None = None):
     """``cold_solve`` for one target with the seeds tried one at a time, q0
     first, stopping at the first valid one: the Halton restarts run only when
     q0 (and the restarts before them) fail. Same ``valid`` verdict as
@@ -631,6 +846,7 @@ def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     m = cfg.joint_limit_margin
     lo, hi = arm.q_min + m, arm.q_max - m
     dt = q0.dtype
+    scene = _scene_or_empty(scene, dt)
 
     def cond(c):
         return (c["k"] < cfg.n_seeds) & ~c["ok"]
@@ -638,8 +854,8 @@ def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     def body(c):
         k = c["k"]
         q = kin.lm_iterations(arm, kin.seed(q0, lo, hi, k, cfg.n_seeds), R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
-        conv, _, in_lim, in_ws, dist, pe, re = _sample_checks_small(arm, q, R_t, p_t, lo, hi, cfg)
-        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
+        conv, _, in_lim, in_ws, dist, pe, re, clear = _sample_checks_small(arm, q, R_t, p_t, lo, hi, cfg, scene)
+        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin) & clear
         score = jnp.maximum(pe / cfg.tol_pos, re / cfg.tol_rot)
         score = jnp.where(jnp.isfinite(score), score, jnp.full_like(score, jnp.inf))
         take = ok | (k == 0) | (score < c["score"])
@@ -654,7 +870,8 @@ def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
 
 
 def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask,
-                          cfg: FeasibilityConfig, with_path: bool = True) -> FeasibilityResult:
+                          cfg: FeasibilityConfig, with_path: bool = True,
+                          scene: DeclaredScene | None = None) -> FeasibilityResult:
     """One path, unbatched, for latency: the same samples, per-sample solve,
     checks and verdicts as ``_scan_one`` + ``_finish_one``, but
 
@@ -671,6 +888,7 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
     W, S = p_wp.shape[0], cfg.max_samples
     nq, L = arm.nq, W * S
     dt = arm.R_loc.dtype
+    scene = _scene_or_empty(scene, dt)
     d = _path_inputs(arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg)
     lo, hi, q0_s, safe_mask = d["lo"], d["hi"], d["q0_s"], d["safe_mask"]
     p_a, quat_a, p_wp_s, quat_wp_s = d["p_a"], d["quat_a"], d["p_wp_s"], d["quat_wp_s"]
@@ -696,7 +914,8 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
         j = c["j"]
         w, s = locate(j)
         R_t, p_t = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w, s)
-        qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg, unroll, True)
+        qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg, unroll, scene,
+                                                   True)
         fail = code != Stage.NONE
         out = dict(j=j + 1, q=qn_, q_prev=qn_, fail=fail, k=w * S + s, code=code, pe=pe, re=re,
                    worst_pe=jnp.maximum(c["worst_pe"], pe), worst_re=jnp.maximum(c["worst_re"], re),
@@ -723,13 +942,13 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
 
     def end_solve():
         R_e, p_e = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w_last, n_int[w_last] - 1)
-        return cold_solve_seeded(arm, q0_s, R_e, p_e, cfg)
+        return cold_solve_seeded(arm, q0_s, R_e, p_e, cfg, scene)
 
     zq = jnp.zeros(nq, dt)
     ok_e, q_e, pe_e, re_e = jax.lax.cond(need_end, end_solve, lambda: (jnp.asarray(False), zq, nan, nan))
     if cfg.classify_flips:
         need_flip = need_end & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
-        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(arm, q0_s, c["R_f"], c["p_f"], cfg)[0],
+        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(arm, q0_s, c["R_f"], c["p_f"], cfg, scene)[0],
                             lambda: jnp.asarray(False))
         stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
 
@@ -768,7 +987,7 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
         worst_rot_err=fin(c["worst_re"]),
         min_collision_distance=fin(c["min_d"]),
         max_joint_step=fin(c["max_dq"]),
-        scene_clearance_status=jnp.where(invalid, jnp.int32(Status.INVALID), unknown),
+        scene_clearance_status=_scene_status(invalid, path_ok, jnp.any(scene.plane_mask) | jnp.any(scene.box_mask)),
         attachment_clearance_status=att_status,
     )
 
@@ -791,7 +1010,8 @@ def _arm_and_attachment(chain, R_ft, p_ft, site):
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def check_paths_core(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_known,
-                     p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+                     p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig(),
+                     scene: DeclaredScene | None = None) -> FeasibilityResult:
     """Jitted, vmapped path feasibility (sec:interaction, "Expose full-arm
     feasibility"; fig:pipeline (c)).
 
@@ -799,19 +1019,24 @@ def check_paths_core(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachmen
     R_flange_tip (3, 3), p_flange_tip (3,): attachment (identity / zero when
     none); attachment_known: bool scalar; p_base (P, W, 3) tip positions,
     quat_base (P, W, 4) unit wxyz tip orientations, mask (P, W) valid
-    waypoints. One compile per (P, W, dtype, config). Wrong static shapes
-    raise ValueError at trace time; bad values give INVALID with a reason.
+    waypoints; scene: the declared scene geometry (``DeclaredScene``; None =
+    nothing declared: no SCENE_CONTACT check, scene clearance unknown). One
+    compile per (P, W, dtype, config, scene given or not). Wrong static
+    shapes raise ValueError at trace time; bad values give INVALID with a
+    reason.
     """
     _TRACES["check_path"] += 1
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, True)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
-    return _check_batch(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+    return _check_batch(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config,
+                        _scene_or_empty(scene, chain.dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_known,
-               p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+               p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig(),
+               scene: DeclaredScene | None = None) -> FeasibilityResult:
     """One path, unbatched, for latency (sec:interaction, "Expose full-arm
     feasibility"): q0 (nq,), p_base (W, 3), quat_base (W, 4), mask (W,);
     result fields without the leading P axis. Same samples and verdicts as
@@ -824,7 +1049,7 @@ def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_know
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, False)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
-    return _check_one_sequential(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+    return _check_one_sequential(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config, True, scene)
 
 
 @functools.partial(jax.jit, static_argnames=("site",))
@@ -839,10 +1064,12 @@ def prepare_arm(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flang
 
 
 def check_path_arm(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
-                   config: FeasibilityConfig = FeasibilityConfig(), with_path: bool = True) -> FeasibilityResult:
+                   config: FeasibilityConfig = FeasibilityConfig(), with_path: bool = True,
+                   scene: DeclaredScene | None = None) -> FeasibilityResult:
     """``check_path`` from a prebuilt ``prepare_arm`` (traceable; jit it or
     call it inside a jit): skips rebuilding the arm on every query.
-    ``with_path`` False drops q_path / path_mask (NaN / empty)."""
+    ``with_path`` False drops q_path / path_mask (NaN / empty); ``scene``
+    the declared scene (``DeclaredScene``, None = nothing declared)."""
     dt = arm.R_loc.dtype
     q0, p_wp, quat_wp = jnp.asarray(q0, dt), jnp.asarray(p_base, dt), jnp.asarray(quat_base, dt)
     mask = jnp.asarray(mask, bool)
@@ -851,19 +1078,20 @@ def check_path_arm(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_base, 
         raise ValueError(f"check_path_arm needs q0 ({arm.nq},), p_base (W, 3), quat_base (W, 4), mask (W,); got "
                          f"{q0.shape}, {p_wp.shape}, {quat_wp.shape}, {mask.shape}")
     return _check_one_sequential(arm, att_fin, att_ok, q0, jnp.asarray(attachment_known, bool), p_wp, quat_wp,
-                                 mask, config, with_path)
+                                 mask, config, with_path, scene)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def solve_ik_batch(chain: kin.Chain, q0, R_t, p_t, R_flange_tip, p_flange_tip,
-                   config: FeasibilityConfig = FeasibilityConfig()):
+                   config: FeasibilityConfig = FeasibilityConfig(), scene: DeclaredScene | None = None):
     """Cold multi-seed IK of a batch of tip targets: q0 (nq,) or (B, nq),
     R_t (B, 3, 3), p_t (B, 3). Returns (valid (B,), q (B, nq), pos_err (B,),
-    rot_err (B,)); valid = converged, in limits, in workspace, collision-free."""
+    rot_err (B,)); valid = converged, in limits, in workspace, collision-free
+    and clear of the declared ``scene``."""
     arm = kin.arm_from_chain(chain, jnp.asarray(R_flange_tip, chain.dtype), jnp.asarray(p_flange_tip, chain.dtype),
                          config.site)
     q_axis = 0 if jnp.ndim(q0) == 2 else None
-    return jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None))(arm, q0, R_t, p_t, config)
+    return jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None, None))(arm, q0, R_t, p_t, config, scene)
 
 
 # ------------------------------------------------------------ Python entry
@@ -879,7 +1107,8 @@ def bucket_shape(P: int, W: int) -> tuple[int, int]:
 
 def check_paths(chain: kin.Chain, q0, p_base, quat_base, mask=None, *, R_flange_tip=None,
                 p_flange_tip=None, attachment_known: bool = False,
-                config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+                config: FeasibilityConfig = FeasibilityConfig(),
+                scene: DeclaredScene | None = None) -> FeasibilityResult:
     """Check a batch of proposed tip paths; pads to bucketed shapes so that
     common calls reuse one compile, and slices the result back.
 
@@ -916,7 +1145,7 @@ def check_paths(chain: kin.Chain, q0, p_base, quat_base, mask=None, *, R_flange_
     q0p[:] = np.asarray(0.5 * (chain.q_min + chain.q_max), q0.dtype)
     q0p[:P] = q0
     q0 = q0p
-    res = check_paths_core(chain, q0, R_ft, p_ft, bool(attachment_known), pp, qq, mm, config=config)
+    res = check_paths_core(chain, q0, R_ft, p_ft, bool(attachment_known), pp, qq, mm, config=config, scene=scene)
     S = config.max_samples
 
     def cut(x):

@@ -76,6 +76,7 @@ class Arm:
     cap_frame: tuple = static_field()
     pair_i: tuple = static_field()
     pair_j: tuple = static_field()
+    cap_names: tuple = static_field(default=())
 
     @property
     def nq(self) -> int:
@@ -125,6 +126,7 @@ def arm_from_chain(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "fl
         cap_c0=c0, cap_c1=c1, cap_radius=chain.cap_radius, q_min=chain.q_min, q_max=chain.q_max,
         parent_frame=tuple(parent_frame), q_index=tuple(q_index), tip_frame=tip_frame,
         tip_ancestors=tuple(sorted(anc)), cap_frame=caps_f, pair_i=chain.pair_i, pair_j=chain.pair_j,
+        cap_names=chain.cap_names,
     )
 
 
