@@ -135,6 +135,8 @@ __all__ = [
     "image_direction",
     "active_part_relation",
     "motion_feasibility",
+    "certify_motion",
+    "CertifiedPath",
     "query",
     "response",
     "validate_response",
@@ -718,8 +720,11 @@ class QueryContext:
     def __init__(self, store, episode_id: str, state=None, *,
                  feasibility_config: feas.FeasibilityConfig = feas.FeasibilityConfig(),
                  functional_config: fn.FunctionalConfig = fn.FunctionalConfig(),
-                 validate_output: bool | str = True):
+                 validate_output: bool | str = True, scene: feas.DeclaredScene | None = None):
         self.store = store
+        # the declared scene geometry gates S check (default: the table top
+        # z = 0 of the project's scenes); feas.declared_scene() declares none
+        self.scene = feas.table_scene() if scene is None else scene
         self.episode_id = episode_id
         self.pin = store.registry.pin(episode_id)
         self.view = _cached_view(store.registry, self.pin.body_id)
@@ -1141,23 +1146,37 @@ def _waypoints(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | No
     return np.stack(ps), np.stack(qs), None, uses_tip, lim
 
 
-def _subdivide(p0, q0, P, Q, config: feas.FeasibilityConfig):
-    """Split segments longer than the sample cap into collinear pieces (linear
-    position, slerp orientation: the same path), so a long segment is
-    checked, never rejected for its length; the last piece of a segment ends
-    exactly on its waypoint. Returns (P', Q', segment index of each piece);
-    P', Q' are P, Q themselves when no segment is split."""
+def _piece_counts(p0, q0, P, Q, config: feas.FeasibilityConfig) -> tuple[list[int], int]:
+    """Pieces per segment and the total sample count, counted analytically
+    from each segment's length and angle (no subdivision): a segment needs
+    ceil(max(dist / (0.95 S max_translation), angle / (0.95 S max_rotation)))
+    pieces and ceil(max(dist / max_translation, angle / max_rotation))
+    samples (the sampling of ``feasibility``), so a request's cost is known
+    before any work."""
     max_t = 0.95 * config.max_samples * config.max_translation
     max_r = 0.95 * config.max_samples * config.max_rotation
     Pl, Ql = np.asarray(P, float).tolist(), np.asarray(Q, float).tolist()
     pa, qa = [float(x) for x in p0], [float(x) for x in q0]
-    counts = []
+    counts, samples = [], 0
     for pb, qb in zip(Pl, Ql):
         dist = math.sqrt(sum((x - y) ** 2 for x, y in zip(pb, pa)))
         c = min(1.0, abs(sum(x * y for x, y in zip(qa, qb))))
         ang = 2.0 * math.atan2(math.sqrt(max(0.0, 1.0 - c * c)), c)
         counts.append(max(1, int(math.ceil(dist / max_t)), int(math.ceil(ang / max_r))))
+        samples += max(1, int(math.ceil(max(dist / config.max_translation, ang / config.max_rotation))))
         pa, qa = pb, qb
+    return counts, samples
+
+
+def _subdivide(p0, q0, P, Q, config: feas.FeasibilityConfig, counts: list[int] | None = None):
+    """Split segments longer than the sample cap into collinear pieces (linear
+    position, slerp orientation: the same path), so a long segment is
+    checked, never rejected for its length; the last piece of a segment ends
+    exactly on its waypoint. ``counts``: ``_piece_counts``' pieces (counted
+    here when None; callers bound them first). Returns (P', Q', segment index
+    of each piece); P', Q' are P, Q themselves when no segment is split."""
+    if counts is None:
+        counts, _ = _piece_counts(p0, q0, P, Q, config)
     if all(n == 1 for n in counts):
         return np.asarray(P, float), np.asarray(Q, float), list(range(len(counts)))
     ps, qs, owner = [], [], []
@@ -1195,10 +1214,14 @@ def _query_arm(v: BodyView, config: feas.FeasibilityConfig):
     return arm
 
 
-def _check_one_path(v: BodyView, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig):
+def _check_one_path(v: BodyView, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig, scene=None,
+                    with_path: bool = False):
     """``feasibility.check_path`` (one path, jitted) on the view's cached arm
     with the waypoint count padded to ``feasibility.bucket_shape``'s
-    power-of-two bucket, so each bucket compiles once."""
+    power-of-two bucket, so each bucket compiles once; ``scene`` the
+    declared scene (``feasibility.DeclaredScene``, padded: no recompile per
+    scene). ``with_path``: also the certified joint samples (q_path (N, nq)
+    in path order, N = the checked samples), else None."""
     W = P.shape[0]
     Wb = feas.bucket_shape(1, W)[1]
     dt = np.dtype(v.dtype)
@@ -1211,9 +1234,16 @@ def _check_one_path(v: BodyView, q0, P, Q, attachment_known: bool, config: feas.
         mm = np.zeros(Wb, bool)
         pp[:W], qq[:W], mm[:W] = P, Q, True
     arm, att_fin, att_ok = _query_arm(v, config)
-    f, i = _feasibility_packed(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
-                               config=config)
-    return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq)
+    scene = feas.declared_scene(dtype=dt) if scene is None else scene
+    if not with_path:
+        f, i = _feasibility_packed(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
+                                   scene, config=config)
+        return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq), None
+    f, i, qp, pm = _feasibility_path(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
+                                     scene, config=config)
+    idx = np.flatnonzero(np.asarray(pm))
+    return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq), (np.asarray(qp, float)[idx],
+                                                                        idx // config.max_samples)
 
 
 _FEAS_INTS = ("status", "reason", "endpoint_reachable", "path_feasible", "stage", "fail_segment", "fail_sample",
@@ -1236,13 +1266,28 @@ class _FeasibilityOut:
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
+def _feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, scene,
                         config: feas.FeasibilityConfig):
     """``feasibility.check_path_arm`` (one path, no q_path) with the verdict
     packed into one float and one int array: reading 19 result leaves to the
     host costs about a millisecond, two cost ~60 us."""
     r = feas.check_path_arm(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, config=config,
-                            with_path=False)
+                            with_path=False, scene=scene)
+    return _pack(r)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _feasibility_path(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, scene,
+                      config: feas.FeasibilityConfig):
+    """``_feasibility_packed`` plus the joint samples (q_path, path_mask):
+    the same verdict (the same core), for the executor."""
+    r = feas.check_path_arm(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, config=config,
+                            with_path=True, scene=scene)
+    f, i = _pack(r)
+    return f, i, r.q_path, r.path_mask
+
+
+def _pack(r):
     ints = jnp.stack([jnp.asarray(getattr(r, k), jnp.int32) for k in _FEAS_INTS])
     dt = r.end_pos_err.dtype
     floats = jnp.concatenate([jnp.stack([jnp.asarray(getattr(r, k), dt) for k in _FEAS_FLOATS]),
@@ -1258,63 +1303,159 @@ def _tip_part(b: _Bound) -> str:
     return "fingertip_center"
 
 
-@_guard("motion_feasibility")
-def motion_feasibility(b: _Bound) -> dict:
-    """Endpoint reachability and sampled-path feasibility of the segments
-    with the pinned chain, the measured joints and the attachment revision."""
+@dataclasses.dataclass(frozen=True)
+class CertifiedPath:
+    """The joint path gates S certified (sec:interaction, "Expose full-arm
+    feasibility"): what the executor retimes and executes, never re-solved.
+
+    q_start (nq,): the measured joints the path starts from; q (N, nq): the
+    joint solution of every checked sample, in path order (sample spacing
+    ``max_translation`` m / ``max_rotation`` rad of the feasibility config);
+    segment (N,): the request segment each sample belongs to; q_end (nq,):
+    the last sample; n_pieces: collinear pieces the segments were split
+    into; observation_id / body_id: the binding; joint_names: C's joints.
+    """
+
+    q_start: np.ndarray
+    q: np.ndarray
+    segment: np.ndarray
+    q_end: np.ndarray
+    n_pieces: int
+    observation_id: str
+    body_id: str
+    joint_names: tuple
+
+    def segment_samples(self, k: int) -> np.ndarray:
+        """Samples (n_k, nq) of segment k."""
+        return self.q[self.segment == k]
+
+
+def _scene_of(b: _Bound):
+    """The declared scene of the context (``QueryContext.scene``) in the
+    view's dtype."""
+    sc = getattr(b.ctx, "scene", None)
+    dt = np.dtype(b.view.dtype)
+    if sc is None:
+        return feas.declared_scene(dtype=dt)
+    return jax.tree_util.tree_map(lambda x: x if x.dtype == np.bool_ else np.asarray(x, dt), sc)
+
+
+def _outside_workspace(P: np.ndarray, config: feas.FeasibilityConfig) -> str | None:
+    lo, hi = np.asarray(config.workspace_lo, float), np.asarray(config.workspace_hi, float)
+    for k, p in enumerate(P):
+        if not (np.all(p >= lo) and np.all(p <= hi)):
+            return (f"segments[{k}]: flange waypoint {_lst(p, 4)} m is beyond the declared workspace "
+                    f"{[list(config.workspace_lo), list(config.workspace_hi)]} m")
+    return None
+
+
+def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath | None]:
+    """``motion_feasibility`` and, with ``with_path``, the certified path."""
     v = b.view
     cv = {k: v.versions[k] for k in ("C", "D")}
     common = dict(frame="base", unit="m, rad")
     tel, why = b.telemetry("q", "R_t", "p_t", "opening")
     if why:
-        return b.out("unknown", component_versions=cv, limitations=[why], **common)
+        return b.out("unknown", component_versions=cv, limitations=[why], **common), None
     tel["quat_t"] = _mat_to_quat(tel["R_t"])
     P, Q, why, uses_tip, lim = _waypoints(b, tel)
     if why:
         if "quaternion" in why:
-            return _invalid(b.ctx, b.qtype, b.req, why)
-        return b.out("unknown", component_versions=cv, limitations=[why], **common)
+            return _invalid(b.ctx, b.qtype, b.req, why), None
+        return b.out("unknown", component_versions=cv, limitations=[why], **common), None
     if uses_tip:
         cv["G"] = v.versions["G"]
+    cfg = b.ctx.feasibility_config
+    # request bounds before any work (#16): the declared workspace, then the
+    # counted pieces and samples, before subdividing or compiling anything
+    why = _outside_workspace(P, cfg)
+    if why:
+        return _invalid(b.ctx, b.qtype, b.req, why), None
+    counts, n_samples = _piece_counts(tel["p_t"], tel["quat_t"], P, Q, cfg)
+    if sum(counts) > MAX_PATH_PIECES:
+        return _invalid(b.ctx, b.qtype, b.req, f"the path needs {sum(counts)} sampled pieces ({n_samples} samples; "
+                        f"> {MAX_PATH_PIECES} pieces): propose shorter segments"), None
     st = b.ctx.state
     attached = [a for a in (getattr(st, "attachments", ()) if st is not None else ())
                 if getattr(a.status, "value", a.status) != "released"]
-    P2, Q2, owner = _subdivide(tel["p_t"], tel["quat_t"], P, Q, b.ctx.feasibility_config)
-    if len(owner) > MAX_PATH_PIECES:
-        return b.out("unknown", component_versions=cv, limitations=[
-            f"the path needs {len(owner)} sampled pieces (> {MAX_PATH_PIECES}): propose shorter segments"], **common)
-    res = _check_one_path(v, tel["q"], P2, Q2, not attached, b.ctx.feasibility_config)
+    P2, Q2, owner = _subdivide(tel["p_t"], tel["quat_t"], P, Q, cfg, counts)
+    scene = _scene_of(b)
+    n_declared = int(np.sum(np.asarray(scene.plane_mask))) + int(np.sum(np.asarray(scene.box_mask)))
+    res, path = _check_one_path(v, tel["q"], P2, Q2, not attached, cfg, scene, with_path)
     g = lambda x: np.asarray(x)  # noqa: E731
     status, reason = int(g(res.status)), int(g(res.reason))
-    cfg = b.ctx.feasibility_config
     support = {"chain": v.versions["C"], "joint_state_observation": b.obs.observation_id,
                "attachment_revisions": [a.revision_id for a in attached],
                "workspace_box_m": [list(cfg.workspace_lo), list(cfg.workspace_hi)],
-               "sample_spacing": {"translation_m": cfg.max_translation, "rotation_rad": cfg.max_rotation}}
+               "sample_spacing": {"translation_m": cfg.max_translation, "rotation_rad": cfg.max_rotation},
+               "declared_scene": {"planes": int(np.sum(np.asarray(scene.plane_mask))),
+                                  "boxes": int(np.sum(np.asarray(scene.box_mask))),
+                                  "margin_m": cfg.scene_margin}}
     if status == Status.INVALID:
-        return _invalid(b.ctx, b.qtype, b.req, f"{describe(feas.Reason, reason)} (feasibility reason {reason})")
+        return _invalid(b.ctx, b.qtype, b.req, f"{describe(feas.Reason, reason)} (feasibility reason {reason})"), None
     if status != Status.SUPPORTED:
         return b.out("unknown", component_versions=cv, support=support,
-                     limitations=[describe(feas.Reason, reason)], **common)
+                     limitations=[describe(feas.Reason, reason)], **common), None
     fin = lambda x: None if not math.isfinite(float(x)) else _f(x)  # noqa: E731
-    result = {"endpoint_reachable": bool(g(res.endpoint_reachable)), "path_feasible": bool(g(res.path_feasible)),
+    feasible = bool(g(res.path_feasible))
+    result = {"endpoint_reachable": bool(g(res.endpoint_reachable)), "path_feasible": feasible,
               "first_failed_stage": describe(feas.Stage, int(g(res.stage))),
               "fail_segment": owner[int(g(res.fail_segment))] if int(g(res.fail_segment)) >= 0 else -1,
               "fail_piece": int(g(res.fail_segment)), "fail_sample": int(g(res.fail_sample)),
               "n_pieces": len(owner), "n_samples": int(g(res.n_samples)),
               "scene_clearance": "unknown",
+              "declared_scene_clearance": Status(int(g(res.scene_clearance_status))).word,
               "attachment_clearance": Status(int(g(res.attachment_clearance_status))).word,
               "min_collision_distance_m": fin(g(res.min_collision_distance)),
               "max_joint_step_rad": fin(g(res.max_joint_step)), "q_end": _lst(g(res.q_end)),
               "waypoints_flange_base": [{"position_m": _lst(pp), "quaternion_wxyz": _lst(qq)} for pp, qq in zip(P, Q)]}
     error = {"end_position_error_m": fin(g(res.end_pos_err)), "end_rotation_error_rad": fin(g(res.end_rot_err)),
              "worst_position_error_m": fin(g(res.worst_pos_err)), "worst_rotation_error_rad": fin(g(res.worst_rot_err))}
-    lim += ["scene clearance is not measured (unknown)"]
+    if n_declared:
+        lim += [f"scene clearance: checked against the {n_declared} declared scene surface(s) with a "
+                f"{cfg.scene_margin * 1000:.0f} mm margin; undeclared geometry (objects) is not measured (unknown)"]
+    else:
+        lim += ["scene clearance is not measured (unknown): the scene declares no surface"]
     if attached:
         lim.append("attachment clearance unknown: the held tool is not covered by the chain's capsules")
     lim.append(READ_ONLY)
-    return b.out("supported", result=result, error=error, component_versions=cv, support=support,
-                 limitations=lim, **common)
+    out = b.out("supported", result=result, error=error, component_versions=cv, support=support,
+                limitations=lim, **common)
+    cert = None
+    if with_path and feasible and path is not None:
+        qs, piece = path
+        seg_of = np.asarray(owner, np.int64)[piece]
+        cert = CertifiedPath(q_start=np.asarray(tel["q"], float), q=qs, segment=seg_of, q_end=qs[-1].copy(),
+                             n_pieces=len(owner), observation_id=b.obs.observation_id, body_id=b.req["body_id"],
+                             joint_names=tuple(v.chain.joint_names))
+    return out, cert
+
+
+@_guard("motion_feasibility")
+def motion_feasibility(b: _Bound) -> dict:
+    """Endpoint reachability and sampled-path feasibility of the segments
+    with the pinned chain, the measured joints, the attachment revision and
+    the declared scene (``QueryContext.scene``). Requests beyond the declared
+    workspace or over ``MAX_PATH_PIECES`` pieces are ``invalid`` before any
+    work. The response carries a summary of the certified samples
+    (``n_samples``, ``q_end``); ``certify_motion`` returns them in full."""
+    return _motion_feasibility(b, with_path=False)[0]
+
+
+def certify_motion(ctx: QueryContext, request: Any) -> tuple[dict, CertifiedPath | None]:
+    """``motion_feasibility`` for the executor: the same gates S and
+    response, plus the certified joint path (``CertifiedPath``) when the
+    path is feasible (else None). Never raises."""
+    box: dict = {}
+
+    @_guard("motion_feasibility")
+    def run(b: _Bound) -> dict:
+        out, box["path"] = _motion_feasibility(b, with_path=True)
+        return out
+
+    out = run(ctx, request)
+    ok = out.get("status") == "supported" and (out.get("result") or {}).get("path_feasible")
+    return out, (box.get("path") if ok else None)
 
 
 def _read_evidence(ctx: QueryContext, req: dict) -> dict:
