@@ -112,23 +112,32 @@ def test_mujoco_robot_is_a_robot_and_reproducible():
     assert a.sensed()["held"] is False and a.sensed()["held_object"] is None
     # bad input to the backend moves nothing
     snap = a.data.qpos.copy(), float(a.data.time)
-    r = a.move_flange([np.nan, 0, 0.3], DOWN, speed_m_s=0.1)
-    assert r["ok"] is False and r["reason"] == "invalid_input" and r["moved"] is False
-    r = a.move_flange([0.4, 0, 0.3], [1.0, 1.0, 0.0, 0.0], speed_m_s=0.1)  # non-unit quaternion
-    assert r["reason"] == "invalid_input"
+    q = tel["q"]
+    bad = [(np.array([q, q + np.nan]), [0.0, 1.0]),             # non-finite knot
+           (np.array([q, q + 0.1]), [0.0, 0.0]),                 # times not increasing
+           (np.array([q + 0.1, q + 0.2]), [0.0, 1.0]),           # does not start at the joints now
+           (np.array([q, q + [0, 0, 0, 10.0, 0, 0, 0]]), [0.0, 1.0]),  # outside the joint limits
+           (np.array([q]), [0.0])]                               # a single knot
+    for qp, t in bad:
+        r = a.follow_joint_path(qp, t)
+        assert r.ok is False and r.reason == "invalid_input" and r.moved is False
     assert np.array_equal(snap[0], a.data.qpos) and snap[1] == a.data.time
 
 
 def test_out_of_reach_is_rejected_by_gates_s_and_nothing_moves(rig):
     snap = rig.snapshot()
-    rec = Executor(rig.robot, rig.ctx, None).execute(rig.decision([seg("base", pose([1.2, 0.0, 0.15]))]))
+    rec = Executor(rig.robot, rig.ctx, None).execute(rig.decision([seg("base", pose([0.99, 0.0, 1.25]))]))
     assert rec.status == "rejected" and rec.stage == "feasibility" and rec.moved is False
     stage = rec.planned["gates"]["feasibility"]["result"]["first_failed_stage"]
-    assert stage in ("ik", "workspace") and stage in rec.reason and rec.failed_segment == 0
+    assert stage in ("ik", "discontinuity") and stage in rec.reason and rec.failed_segment == 0
     assert rec.achieved == [] and rec.telemetry_after is None
     assert rig.unchanged(snap)
     out = _json_ok(rec)
-    assert out["requested"]["segments"][0]["target"]["position_m"] == [1.2, 0.0, 0.15]
+    assert out["requested"]["segments"][0]["target"]["position_m"] == [0.99, 0.0, 1.25]
+    # beyond the declared workspace box: invalid before any work
+    rec = Executor(rig.robot, rig.ctx, None).execute(rig.decision([seg("base", pose([1.2, 0.0, 0.15]))]))
+    assert rec.status == "rejected" and rec.stage == "feasibility" and "gates S invalid" in rec.reason
+    assert "declared workspace" in rec.reason and rig.unchanged(snap)
 
 
 def test_stale_observation_and_telemetry_are_rejected(rig):
@@ -196,7 +205,6 @@ class _FailingRobot:
 
     def __init__(self, robot):
         self._r, self.name, self.calls = robot, "failing", 0
-        self.v_max = robot.v_max
 
     def telemetry(self):
         return self._r.telemetry()
@@ -204,10 +212,10 @@ class _FailingRobot:
     def observe(self, cameras=()):
         return self._r.observe(cameras)
 
-    def move_flange(self, p, q, *, speed_m_s, duration_s=None):
+    def follow_joint_path(self, q_path, t):
         self.calls += 1
-        out = self._r.move_flange(p, q, speed_m_s=speed_m_s, duration_s=duration_s)
-        return {**out, "ok": False, "reason": "tracking_error"}
+        out = self._r.follow_joint_path(q_path, t)
+        return dataclasses.replace(out, ok=False, reason="tracking_error")
 
     def set_gripper(self, g):
         return self._r.set_gripper(g)

@@ -28,30 +28,34 @@ b. **declared limits** (``MotionLimits`` of the task contract), each
    targets and on every planned flange waypoint (the box is a base-frame,
    i.e. flange, box). Checks that need the planned waypoints run right after
    the feasibility query, before its verdict is read.
-c. **gates S**: ``ctx.motion_feasibility`` on the decision's segments (the
-   pinned chain, the observation's joints): IK, joint limits, workspace,
-   modeled self-collision, path discontinuity - ``rejected`` with the first
-   failed stage and its segment; a query answered ``unknown`` (e.g. the tip
-   offset is unknown) is ``rejected`` as unknown, ``invalid`` as invalid.
-d. **retiming**: each segment's flange path is split like the backend's
-   straight-line move (<= 2 cm, <= 0.15 rad pieces) and solved by damped
-   least squares on the pinned chain (``control.dls_ik``, seeded by the
-   previous piece); the duration is the smallest that keeps the smoothstep
-   profile's peak joint speed (1.5x the mean) within ``velocity_safety`` of
-   the FR3 velocity limits (``fr3_velocity_limits``), the Cartesian speed
-   within ``speed_m_s`` and the angular speed within
-   ``angular_speed_rad_s``, at least ``min_duration_s``; a segment that
-   needs more than ``max_duration_s`` (or whose IK here fails) is
+c. **gates S**: ``queries.certify_motion`` on the decision's segments (the
+   pinned chain, the observation's joints, the declared scene): IK, joint
+   limits, declared-scene contact, workspace, modeled self-collision, path
+   discontinuity - ``rejected`` with the first failed stage and its segment;
+   a query answered ``unknown`` (e.g. the tip offset is unknown) is
+   ``rejected`` as unknown, ``invalid`` as invalid. A feasible answer comes
+   with the certified joint path (``queries.CertifiedPath``): the joint
+   solution of every checked sample. Nothing downstream solves IK again.
+d. **retiming** of the certified path: per segment, the knots are the
+   segment's certified samples (after the previous segment's last one); the
+   duration is the smallest that keeps the smoothstep profile's peak joint
+   speed (1.5x the mean) within ``velocity_safety`` of the pinned chain's
+   velocity limits (``Chain.v_max``, the MJCF's ``fr3_velocity_limits``),
+   the Cartesian speed within ``speed_m_s`` and the angular speed within
+   ``angular_speed_rad_s``, at least ``min_duration_s``; the knots are timed
+   on that smoothstep. A segment that needs more than ``max_duration_s`` is
    ``rejected``.
-e. **execution**: ``robot.move_flange`` to each planned flange waypoint
-   with its duration, then the segment's gripper command; stop at the first
-   tracking failure (the robot's own failure, or the achieved flange more
-   than ``pos_tol_m`` / ``rot_tol_rad`` from the planned waypoint) -
-   ``failed``.
+e. **execution**: ``robot.follow_joint_path`` along each segment's timed
+   certified knots, then the segment's gripper command; stop at the first
+   tracking failure (the robot's own failure, the joints more than
+   ``joint_tol_rad`` from the certified end of the segment, or the achieved
+   flange more than ``pos_tol_m`` / ``rot_tol_rad`` from the planned
+   waypoint) - ``failed``.
 f. ``ExecutionRecord``: requested (the segments' JSON), planned (flange
-   waypoints, q_end, durations, every gate's result), achieved (per segment:
-   flange pose, errors, gripper result), status "executed" | "rejected" |
-   "failed", reason, ``moved``.
+   waypoints, q_end, the certified joint path, durations, every gate's
+   result), achieved (per segment: the robot's move result, flange pose,
+   errors, gripper result), status "executed" | "rejected" | "failed",
+   reason, ``moved``.
 
 ``execute`` never raises: an unexpected error becomes ``rejected`` (if
 nothing was commanded yet) or ``failed``. A rejected request issues no robot
@@ -70,15 +74,13 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax._host import plain as _plain, slerp as _slerp
+from knowbody_jax._host import plain as _plain
 from knowbody_jax.harness.contracts import Displacement, MotionDecision, MotionLimits, PoseTarget
-from knowbody_jax.harness.robot import Robot, mat_to_quat_wxyz, quat_wxyz_to_mat
+from knowbody_jax.harness.robot import Robot, quat_wxyz_to_mat
+from knowbody_jax.queries import CertifiedPath, certify_motion
 
-__all__ = ["Executor", "ExecutionRecord", "RetimingConfig", "FR3_VELOCITY_LIMITS", "STATUSES", "STAGES"]
+__all__ = ["Executor", "ExecutionRecord", "RetimingConfig", "STATUSES", "STAGES", "smoothstep_knot_times"]
 
-#: Franka FR3 joint velocity limits (rad/s), Franka's published figures (FACTS.md);
-#: used when the robot does not report its own (``robot.v_max``).
-FR3_VELOCITY_LIMITS = (2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26)
 STATUSES = ("executed", "rejected", "failed")
 #: Where a request stopped (``ExecutionRecord.stage``).
 STAGES = ("binding", "telemetry", "limits", "feasibility", "retiming", "execution")
@@ -88,15 +90,12 @@ STAGES = ("binding", "telemetry", "limits", "feasibility", "retiming", "executio
 class RetimingConfig:
     """Retiming settings (step d). Speeds: m/s, rad/s; durations: s."""
 
-    velocity_safety: float = 0.5  # fraction of the FR3 joint velocity limits
+    velocity_safety: float = 0.5  # fraction of the pinned chain's joint velocity limits
     peak_factor: float = 1.5  # peak / mean speed of the smoothstep profile
     speed_m_s: float = 0.12
     angular_speed_rad_s: float = 0.6
     min_duration_s: float = 0.15
     max_duration_s: float = 20.0
-    piece_m: float = 0.02  # IK piece length (the backend's waypoint spacing)
-    piece_rad: float = 0.15
-    ik_tol: tuple[float, float] = (1e-3, 1e-2)
 
 
 # ------------------------------------------------------------------ record
@@ -198,6 +197,16 @@ def _robot_telemetry(robot) -> tuple[dict | None, str | None]:
     return out, None
 
 
+def smoothstep_knot_times(n: int, T: float) -> np.ndarray:
+    """Times (n + 1,) of n equal path pieces on the smoothstep profile
+    s(tau) = 3 tau^2 - 2 tau^3 over [0, T]: t_i = T tau(i / n) with the
+    closed-form inverse tau(u) = 1/2 - sin(asin(1 - 2u) / 3)."""
+    u = np.arange(n + 1, dtype=float) / max(n, 1)
+    tau = 0.5 - np.sin(np.arcsin(np.clip(1.0 - 2.0 * u, -1.0, 1.0)) / 3.0)
+    tau[0], tau[-1] = 0.0, 1.0
+    return T * tau
+
+
 def _in_box(p, box) -> str | None:
     for axis, v, (lo, hi) in zip("xyz", p, box):
         if not lo <= float(v) <= hi:
@@ -215,14 +224,15 @@ class Executor:
     ``telemetry_tol_rad``: largest joint change since the observation that
     still counts as fresh; ``opening_tol_m`` the same for the opening;
     ``pos_tol_m`` / ``rot_tol_rad``: tracking tolerance of each achieved
-    flange pose to its planned waypoint; ``v_max`` (7,) rad/s overrides the
-    robot's velocity limits (default ``robot.v_max``, else
-    ``FR3_VELOCITY_LIMITS``).
+    flange pose to its planned waypoint; ``joint_tol_rad``: of the achieved
+    joints to the certified end of each segment; ``v_max`` (7,) rad/s
+    overrides the pinned chain's velocity limits (``ctx.view.chain.v_max``).
     """
 
     def __init__(self, robot: Robot, ctx, limits: MotionLimits | None = None, *, telemetry_tol_rad: float = 1e-3,
                  opening_tol_m: float = 2e-3, pos_tol_m: float = 0.005, rot_tol_rad: float = 0.05,
-                 retiming: RetimingConfig = RetimingConfig(), v_max: Sequence[float] | None = None):
+                 joint_tol_rad: float = 0.01, retiming: RetimingConfig = RetimingConfig(),
+                 v_max: Sequence[float] | None = None):
         self.robot = robot
         self.ctx = ctx
         self.limits = limits
@@ -230,9 +240,10 @@ class Executor:
         self.opening_tol_m = float(opening_tol_m)
         self.pos_tol_m = float(pos_tol_m)
         self.rot_tol_rad = float(rot_tol_rad)
+        self.joint_tol_rad = float(joint_tol_rad)
         self.retiming = retiming
-        vm = v_max if v_max is not None else getattr(robot, "v_max", None)
-        self.v_max = np.asarray(FR3_VELOCITY_LIMITS if vm is None else vm, float).reshape(7)
+        vm = np.asarray(ctx.view.chain.v_max if v_max is None else v_max, float)
+        self.v_max = vm.reshape(-1)
 
     # ---------------------------------------------------------------- API
     def execute(self, decision: MotionDecision) -> ExecutionRecord:
@@ -309,7 +320,7 @@ class Executor:
         # -- c. gates S (the feasibility query)
         req = {"observation_id": latest.observation_id, "body_id": self.ctx.body_id,
                "segments": rec.requested["segments"]}
-        resp = self.ctx.motion_feasibility(req)
+        resp, cert = certify_motion(self.ctx, req)
         result = resp.get("result") or {}
         gates["feasibility"] = {"status": resp.get("status"), "result": result, "error": resp.get("error"),
                                 "limitations": resp.get("limitations"),
@@ -332,38 +343,49 @@ class Executor:
             what = "endpoint unreachable" if not result.get("endpoint_reachable") else "path infeasible"
             return self._reject(rec, "feasibility", f"gates S: {what}: first failed stage "
                                 f"{result.get('first_failed_stage')!r} at segment {k}", k if k >= 0 else None)
-        # -- d. retiming
-        ok, timing = self._retime(obs_tel, P, Qw)
+        if cert is None or len(np.unique(cert.segment)) != len(segs):
+            return self._reject(rec, "feasibility", "gates S returned no certified joint path for every segment")
+        rec.planned["certified_path"] = {"n_samples": int(cert.q.shape[0]), "n_pieces": cert.n_pieces,
+                                         "segment": cert.segment.tolist(), "q": cert.q.tolist(),
+                                         "q_start": cert.q_start.tolist()}
+        # -- d. retiming of the certified joint path
+        ok, timing = self._retime(obs_tel, P, Qw, cert)
         gates["retiming"] = timing
         rec.planned["durations_s"] = timing.get("durations_s")
         if not ok:
             return self._reject(rec, "retiming", timing["reason"], timing.get("segment"))
-        # -- e. execution
+        # -- e. execution of exactly the certified path
         for k, seg in enumerate(segs):
             state["commanded"] = True
-            res = self.robot.move_flange(P[k], Qw[k], speed_m_s=self.retiming.speed_m_s,
-                                         duration_s=float(timing["durations_s"][k]))
-            entry: dict[str, Any] = {"segment": k, "phase": seg.phase, "move": _plain(res)}
-            rec.moved = rec.moved or bool(res.get("moved", True))
-            pa = np.asarray(res.get("p_base", np.full(3, np.nan)), float)
-            qa = np.asarray(res.get("quat_wxyz", [1.0, 0.0, 0.0, 0.0]), float)
+            qk = cert.segment_samples(k)
+            # the first knot is the joints now (within the telemetry tolerance of
+            # the certified start, or the settled end of the previous segment)
+            knots = np.concatenate([np.asarray(self.robot.telemetry()["q"], float)[None], qk])
+            times = smoothstep_knot_times(qk.shape[0], float(timing["durations_s"][k]))
+            res = self.robot.follow_joint_path(knots, times)
+            entry: dict[str, Any] = {"segment": k, "phase": seg.phase, "move": res.to_json()}
+            rec.moved = rec.moved or bool(res.moved)
+            pa, qa = np.asarray(res.p_flange, float), np.asarray(res.quat_wxyz, float)
             e_p = float(np.linalg.norm(pa - P[k]))
             e_r = _angle(quat_wxyz_to_mat(qa), quat_wxyz_to_mat(Qw[k])) if np.all(np.isfinite(qa)) else math.nan
-            entry.update(p_flange_base=pa, quat_wxyz=qa, pos_error_to_plan_m=e_p, rot_error_to_plan_rad=e_r)
+            e_q = float(np.max(np.abs(np.asarray(res.q, float) - qk[-1])))
+            entry.update(p_flange_base=pa, quat_wxyz=qa, pos_error_to_plan_m=e_p, rot_error_to_plan_rad=e_r,
+                         joint_error_to_certified_rad=e_q)
             rec.achieved.append(entry)
-            if not res.get("ok", False) or not (e_p <= self.pos_tol_m and e_r <= self.rot_tol_rad):
+            if not res.ok or not (e_p <= self.pos_tol_m and e_r <= self.rot_tol_rad and e_q <= self.joint_tol_rad):
                 rec.status, rec.stage, rec.failed_segment = "failed", "execution", k
-                rec.reason = (f"tracking failure at segment {k} ({seg.phase}): robot {res.get('reason')!r}, "
-                              f"flange {_fmt(e_p)} m / {_fmt(e_r)} rad from the planned waypoint "
-                              f"(tolerance {_fmt(self.pos_tol_m)} m / {_fmt(self.rot_tol_rad)} rad)")
+                rec.reason = (f"tracking failure at segment {k} ({seg.phase}): robot {res.reason!r}, "
+                              f"flange {_fmt(e_p)} m / {_fmt(e_r)} rad from the planned waypoint, joints "
+                              f"{_fmt(e_q)} rad from the certified path (tolerance {_fmt(self.pos_tol_m)} m / "
+                              f"{_fmt(self.rot_tol_rad)} rad / {_fmt(self.joint_tol_rad)} rad)")
                 return None
             if seg.gripper is not None:
                 g = self.robot.set_gripper(float(seg.gripper.opening_m))
-                entry["gripper"] = _plain(g)
-                rec.moved = rec.moved or bool(g.get("moved", True))
-                if not g.get("ok", True):
+                entry["gripper"] = g.to_json()
+                rec.moved = rec.moved or bool(g.moved)
+                if not g.ok:
                     rec.status, rec.stage, rec.failed_segment = "failed", "execution", k
-                    rec.reason = f"gripper command failed at segment {k}: {g.get('reason')}"
+                    rec.reason = f"gripper command failed at segment {k}: {g.reason}"
                     return None
         rec.status, rec.stage, rec.reason = "executed", None, "ok"
         return None
@@ -433,33 +455,23 @@ class Executor:
         return out
 
     # ------------------------------------------------------------ retiming
-    def _retime(self, tel, P, Qw) -> tuple[bool, dict]:
-        """Per-segment durations from the joint velocity limits (step d)."""
-        from knowbody_jax.sim import control
-
+    def _retime(self, tel, P, Qw, cert: CertifiedPath) -> tuple[bool, dict]:
+        """Per-segment durations of the certified joint path (step d)."""
         cfg = self.retiming
-        chain = self.ctx.view.chain
+        if self.v_max.shape != cert.q_start.shape or not np.all(np.isfinite(self.v_max) & (self.v_max > 0)):
+            return False, {"passed": False, "segment": None, "durations_s": None,
+                           "reason": f"retiming: the pinned chain declares no usable velocity limits "
+                                     f"({self.v_max.tolist()} rad/s)"}
         v_allowed = cfg.velocity_safety * self.v_max
-        q = np.asarray(tel["q"], float)
+        q = cert.q_start
         p0, R0 = np.asarray(tel["p_t"], float), np.asarray(tel["R_t"], float)
         durations, peaks, terms = [], [], []
         for k in range(P.shape[0]):
             R1 = quat_wxyz_to_mat(Qw[k])
             dist, ang = float(np.linalg.norm(P[k] - p0)), _angle(R0, R1)
-            n = max(1, int(math.ceil(dist / cfg.piece_m)), int(math.ceil(ang / cfg.piece_rad)))
-            q0 = q
-            max_piece = np.zeros(7)
-            q0_quat, q1_quat = mat_to_quat_wxyz(R0), mat_to_quat_wxyz(R1)
-            for j in range(1, n + 1):
-                t = j / n
-                Rj = quat_wxyz_to_mat(_slerp(q0_quat, q1_quat, t))
-                qj, ep, er = control.solve_tip_ik(chain, q0, Rj, p0 + t * (P[k] - p0), "flange")
-                if ep > cfg.ik_tol[0] or er > cfg.ik_tol[1]:
-                    return False, {"passed": False, "segment": k, "durations_s": None,
-                                   "reason": f"retiming: IK of segment {k} piece {j}/{n} failed "
-                                             f"({_fmt(ep)} m, {_fmt(er)} rad)"}
-                max_piece = np.maximum(max_piece, np.abs(qj - q0))
-                q0 = qj
+            qk = np.concatenate([q[None], cert.segment_samples(k)])
+            n = qk.shape[0] - 1
+            max_piece = np.max(np.abs(np.diff(qk, axis=0)), axis=0)
             t_joint = float(np.max(cfg.peak_factor * n * max_piece / v_allowed))
             parts = {"joint_s": t_joint, "cartesian_s": dist / cfg.speed_m_s,
                      "angular_s": ang / cfg.angular_speed_rad_s, "min_s": cfg.min_duration_s}
@@ -471,6 +483,6 @@ class Executor:
                 return False, {"passed": False, "segment": k, "durations_s": durations, "terms": terms,
                                "reason": f"retiming: segment {k} needs {_fmt(T)} s > the max "
                                          f"{_fmt(cfg.max_duration_s)} s"}
-            q, p0, R0 = q0, P[k], R1
+            q, p0, R0 = qk[-1], P[k], R1
         return True, {"passed": True, "durations_s": durations, "terms": terms, "peak_joint_speed_rad_s": peaks,
                       "v_max_rad_s": self.v_max.tolist(), "velocity_safety": cfg.velocity_safety}

@@ -12,16 +12,13 @@ Evaluation" (the four tasks). The harness only sees a ``Robot``:
     ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 metric Z, ``K`` (3, 3),
     camera pose) plus ``time_s`` and ``views`` {camera: rgb} for every
     requested camera. No physics step.
-``move_flange(p_base (3,), quat_wxyz (4,), *, speed_m_s, duration_s=None) -> dict``
-    Straight-line (slerp) move of the flange to the pose, base frame.
-    ``duration_s`` (the executor's retiming) overrides the duration the
-    backend would pick from ``speed_m_s``. Returns ``ok``, ``reason`` ("ok",
-    "ik_unreachable" - nothing moved -, "tracking_error", "invalid_input" -
-    nothing moved), ``moved``, the achieved flange pose ``p_base`` /
-    ``quat_wxyz``, ``pos_error_m`` / ``rot_error_rad`` to the target, ``q``,
-    ``duration_s`` and ``max_joint_speed_ratio`` (largest |qdot_j| / v_max_j
-    seen during the move).
-``set_gripper(opening_m) -> dict``
+``follow_joint_path(q_path (M, 7), t (M,)) -> MoveResult``
+    Track a joint path: knots ``q_path`` at times ``t`` (s, from 0, strictly
+    increasing; ``q_path[0]`` the joints now), linearly interpolated between
+    knots and streamed to the position actuators every physics step, then
+    held while the arm settles. The backend solves no IK: the executor hands
+    it exactly the joint path gates S certified. Returns a ``MoveResult``.
+``set_gripper(opening_m) -> GripperResult``
     Command the opening; ``opening_cmd``, measured ``opening``, ``blocked``
     (fingers stopped short: something between them), ``moved``.
 ``name``
@@ -34,12 +31,13 @@ task's ``InkTracker`` is updated after every physics step (and drawn into
 rendered images). ``privileged()``, ``sensed()``, ``part_offset_ee()`` and
 ``snapshot()`` / ``restore()`` are simulator ground truth for the scripted
 planner, the verifier and the runner's checkpoints, labelled
-``"privileged": True`` (a real robot has none of them). Plain numpy + mujoco (no jax traced here beyond
-``control``'s IK).
+``"privileged": True`` (a real robot has none of them). Plain numpy + mujoco
+(no jax traced here).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
@@ -50,14 +48,69 @@ from knowbody_jax._host import mat_to_quat as mat_to_quat_wxyz, quat_to_mat as q
 from knowbody_jax.sim import control
 from knowbody_jax.sim import tasks as T
 
-__all__ = ["Robot", "MujocoRobot", "MANIPULATED_OBJECT", "fr3_velocity_limits", "quat_wxyz_to_mat",
-           "mat_to_quat_wxyz"]
+__all__ = ["Robot", "MujocoRobot", "MoveResult", "GripperResult", "MANIPULATED_OBJECT", "fr3_velocity_limits",
+           "quat_wxyz_to_mat", "mat_to_quat_wxyz"]
 
 DEFAULT_CAMERAS = ("wrist", "left", "right")
 #: The object each task manipulates (what "held" and the grasp verdicts are about).
 MANIPULATED_OBJECT = {"bread_basket": "bread", "duck_box": "duck", "push_apple": "apple",
                       "marker_write": "marker", "pour": "bottle_src"}
 PRIVILEGED_SOURCE = "simulator ground truth (knowbody_jax.harness.robot); not available to a real robot"
+
+
+@dataclasses.dataclass(frozen=True)
+class MoveResult:
+    """Outcome of ``Robot.follow_joint_path``.
+
+    ok: the arm ended within the backend's joint tolerance of the last knot;
+    reason: "ok", "invalid_input" (nothing moved: malformed path, times,
+    a start away from the joints now, or knots outside the joint limits) or
+    "tracking_error"; moved: any actuator command was issued. q (7,) rad,
+    p_flange (3,) m, quat_wxyz (4,): measured after settling (base frame).
+    duration_s: simulated time of the move (tracking and settling);
+    max_joint_speed_ratio: largest |qdot_j| / v_max_j seen;
+    max_tracking_error_rad: largest |q_measured - q_setpoint| over joints and
+    physics steps while tracking; end_error_rad: max |q - q_path[-1]| after
+    settling. t_trace (T,), q_trace (T, 7): the measured joints at every
+    physics step (None unless recorded).
+    """
+
+    ok: bool
+    reason: str
+    moved: bool
+    q: np.ndarray
+    p_flange: np.ndarray
+    quat_wxyz: np.ndarray
+    duration_s: float = 0.0
+    max_joint_speed_ratio: float = 0.0
+    max_tracking_error_rad: float = 0.0
+    end_error_rad: float = math.nan
+    t_trace: np.ndarray | None = None
+    q_trace: np.ndarray | None = None
+
+    def to_json(self) -> dict:
+        """The result without the traces (JSON-able)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.name.endswith("_trace")}
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class GripperResult:
+    """Outcome of ``Robot.set_gripper``: ``opening_cmd`` (m, clipped to the
+    actuator range; None for invalid input), measured ``opening`` (m),
+    ``blocked`` (the fingers stopped short: something between them),
+    ``steps`` (physics steps), ``moved``, ``ok``, ``reason``."""
+
+    ok: bool
+    reason: str
+    moved: bool
+    opening_cmd: float | None
+    opening: float
+    blocked: bool
+    steps: int = 0
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
 
 
 @runtime_checkable
@@ -70,15 +123,12 @@ class Robot(Protocol):
 
     def observe(self, cameras: Sequence[str] = DEFAULT_CAMERAS) -> dict: ...
 
-    def move_flange(self, p_base, quat_wxyz, *, speed_m_s: float, duration_s: float | None = None) -> dict: ...
+    def follow_joint_path(self, q_path, t) -> MoveResult: ...
 
-    def set_gripper(self, opening_m: float) -> dict: ...
+    def set_gripper(self, opening_m: float) -> GripperResult: ...
 
 
 # ------------------------------------------------------------------ helpers
-
-
-
 
 def fr3_velocity_limits(model) -> np.ndarray:
     """FR3 joint velocity limits (7,) rad/s from the model's custom numeric
@@ -110,7 +160,8 @@ class MujocoRobot:
     ``task_name``: a ``sim.tasks.TASKS`` name; ``seed``: the reset seed
     (object layout); ``width`` x ``height``: rendered image size.
     Attributes: ``task``, ``model``, ``data``, ``chain`` (the simulator's
-    chain, used by the backend's own IK), ``info`` (what ``Task.reset``
+    chain: joint order and actuator indices; the backend solves no IK),
+    ``info`` (what ``Task.reset``
     returned; ``info["ink"]`` is the marker task's ``InkTracker``), ``io``
     (arm indices), ``v_max`` (7,) rad/s.
     """
@@ -128,6 +179,8 @@ class MujocoRobot:
         self.chain = control.chain_for(self.model)
         self.io = control.ArmIO.from_model(self.model, self.chain)
         self.v_max = fr3_velocity_limits(self.model)
+        self._jnt_ids = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)
+                                  for n in self.chain.joint_names])
         self.ink: T.InkTracker | None = self.info.get("ink")
         self.object = MANIPULATED_OBJECT.get(self.task.name)
         self._renderer = None
@@ -189,42 +242,80 @@ class MujocoRobot:
         obs["views"] = {c: (obs["rgb"] if c == "wrist" else self._rgb(c)) for c in cameras}
         return obs
 
-    def move_flange(self, p_base, quat_wxyz, *, speed_m_s: float = 0.12, duration_s: float | None = None,
-                    tol_m: float = 0.005) -> dict:
-        p = _finite(p_base, (3,))
-        q = _finite(quat_wxyz, (4,))
-        bad = p is None or q is None or not np.isfinite(speed_m_s) or speed_m_s <= 0 or (
-            duration_s is not None and not (np.isfinite(duration_s) and duration_s > 0))
-        if not bad and abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
-            bad = True
+    def follow_joint_path(self, q_path, t, *, settle_steps: int = 80, start_tol_rad: float = 1e-3,
+                          end_tol_rad: float = 0.01, record: bool = False) -> MoveResult:
+        """Track the joint path (knots ``q_path`` (M, 7) at times ``t`` (M,) s)
+        with the arm's position actuators: every physics step the setpoint is
+        the knots' linear interpolation at the step's time; after the last
+        knot it is held for ``settle_steps``. No IK here. Invalid input (shape,
+        non-finite, ``t`` not strictly increasing from 0, ``q_path[0]`` more
+        than ``start_tol_rad`` from the joints now, a knot outside the joint
+        limits) moves nothing. ``record``: keep the measured joints of every
+        step (``MoveResult.q_trace``)."""
+        import mujoco
+
+        m, d, io = self.model, self.data, self.io
+        qp = _finite(q_path, (np.shape(q_path)[0] if np.ndim(q_path) == 2 else -1, 7))
+        tt = _finite(t, (np.shape(t)[0] if np.ndim(t) == 1 else -1,))
+        q_now = d.qpos[io.qpos_adr].copy()
+        bad = qp is None or tt is None or qp.shape[0] != tt.shape[0] or qp.shape[0] < 2
+        if not bad:
+            lo, hi = m.jnt_range[self._jnt_ids, 0], m.jnt_range[self._jnt_ids, 1]
+            bad = (tt[0] != 0.0 or not np.all(np.diff(tt) > 0) or float(np.max(np.abs(qp[0] - q_now))) > start_tol_rad
+                   or not np.all((qp >= lo[None]) & (qp <= hi[None])))
         if bad:
             tel = self.telemetry()
-            return {"ok": False, "reason": "invalid_input", "moved": False, "p_base": tel["p_t"].tolist(),
-                    "quat_wxyz": mat_to_quat_wxyz(tel["R_t"]).tolist(), "pos_error_m": None, "rot_error_rad": None,
-                    "q": tel["q"].tolist(), "duration_s": 0.0, "max_joint_speed_ratio": 0.0}
-        R = quat_wxyz_to_mat(q)
-        steps = None if duration_s is None else max(1, int(math.ceil(duration_s / self.model.opt.timestep)))
+            return MoveResult(False, "invalid_input", False, tel["q"], tel["p_t"], mat_to_quat_wxyz(tel["R_t"]))
+        dt = float(m.opt.timestep)
+        n = max(1, int(math.ceil(tt[-1] / dt)))
         self._speed_ratio = 0.0
-        t0 = float(self.data.time)
-        res = control.move_tip_to(self.model, self.data, self.chain, p, R, tip_site="flange", steps=steps,
-                                  speed=float(speed_m_s), tol=tol_m, on_step=self._on_step)
-        return {"ok": bool(res.ok), "reason": res.reason, "moved": res.steps > 0,
-                "p_base": res.p_flange.tolist(), "quat_wxyz": mat_to_quat_wxyz(res.R_flange).tolist(),
-                "pos_error_m": float(res.pos_error), "rot_error_rad": float(res.rot_error),
-                "ik_pos_error_m": float(res.ik_pos_error), "ik_rot_error_rad": float(res.ik_rot_error),
-                "q": res.q.tolist(), "duration_s": float(self.data.time) - t0,
-                "max_joint_speed_ratio": float(self._speed_ratio)}
+        t0 = float(d.time)
+        worst = 0.0
+        ts, qs = ([], []) if record else (None, None)
+        for i in range(1, n + 1):
+            tau = min(i * dt, float(tt[-1]))
+            sp = np.array([np.interp(tau, tt, qp[:, j]) for j in range(7)])
+            d.ctrl[io.act] = sp
+            mujoco.mj_step(m, d)
+            self._on_step(m, d)
+            q = d.qpos[io.qpos_adr]
+            worst = max(worst, float(np.max(np.abs(q - sp))))
+            if record:
+                ts.append(float(d.time) - t0)
+                qs.append(q.copy())
+        d.ctrl[io.act] = qp[-1]
+        for _ in range(settle_steps):
+            mujoco.mj_step(m, d)
+            self._on_step(m, d)
+            if record:
+                ts.append(float(d.time) - t0)
+                qs.append(d.qpos[io.qpos_adr].copy())
+        tel = self.telemetry()
+        end_err = float(np.max(np.abs(tel["q"] - qp[-1])))
+        ok = end_err <= end_tol_rad
+        return MoveResult(ok, "ok" if ok else "tracking_error", True, tel["q"], tel["p_t"],
+                          mat_to_quat_wxyz(tel["R_t"]), duration_s=float(d.time) - t0,
+                          max_joint_speed_ratio=float(self._speed_ratio), max_tracking_error_rad=worst,
+                          end_error_rad=end_err, t_trace=None if ts is None else np.asarray(ts),
+                          q_trace=None if qs is None else np.stack(qs))
 
-    def set_gripper(self, opening_m: float) -> dict:
+    def set_gripper(self, opening_m: float) -> GripperResult:
         try:
             g = float(opening_m)
         except (TypeError, ValueError):
             g = math.nan
         if not math.isfinite(g):
-            return {"ok": False, "reason": "invalid_input", "moved": False, "opening_cmd": None,
-                    "opening": control.opening(self.model, self.data), "blocked": False}
+            return GripperResult(False, "invalid_input", False, None, control.opening(self.model, self.data), False)
         out = control.set_gripper(self.model, self.data, g, on_step=self._on_step)
-        return {"ok": True, "reason": "ok", "moved": True, **out}
+        return GripperResult(True, "ok", True, float(out["opening_cmd"]), float(out["opening"]),
+                             bool(out["blocked"]), int(out["steps"]))
+
+    def declared_scene(self):
+        """The scene's static colliding geometry (world-attached planes and
+        axis-aligned boxes: the table) as ``feasibility.DeclaredScene``."""
+        from knowbody_jax import feasibility as feas
+
+        return feas.scene_from_mjmodel(self.model)
 
     # -- privileged task state ----------------------------------------------
     def privileged(self) -> dict:
