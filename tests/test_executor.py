@@ -14,7 +14,7 @@ import pytest
 from knowbody_jax import init_body, queries as Q
 from knowbody_jax.harness import contracts as C
 from knowbody_jax.harness.executor import ExecutionRecord, Executor, RetimingConfig
-from knowbody_jax.harness.robot import MujocoRobot, Robot, fr3_velocity_limits, quat_wxyz_to_mat
+from knowbody_jax.harness.robot import MujocoRobot, Robot, fr3_velocity_limits, mat_to_quat_wxyz as mat_to_quat, quat_wxyz_to_mat
 from knowbody_jax.sim.tasks import TASKS
 from knowbody_jax.store import Knowledge, Store
 
@@ -283,3 +283,137 @@ def test_bad_input_never_raises(rig):
         assert rec.status == "rejected" and rec.reason and not rec.moved
         _json_ok(rec)
     assert rig.unchanged(snap)
+
+
+# ------------------------------------------------ the certified path is what runs
+class _Recorder:
+    """Delegates to a MujocoRobot, recording every tracked joint path."""
+
+    def __init__(self, robot):
+        self._r, self.name, self.moves = robot, "recorder", []
+
+    def telemetry(self):
+        return self._r.telemetry()
+
+    def observe(self, cameras=()):
+        return self._r.observe(cameras)
+
+    def follow_joint_path(self, q_path, t):
+        out = self._r.follow_joint_path(q_path, t, record=True)
+        self.moves.append((np.asarray(q_path), np.asarray(t), out))
+        return out
+
+    def set_gripper(self, g):
+        return self._r.set_gripper(g)
+
+
+def _polyline_distance(q, knots) -> float:
+    """Largest distance (rad, 2-norm) of the rows of q to the joint-space
+    polyline through ``knots``."""
+    a, b = knots[:-1], knots[1:]
+    d = b - a
+    worst = 0.0
+    for x in q:
+        t = np.clip(np.einsum("ij,ij->i", x[None] - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-18), 0, 1)
+        worst = max(worst, float(np.min(np.linalg.norm(a + t[:, None] * d - x[None], axis=1))))
+    return worst
+
+
+#: stated tolerance of the executed joints to the certified path (rad)
+TRACK_TOL_RAD = 0.02
+
+
+def test_executed_joints_stay_on_the_certified_path(rig):
+    target_tip = np.array([0.45, 0.05, 0.18])
+    motions = [[seg("tip", pose(target_tip, DOWN), phase="approach")],
+               [seg("base", disp([0.0, -0.05, -0.03])), seg("ee", disp([0.0, 0.0, 0.0], [0.0, 0.0, 0.4]))]]
+    for segs in motions:
+        rig.observe()
+        rec_robot = _Recorder(rig.robot)
+        rec = Executor(rec_robot, rig.ctx, None).execute(rig.decision(segs))
+        assert rec.status == "executed", rec.reason
+        cp = rec.planned["certified_path"]
+        q_cert, owner = np.asarray(cp["q"]), np.asarray(cp["segment"])
+        assert q_cert.shape[0] == cp["n_samples"] >= len(segs)
+        assert len(rec_robot.moves) == len(segs)
+        q_start = np.asarray(cp["q_start"])
+        for k, (knots, t, out) in enumerate(rec_robot.moves):
+            # the robot was handed exactly the certified samples of segment k
+            np.testing.assert_array_equal(knots[1:], q_cert[owner == k])
+            prev = q_start if k == 0 else q_cert[owner == k - 1][-1]
+            assert np.max(np.abs(knots[0] - prev)) < 0.01
+            # and the joints recorded at every physics step stayed on that path
+            assert out.q_trace.shape[0] > 10
+            dev = _polyline_distance(out.q_trace, knots)
+            assert dev < TRACK_TOL_RAD, (k, dev)
+            assert np.max(np.abs(out.q - knots[-1])) < 0.01
+            assert out.max_joint_speed_ratio < 1.0
+
+
+def test_the_certified_branch_runs_not_the_dls_one(rig):
+    """The FR3 is redundant: DLS (sim.control.solve_tip_ik) seeded on another
+    elbow swivel converges to another joint solution of the same flange pose.
+    The executor runs the certified (LM, seeded at the measured joints) one."""
+    from knowbody_jax.sim import control
+
+    r = rig.robot
+    tel = r.telemetry()
+    p_goal = tel["p_t"] + np.array([0.05, 0.04, -0.06])
+    R_goal = tel["R_t"]
+    swivel = np.array([0.7, 0.0, -0.8, 0.0, 0.3, 0.0, 0.0])
+    q_dls, ep, er = control.solve_tip_ik(r.chain, tel["q"] + swivel, R_goal, p_goal, "flange")
+    assert ep < 1e-3 and er < 1e-2
+    rec_robot = _Recorder(r)
+    rec = Executor(rec_robot, rig.ctx, None).execute(
+        rig.decision([seg("base", pose(p_goal, mat_to_quat(R_goal)))]))
+    assert rec.status == "executed", rec.reason
+    q_cert_end = np.asarray(rec.planned["certified_path"]["q"])[-1]
+    q_exec = r.telemetry()["q"]
+    assert np.max(np.abs(q_cert_end - q_dls)) > 0.2  # a different branch of the same pose
+    assert np.max(np.abs(q_exec - q_cert_end)) < 0.01
+    assert np.max(np.abs(q_exec - q_dls)) > 0.2
+    knots, _, out = rec_robot.moves[0]
+    assert _polyline_distance(out.q_trace, knots) < TRACK_TOL_RAD
+
+
+def test_table_contact_is_rejected_by_gates_s_and_nothing_moves(rig):
+    ex = Executor(rig.robot, rig.ctx, None)
+    snap = rig.snapshot()
+    for s in (seg("tip", pose([0.45, 0.0, -0.04], DOWN)),      # fingertips 4 cm into the table
+              seg("base", pose([0.45, 0.0, -0.02], DOWN))):    # the flange below the table top
+        rec = ex.execute(rig.decision([s]))
+        res = rec.planned["gates"]["feasibility"]["result"]
+        assert rec.status == "rejected" and rec.stage == "feasibility", rec.reason
+        assert res["first_failed_stage"] == "scene contact" and "scene contact" in rec.reason
+        assert res["path_feasible"] is False and rec.moved is False and rec.achieved == []
+        assert rig.unchanged(snap)
+    # a feasible motion is reported clear of the declared table
+    resp = rig.ctx.motion_feasibility({"observation_id": rig.oid, "body_id": rig.ctx.body_id,
+                                       "segments": [seg("tip", pose([0.45, 0.0, 0.05], DOWN)).to_json()]})
+    assert resp["status"] == "supported" and resp["result"]["path_feasible"], resp["limitations"]
+    assert resp["result"]["declared_scene_clearance"] == "supported"
+    assert resp["result"]["scene_clearance"] == "unknown"  # undeclared objects stay unknown
+    assert len(resp["result"]["q_end"]) == 7 and resp["result"]["n_samples"] >= 1 and "q_path" not in resp["result"]
+
+
+def test_request_bounds_are_checked_before_any_work(store, rig):
+    import time
+
+    from knowbody_jax import feasibility as feas
+
+    req = lambda ctx, segs: {"observation_id": rig.oid, "body_id": ctx.body_id,  # noqa: E731
+                             "segments": [s.to_json() for s in segs]}
+    t0 = time.perf_counter()
+    resp = rig.ctx.motion_feasibility(req(rig.ctx, [seg("base", pose([1e6, 0.0, 0.3]))]))
+    dt = time.perf_counter() - t0
+    assert resp["status"] == "invalid" and "declared workspace" in resp["limitations"][0]
+    assert dt < 1.0, dt  # main: 32 s and 1.45 GB subdividing 1.6 million pieces
+    # a segment inside the workspace but over the piece limit: rejected by count,
+    # before any compile of this (new) config
+    cfg = feas.FeasibilityConfig(max_samples=2, max_translation=0.005)
+    ctx = Q.QueryContext(store, rig.episode, feasibility_config=cfg)
+    t0 = time.perf_counter()
+    resp = ctx.motion_feasibility(req(ctx, [seg("base", disp([0.4, 0.4, -0.4]))]))
+    dt = time.perf_counter() - t0
+    assert resp["status"] == "invalid" and "pieces" in resp["limitations"][0], resp["limitations"]
+    assert dt < 1.0, dt

@@ -242,12 +242,15 @@ class MujocoRobot:
         obs["views"] = {c: (obs["rgb"] if c == "wrist" else self._rgb(c)) for c in cameras}
         return obs
 
-    def follow_joint_path(self, q_path, t, *, settle_steps: int = 80, start_tol_rad: float = 1e-3,
+    def follow_joint_path(self, q_path, t, *, settle_steps: int = 80, max_settle_steps: int = 500,
+                          start_tol_rad: float = 1e-3,
                           end_tol_rad: float = 0.01, record: bool = False) -> MoveResult:
         """Track the joint path (knots ``q_path`` (M, 7) at times ``t`` (M,) s)
         with the arm's position actuators: every physics step the setpoint is
         the knots' linear interpolation at the step's time; after the last
-        knot it is held for ``settle_steps``. No IK here. Invalid input (shape,
+        knot it is held for ``settle_steps`` and then until the joints are
+        within ``end_tol_rad / 2`` of it (``max_settle_steps`` at most). No IK
+        here. Invalid input (shape,
         non-finite, ``t`` not strictly increasing from 0, ``q_path[0]`` more
         than ``start_tol_rad`` from the joints now, a knot outside the joint
         limits) moves nothing. ``record``: keep the measured joints of every
@@ -284,7 +287,11 @@ class MujocoRobot:
                 ts.append(float(d.time) - t0)
                 qs.append(q.copy())
         d.ctrl[io.act] = qp[-1]
-        for _ in range(settle_steps):
+        # hold the last knot: at least settle_steps, then until the joints are
+        # within half the end tolerance (at most max_settle_steps in all)
+        for i in range(max_settle_steps):
+            if i >= settle_steps and float(np.max(np.abs(d.qpos[io.qpos_adr] - qp[-1]))) <= 0.5 * end_tol_rad:
+                break
             mujoco.mj_step(m, d)
             self._on_step(m, d)
             if record:
