@@ -68,8 +68,12 @@ expected_effect, observe_after, functional_contract (not used). A segment
 longer than the feasibility sample cap is split into collinear pieces (the
 same straight-line / slerp path), so length alone never makes it invalid.
 Result: endpoint reachability apart from path feasibility, the first failed
-stage and its segment, errors and clearances (scene clearance always
-unknown). Orientations: a base-frame rotation acts about the flange origin
+stage and its segment, errors and clearances (``declared_scene_clearance``
+against the context's declared scene; ``scene_clearance`` of undeclared
+geometry always unknown), and a summary of the certified joint samples
+(``n_samples``, ``q_end``; ``certify_motion`` returns them in full).
+Waypoints beyond the declared workspace box, or a path needing more than
+``MAX_PATH_PIECES`` pieces (counted before subdividing), are ``invalid``. Orientations: a base-frame rotation acts about the flange origin
 (base axes), an ee-frame one about the flange axes, a tip-frame one about
 the tip point.
 

@@ -23,7 +23,8 @@ from knowbody_jax.status import Status, describe
 Stage = F.Stage
 W = 4
 TEST_CFG = F.FeasibilityConfig(
-    max_samples=16, n_seeds=4, ik_iterations=16, path_iterations=4, max_translation=0.03, max_rotation=0.15
+    max_samples=16, n_seeds=4, ik_iterations=16, path_iterations=4, max_translation=0.03, max_rotation=0.15,
+    workspace_lo=(-1.0, -1.0, 0.0),  # a workspace floor at z = 0 (no declared scene in these tests)
 )
 READY = np.asarray(kin.FR3_READY)
 # A configuration reached from READY along a straight joint line whose end

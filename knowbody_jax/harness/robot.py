@@ -178,7 +178,7 @@ class MujocoRobot:
         self.info = self.task.reset(self.model, self.data, np.random.default_rng(self.seed))
         self.chain = control.chain_for(self.model)
         self.io = control.ArmIO.from_model(self.model, self.chain)
-        self.v_max = fr3_velocity_limits(self.model)
+        self.v_max = np.asarray(self.chain.v_max, float)  # the MJCF's fr3_velocity_limits, through C
         self._jnt_ids = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)
                                   for n in self.chain.joint_names])
         self.ink: T.InkTracker | None = self.info.get("ink")

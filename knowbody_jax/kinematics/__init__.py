@@ -13,6 +13,7 @@
 ``from knowbody_jax import kinematics as kin; kin.Chain, kin.fk_site, ...``
 """
 
+from knowbody_jax import geometry as geo  # noqa: F401  (kept as kin.geo, as in the old module)
 from knowbody_jax.kinematics.chain import (  # noqa: F401
     FR3_DH,
     FR3_JOINTS,

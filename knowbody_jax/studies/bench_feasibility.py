@@ -64,7 +64,7 @@ def reachable_targets(chain, arm, n, seed, cfg):
     @jax.jit
     def cand(key):
         qs = kin.random_configurations(key, chain, 4 * n, cfg.joint_limit_margin + 0.01)
-        R, p, d = jax.vmap(lambda q: F._tip_and_distance(arm, q))(qs)
+        R, p, d = jax.vmap(lambda q: kin.tip_and_distance(arm, q))(qs)
         return R, p, d
 
     R, p, d = (np.asarray(x) for x in cand(jax.random.key(seed)))
@@ -105,7 +105,7 @@ def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640):
 
     @jax.jit
     def fk(qs):
-        R, p, d = jax.vmap(lambda x: F._tip_and_distance(arm, x))(qs)
+        R, p, d = jax.vmap(lambda x: kin.tip_and_distance(arm, x))(qs)
         return jax.vmap(geo.mat_to_quat)(R), p, d
 
     quat, p, d = (np.asarray(x) for x in fk(jnp.asarray(dense.reshape(-1, chain.nq), chain.dtype)))
@@ -144,7 +144,7 @@ class MujocoDLS:
     def __init__(self, chain, cfg):
         import mujoco
 
-        from knowbody_jax import feasibility as F
+        from knowbody_jax import kinematics as kin
         from knowbody_jax.sim.assets import cached_model
 
         self.mj = mujoco
@@ -156,7 +156,7 @@ class MujocoDLS:
         self.dof_adr = [self.model.jnt_dofadr[self.model.joint(n).id] for n in chain.joint_names]
         m = cfg.joint_limit_margin
         self.lo, self.hi = np.asarray(chain.q_min, float) + m, np.asarray(chain.q_max, float) - m
-        self.halton = F.halton(cfg.n_seeds - 1, chain.nq)
+        self.halton = kin.halton(cfg.n_seeds - 1, chain.nq)
         self.body = [self.model.body(n).id for n in chain.body_names]
         self.cap_body = np.array([self.body[b] for b in chain.cap_body])
         self.c0, self.c1 = np.asarray(chain.cap_p0, float), np.asarray(chain.cap_p1, float)
@@ -303,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
                                    max_rotation=0.03, max_samples=32,
                                    unroll_path_iterations={"auto": None, "on": True, "off": False}[args.unroll])
     eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
-    arm = F.arm_from_chain(chain, eye, zero)
+    arm = kin.arm_from_chain(chain, eye, zero)
     q_ready = jnp.asarray(kin.FR3_READY, dt)
     figures: dict = {"device": device, "dtype": dtype_name, "cold": [], "paths": []}
 
