@@ -26,7 +26,7 @@ def chain():
     return default_chain()
 
 
-def _down_path(chain, z_end, n=1):
+def _down_path(chain, z_end, n=3):
     R, p = kin.fk_site(chain, jnp.asarray(READY), "flange")
     quat = np.asarray(geo.mat_to_quat(R))
     P = np.stack([np.array([0.45, 0.0, z]) for z in np.linspace(0.3, z_end, n + 1)[1:]])
@@ -87,13 +87,14 @@ def test_descending_into_the_table_is_scene_contact_in_both_cores(chain):
     table = F.table_scene()
     b = F.check_paths(chain, READY, P, Q, config=CFG, scene=table)
     assert int(b.stage[0]) == F.Stage.SCENE_CONTACT and not bool(b.path_feasible[0])
-    s = F.check_path(chain, READY, np.eye(3), np.zeros(3), False, P, Q, np.ones(1, bool), config=CFG, scene=table)
+    s = F.check_path(chain, READY, np.eye(3), np.zeros(3), False, P, Q, np.ones(len(P), bool), config=CFG,
+                     scene=table)
     assert int(s.stage) == F.Stage.SCENE_CONTACT
     assert (int(s.fail_segment), int(s.fail_sample)) == (int(b.fail_segment[0]), int(b.fail_sample[0]))
     # the failing sample is where the lowest capsule first comes within the margin
     arm = kin.arm_from_chain(chain, jnp.eye(3), jnp.zeros(3))
-    k = int(s.fail_sample)
-    q_ok = np.asarray(b.q_path[0, k - 1])
+    idx = np.flatnonzero(np.asarray(b.path_mask[0]))  # checked samples; the last one failed
+    q_ok = np.asarray(b.q_path[0, idx[-2]])
     Rs, ps, _, _ = kin.frame_lists(arm, jnp.asarray(q_ok))
     assert float(F.scene_slack(arm, Rs, ps, table, CFG)) >= 0
     # nothing declared: no contact is checked and the clearance is unknown, never clear
