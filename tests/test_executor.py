@@ -403,11 +403,17 @@ def test_request_bounds_are_checked_before_any_work(store, rig):
 
     req = lambda ctx, segs: {"observation_id": rig.oid, "body_id": ctx.body_id,  # noqa: E731
                              "segments": [s.to_json() for s in segs]}
+    import tracemalloc
+
+    tracemalloc.start()
     t0 = time.perf_counter()
     resp = rig.ctx.motion_feasibility(req(rig.ctx, [seg("base", pose([1e6, 0.0, 0.3]))]))
     dt = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
     assert resp["status"] == "invalid" and "declared workspace" in resp["limitations"][0]
     assert dt < 1.0, dt  # main: 32 s and 1.45 GB subdividing 1.6 million pieces
+    assert peak < 20e6, peak  # bytes allocated at the peak (NumPy arrays included)
     # a segment inside the workspace but over the piece limit: rejected by count,
     # before any compile of this (new) config
     cfg = feas.FeasibilityConfig(max_samples=2, max_translation=0.005)

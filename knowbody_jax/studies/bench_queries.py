@@ -162,19 +162,20 @@ def main(argv: list[str] | None = None) -> int:
     Qt = Q._mat_to_quat(R_t)[None]
     fcfg = ctx.feasibility_config
     dt = np.dtype(v.dtype)
+    scene = jax.tree_util.tree_map(lambda x: np.asarray(x, dt) if x.dtype != bool else x, ctx.scene)
     cores = {
         "image_direction": lambda: Q.unpack_direction(Q.image_direction_core(
             v.response, np.array([0.5 * W, 0.45 * H]), np.array([1.0, 0.3]), R_t, v.response_config)),
         "active_part_relation": lambda: Q.unpack_active_part(Q.active_part_core(
             tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0,
             ctx.functional_config)),
-        "motion_feasibility": lambda: Q._check_one_path(v, q, P, Qt, True, fcfg),
+        "motion_feasibility": lambda: Q._check_one_path(v, q, P, Qt, True, fcfg, scene),
     }
     # compute only: the jitted cores on prepared inputs, to block_until_ready
     dir_in = (v.response, np.array([0.5 * W, 0.45 * H]), np.array([1.0, 0.3]), R_t)
     part_in = (tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0)
     arm = Q._query_arm(v, fcfg)
-    feas_in = (*arm, np.asarray(q, dt), True, np.asarray(P, dt), np.asarray(Qt, dt), np.ones(1, bool))
+    feas_in = (*arm, np.asarray(q, dt), True, np.asarray(P, dt), np.asarray(Qt, dt), np.ones(1, bool), scene)
     computes = {
         "image_direction": lambda: jax.block_until_ready(Q.image_direction_core(*dir_in, v.response_config)),
         "active_part_relation": lambda: jax.block_until_ready(Q.active_part_core(*part_in, ctx.functional_config)),
