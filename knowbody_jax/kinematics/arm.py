@@ -55,7 +55,8 @@ class Arm:
     with the attachment) in frame ``tip_frame``; cap_c0, cap_c1 (nc, 3):
     capsule segments in frame ``cap_frame``; cap_radius (nc,); q_min, q_max.
     Static: parent_frame, q_index (joint of each frame), tip_frame,
-    tip_ancestors (frames whose joints move the tip), cap_frame, pair_i, pair_j.
+    tip_ancestors (frames whose joints move the tip), cap_frame, pair_i, pair_j,
+    cap_names (C's capsule names; the scene check tells the fingers by name).
     """
 
     R_loc: jax.Array
