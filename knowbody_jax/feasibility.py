@@ -24,8 +24,14 @@ step is scaled so q stays in [q_min + m, q_max - m]; joints pinned at a bound
 whose last step pushed outward are removed from the Jacobian), never by
 clamping a solution after the fact.
 
-Scene clearance is never measured here: ``scene_clearance_status`` is always
-``Status.UNKNOWN``. ``attachment_clearance_status`` is ``UNKNOWN`` unless the
+Declared scene geometry (``DeclaredScene``: support planes such as the table
+top z = 0, axis-aligned boxes; padded and masked, so one compile serves every
+scene) is checked at every sample against the moving capsules, fingers
+included (``scene_margin``; ``finger_scene_depth`` for the fingers folded at
+the closed pose): a contact is ``Stage.SCENE_CONTACT``, and a feasible path
+has ``scene_clearance_status`` SUPPORTED (clear of what was declared). With
+no declared scene it is ``Status.UNKNOWN``: geometry nothing declared is
+never assumed clear. ``attachment_clearance_status`` is ``UNKNOWN`` unless the
 caller asserts ``attachment_known`` (the held tool, if any, is covered by the
 chain's capsules), and never reported clear for an invalid path.
 
@@ -77,6 +83,24 @@ from knowbody_jax.status import Status, describe
 
 HIGHEST = jax.lax.Precision.HIGHEST
 
+# the solver's arm and IK live in ``kinematics`` (one kinematics, one IK
+# solver); these names stay here for callers of the old module layout
+Arm = kin.Arm
+arm_from_chain = kin.arm_from_chain
+arm_tip = kin.arm_tip
+arm_tip_jacobian = kin.arm_tip_jacobian
+arm_collision_distances = kin.arm_collision_distances
+tip_pose = kin.tip_pose
+halton = kin.halton
+
+
+def _mm(A, B):
+    return jnp.matmul(A, B, precision=HIGHEST)
+
+
+def _mv(A, x):
+    return jnp.matmul(A, x, precision=HIGHEST)
+
 
 class Stage(enum.IntEnum):
     """First failed stage of a path (``NONE`` = feasible)."""
@@ -88,6 +112,7 @@ class Stage(enum.IntEnum):
     SELF_COLLISION = 4
     DISCONTINUITY = 5
     INVALID_INPUT = 6
+    SCENE_CONTACT = 7
 
 
 class Reason(enum.IntEnum):
@@ -120,7 +145,17 @@ class FeasibilityConfig:
     max_iteration_step (rad): trust region, max |dq| of one LM iteration.
     n_seeds: cold-solve seeds (q0 + n_seeds - 1 Halton restarts).
     max_joint_step (rad): continuity bound on max |dq| between samples.
-    workspace_lo / workspace_hi (m): box the tip position must stay in.
+    workspace_lo / workspace_hi (m): box the tip position must stay in (the
+      declared workspace; its floor lies below the table top, which is a
+      declared support surface of the scene, checked as SCENE_CONTACT).
+    scene_margin (m): smallest allowed distance of a moving capsule to a
+      declared scene surface (``DeclaredScene``); less is SCENE_CONTACT.
+    finger_capsules / finger_scene_depth (m): the capsules of the fingers,
+      which C folds at the closed-finger pose, and how far each may reach
+      past ``scene_margin`` into a declared surface: the closed-pose capsule
+      reaches 20 mm below the pads of the open 2F-85-like gripper (14 mm of
+      finger travel back plus the 6 mm round end past the pads, fr3.xml), and
+      the fingertips are the acting part that touches what it grasps.
     collision_margin (m): smallest allowed capsule surface distance.
     joint_limit_margin (rad): the solver keeps q in [q_min + m, q_max - m].
     quat_tol: allowed | |quat| - 1 | of an input quaternion.
@@ -144,9 +179,12 @@ class FeasibilityConfig:
     max_iteration_step: float = 0.5
     n_seeds: int = 16
     max_joint_step: float = 0.3
-    workspace_lo: tuple = (-1.0, -1.0, 0.0)
+    workspace_lo: tuple = (-1.0, -1.0, -0.1)
     workspace_hi: tuple = (1.0, 1.0, 1.3)
     collision_margin: float = 0.01
+    scene_margin: float = 0.005
+    finger_capsules: tuple = ("sc_finger_left", "sc_finger_right")
+    finger_scene_depth: float = 0.02
     joint_limit_margin: float = 0.02
     quat_tol: float = 1e-3
     classify_flips: bool = True
@@ -171,6 +209,179 @@ class FeasibilityConfig:
             raise ValueError("FeasibilityConfig.workspace_lo must be below workspace_hi on every axis")
         if self.joint_limit_margin < 0 or self.collision_margin < -1:
             raise ValueError("joint_limit_margin must be >= 0")
+        for name in ("scene_margin", "finger_scene_depth"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"FeasibilityConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.finger_capsules, tuple) and all(isinstance(x, str) for x in self.finger_capsules)):
+            raise ValueError("FeasibilityConfig.finger_capsules must be a tuple of capsule names")
+
+
+# ------------------------------------------------------------ declared scene
+#: Padded sizes of ``DeclaredScene`` (one compile serves every scene).
+MAX_PLANES = 4
+MAX_BOXES = 4
+#: The project's scenes put the table top at z = 0 in the base frame
+#: (sim_assets/scene.xml): normal +z, offset 0.
+TABLE_TOP = ((0.0, 0.0, 1.0), 0.0)
+
+
+@pytree_dataclass
+class DeclaredScene:
+    """Static scene geometry the scene / task declares, padded and masked, so
+    that every scene shares one compile (sec:interaction, "Expose full-arm
+    feasibility": gates S check what is declared; what nothing declared stays
+    ``unknown``).
+
+    plane_n (MAX_PLANES, 3) unit normals toward the free side, plane_d
+    (MAX_PLANES,) offsets: the free half-space is n . x >= d (m);
+    plane_mask (MAX_PLANES,) bool. box_lo, box_hi (MAX_BOXES, 3): axis-aligned
+    boxes in the base frame (m); box_mask (MAX_BOXES,) bool.
+    """
+
+    plane_n: jax.Array
+    plane_d: jax.Array
+    plane_mask: jax.Array
+    box_lo: jax.Array
+    box_hi: jax.Array
+    box_mask: jax.Array
+
+    @property
+    def n_declared(self) -> int:
+        return int(np.sum(np.asarray(self.plane_mask))) + int(np.sum(np.asarray(self.box_mask)))
+
+
+def declared_scene(planes=(), boxes=(), dtype=None) -> DeclaredScene:
+    """Host-side builder: ``planes`` [((nx, ny, nz), d), ...] (normal
+    normalised here), ``boxes`` [((x0, y0, z0), (x1, y1, z1)), ...].
+    ValueError on more than MAX_PLANES / MAX_BOXES, a zero normal, a
+    non-finite number or an empty box."""
+    dt = np.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
+    planes, boxes = list(planes), list(boxes)
+    if len(planes) > MAX_PLANES or len(boxes) > MAX_BOXES:
+        raise ValueError(f"a declared scene holds at most {MAX_PLANES} planes and {MAX_BOXES} boxes, got "
+                         f"{len(planes)} and {len(boxes)}")
+    n = np.zeros((MAX_PLANES, 3))
+    n[:, 2] = 1.0
+    d, pm = np.zeros(MAX_PLANES), np.zeros(MAX_PLANES, bool)
+    for k, (nk, dk) in enumerate(planes):
+        nk = np.asarray(nk, float).reshape(3)
+        if not (np.all(np.isfinite(nk)) and math.isfinite(float(dk)) and np.linalg.norm(nk) > 1e-9):
+            raise ValueError(f"plane {k}: normal {nk.tolist()} / offset {dk!r} must be finite and non-zero")
+        n[k], d[k], pm[k] = nk / np.linalg.norm(nk), float(dk), True
+    lo, hi, bm = np.zeros((MAX_BOXES, 3)), np.zeros((MAX_BOXES, 3)), np.zeros(MAX_BOXES, bool)
+    for k, (a, b) in enumerate(boxes):
+        a, b = np.asarray(a, float).reshape(3), np.asarray(b, float).reshape(3)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.all(a < b)):
+            raise ValueError(f"box {k}: corners {a.tolist()} / {b.tolist()} must be finite with lo < hi")
+        lo[k], hi[k], bm[k] = a, b, True
+    return DeclaredScene(plane_n=jnp.asarray(n, dt), plane_d=jnp.asarray(d, dt), plane_mask=jnp.asarray(pm),
+                         box_lo=jnp.asarray(lo, dt), box_hi=jnp.asarray(hi, dt), box_mask=jnp.asarray(bm))
+
+
+def table_scene(dtype=None) -> DeclaredScene:
+    """The table top of the project's scenes (``TABLE_TOP``) as the one
+    declared support surface."""
+    return declared_scene(planes=[TABLE_TOP], dtype=dtype)
+
+
+def scene_from_mjmodel(model, robot_root: str = "link0", dtype=None) -> DeclaredScene:
+    """The static, colliding geometry of a MuJoCo scene: planes and
+    axis-aligned boxes attached to the world body (no joint moves them;
+    contype or conaffinity set), outside the robot's subtree; the tops of
+    boxes are support surfaces like the table. ValueError when the scene
+    declares more than the padded sizes."""
+    import mujoco
+
+    planes, boxes = [], []
+    for g in range(model.ngeom):
+        if model.geom_bodyid[g] != 0 or not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        R = _np_quat_mat(model.geom_quat[g])
+        pos = np.asarray(model.geom_pos[g], float)
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+            planes.append((R[:, 2], float(R[:, 2] @ pos)))
+        elif model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX and np.allclose(np.abs(R), np.round(np.abs(R))):
+            half = np.abs(R) @ np.asarray(model.geom_size[g], float)
+            boxes.append((pos - half, pos + half))
+    del robot_root  # world-body geoms are never part of the robot's subtree
+    return declared_scene(planes, boxes, dtype)
+
+
+def _np_quat_mat(q):
+    w, x, y, z = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _empty_scene_like(dt) -> DeclaredScene:
+    return DeclaredScene(plane_n=jnp.zeros((MAX_PLANES, 3), dt).at[:, 2].set(1.0), plane_d=jnp.zeros(MAX_PLANES, dt),
+                         plane_mask=jnp.zeros(MAX_PLANES, bool), box_lo=jnp.zeros((MAX_BOXES, 3), dt),
+                         box_hi=jnp.ones((MAX_BOXES, 3), dt), box_mask=jnp.zeros(MAX_BOXES, bool))
+
+
+def _scene_or_empty(scene, dt) -> DeclaredScene:
+    if scene is None:
+        return _empty_scene_like(dt)
+    return jax.tree_util.tree_map(lambda x: x if x.dtype == jnp.bool_ else jnp.asarray(x, dt), scene)
+
+
+_GOLDEN = 0.5 * (math.sqrt(5.0) - 1.0)
+
+
+def _box_sdf_rows(p, lo, hi):
+    """Signed distance (n,) of points given as 3 rows of (n,) to the box
+    [lo, hi] (3,): negative inside. Convex in p."""
+    c = [0.5 * (lo[k] + hi[k]) for k in range(3)]
+    h = [0.5 * (hi[k] - lo[k]) for k in range(3)]
+    q = [jnp.abs(p[k] - c[k]) - h[k] for k in range(3)]
+    out = jnp.sqrt(sum(jnp.maximum(qk, 0.0) ** 2 for qk in q))
+    return out + jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+
+
+def scene_slack(arm: kin.Arm, Rs, ps, scene: DeclaredScene, cfg: FeasibilityConfig):
+    """Smallest (capsule surface distance to a declared scene surface) minus
+    the capsule's allowed margin over the moving capsules: < 0 is
+    SCENE_CONTACT; +inf when the scene declares nothing. Rs, ps: frame lists
+    (``kinematics.frame_lists``). Capsules fixed to the world frame (the base
+    link, mounted on the table) are not checked. Plane: exact (the lower end
+    point); box: exact up to the golden-section tolerance (the distance of a
+    segment point to a box is convex along the segment)."""
+    dt = ps[0].dtype
+    moving = [c for c, f in enumerate(arm.cap_frame) if f > 0]
+    inf = jnp.asarray(jnp.inf, dt)
+    if not moving:
+        return inf
+    w0, w1 = [], []
+    for c in moving:
+        f = arm.cap_frame[c]
+        w0.append(ps[f] + _mv(Rs[f], arm.cap_c0[c]))
+        w1.append(ps[f] + _mv(Rs[f], arm.cap_c1[c]))
+    r0 = [jnp.stack([x[k] for x in w0]) for k in range(3)]
+    r1 = [jnp.stack([x[k] for x in w1]) for k in range(3)]
+    credit = np.array([cfg.finger_scene_depth if arm.cap_names[c] in cfg.finger_capsules else 0.0 for c in moving])
+    rad = arm.cap_radius[np.asarray(moving, np.int32)] + jnp.asarray(cfg.scene_margin - credit, dt)
+    best = jnp.full((len(moving),), jnp.inf, dt)
+    for k in range(MAX_PLANES):
+        n, d = scene.plane_n[k], scene.plane_d[k]
+        h0 = n[0] * r0[0] + n[1] * r0[1] + n[2] * r0[2] - d
+        h1 = n[0] * r1[0] + n[1] * r1[1] + n[2] * r1[2] - d
+        best = jnp.minimum(best, jnp.where(scene.plane_mask[k], jnp.minimum(h0, h1), inf))
+    for k in range(MAX_BOXES):
+        lo, hi = scene.box_lo[k], scene.box_hi[k]
+        at = lambda t: _box_sdf_rows([r0[i] + t * (r1[i] - r0[i]) for i in range(3)], lo, hi)  # noqa: E731
+
+        def gs(_, c):
+            a, b = c
+            x1, x2 = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
+            left = at(x1) <= at(x2)
+            return jnp.where(left, a, x1), jnp.where(left, x2, b)
+
+        a, b = jax.lax.fori_loop(0, 24, gs, (jnp.zeros_like(best), jnp.ones_like(best)))
+        dk = jnp.minimum(jnp.minimum(at(0.5 * (a + b)), at(jnp.zeros_like(best))), at(jnp.ones_like(best)))
+        best = jnp.minimum(best, jnp.where(scene.box_mask[k], dk, inf))
+    return jnp.min(best - rad)
 
 
 @pytree_dataclass
@@ -234,402 +445,60 @@ class FeasibilityResult:
         }
 
 
-# ------------------------------------------------------------ arm kinematics
-def tip_pose(chain: kin.Chain, q, R_flange_tip, p_flange_tip, site: str = "flange"):
-    """Tip pose (R (3,3), p (3,)) in the base frame: site pose composed with
-    the attachment (R_flange_tip (3,3), p_flange_tip (3,)). Reference
-    implementation through ``kinematics.fk_site``."""
-    R_f, p_f = kin.fk_site(chain, q, site)
-    return (jnp.matmul(R_f, R_flange_tip, precision=HIGHEST),
-            p_f + jnp.matmul(R_f, p_flange_tip, precision=HIGHEST))
-
-
-def _mm(A, B):
-    return jnp.matmul(A, B, precision=HIGHEST)
-
-
-def _mv(A, x):
-    return jnp.matmul(A, x, precision=HIGHEST)
-
-
-@pytree_dataclass
-class Arm:
-    """The chain C with the attachment folded in, in joint frames: what the
-    solver's inner loop needs, built once per call (``arm_from_chain``).
-
-    Frame 0 is the world; frame f >= 1 is the f-th jointed body after its
-    joint rotation. Leaves: R_loc (nj, 3, 3), p_loc (nj, 3): pose of jointed
-    body f before its joint, in its parent frame; axis, anchor (nj, 3): joint
-    axis and anchor in that body; R_tip (3, 3), p_tip (3,): tip (site composed
-    with the attachment) in frame ``tip_frame``; cap_c0, cap_c1 (nc, 3):
-    capsule segments in frame ``cap_frame``; cap_radius (nc,); q_min, q_max.
-    Static: parent_frame, q_index (joint of each frame), tip_frame,
-    tip_ancestors (frames whose joints move the tip), cap_frame, pair_i, pair_j.
-    """
-
-    R_loc: jax.Array
-    p_loc: jax.Array
-    axis: jax.Array
-    anchor: jax.Array
-    R_tip: jax.Array
-    p_tip: jax.Array
-    cap_c0: jax.Array
-    cap_c1: jax.Array
-    cap_radius: jax.Array
-    q_min: jax.Array
-    q_max: jax.Array
-    parent_frame: tuple = static_field()
-    q_index: tuple = static_field()
-    tip_frame: int = static_field()
-    tip_ancestors: tuple = static_field()
-    cap_frame: tuple = static_field()
-    pair_i: tuple = static_field()
-    pair_j: tuple = static_field()
-
-    @property
-    def nq(self) -> int:
-        return len(self.q_index)
-
-
-def arm_from_chain(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flange") -> Arm:
-    """Fold fixed bodies, the site and the attachment into per-joint frames."""
-    dt = chain.dtype
-    eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
-    frame_of, fixed = [], []  # per body: frame index, pose in that frame
-    parent_frame, q_index, R_loc, p_loc, axis, anchor = [], [], [], [], [], []
-    for k, par in enumerate(chain.body_parent):
-        Rl, pl = geo.quat_to_mat(chain.body_quat[k]), chain.body_pos[k]
-        if par < 0:
-            fp, Rp, pp = 0, eye, zero
-        else:
-            fp, (Rp, pp) = frame_of[par], fixed[par]
-        Rk, pk = _mm(Rp, Rl), pp + _mv(Rp, pl)
-        if chain.body_q[k] >= 0:
-            parent_frame.append(fp)
-            q_index.append(chain.body_q[k])
-            R_loc.append(Rk)
-            p_loc.append(pk)
-            axis.append(chain.jnt_axis[k])
-            anchor.append(chain.jnt_pos[k])
-            frame_of.append(len(q_index))
-            fixed.append((eye, zero))
-        else:
-            frame_of.append(fp)
-            fixed.append((Rk, pk))
-    s = chain.site_index(site)
-    b = chain.site_body[s]
-    Rb, pb = fixed[b]
-    R_site, p_site = _mm(Rb, geo.quat_to_mat(chain.site_quat[s])), pb + _mv(Rb, chain.site_pos[s])
-    tip_frame = frame_of[b]
-    anc, f = [], tip_frame
-    while f > 0:
-        anc.append(f)
-        f = parent_frame[f - 1]
-    caps_f = tuple(frame_of[cb] for cb in chain.cap_body)
-    c0 = jnp.stack([fixed[cb][1] + _mv(fixed[cb][0], chain.cap_p0[i]) for i, cb in enumerate(chain.cap_body)])
-    c1 = jnp.stack([fixed[cb][1] + _mv(fixed[cb][0], chain.cap_p1[i]) for i, cb in enumerate(chain.cap_body)])
-    return Arm(
-        R_loc=jnp.stack(R_loc), p_loc=jnp.stack(p_loc), axis=jnp.stack(axis), anchor=jnp.stack(anchor),
-        R_tip=_mm(R_site, R_flange_tip), p_tip=p_site + _mv(R_site, p_flange_tip),
-        cap_c0=c0, cap_c1=c1, cap_radius=chain.cap_radius, q_min=chain.q_min, q_max=chain.q_max,
-        parent_frame=tuple(parent_frame), q_index=tuple(q_index), tip_frame=tip_frame,
-        tip_ancestors=tuple(sorted(anc)), cap_frame=caps_f, pair_i=chain.pair_i, pair_j=chain.pair_j,
-    )
-
-
-def _rodrigues(a, c, s):
-    C = 1.0 - c
-    x, y, z = a[0], a[1], a[2]
-    return jnp.stack([
-        jnp.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s]),
-        jnp.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s]),
-        jnp.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C]),
-    ])
-
-
-def _frame_lists(arm: Arm, q):
-    """World poses of all frames as lists of (3, 3) and (3,) arrays (frame 0
-    = world), plus lists of the world joint axes z and anchors o (nj of
-    each, (3,)). Lists, not stacks: every intermediate stays a small buffer
-    (see ``_check_one_sequential``)."""
-    dt = q.dtype
-    Rs, ps, zs, os_ = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dt)], [], []
-    cq, sq = jnp.cos(q), jnp.sin(q)
-    for f in range(arm.nq):
-        pf, qi = arm.parent_frame[f], arm.q_index[f]
-        R_pre = _mm(Rs[pf], arm.R_loc[f])
-        p_pre = ps[pf] + _mv(Rs[pf], arm.p_loc[f])
-        Rj = _rodrigues(arm.axis[f], cq[qi], sq[qi])
-        o = p_pre + _mv(R_pre, arm.anchor[f])
-        Rs.append(_mm(R_pre, Rj))
-        ps.append(o - _mv(Rs[-1], arm.anchor[f]))
-        zs.append(_mv(R_pre, arm.axis[f]))
-        os_.append(o)
-    return Rs, ps, zs, os_
-
-
-def _frames(arm: Arm, q):
-    """World poses of all frames, (nf, 3, 3) and (nf, 3), plus the world joint
-    axes z (nj, 3) and anchors o (nj, 3)."""
-    Rs, ps, zs, os_ = _frame_lists(arm, q)
-    return jnp.stack(Rs), jnp.stack(ps), zs, os_
-
-
-def arm_tip(arm: Arm, q):
-    """Tip pose (R (3,3), p (3,)) from the arm frames."""
-    Rs, ps, _, _ = _frame_lists(arm, q)
-    return _mm(Rs[arm.tip_frame], arm.R_tip), ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-
-
-def arm_tip_jacobian(arm: Arm, q):
-    """Tip pose and geometric Jacobian (6, nq), rows linear then angular, world
-    frame (the ``kinematics.site_jacobian`` convention, composed with the
-    attachment: column = [z x (p_tip - o); z])."""
-    Rs, ps, zs, os_ = _frame_lists(arm, q)
+def _sample_checks_small(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg, scene):
+    """``_sample_checks`` through ``kin.collision_distances_small``."""
+    Rs, ps, _, _ = kin.frame_lists(arm, q)
     R = _mm(Rs[arm.tip_frame], arm.R_tip)
     p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-    zero = jnp.zeros(6, q.dtype)
-    cols = [zero] * arm.nq
-    for f in arm.tip_ancestors:
-        z, o = zs[f - 1], os_[f - 1]
-        cols[arm.q_index[f - 1]] = jnp.concatenate([jnp.cross(z, p - o), z])
-    return R, p, jnp.stack(cols, axis=1)
+    dist = jnp.min(kin.collision_distances_small(arm, Rs, ps))
+    return _verdicts(q, R, p, dist, scene_slack(arm, Rs, ps, scene, cfg), R_t, p_t, lo, hi, cfg)
 
 
-def _segment_distances(P0, P1, Q0, Q1):
-    """Distances between segments [P0, P1] and [Q0, Q1], given component-major
-    as (3, n) arrays or as lists of 3 (n,) rows (vectorised along the n
-    pairs): the clamped
-    closest-point parameters of ``kinematics.segment_distance`` (Ericson 5.1.9),
-    with one reciprocal per denominator."""
-    if isinstance(P0, (list, tuple)):  # rows: lists of 3 (n,) arrays
-        sub = lambda u, v: [u[k] - v[k] for k in range(3)]  # noqa: E731
-        axpy = lambda u, d, x: [u[k] + d[k] * x for k in range(3)]  # noqa: E731
-    else:
-        sub = lambda u, v: u - v  # noqa: E731
-        axpy = lambda u, d, x: u + d * x[None, :]  # noqa: E731
-    d1, d2, r = sub(P1, P0), sub(Q1, Q0), sub(P0, Q0)
-    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
-    a, e, b, c, f = dot(d1, d1), dot(d2, d2), dot(d1, d2), dot(d1, r), dot(d2, r)
-    tiny = 1e-12
-    denom = a * e - b * b
-    inv_a, inv_e = 1.0 / jnp.maximum(a, tiny), 1.0 / jnp.maximum(e, tiny)
-    s = jnp.where(denom > tiny * (a * e + tiny), (b * f - c * e) / jnp.maximum(denom, tiny), 0.0)
-    s = jnp.clip(s, 0.0, 1.0)
-    t = (b * s + f) * inv_e
-    s = jnp.where(t < 0, jnp.clip(-c * inv_a, 0.0, 1.0), s)
-    s = jnp.where(t > 1, jnp.clip((b - c) * inv_a, 0.0, 1.0), s)
-    t = jnp.clip(t, 0.0, 1.0)
-    dv = sub(axpy(P0, d1, s), axpy(Q0, d2, t))
-    return jnp.sqrt(jnp.maximum(dot(dv, dv), 0.0))
-
-
-def arm_collision_distances(arm: Arm, q, Rs=None, ps=None):
-    """Signed capsule surface distances (npairs,) of the checked pairs."""
-    if Rs is None:
-        Rs, ps, _, _ = _frames(arm, q)
-    idx = np.asarray(arm.cap_frame, dtype=np.int32)
-    w0 = ps[idx] + jnp.einsum("cij,cj->ci", Rs[idx], arm.cap_c0, precision=HIGHEST)
-    w1 = ps[idx] + jnp.einsum("cij,cj->ci", Rs[idx], arm.cap_c1, precision=HIGHEST)
-    i = np.asarray(arm.pair_i, dtype=np.int32)
-    j = np.asarray(arm.pair_j, dtype=np.int32)
-    d = _segment_distances(w0[i].T, w1[i].T, w0[j].T, w1[j].T)
-    return d - arm.cap_radius[i] - arm.cap_radius[j]
-
-
-def _tip_and_distance(arm: Arm, q):
-    """Tip pose and smallest capsule distance from one frame pass."""
-    Rs, ps, _, _ = _frames(arm, q)
-    R = _mm(Rs[arm.tip_frame], arm.R_tip)
-    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-    return R, p, jnp.min(arm_collision_distances(arm, q, Rs, ps))
-
-
-def _collision_distances_small(arm: Arm, Rs, ps):
-    """``arm_collision_distances`` from frame lists (``_frame_lists``) with
-    every intermediate one coordinate row: capsule endpoints as 3 rows of
-    (nc,), pairs as rows of (npairs,), never an (npairs, 3) block. Same
-    arithmetic per pair (``_segment_distances``)."""
-    w0, w1 = [], []
-    for c, f in enumerate(arm.cap_frame):
-        w0.append(ps[f] + _mv(Rs[f], arm.cap_c0[c]))
-        w1.append(ps[f] + _mv(Rs[f], arm.cap_c1[c]))
-    i = np.asarray(arm.pair_i, dtype=np.int32)
-    j = np.asarray(arm.pair_j, dtype=np.int32)
-    rows = lambda w, idx: [jnp.stack([x[k] for x in w])[idx] for k in range(3)]  # noqa: E731
-    d = _segment_distances(rows(w0, i), rows(w1, i), rows(w0, j), rows(w1, j))
-    return d - arm.cap_radius[i] - arm.cap_radius[j]
-
-
-def _sample_checks_small(arm: Arm, q, R_t, p_t, lo, hi, cfg):
-    """``_sample_checks`` through ``_collision_distances_small``."""
-    Rs, ps, _, _ = _frame_lists(arm, q)
-    R = _mm(Rs[arm.tip_frame], arm.R_tip)
-    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
-    dist = jnp.min(_collision_distances_small(arm, Rs, ps))
-    return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
-
-
-def _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg):
-    """(converged, at_bound, in_limits, in_ws, dist, pos_err, rot_err) of a
-    solved sample with tip pose (R, p) and min capsule distance ``dist``."""
-    eps = _bound_eps(q.dtype)
-    pe, re = _residual(R_t, p_t, R, p)
+def _verdicts(q, R, p, dist, slack, R_t, p_t, lo, hi, cfg):
+    """(converged, at_bound, in_limits, in_ws, dist, pos_err, rot_err,
+    scene_ok) of a solved sample with tip pose (R, p), min capsule distance
+    ``dist`` and scene slack ``slack`` (``scene_slack``)."""
+    eps = kin.bound_eps(q.dtype)
+    pe, re = kin.residual(R_t, p_t, R, p)
     conv = (pe <= cfg.tol_pos) & (re <= cfg.tol_rot)
     at_bound = jnp.any((q >= hi - 10 * eps) | (q <= lo + 10 * eps))
     in_lim = jnp.all((q >= lo - 10 * eps) & (q <= hi + 10 * eps))
     wlo = jnp.asarray(cfg.workspace_lo, q.dtype)
     whi = jnp.asarray(cfg.workspace_hi, q.dtype)
     in_ws = jnp.all((p >= wlo) & (p <= whi))
-    return conv, at_bound, in_lim, in_ws, dist, pe, re
+    return conv, at_bound, in_lim, in_ws, dist, pe, re, slack >= 0
 
 
-def _pose_error(R_t, p_t, R, p):
-    """6D error (position, world-frame rotation vector so3_log(R_t R^T))."""
-    e_r = geo.so3_log(jnp.matmul(R_t, R.T, precision=HIGHEST))
-    return jnp.concatenate([p_t - p, e_r])
 
-
-def _cholesky_solve(A, b):
-    """Solve A x = b for a small SPD A given as nested lists of scalars
-    (A[i][j], b[i]), by an unrolled Cholesky factorisation. Scalar form: under
-    vmap every entry is one contiguous batch vector, so XLA emits flat
-    vectorised loops (small batched dots and LAPACK calls are slow on CPU and
-    GPU alike). Returns a list of scalars."""
-    n = len(b)
-    L = [[None] * n for _ in range(n)]
-    inv = [None] * n
-    for j in range(n):
-        s = A[j][j]
-        for k in range(j):
-            s = s - L[j][k] * L[j][k]
-        d = jnp.sqrt(jnp.maximum(s, jnp.finfo(s.dtype).tiny))
-        L[j][j], inv[j] = d, 1.0 / d
-        for i in range(j + 1, n):
-            s = A[i][j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            L[i][j] = s * inv[j]
-    y = [None] * n
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s = s - L[i][k] * y[k]
-        y[i] = s * inv[i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = y[i]
-        for k in range(i + 1, n):
-            s = s - L[k][i] * x[k]
-        x[i] = s * inv[i]
-    return x
-
-
-def _bound_eps(dtype) -> float:
-    return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
-
-
-def _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg: FeasibilityConfig):
-    """One saturated LM step. Returns (q_new, outward_new).
-
-    Joints at a bound whose previous step pushed outward are pinned (their
-    Jacobian column removed); the step is capped to ``max_iteration_step``
-    and then scaled by the largest alpha in [0, 1] keeping q in [lo, hi].
-    """
-    eps = _bound_eps(q.dtype)
-    e = _pose_error(R_t, p_t, R, p)
-    g = jnp.matmul(J.T, e, precision=HIGHEST)  # steepest-descent direction
-    pinned = outward
-    Jm = jnp.where(pinned[None, :], jnp.zeros_like(J), J)
-    lam = cfg.damping + 0.5 * jnp.sum(e * e)
-    A = _mm(Jm, Jm.T) + lam * jnp.eye(6, dtype=q.dtype)
-    dq = _mv(Jm.T, jnp.stack(_cholesky_solve([[A[i, j] for j in range(6)] for i in range(6)],
-                                             [e[i] for i in range(6)])))
-    big = jnp.max(jnp.abs(dq))
-    dq = dq * jnp.minimum(1.0, cfg.max_iteration_step / jnp.maximum(big, 1e-30))
-    # saturation: largest alpha in [0, 1] with lo <= q + alpha dq <= hi
-    room = jnp.where(dq > 0, hi - q, lo - q)
-    moving = jnp.abs(dq) > 0
-    ratio = jnp.where(moving, room / jnp.where(moving, dq, jnp.ones_like(dq)), jnp.full_like(dq, jnp.inf))
-    alpha = jnp.clip(jnp.min(ratio), 0.0, 1.0)
-    # the clip only absorbs the rounding of q + alpha dq (alpha already saturates)
-    q_new = jnp.clip(q + alpha * dq, lo, hi)
-    # pin for the next step: at a bound and pushing out (by this step, or,
-    # for a pinned joint, by the descent direction)
-    at_hi, at_lo = q_new >= hi - eps, q_new <= lo + eps
-    out_hi = (dq > 0) | (pinned & (g > 0))
-    out_lo = (dq < 0) | (pinned & (g < 0))
-    return q_new, (at_hi & out_hi) | (at_lo & out_lo)
-
-
-def _lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg: FeasibilityConfig, unroll: bool = False):
-    """``iters`` saturated LM iterations from q_init (kinematics evaluated at
-    the top of each iteration, so the loop body holds one copy); returns q."""
-
-    def body(_, c):
-        q, outward = c
-        R, p, J = arm_tip_jacobian(arm, q)
-        return _lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg)
-
-    q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)), unroll=bool(unroll))
-    return q
-
-
-def _residual(R_t, p_t, R, p):
-    return geo.safe_norm(p_t - p), geo.rotation_angle(R, R_t)
-
-
-def halton(n: int, dim: int) -> np.ndarray:
-    """First ``n`` points (index 1..n) of the Halton sequence in [0, 1)^dim
-    (radical inverse in the first ``dim`` primes); deterministic."""
-    primes, c = [], 2
-    while len(primes) < dim:
-        if all(c % p for p in primes):
-            primes.append(c)
-        c += 1
-    out = np.zeros((n, dim))
-    for d, b in enumerate(primes):
-        for i in range(n):
-            f, r, k = 1.0, 0.0, i + 1
-            while k > 0:
-                f /= b
-                r += f * (k % b)
-                k //= b
-            out[i, d] = r
-    return out
-
-
-def _seeds(q0, lo, hi, n_seeds: int):
-    """(n_seeds, nq): q0 (saturated into [lo, hi]) then Halton restarts."""
-    h = jnp.asarray(halton(n_seeds - 1, q0.shape[0]), q0.dtype).reshape(n_seeds - 1, q0.shape[0])
-    rest = lo[None, :] + h * (hi - lo)[None, :]
-    return jnp.concatenate([jnp.clip(q0, lo, hi)[None, :], rest], axis=0)
-
-
-def _sample_checks(arm: Arm, q, R_t, p_t, lo, hi, cfg):
+def _sample_checks(arm: kin.Arm, q, R_t, p_t, lo, hi, cfg, scene):
     """Checks at a solved sample: (converged, at_bound, in_limits, in_ws,
-    min capsule distance, pos_err, rot_err)."""
-    R, p, dist = _tip_and_distance(arm, q)
-    return _verdicts(q, R, p, dist, R_t, p_t, lo, hi, cfg)
+    min capsule distance, pos_err, rot_err, scene_ok)."""
+    Rs, ps, _, _ = kin.frame_lists(arm, q)
+    R = _mm(Rs[arm.tip_frame], arm.R_tip)
+    p = ps[arm.tip_frame] + _mv(Rs[arm.tip_frame], arm.p_tip)
+    dist = jnp.min(kin.arm_collision_distances(arm, q, jnp.stack(Rs), jnp.stack(ps)))
+    return _verdicts(q, R, p, dist, scene_slack(arm, Rs, ps, scene, cfg), R_t, p_t, lo, hi, cfg)
 
 
-def cold_solve(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+def cold_solve(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig, scene: DeclaredScene | None = None):
     """Multi-seed IK of one tip target (R_t (3,3), p_t (3,)).
 
     Seeds: q0 first, then Halton restarts; each runs ``ik_iterations`` LM
     iterations; a seed is valid when converged, inside the margin limits, in
-    the workspace and collision-free (>= collision_margin). Returns (valid,
+    the workspace, collision-free (>= collision_margin) and clear of the
+    declared scene (``scene``, None = nothing declared). Returns (valid,
     q (nq,), pos_err, rot_err) of the best seed: valid ones first, then the
     smallest normalised residual max(pos/tol_pos, rot/tol_rot).
     """
     m = cfg.joint_limit_margin
     lo, hi = arm.q_min + m, arm.q_max - m
-    seeds = _seeds(q0, lo, hi, cfg.n_seeds)
+    seeds = kin.seeds(q0, lo, hi, cfg.n_seeds)
+    scene = _scene_or_empty(scene, q0.dtype)
 
     def one(qs):
-        q = _lm_iterations(arm, qs, R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
-        conv, _, in_lim, in_ws, dist, pe, re = _sample_checks(arm, q, R_t, p_t, lo, hi, cfg)
-        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
+        q = kin.lm_iterations(arm, qs, R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
+        conv, _, in_lim, in_ws, dist, pe, re, clear = _sample_checks(arm, q, R_t, p_t, lo, hi, cfg, scene)
+        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin) & clear
         return ok, q, pe, re
 
     ok, q, pe, re = jax.vmap(one)(seeds)
@@ -743,7 +612,7 @@ def _attachment_ok(R_ft, p_ft):
     return fin, fin & orth & (jnp.linalg.det(R_s) > 0)
 
 
-def _path_inputs(arm: Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _path_inputs(arm: kin.Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
     """Input validity of one path (no exceptions: codes) and the sanitised
     inputs, so that invalid paths never poison the arithmetic. Returns a dict:
     lo, hi (nq,) margin limits, q0_s (nq,), safe_mask (W,), p_wp_s (W, 3),
@@ -766,7 +635,7 @@ def _path_inputs(arm: Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: Feasib
     quat_wp_s = jnp.where((fin_wp & unit_wp)[:, None], quat_wp / jnp.maximum(qn, 1e-12)[:, None], quat_id)
     q0_s = jnp.where(fin_q0, q0, 0.5 * (lo + hi))
 
-    R0, p0 = arm_tip(arm, q0_s)
+    R0, p0 = kin.arm_tip(arm, q0_s)
     quat0 = geo.mat_to_quat(R0)
     p_a, quat_a, n_seg = _segments(p0, quat0, p_wp_s, quat_wp_s, safe_mask, cfg)
     too_many = safe_mask & (n_seg > S)
@@ -795,21 +664,25 @@ def _path_inputs(arm: Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: Feasib
                 invalid=reason_invalid != 0, bad_w=jnp.where(bad_w < W, bad_w, jnp.int32(-1)))
 
 
-def _sample_code(arm: Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, small: bool = False):
+def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, scene,
+                 small: bool = False):
     """Solve one path sample from the previous sample's joints q and check
     it: (q_new, Stage code, pos_err, rot_err, min capsule distance, |dq|).
     ``small``: checks through ``_sample_checks_small``."""
-    qn_ = _lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
+    qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
     checks = _sample_checks_small if small else _sample_checks
-    conv, at_bound, in_lim, in_ws, dist, pe, re = checks(arm, qn_, R_t, p_t, lo, hi, cfg)
+    conv, at_bound, in_lim, in_ws, dist, pe, re, clear = checks(arm, qn_, R_t, p_t, lo, hi, cfg, scene)
     dq = jnp.max(jnp.abs(qn_ - q_prev))
+    # a declared surface is named before the workspace box (a target below
+    # the table is a scene contact, not a workspace exit)
     code = jnp.where(
         ~conv,
         jnp.where(at_bound, jnp.int32(Stage.JOINT_LIMIT), jnp.int32(Stage.IK)),
         jnp.where(~in_lim, jnp.int32(Stage.JOINT_LIMIT),
+        jnp.where(~clear, jnp.int32(Stage.SCENE_CONTACT),
         jnp.where(~in_ws, jnp.int32(Stage.WORKSPACE),
         jnp.where(dist < cfg.collision_margin, jnp.int32(Stage.SELF_COLLISION),
-        jnp.where(dq > cfg.max_joint_step, jnp.int32(Stage.DISCONTINUITY), jnp.int32(Stage.NONE))))))
+        jnp.where(dq > cfg.max_joint_step, jnp.int32(Stage.DISCONTINUITY), jnp.int32(Stage.NONE)))))))
     return qn_, code, pe, re, dist, dq
 
 
@@ -818,7 +691,8 @@ def _unroll(cfg: FeasibilityConfig) -> bool:
     return jax.default_backend() != "cpu" if u is None else bool(u)
 
 
-def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _scan_one(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask, cfg: FeasibilityConfig,
+              scene):
     """Validity and the sequential solve of one path; returns what the cold
     solves and ``_finish_one`` need (arm built by the caller from the
     sanitised attachment; att_fin / att_ok flag the raw one)."""
@@ -836,7 +710,7 @@ def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, ma
     def step(carry, x):
         q, q_prev = carry
         R_t, p_t, v = x
-        qn_, code, pe, re, dist, dq = _sample_code(arm, q, q_prev, R_t, p_t, lo, hi, cfg, unroll)
+        qn_, code, pe, re, dist, dq = _sample_code(arm, q, q_prev, R_t, p_t, lo, hi, cfg, unroll, scene)
         code = jnp.where(v, code, jnp.int32(Stage.NONE))
         q_keep = jnp.where(v, qn_, q)
         return (q_keep, jnp.where(v, qn_, q_prev)), (qn_, code, pe, re, dist, dq)
@@ -866,6 +740,7 @@ def _scan_one(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, ma
         tgt_R=tgt_R, tgt_p=tgt_p, q0_s=q0_s, invalid=invalid, any_fail=any_fail, stage=stage, q_path=q_path,
         pes=pes, res=res, dists=dists, dqs=dqs, k_end=k_end, k_fail=k_fail, checked=checked,
         reason_invalid=reason_invalid, bad_w=bad_w, n_total=n_total, known=attachment_known,
+        declared=jnp.any(scene.plane_mask) | jnp.any(scene.box_mask),
     )
     return inter
 
@@ -920,25 +795,35 @@ def _finish_one(d, ok_c, q_c, pe_c, re_c, cfg: FeasibilityConfig) -> Feasibility
         worst_rot_err=jnp.where(none_checked, nan, jnp.max(jnp.where(chk, res, neg))),
         min_collision_distance=jnp.where(none_checked, nan, jnp.min(jnp.where(chk, dists, -neg))),
         max_joint_step=jnp.where(none_checked, nan, jnp.max(jnp.where(chk, dqs, neg))),
-        scene_clearance_status=jnp.where(invalid, jnp.int32(Status.INVALID), unknown),
+        scene_clearance_status=_scene_status(invalid, path_ok, d["declared"]),
         attachment_clearance_status=att_status,
     )
 
 
-def _check_batch(arm: Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+def _scene_status(invalid, path_ok, declared):
+    """INVALID for invalid input; SUPPORTED (clear of every declared
+    surface) on a feasible path when the scene declares something; else
+    UNKNOWN."""
+    return jnp.where(invalid, jnp.int32(Status.INVALID),
+                     jnp.where(path_ok & declared, jnp.int32(Status.SUPPORTED), jnp.int32(Status.UNKNOWN)))
+
+
+def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg: FeasibilityConfig,
+                 scene: DeclaredScene):
     """All paths: vmapped scans, then the cold solves (endpoint and flip
     classification) only where some path of the batch needs them: a path that
     is feasible already has its endpoint solution, and an invalid one gets no
     verdict. The branch is taken once for the whole batch (``lax.cond``
     outside the vmap), so an all-feasible batch skips the cold solves."""
     q_axis = 0 if q0.ndim == 2 else None
-    inter = jax.vmap(_scan_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None))(
-        arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg)
+    inter = jax.vmap(_scan_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None, None))(
+        arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg, scene)
     need = ~inter["invalid"] & inter["any_fail"]
-    cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None)), in_axes=(None, 0, 0, 0, None))
+    cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None, None)),
+                      in_axes=(None, 0, 0, 0, None, None))
 
     def run(_):
-        return cold_b(arm, inter["q0_s"], inter["tgt_R"], inter["tgt_p"], cfg)
+        return cold_b(arm, inter["q0_s"], inter["tgt_R"], inter["tgt_p"], cfg, scene)
 
     def skip(_):
         K = inter["tgt_p"].shape[:2]
@@ -949,20 +834,8 @@ def _check_batch(arm: Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg:
     return jax.vmap(_finish_one, in_axes=(0, 0, 0, 0, 0, None))(inter, ok_c, q_c, pe_c, re_c, cfg)
 
 
-def _seed(q0, lo, hi, k, n_seeds: int):
-    """Seed k (int32 scalar) of ``_seeds`` (same arithmetic) without building
-    the (n_seeds, nq) table: the Halton table is held as one (n_seeds - 1,)
-    constant per joint, so no buffer exceeds a few hundred bytes."""
-    nq = q0.shape[0]
-    if n_seeds == 1:
-        return jnp.clip(q0, lo, hi)
-    h = halton(n_seeds - 1, nq)
-    kk = jnp.clip(k - 1, 0, n_seeds - 2)
-    row = jnp.stack([jnp.asarray(h[:, d], q0.dtype)[kk] for d in range(nq)])
-    return jnp.where(k == 0, jnp.clip(q0, lo, hi), lo + row * (hi - lo))
 
-
-def cold_solve_seeded(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
+def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig, scene: DeclaredScene | None = None):
     """``cold_solve`` for one target with the seeds tried one at a time, q0
     first, stopping at the first valid one: the Halton restarts run only when
     q0 (and the restarts before them) fail. Same ``valid`` verdict as
@@ -973,15 +846,16 @@ def cold_solve_seeded(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     m = cfg.joint_limit_margin
     lo, hi = arm.q_min + m, arm.q_max - m
     dt = q0.dtype
+    scene = _scene_or_empty(scene, dt)
 
     def cond(c):
         return (c["k"] < cfg.n_seeds) & ~c["ok"]
 
     def body(c):
         k = c["k"]
-        q = _lm_iterations(arm, _seed(q0, lo, hi, k, cfg.n_seeds), R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
-        conv, _, in_lim, in_ws, dist, pe, re = _sample_checks_small(arm, q, R_t, p_t, lo, hi, cfg)
-        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
+        q = kin.lm_iterations(arm, kin.seed(q0, lo, hi, k, cfg.n_seeds), R_t, p_t, lo, hi, cfg.ik_iterations, cfg)
+        conv, _, in_lim, in_ws, dist, pe, re, clear = _sample_checks_small(arm, q, R_t, p_t, lo, hi, cfg, scene)
+        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin) & clear
         score = jnp.maximum(pe / cfg.tol_pos, re / cfg.tol_rot)
         score = jnp.where(jnp.isfinite(score), score, jnp.full_like(score, jnp.inf))
         take = ok | (k == 0) | (score < c["score"])
@@ -995,8 +869,9 @@ def cold_solve_seeded(arm: Arm, q0, R_t, p_t, cfg: FeasibilityConfig):
     return c["ok"], c["q"], c["pe"], c["re"]
 
 
-def _check_one_sequential(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask,
-                          cfg: FeasibilityConfig, with_path: bool = True) -> FeasibilityResult:
+def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp, mask,
+                          cfg: FeasibilityConfig, with_path: bool = True,
+                          scene: DeclaredScene | None = None) -> FeasibilityResult:
     """One path, unbatched, for latency: the same samples, per-sample solve,
     checks and verdicts as ``_scan_one`` + ``_finish_one``, but
 
@@ -1013,6 +888,7 @@ def _check_one_sequential(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp,
     W, S = p_wp.shape[0], cfg.max_samples
     nq, L = arm.nq, W * S
     dt = arm.R_loc.dtype
+    scene = _scene_or_empty(scene, dt)
     d = _path_inputs(arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg)
     lo, hi, q0_s, safe_mask = d["lo"], d["hi"], d["q0_s"], d["safe_mask"]
     p_a, quat_a, p_wp_s, quat_wp_s = d["p_a"], d["quat_a"], d["p_wp_s"], d["quat_wp_s"]
@@ -1038,7 +914,8 @@ def _check_one_sequential(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp,
         j = c["j"]
         w, s = locate(j)
         R_t, p_t = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w, s)
-        qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg, unroll, True)
+        qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg, unroll, scene,
+                                                   True)
         fail = code != Stage.NONE
         out = dict(j=j + 1, q=qn_, q_prev=qn_, fail=fail, k=w * S + s, code=code, pe=pe, re=re,
                    worst_pe=jnp.maximum(c["worst_pe"], pe), worst_re=jnp.maximum(c["worst_re"], re),
@@ -1065,13 +942,13 @@ def _check_one_sequential(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp,
 
     def end_solve():
         R_e, p_e = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w_last, n_int[w_last] - 1)
-        return cold_solve_seeded(arm, q0_s, R_e, p_e, cfg)
+        return cold_solve_seeded(arm, q0_s, R_e, p_e, cfg, scene)
 
     zq = jnp.zeros(nq, dt)
     ok_e, q_e, pe_e, re_e = jax.lax.cond(need_end, end_solve, lambda: (jnp.asarray(False), zq, nan, nan))
     if cfg.classify_flips:
         need_flip = need_end & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
-        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(arm, q0_s, c["R_f"], c["p_f"], cfg)[0],
+        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(arm, q0_s, c["R_f"], c["p_f"], cfg, scene)[0],
                             lambda: jnp.asarray(False))
         stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
 
@@ -1110,7 +987,7 @@ def _check_one_sequential(arm: Arm, att_fin, att_ok, q0, attachment_known, p_wp,
         worst_rot_err=fin(c["worst_re"]),
         min_collision_distance=fin(c["min_d"]),
         max_joint_step=fin(c["max_dq"]),
-        scene_clearance_status=jnp.where(invalid, jnp.int32(Status.INVALID), unknown),
+        scene_clearance_status=_scene_status(invalid, path_ok, jnp.any(scene.plane_mask) | jnp.any(scene.box_mask)),
         attachment_clearance_status=att_status,
     )
 
@@ -1128,12 +1005,13 @@ def _arm_and_attachment(chain, R_ft, p_ft, site):
     att_fin, att_ok = _attachment_ok(R_ft, p_ft)
     R_s = jnp.where(att_ok, R_ft, jnp.eye(3, dtype=R_ft.dtype))
     p_s = jnp.where(att_ok, p_ft, jnp.zeros_like(p_ft))
-    return arm_from_chain(chain, R_s, p_s, site), att_fin, att_ok
+    return kin.arm_from_chain(chain, R_s, p_s, site), att_fin, att_ok
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def check_paths_core(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_known,
-                     p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+                     p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig(),
+                     scene: DeclaredScene | None = None) -> FeasibilityResult:
     """Jitted, vmapped path feasibility (sec:interaction, "Expose full-arm
     feasibility"; fig:pipeline (c)).
 
@@ -1141,19 +1019,24 @@ def check_paths_core(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachmen
     R_flange_tip (3, 3), p_flange_tip (3,): attachment (identity / zero when
     none); attachment_known: bool scalar; p_base (P, W, 3) tip positions,
     quat_base (P, W, 4) unit wxyz tip orientations, mask (P, W) valid
-    waypoints. One compile per (P, W, dtype, config). Wrong static shapes
-    raise ValueError at trace time; bad values give INVALID with a reason.
+    waypoints; scene: the declared scene geometry (``DeclaredScene``; None =
+    nothing declared: no SCENE_CONTACT check, scene clearance unknown). One
+    compile per (P, W, dtype, config, scene given or not). Wrong static
+    shapes raise ValueError at trace time; bad values give INVALID with a
+    reason.
     """
     _TRACES["check_path"] += 1
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, True)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
-    return _check_batch(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+    return _check_batch(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config,
+                        _scene_or_empty(scene, chain.dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_known,
-               p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+               p_base, quat_base, mask, config: FeasibilityConfig = FeasibilityConfig(),
+               scene: DeclaredScene | None = None) -> FeasibilityResult:
     """One path, unbatched, for latency (sec:interaction, "Expose full-arm
     feasibility"): q0 (nq,), p_base (W, 3), quat_base (W, 4), mask (W,);
     result fields without the leading P axis. Same samples and verdicts as
@@ -1166,12 +1049,12 @@ def check_path(chain: kin.Chain, q0, R_flange_tip, p_flange_tip, attachment_know
     q0, R_ft, p_ft, known, p_wp, quat_wp, mask = _prepare(
         chain, q0, R_flange_tip, p_flange_tip, attachment_known, p_base, quat_base, mask, False)
     arm, att_fin, att_ok = _arm_and_attachment(chain, R_ft, p_ft, config.site)
-    return _check_one_sequential(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config)
+    return _check_one_sequential(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, config, True, scene)
 
 
 @functools.partial(jax.jit, static_argnames=("site",))
 def prepare_arm(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flange"):
-    """(arm, att_fin, att_ok): the solver's ``Arm`` of chain C with the
+    """(arm, att_fin, att_ok): the solver's ``kin.Arm`` of chain C with the
     attachment (R_flange_tip (3, 3), p_flange_tip (3,)) folded in (a bad
     attachment is replaced by the identity and flagged: att_fin finite,
     att_ok finite and a proper rotation). Build once per body and attachment
@@ -1180,11 +1063,13 @@ def prepare_arm(chain: kin.Chain, R_flange_tip, p_flange_tip, site: str = "flang
     return _arm_and_attachment(chain, jnp.asarray(R_flange_tip, dt), jnp.asarray(p_flange_tip, dt), site)
 
 
-def check_path_arm(arm: Arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
-                   config: FeasibilityConfig = FeasibilityConfig(), with_path: bool = True) -> FeasibilityResult:
+def check_path_arm(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask,
+                   config: FeasibilityConfig = FeasibilityConfig(), with_path: bool = True,
+                   scene: DeclaredScene | None = None) -> FeasibilityResult:
     """``check_path`` from a prebuilt ``prepare_arm`` (traceable; jit it or
     call it inside a jit): skips rebuilding the arm on every query.
-    ``with_path`` False drops q_path / path_mask (NaN / empty)."""
+    ``with_path`` False drops q_path / path_mask (NaN / empty); ``scene``
+    the declared scene (``DeclaredScene``, None = nothing declared)."""
     dt = arm.R_loc.dtype
     q0, p_wp, quat_wp = jnp.asarray(q0, dt), jnp.asarray(p_base, dt), jnp.asarray(quat_base, dt)
     mask = jnp.asarray(mask, bool)
@@ -1193,19 +1078,20 @@ def check_path_arm(arm: Arm, att_fin, att_ok, q0, attachment_known, p_base, quat
         raise ValueError(f"check_path_arm needs q0 ({arm.nq},), p_base (W, 3), quat_base (W, 4), mask (W,); got "
                          f"{q0.shape}, {p_wp.shape}, {quat_wp.shape}, {mask.shape}")
     return _check_one_sequential(arm, att_fin, att_ok, q0, jnp.asarray(attachment_known, bool), p_wp, quat_wp,
-                                 mask, config, with_path)
+                                 mask, config, with_path, scene)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def solve_ik_batch(chain: kin.Chain, q0, R_t, p_t, R_flange_tip, p_flange_tip,
-                   config: FeasibilityConfig = FeasibilityConfig()):
+                   config: FeasibilityConfig = FeasibilityConfig(), scene: DeclaredScene | None = None):
     """Cold multi-seed IK of a batch of tip targets: q0 (nq,) or (B, nq),
     R_t (B, 3, 3), p_t (B, 3). Returns (valid (B,), q (B, nq), pos_err (B,),
-    rot_err (B,)); valid = converged, in limits, in workspace, collision-free."""
-    arm = arm_from_chain(chain, jnp.asarray(R_flange_tip, chain.dtype), jnp.asarray(p_flange_tip, chain.dtype),
+    rot_err (B,)); valid = converged, in limits, in workspace, collision-free
+    and clear of the declared ``scene``."""
+    arm = kin.arm_from_chain(chain, jnp.asarray(R_flange_tip, chain.dtype), jnp.asarray(p_flange_tip, chain.dtype),
                          config.site)
     q_axis = 0 if jnp.ndim(q0) == 2 else None
-    return jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None))(arm, q0, R_t, p_t, config)
+    return jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None, None))(arm, q0, R_t, p_t, config, scene)
 
 
 # ------------------------------------------------------------ Python entry
@@ -1221,7 +1107,8 @@ def bucket_shape(P: int, W: int) -> tuple[int, int]:
 
 def check_paths(chain: kin.Chain, q0, p_base, quat_base, mask=None, *, R_flange_tip=None,
                 p_flange_tip=None, attachment_known: bool = False,
-                config: FeasibilityConfig = FeasibilityConfig()) -> FeasibilityResult:
+                config: FeasibilityConfig = FeasibilityConfig(),
+                scene: DeclaredScene | None = None) -> FeasibilityResult:
     """Check a batch of proposed tip paths; pads to bucketed shapes so that
     common calls reuse one compile, and slices the result back.
 
@@ -1258,7 +1145,7 @@ def check_paths(chain: kin.Chain, q0, p_base, quat_base, mask=None, *, R_flange_
     q0p[:] = np.asarray(0.5 * (chain.q_min + chain.q_max), q0.dtype)
     q0p[:P] = q0
     q0 = q0p
-    res = check_paths_core(chain, q0, R_ft, p_ft, bool(attachment_known), pp, qq, mm, config=config)
+    res = check_paths_core(chain, q0, R_ft, p_ft, bool(attachment_known), pp, qq, mm, config=config, scene=scene)
     S = config.max_samples
 
     def cut(x):
