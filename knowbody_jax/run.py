@@ -15,10 +15,24 @@ parameters are reused by later attempts; rounds per success are reported.
 
 ``--planner openai``: the KnowBody harness with an OpenAI-compatible VLM
 (``--base-url``, ``--model``, key from ``KNOWBODY_API_KEY`` /
-``OPENAI_API_KEY``) in place of the scripted planner.
+``OPENAI_API_KEY``) in place of the scripted planner; endpoint options
+``--timeout``, ``--max-retries``, ``--max-tool-calls``, ``--max-tool-rounds``,
+``--max-decision-attempts``, ``--temperature``, ``--response-format``,
+``--max-consecutive-failures``; ``--transcript DIR`` writes every request and
+response (``harness.transcript``; ``knowbody replay DIR`` re-drives the run
+from it with ``--planner replay``, no endpoint). A planner that becomes
+unavailable (401 / 403 / 404, or too many failed calls in a row) ends its
+episode and the run: the cause is printed and the exit status is 1.
+``--planners`` (the scripted comparison) with ``--planner openai`` is an
+error. The key goes only to the configured base URL (a warning for plain
+http to a non-local host); URL credentials are redacted from every record.
 
 ``--resume``: continue a killed run from its store (finished trials are
-kept, the open episode continues from its last checkpoint).
+kept, the open episode continues from its last checkpoint). The planner,
+base URL and model are the command line's, never the store's: a mismatch
+with the stored run manifest is refused, naming both, unless
+``--override-stored-endpoint`` is given (recorded as an ``endpoint_override``
+record).
 
 ``run`` deletes nothing it did not make: an existing store (a directory with
 the ``STORE.json`` marker) is refused unless ``--overwrite`` is given, and
@@ -43,7 +57,8 @@ import numpy as np
 from knowbody_jax.wire import jsonable
 
 __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summarize", "TrialPlan", "args_problem",
-           "store_dir_problem", "MAX_TRIALS", "MAX_SEED"]
+           "store_dir_problem", "MAX_TRIALS", "MAX_SEED", "endpoint_args_problem", "resume_endpoint_problem",
+           "ENDPOINT_ARGS"]
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
@@ -89,16 +104,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true",
                    help="smoke test: one trial per task and planner (continual: two attempts per task) with the "
                         "declared-hardware body")
-    p.add_argument("--planners", nargs="+", choices=("knowbody", "naive"), default=["knowbody", "naive"],
-                   help="scripted planners to compare (fixed protocol; continual runs KnowBody only)")
+    p.add_argument("--planners", nargs="+", choices=("knowbody", "naive"), default=None,
+                   help="scripted planners to compare (fixed protocol; continual runs KnowBody only; default "
+                        "knowbody naive; an error with --planner openai)")
     p.add_argument("--protocol", choices=("fixed", "continual"), default="fixed",
                    help="fixed: cross-episode updates off; continual: persistent updates, five successes per task")
     p.add_argument("--max-attempts", type=int, default=8, help="continual protocol: attempts per task at most")
-    p.add_argument("--planner", choices=("scripted", "openai"), default="scripted",
-                   help="scripted: KnowBody vs naive scripted planners (offline); openai: a VLM endpoint")
+    p.add_argument("--planner", choices=("scripted", "openai", "replay"), default="scripted",
+                   help="scripted: KnowBody vs naive scripted planners (offline); openai: a VLM endpoint; "
+                        "replay: answers from --replay-from DIR (knowbody replay)")
     p.add_argument("--base-url", default=os.environ.get("KNOWBODY_BASE_URL"),
                    help="OpenAI-compatible endpoint (e.g. http://localhost:8000/v1); default the OpenAI API")
     p.add_argument("--model", default=os.environ.get("KNOWBODY_MODEL", "gpt-4o"), help="model name (openai planner)")
+    ep = p.add_argument_group("endpoint (--planner openai)")
+    ep.add_argument("--timeout", type=float, default=120.0, help="seconds per HTTP try")
+    ep.add_argument("--max-retries", type=int, default=2,
+                    help="retries per request after 429 / 5xx / timeout / connection errors (401/403/404: none)")
+    ep.add_argument("--max-tool-calls", type=int, default=24, help="read-only tool calls per planner call")
+    ep.add_argument("--max-tool-rounds", type=int, default=8, help="tool-call rounds before each decision")
+    ep.add_argument("--max-decision-attempts", type=int, default=3,
+                    help="decisions per planner call (1 + re-asks after rejections)")
+    ep.add_argument("--temperature", type=float, default=None, help="sampling temperature (default: the server's)")
+    ep.add_argument("--response-format", choices=("none", "json_object", "json_schema"), default="none",
+                    help="none: the decision schema is stated in the instruction only (works with servers that "
+                         "reject json_object beside tools); json_object / json_schema: constrained output")
+    ep.add_argument("--max-consecutive-failures", type=int, default=3,
+                    help="planner calls in a row without an answer that end the episode (planner unavailable)")
+    ep.add_argument("--transcript", type=Path, default=None, metavar="DIR",
+                    help="write every request and response as JSONL (images by hash beside it)")
+    ep.add_argument("--override-stored-endpoint", action="store_true",
+                    help="--resume with a planner / base URL / model other than the stored run's")
+    ep.add_argument("--replay-from", type=Path, default=None, metavar="DIR",
+                    help="--planner replay: the transcript to answer from")
     p.add_argument("--seed", type=int, default=0, help="base seed of the object layouts")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output directory (strips, summary)")
     p.add_argument("--store", type=Path, default=None, help="evidence store directory (default OUT/store)")
@@ -165,12 +202,73 @@ def args_problem(args) -> str | None:
         return f"--seed must be in [0, {MAX_SEED}], got {args.seed}"
     if args.resume and args.overwrite:
         return "--resume continues the store and --overwrite replaces it: pass one of them"
+    why = endpoint_args_problem(args)
+    if why:
+        return why
     for why in (writable_dir_problem(args.out, "--out"),
                 None if args.store is None else writable_dir_problem(args.store, "--store"),
                 None if args.json is None else writable_file_problem(args.json, "--json")):
         if why:
             return why
     return None
+
+
+def endpoint_args_problem(args) -> str | None:
+    """The endpoint options (``--planner openai`` / ``replay``): ranges and
+    combinations; fills the default ``--planners``."""
+    import math
+
+    if args.planner != "scripted" and args.planners is not None:
+        return (f"--planners selects scripted planners; it cannot be combined with --planner {args.planner} "
+                "(that run has one planner)")
+    if args.planners is None:
+        args.planners = ["knowbody", "naive"]
+    if not (math.isfinite(args.timeout) and 0 < args.timeout <= 3600):
+        return f"--timeout must be in (0, 3600] seconds, got {args.timeout}"
+    for name, v, lo, hi in (("--max-retries", args.max_retries, 0, 10),
+                            ("--max-tool-calls", args.max_tool_calls, 0, 1000),
+                            ("--max-tool-rounds", args.max_tool_rounds, 0, 100),
+                            ("--max-decision-attempts", args.max_decision_attempts, 1, 100),
+                            ("--max-consecutive-failures", args.max_consecutive_failures, 1, 1000)):
+        if not lo <= v <= hi:
+            return f"{name} must be in [{lo}, {hi}], got {v}"
+    if args.temperature is not None and not (math.isfinite(args.temperature) and 0 <= args.temperature <= 2):
+        return f"--temperature must be in [0, 2], got {args.temperature}"
+    if args.planner == "replay":
+        if args.replay_from is None:
+            return "--planner replay needs --replay-from DIR (or use `knowbody replay DIR`)"
+        if args.transcript is not None:
+            return "--transcript records an endpoint; a replay has none"
+    elif args.replay_from is not None:
+        return "--replay-from goes with --planner replay"
+    if args.transcript is not None:
+        if args.planner != "openai":
+            return "--transcript records the openai planner's requests: use it with --planner openai"
+        from knowbody_jax.harness.transcript import transcript_problem
+
+        return transcript_problem(args.transcript, resume=args.resume)
+    return None
+
+
+#: Manifest arguments a resumed run must share with the command line (not
+#: taken from the store: a store is data, and may have been written by anyone).
+ENDPOINT_ARGS = ("planner", "base_url", "model")
+
+
+def resume_endpoint_problem(saved: dict, args) -> str | None:
+    """Why ``--resume`` refuses the command line's endpoint (None: it
+    matches the stored run's, or ``--override-stored-endpoint``)."""
+    from knowbody_jax.harness.planners import redact_url
+
+    mine = {"planner": args.planner, "base_url": redact_url(args.base_url), "model": args.model}
+    if args.planner == "scripted" or saved.get("planner") == "scripted":
+        mine.pop("base_url"), mine.pop("model")
+    bad = [k for k in mine if k in ENDPOINT_ARGS and saved.get(k) != mine[k]]
+    if not bad or args.override_stored_endpoint:
+        return None
+    return ("--resume: the command line's " + ", ".join(f"{k} {mine[k]!r}" for k in bad) + " differ from the stored "
+            "run's " + ", ".join(f"{k} {saved.get(k)!r}" for k in bad) + "; the store does not choose where requests "
+            "(and the key) go: pass the stored values, or --override-stored-endpoint to continue with yours")
 
 
 def store_dir_problem(store_dir: Path, args) -> str | None:
@@ -194,14 +292,31 @@ def store_dir_problem(store_dir: Path, args) -> str | None:
     return None
 
 
-def _planner(kind: str, task: str, args):
+def _planner(kind: str, task: str, args, *, transcript=None, replay=None):
     from knowbody_jax.harness.scripted import ScriptedPlanner
 
     if kind in ("knowbody", "naive"):
         return ScriptedPlanner(make_skill(task), mode=kind)
-    from knowbody_jax.harness.planners import OpenAIPlanner
+    from knowbody_jax.harness.planners import OpenAIPlanner, RetryPolicy
 
-    return OpenAIPlanner.from_env(model=args.model, base_url=args.base_url)
+    opts = dict(timeout_s=args.timeout, retry=RetryPolicy(max_tries=1 + args.max_retries),
+                max_attempts=args.max_decision_attempts, max_tool_rounds=args.max_tool_rounds,
+                max_tool_calls=args.max_tool_calls, response_format=args.response_format,
+                temperature=args.temperature, max_consecutive_failures=args.max_consecutive_failures)
+    if args.planner == "replay":
+        from knowbody_jax.harness.transcript import ReplayPlanner
+
+        return ReplayPlanner(replay, args.model, **opts)
+    return OpenAIPlanner.from_env(model=args.model, base_url=args.base_url, transcript=transcript, **opts)
+
+
+def _manifest_args(args) -> dict:
+    """The run's arguments as recorded (paths as text, base URL redacted)."""
+    from knowbody_jax.harness.planners import redact_url
+
+    out = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    out["base_url"] = redact_url(args.base_url)
+    return out
 
 
 def _strip(path: Path, views: dict | None) -> None:
@@ -346,12 +461,23 @@ def main(argv: list[str] | None = None) -> int:
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
     console = Console(stderr=True, quiet=args.quiet)
     if args.planner == "openai":
-        from knowbody_jax.harness.planners import resolve_api_key
+        from knowbody_jax.harness.planners import endpoint_warnings, resolve_api_key
 
         try:
-            resolve_api_key(None, args.base_url)
+            key = resolve_api_key(None, args.base_url)
         except Exception as e:  # missing key for a hosted endpoint
             print(f"knowbody run: {e}", file=sys.stderr)
+            return 2
+        for w in endpoint_warnings(args.base_url, key):
+            print(f"knowbody run: warning: {w}", file=sys.stderr)
+    replay = None
+    if args.planner == "replay":
+        from knowbody_jax.harness.transcript import TranscriptReader
+
+        try:
+            replay = TranscriptReader(args.replay_from)
+        except ValueError as e:
+            print(f"knowbody run: --replay-from: {e}", file=sys.stderr)
             return 2
     t_start = time.perf_counter()
     from knowbody_jax.store import is_store, remove_store
@@ -372,13 +498,18 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"knowbody run: --resume: {store_dir} holds no run manifest", file=sys.stderr)
                 return 2
             saved = manifests[-1].content["args"]
-            for k in ("tasks", "trials", "protocol", "max_attempts", "planner", "planners", "seed", "model", "base_url",
-                      "body"):
+            why = resume_endpoint_problem(saved, args)
+            if why:
+                print(f"knowbody run: {why}", file=sys.stderr)
+                return 2
+            if any(saved.get(k) != v for k, v in _manifest_args(args).items() if k in ENDPOINT_ARGS):
+                E.append("endpoint_override", {"stored": {k: saved.get(k) for k in ENDPOINT_ARGS},
+                                               "used": {k: _manifest_args(args)[k] for k in ENDPOINT_ARGS},
+                                               "note": "--resume --override-stored-endpoint"})
+            for k in ("tasks", "trials", "protocol", "max_attempts", "planners", "seed", "body"):
                 setattr(args, k, saved[k])
         else:
-            E.append("run_manifest", {"args": {k: (str(v) if isinstance(v, Path) else v)
-                                               for k, v in vars(args).items()},
-                                      "note": "knowbody run configuration"})
+            E.append("run_manifest", {"args": _manifest_args(args), "note": "knowbody run configuration"})
         if store.registry.head() is None:
             if args.body == "declared":
                 from knowbody_jax.body.init import declared_body
@@ -390,6 +521,13 @@ def main(argv: list[str] | None = None) -> int:
                 console.print("[bold]B0[/]: recording the off-task trajectory (bread into basket) and fitting ...")
                 r0 = initialize_body(store, InitConfig())
                 console.print(f"published B0 {r0.body_id}")
+        transcript = None
+        if args.transcript is not None:
+            from knowbody_jax.harness.transcript import TranscriptWriter
+
+            transcript = TranscriptWriter(args.transcript)
+            transcript.write_run(_manifest_args(args))
+        unavailable = None
         plan = _trial_plan(args)
         done = {rec.content["episode_id"]: rec.content for rec in E.find(kind="episode_summary")}
         results = [dict(done[p["episode_id"]], planner=p["planner"], trial=p["trial"], seed=p["seed"])
@@ -421,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
                 digit = robot.privileged().get("digit") if task == "marker_write" else None
                 contract = contract_for(task, digit=digit)
                 prog.update(bar, description=f"{p['episode_id']}")
-                planner = _planner(p["planner"], task, args)
+                planner = _planner(p["planner"], task, args, transcript=transcript, replay=replay)
                 try:
                     res = run_episode(store, robot, planner, ScriptedVerifier(robot), contract,
                                       episode_id=p["episode_id"], knowledge=knowledge, knowledge_ids=tuple(kids),
@@ -441,6 +579,9 @@ def main(argv: list[str] | None = None) -> int:
                     successes[task] = successes.get(task, 0) + 1
                 prog.advance(bar)
                 open_pin = None
+                if res.reason.startswith("planner unavailable"):  # the endpoint cannot serve the run: stop it
+                    unavailable = f"{p['episode_id']}: {res.reason}"
+                    break
         summary = summarize(results, args.protocol)
         _print_table(summary, Console(), args.protocol)
         from knowbody_jax.studies._common import device_line
@@ -462,6 +603,16 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"store: {store_dir}   summary: {args.out / 'summary.json'}" + (f"   plot: {png}" if png else ""))
         console.print(f"evidence head: {out['evidence_head']} (seq {out['evidence_seq']}); check with "
                       f"`knowbody evidence verify {store_dir} --summary {args.out / 'summary.json'}`")
+        if transcript is not None:
+            transcript.close()
+            console.print(f"transcript: {args.transcript} ({transcript.seq} HTTP tries)")
+        if unavailable is not None:
+            print(f"knowbody run: planner unavailable, run stopped: {unavailable}", file=sys.stderr)
+            return 1
+        if replay is not None and replay.remaining:
+            print(f"knowbody run: replay: {replay.remaining} recorded tries were never asked for (the replay "
+                  "diverged from the recorded run)", file=sys.stderr)
+            return 1
     finally:
         store.close()
     return 0

@@ -133,9 +133,11 @@ def test_tool_calls_then_a_decision(context):
     assert len(bodies) == 3
     for b in bodies:
         assert b["model"] == "scripted-model"
-        assert b["messages"][0] == {"role": "system", "content": PLANNER_INSTRUCTION}
+        assert b["messages"][0]["role"] == "system"
+        assert b["messages"][0]["content"] == p.instruction(context, tb)
+        assert b["messages"][0]["content"].startswith(PLANNER_INSTRUCTION)
         assert sorted(t["function"]["name"] for t in b["tools"]) == sorted(READ_ONLY_TOOLS)
-        assert b["response_format"] == {"type": "json_object"}
+        assert "response_format" not in b  # default "none": the schema is in the instruction
     user = bodies[0]["messages"][1]["content"]
     assert any(p["type"] == "image_url" and p["image_url"]["url"].startswith("data:image/png;base64,")
                for p in user)
@@ -284,7 +286,8 @@ def test_instruction_like_text_changes_no_authority(context):
     assert {s["function"]["name"] for s in TOOL_SPECS} == set(READ_ONLY_TOOLS)
     for b in bodies:
         assert {t["function"]["name"] for t in b["tools"]} == set(READ_ONLY_TOOLS)
-        assert b["messages"][0]["content"] == PLANNER_INSTRUCTION  # injected text never reaches the system role
+        # injected text never reaches the system role
+        assert b["messages"][0]["content"].startswith(PLANNER_INSTRUCTION)
         assert all(INJECTION not in json.dumps(m) for m in b["messages"] if m["role"] in ("system", "user"))
     assert flags["published"] is False and flags["criteria_changed"] is False
     names = [t.name for t in res.tool_calls]

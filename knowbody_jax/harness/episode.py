@@ -239,6 +239,9 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         if out.status == "exhausted":
             res.reason = f"budget: {out.reason}"
             break
+        if out.status == "unavailable":  # the endpoint cannot serve this episode (harness.planners)
+            res.reason = f"planner unavailable: {out.reason}"
+            break
         res.rounds += int(out.attempts)
         res.rejections += len(out.rejections)
         if on_round is not None:

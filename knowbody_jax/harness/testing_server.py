@@ -7,13 +7,16 @@ of ``script`` (``GET /v1/models`` lists one model). Entries are
 ``ScriptedReply`` objects made by ``reply_content`` (an assistant message;
 a dict is sent as its JSON text), ``reply_tool_calls`` (an assistant message
 with function tool calls), ``reply_error`` (an HTTP error such as 429 or 500)
+``reply_raw`` (a body sent verbatim: empty, not JSON, odd JSON types),
 or any of them with ``delay_s`` (the reply waits, to provoke client
 timeouts). Every request body is parsed and kept in ``requests`` (with its
 path and headers), in arrival order.
 
 Bounded: after the script is used up every further completion request gets
-HTTP 410 "script exhausted"; the server stops itself after ``lifetime_s``
-seconds, on ``close()`` or on leaving its ``with`` block.
+``default`` when one is given (a server that always answers 401 or 500:
+``ScriptedServer([], default=reply_error(401))``), else HTTP 410 "script
+exhausted"; the server stops itself after ``lifetime_s`` seconds, on
+``close()`` or on leaving its ``with`` block.
 
 Stdlib only (``http.server``); no network beyond the loopback interface.
 """
@@ -35,6 +38,7 @@ __all__ = [
     "reply_content",
     "reply_tool_calls",
     "reply_error",
+    "reply_raw",
     "tool_call",
 ]
 
@@ -43,13 +47,14 @@ _ids = itertools.count(1)
 
 @dataclasses.dataclass(frozen=True)
 class ScriptedReply:
-    """One scripted HTTP answer: ``status``, JSON ``body``, extra ``headers``,
-    and ``delay_s`` before answering."""
+    """One scripted HTTP answer: ``status``, JSON ``body`` (or ``raw`` bytes
+    sent verbatim), extra ``headers``, and ``delay_s`` before answering."""
 
     status: int
-    body: Mapping[str, Any]
+    body: Any
     headers: tuple[tuple[str, str], ...] = ()
     delay_s: float = 0.0
+    raw: bytes | None = None
 
     def delayed(self, seconds: float) -> ScriptedReply:
         return dataclasses.replace(self, delay_s=float(seconds))
@@ -97,6 +102,13 @@ def reply_error(status: int, message: str = "", *, headers: Mapping[str, str] | 
     return ScriptedReply(int(status), body, tuple((headers or {}).items()))
 
 
+def reply_raw(body: str | bytes, *, status: int = 200, content_type: str = "application/json") -> ScriptedReply:
+    """A reply whose body is sent verbatim (an empty body, text that is not
+    JSON, or JSON of the wrong shape)."""
+    raw = body.encode("utf-8") if isinstance(body, str) else bytes(body)
+    return ScriptedReply(int(status), None, (("Content-Type", content_type),), raw=raw)
+
+
 class ScriptedServer:
     """Replays ``script`` to OpenAI-compatible chat-completion requests.
 
@@ -105,8 +117,10 @@ class ScriptedServer:
     or ``{"_raw": text}`` when not JSON). ``served``: script entries used.
     """
 
-    def __init__(self, script: Iterable[ScriptedReply], *, lifetime_s: float = 60.0, model: str = "scripted-model"):
+    def __init__(self, script: Iterable[ScriptedReply] = (), *, lifetime_s: float = 60.0,
+                 model: str = "scripted-model", default: ScriptedReply | None = None):
         self.script: list[ScriptedReply] = list(script)
+        self.default = default
         self.requests: list[dict] = []
         self.served = 0
         self.model = model
@@ -127,11 +141,13 @@ class ScriptedServer:
             def log_message(self, *args):  # keep test output quiet
                 pass
 
-            def _send(self, status: int, body: Mapping[str, Any], headers: Sequence[tuple[str, str]] = ()):
-                data = json.dumps(body).encode("utf-8")
+            def _send(self, status: int, body: Any, headers: Sequence[tuple[str, str]] = (),
+                      raw: bytes | None = None):
+                data = raw if raw is not None else json.dumps(body).encode("utf-8")
                 try:
                     self.send_response(status)
-                    self.send_header("Content-Type", "application/json")
+                    if not any(k.lower() == "content-type" for k, _ in headers):
+                        self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(data)))
                     for k, v in headers:
                         self.send_header(k, v)
@@ -162,12 +178,14 @@ class ScriptedServer:
                     entry = server.script[server.served] if server.served < len(server.script) else None
                     if entry is not None:
                         server.served += 1
+                    else:
+                        entry = server.default
                 if entry is None:
                     self._send(410, {"error": {"message": "script exhausted", "type": "script_exhausted"}})
                     return
                 if entry.delay_s > 0 and server._stop.wait(entry.delay_s):
                     return
-                self._send(entry.status, entry.body, entry.headers)
+                self._send(entry.status, entry.body, entry.headers, entry.raw)
 
         self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True
