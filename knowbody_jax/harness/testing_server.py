@@ -8,7 +8,8 @@ of ``script`` (``GET /v1/models`` lists one model). Entries are
 a dict is sent as its JSON text), ``reply_tool_calls`` (an assistant message
 with function tool calls), ``reply_error`` (an HTTP error such as 429 or 500)
 ``reply_raw`` (a body sent verbatim: empty, not JSON, odd JSON types),
-or any of them with ``delay_s`` (the reply waits, to provoke client
+a callable ``(request_body) -> ScriptedReply`` (an answer made from the
+request, e.g. echoing its observation id), or any of them with ``delay_s`` (the reply waits, to provoke client
 timeouts). Every request body is parsed and kept in ``requests`` (with its
 path and headers), in arrival order.
 
@@ -28,7 +29,7 @@ import itertools
 import json
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
@@ -117,7 +118,7 @@ class ScriptedServer:
     or ``{"_raw": text}`` when not JSON). ``served``: script entries used.
     """
 
-    def __init__(self, script: Iterable[ScriptedReply] = (), *, lifetime_s: float = 60.0,
+    def __init__(self, script: Iterable[ScriptedReply | Callable[[dict], ScriptedReply]] = (), *, lifetime_s: float = 60.0,
                  model: str = "scripted-model", default: ScriptedReply | None = None):
         self.script: list[ScriptedReply] = list(script)
         self.default = default
@@ -183,6 +184,8 @@ class ScriptedServer:
                 if entry is None:
                     self._send(410, {"error": {"message": "script exhausted", "type": "script_exhausted"}})
                     return
+                if callable(entry):
+                    entry = entry(body)
                 if entry.delay_s > 0 and server._stop.wait(entry.delay_s):
                     return
                 self._send(entry.status, entry.body, entry.headers, entry.raw)
