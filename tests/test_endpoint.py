@@ -256,7 +256,9 @@ def test_the_instruction_states_the_schema_budget_price_and_parts(context):
 
 # ------------------------------------------------------------------ transcript and replay
 
-VOLATILE = {"created_at", "captured_at", "time", "wall_s", "elapsed_s", "context_sha256", "t_wall", "timestamp"}
+#: Timestamps, and hashes over timestamped content (the compiled context's
+#: capture time, the registry journal's publication time).
+VOLATILE = {"created_at", "captured_at", "time", "wall_s", "elapsed_s", "context_sha256", "journal_head"}
 
 
 def _strip(x):
@@ -303,7 +305,9 @@ def test_a_transcript_replays_to_the_same_decisions_and_store(tmp_path, capsys):
     assert [d["status"] for d in da] == ["valid", "valid"] and len(da[0]["rejections"]) == 2
     assert [(d["decision"], d["rejections"], d["tool_calls"]) for d in da] == \
         [(d["decision"], d["rejections"], d["tool_calls"]) for d in db]
-    assert [_strip(list(r)) for r in a] == [_strip(list(r)) for r in b]
+    sa, sb = [_strip(list(r)) for r in a], [_strip(list(r)) for r in b]
+    diffs = [(x, y) for x, y in zip(sa, sb) if x != y]
+    assert len(sa) == len(sb) and not diffs, diffs[:3]
 
     # a transcript whose binding differs from what the run asks is refused
     bad = tmp_path / "bad"

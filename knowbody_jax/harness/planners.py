@@ -870,9 +870,13 @@ class OpenAIPlanner:
     # -- one HTTP try ----------------------------------------------------------
     def _send(self, kwargs: dict, binding: Mapping[str, Any]) -> str:
         """One HTTP try: the 2xx body text, or ``HTTPStatusFailure`` /
-        ``ConnectionFailure``."""
+        ``ConnectionFailure``. A ``client`` with ``send(kwargs, binding)``
+        is asked directly (a replay); else it is an ``openai.OpenAI``."""
         import openai
 
+        send = getattr(self.client, "send", None)
+        if callable(send):  # a transport of our own (``transcript.ReplayClient``)
+            return send(kwargs, binding)
         try:
             raw = self.client.chat.completions.with_raw_response.create(**kwargs)
         except openai.APITimeoutError:

@@ -51,7 +51,7 @@ from knowbody_jax.harness.planners import (
     redact_url,
 )
 
-__all__ = ["FORMAT", "TranscriptWriter", "TranscriptReader", "ReplayPlanner", "main", "RUN_JSON", "LINES",
+__all__ = ["FORMAT", "TranscriptWriter", "TranscriptReader", "ReplayClient", "ReplayPlanner", "main", "RUN_JSON", "LINES",
            "transcript_problem"]
 
 FORMAT = "knowbody-transcript/1"
@@ -180,20 +180,14 @@ class TranscriptReader:
 _BINDING_KEYS = ("observation_id", "body_id", "attempt", "round")
 
 
-class ReplayPlanner(OpenAIPlanner):
-    """An ``OpenAIPlanner`` answered from a transcript (module docstring);
-    ``reader`` is shared across the episodes of one replay. Backoff delays
-    are not slept."""
+class ReplayClient:
+    """The transport of a replay: answers each HTTP try from the transcript
+    (module docstring), sharing ``reader``'s cursor across episodes."""
 
-    name = "replay"
-
-    def __init__(self, reader: TranscriptReader, model: str, **kwargs):
-        kwargs.setdefault("sleep", lambda s: None)
-        kwargs.pop("transcript", None)
-        super().__init__(model, client=reader, **kwargs)
+    def __init__(self, reader: TranscriptReader):
         self.reader = reader
 
-    def _send(self, kwargs: dict, binding: Mapping[str, Any]) -> str:
+    def send(self, kwargs: Mapping[str, Any], binding: Mapping[str, Any]) -> str:
         e = self.reader.next_entry()
         rec = e.get("binding") or {}
         seq = e.get("seq")
@@ -209,11 +203,17 @@ class ReplayPlanner(OpenAIPlanner):
             return r["text"] if isinstance(r["text"], str) else ""
         if r.get("status_code") is None:
             raise ConnectionFailure(str(r.get("error", "connection error")), timeout=bool(r.get("timeout")))
-        return self._raise_status(r)
-
-    @staticmethod
-    def _raise_status(r: Mapping[str, Any]):
         raise HTTPStatusFailure(int(r["status_code"]), str(r.get("error", "")), r.get("retry_after"))
+
+
+def ReplayPlanner(reader: TranscriptReader, model: str, **kwargs) -> OpenAIPlanner:  # noqa: N802 (a planner maker)
+    """An ``OpenAIPlanner`` answered from a transcript (``ReplayClient``;
+    module docstring): the same class, so the store a replay writes (the
+    checkpoints name the planner class) equals the recorded run's. Backoff
+    delays are not slept; nothing is recorded."""
+    kwargs.setdefault("sleep", lambda s: None)
+    kwargs.pop("transcript", None)
+    return OpenAIPlanner(model, client=ReplayClient(reader), **kwargs)
 
 
 # ------------------------------------------------------------------ CLI
