@@ -62,6 +62,7 @@ __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summ
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
+DEFAULT_PLANNERS = ("knowbody", "naive")  # --planners (scripted planner only)
 MAX_TRIALS = 10_000  # per task and planner (and --max-attempts): beyond it a run would not finish
 MAX_SEED = 2**31 - 2**16  # derived layout seeds (seed + 1000 * task + 500 + k) stay within int32
 
@@ -165,7 +166,7 @@ class TrialPlan:
         from knowbody_jax.harness.task_contracts import EVAL_TASKS
 
         self.tasks = [(task, EVAL_TASKS.index(task)) for task in args.tasks]
-        self.planners = list(args.planners) if args.planner == "scripted" else ["openai"]
+        self.planners = list(args.planners or DEFAULT_PLANNERS) if args.planner == "scripted" else ["openai"]
         self.protocol, self.seed = args.protocol, args.seed
         self.trials, self.max_attempts = args.trials, args.max_attempts
 
@@ -222,7 +223,7 @@ def endpoint_args_problem(args) -> str | None:
         return (f"--planners selects scripted planners; it cannot be combined with --planner {args.planner} "
                 "(that run has one planner)")
     if args.planners is None:
-        args.planners = ["knowbody", "naive"]
+        args.planners = list(DEFAULT_PLANNERS)
     if not (math.isfinite(args.timeout) and 0 < args.timeout <= 3600):
         return f"--timeout must be in (0, 3600] seconds, got {args.timeout}"
     for name, v, lo, hi in (("--max-retries", args.max_retries, 0, 10),

@@ -220,6 +220,18 @@ def test_credentials_in_the_base_url_never_reach_the_store(tmp_path, capsys):
     assert man[3]["args"]["base_url"] == redact_secrets(url) and "***" in man[3]["args"]["base_url"]
 
 
+def test_a_redirect_never_carries_the_key_to_another_host(context):
+    with ScriptedServer([], default=reply_content(done())) as other:
+        target = other.base_url + "/chat/completions"
+        with ScriptedServer([], default=reply_error(307, headers={"Location": target})) as srv:
+            base = srv.base_url.replace("127.0.0.1", "localhost")  # another origin than the redirect's
+            p = OpenAIPlanner("scripted-model", base_url=base, api_key=USER_KEY, timeout_s=10)
+            res = p.decide(context, DictToolBox())
+            assert len(srv.requests) == 1 and srv.requests[0]["headers"]["authorization"] == f"Bearer {USER_KEY}"
+        assert res.ok and len(other.requests) == 1
+        assert "authorization" not in {k.lower() for k in other.requests[0]["headers"]}
+
+
 def test_endpoint_warnings_and_redaction():
     assert endpoint_warnings("http://10.1.2.3:8000/v1", "sk-x") and "plain http" in endpoint_warnings(
         "http://gpu-box.example:8000/v1", "sk-x")[0]
