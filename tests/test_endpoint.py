@@ -22,6 +22,7 @@ from knowbody_jax.harness import (
     MotionLimits,
     OpenAIPlanner,
     PlannerInputs,
+    RetryPolicy,
     TaskContract,
     compile_context,
 )
@@ -122,6 +123,34 @@ def test_a_failing_endpoint_ends_the_run_with_its_cause(tmp_path, capsys, status
     assert len(summ) == 1 and summ[0][3]["reason"].startswith("planner unavailable:")
     decs = records(tmp_path / "run" / "store", "decision")
     assert decs[-1][3]["status"] == "unavailable" and f"HTTP {status}" in decs[-1][3]["reason"]
+
+
+def test_a_slow_endpoint_is_bounded_by_the_timeout_flag(tmp_path, capsys):
+    slow = reply_content(done()).delayed(5.0)
+    with ScriptedServer([], default=slow, lifetime_s=120) as srv:
+        rc, wall = run(tmp_path, srv.base_url, "--timeout", "0.5", "--max-retries", "0",
+                       "--max-consecutive-failures", "2")
+        n = len(srv.requests)
+    err = capsys.readouterr().err
+    assert rc == 1 and n == 2 and wall < 60
+    assert "timed out after 0.5 s" in err and "2 planner calls in a row" in err
+
+
+def test_failures_in_a_row_make_the_planner_unavailable_and_an_answer_resets_them(context):
+    script = [reply_error(500), reply_content(done()), reply_error(503), reply_error(502), reply_content(done())]
+    with ScriptedServer(script) as srv:
+        p = planner(srv, retry=RetryPolicy(max_tries=1), max_consecutive_failures=2)
+        got = [p.decide(context, DictToolBox()).status for _ in range(3)]
+        assert len(srv.requests) == 3
+    assert got == ["failed", "valid", "failed"] and p.consecutive_failures == 1
+    with ScriptedServer(script[2:]) as srv:
+        p = planner(srv, retry=RetryPolicy(max_tries=1), max_consecutive_failures=2)
+        assert [p.decide(context, DictToolBox()).status for _ in range(2)] == ["failed", "unavailable"]
+    for status in (401, 403, 404):
+        with ScriptedServer([], default=reply_error(status)) as srv:
+            res = planner(srv).decide(context, DictToolBox())
+            assert res.status == "unavailable" and len(srv.requests) == 1 and res.retries == 0
+            assert f"HTTP {status}" in res.reason and "not retried" in res.reason
 
 
 def test_malformed_http_200_answers_are_rejections(context):
