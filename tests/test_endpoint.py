@@ -27,7 +27,7 @@ from knowbody_jax.harness import (
     compile_context,
 )
 from knowbody_jax.harness.contracts import decision_schema
-from knowbody_jax.harness.planners import endpoint_warnings, redact_secrets, planner_instruction
+from knowbody_jax.harness.planners import endpoint_warnings, redact_secrets
 from knowbody_jax.harness.testing_server import (
     ScriptedServer,
     reply_content,
@@ -239,9 +239,11 @@ def test_credentials_in_the_base_url_never_reach_the_store(tmp_path, capsys):
     with ScriptedServer([], default=reply_error(401), lifetime_s=120) as srv:
         url = srv.base_url.replace("http://", "http://alice:pw-s3cret-1@") + "?api_key=qk-s3cret-2"
         rc, _ = run(tmp_path, url, "--transcript", str(tmp_path / "tr"))
-        n = len(srv.requests)
     err = capsys.readouterr().err
     assert rc == 1 and "carries credentials" in err and "planner unavailable" in err, err
+    # the server's answer echoed the query string (a 404 naming the path): recorded only redacted
+    (line,) = [json.loads(x) for x in (tmp_path / "tr" / "transcript.jsonl").read_text().splitlines()]
+    assert line["response"]["status_code"] == 404 and "api_key=***" in line["response"]["error"]
     blob = store_bytes(tmp_path / "run") + store_bytes(tmp_path / "tr")
     assert b"s3cret" not in blob and USER_KEY.encode() not in blob
     assert "s3cret" not in err
@@ -310,7 +312,7 @@ def _strip(x):
     return x
 
 
-def test_a_transcript_replays_to_the_same_decisions_and_store(tmp_path, capsys):
+def test_a_transcript_replays_to_the_same_decisions_and_store(tmp_path, capsys, monkeypatch):
     from knowbody_jax.body.codec import decode_body
     from knowbody_jax.body.init import declared_body
 
@@ -337,6 +339,7 @@ def test_a_transcript_replays_to_the_same_decisions_and_store(tmp_path, capsys):
     assert imgs and all(len(list((tr / "images").glob(f"{h}.*"))) == 1 for h in imgs)
     assert "data:image" not in (tr / "transcript.jsonl").read_text()
 
+    monkeypatch.delenv("OPENAI_API_KEY")  # a replay needs no endpoint and no key
     rc = cli.main(["replay", str(tr), "--out", str(tmp_path / "replay"), "--quiet"])
     assert rc == 0, capsys.readouterr().err
     a = [r for r in records(tmp_path / "run" / "store") if r[0] != "run_manifest"]
