@@ -334,6 +334,7 @@ class PlannerResult:
     usage: Mapping[str, int]
     exchange: tuple[dict, ...] = ()
     elapsed_s: float = 0.0
+    instruction_sha256: str | None = None  # the system message actually sent (OpenAIPlanner)
 
     @property
     def ok(self) -> bool:
@@ -345,7 +346,8 @@ class PlannerResult:
                 "tool_calls": [t.to_json() for t in self.tool_calls], "attempts": self.attempts,
                 "http_requests": self.http_requests, "retries": self.retries, "content": self.content,
                 "model": self.model, "observation_id": self.observation_id, "body_id": self.body_id,
-                "usage": dict(self.usage), "elapsed_s": self.elapsed_s}
+                "usage": dict(self.usage), "elapsed_s": self.elapsed_s} | (
+            {} if self.instruction_sha256 is None else {"instruction_sha256": self.instruction_sha256})
 
 
 @runtime_checkable
@@ -889,6 +891,8 @@ class OpenAIPlanner:
             raise ConnectionFailure(f"connection error: {exc}") from None
         except openai.APIStatusError as exc:
             raise HTTPStatusFailure(exc.status_code, str(getattr(exc, "message", exc)), _retry_after(exc)) from None
+        except openai.OpenAIError as exc:  # anything else the client raises: no answer, never a crash
+            raise ConnectionFailure(f"{type(exc).__name__}: {exc}") from None
         text = getattr(raw, "text", None)
         if callable(text):
             text = text()
@@ -952,8 +956,9 @@ class OpenAIPlanner:
         t0 = time.monotonic()
         state = _CallState(context, tools, budget)
         messages: list[dict] = [copy.deepcopy(m) for m in context.messages]
+        instruction = self.instruction(context, tools)
         if messages and messages[0].get("role") == "system":
-            messages[0] = {"role": "system", "content": self.instruction(context, tools)}
+            messages[0] = {"role": "system", "content": instruction}
         n_context = len(messages)
         rejections: list[Rejection] = []
         counters = {"http_requests": 0, "retries": 0}
@@ -968,7 +973,8 @@ class OpenAIPlanner:
                 tool_calls=tuple(state.records), attempts=attempts, http_requests=counters["http_requests"],
                 retries=counters["retries"], content=content, model=self.model,
                 observation_id=context.observation_id, body_id=context.body_id, usage=dict(usage),
-                exchange=tuple(_strip_images(m) for m in messages[n_context:]), elapsed_s=time.monotonic() - t0)
+                exchange=tuple(_strip_images(m) for m in messages[n_context:]), elapsed_s=time.monotonic() - t0,
+                instruction_sha256=hashlib.sha256(instruction.encode("utf-8")).hexdigest())
 
         while True:
             if attempts >= self.max_attempts:
