@@ -10,8 +10,20 @@ mean reasoning rounds on successes), writes the evidence store, a JSON
 summary and one image strip (the three views at the end) per trial.
 
 ``--protocol continual``: persistent updates on; each task is attempted
-until five successes are recorded (at most ``--max-attempts``); learned task
-parameters are reused by later attempts; rounds per success are reported.
+until five successes are recorded (at most ``--max-attempts``); after every
+episode the boundary step (``harness.learning.after_episode``) discovers,
+validates and publishes rules into K and refits, validates and publishes B
+(dependent rules withheld and revalidated); later episodes pin the new
+(B, K), see the applicable rules in their context, and reuse learned task
+parameters; rounds per success and the B / K version of every episode are
+reported.
+
+Clocks and budgets (table ``tab:clocks``): each trial (continual: each
+attempt) is a task contract (``tau``) with one ``Budget`` shared by its
+episodes (``e``, one physical evidence group each; ``--episodes-per-task``
+> 1 starts another episode of the same contract, on a freshly reset scene,
+when one ends without success and without exhausting the budget; a resume
+continues its episode); every record carries the clocks.
 
 ``--planner openai``: the KnowBody harness with an OpenAI-compatible VLM
 (``--base-url``, ``--model``, key from ``KNOWBODY_API_KEY`` /
@@ -94,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", choices=("fixed", "continual"), default="fixed",
                    help="fixed: cross-episode updates off; continual: persistent updates, five successes per task")
     p.add_argument("--max-attempts", type=int, default=8, help="continual protocol: attempts per task at most")
+    p.add_argument("--episodes-per-task", type=int, default=1,
+                   help="episodes (evidence groups) per task contract, sharing its budget; a further one starts "
+                        "only after an unsuccessful episode that left budget")
     p.add_argument("--planner", choices=("scripted", "openai"), default="scripted",
                    help="scripted: KnowBody vs naive scripted planners (offline); openai: a VLM endpoint")
     p.add_argument("--base-url", default=os.environ.get("KNOWBODY_BASE_URL"),
@@ -158,7 +173,8 @@ def args_problem(args) -> str | None:
     """Ranges and paths, checked before any work; the first problem as one line."""
     from knowbody_jax.store.cli_support import writable_dir_problem, writable_file_problem
 
-    for name, v in (("--trials", args.trials), ("--max-attempts", args.max_attempts)):
+    for name, v in (("--trials", args.trials), ("--max-attempts", args.max_attempts),
+                    ("--episodes-per-task", args.episodes_per_task)):
         if not 1 <= v <= MAX_TRIALS:
             return f"{name} must be in [1, {MAX_TRIALS}], got {v}"
     if not 0 <= args.seed <= MAX_SEED:
@@ -334,7 +350,9 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from knowbody_jax.harness.clocks import Budget, Clocks
     from knowbody_jax.harness.episode import experience_for, run_episode
+    from knowbody_jax.harness.learning import after_episode
     from knowbody_jax.harness.robot import MujocoRobot
     from knowbody_jax.harness.task_contracts import contract_for
     from knowbody_jax.harness.verifier import ScriptedVerifier
@@ -373,8 +391,9 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             saved = manifests[-1].content["args"]
             for k in ("tasks", "trials", "protocol", "max_attempts", "planner", "planners", "seed", "model", "base_url",
-                      "body"):
-                setattr(args, k, saved[k])
+                      "body", "episodes_per_task"):
+                if k in saved:
+                    setattr(args, k, saved[k])
         else:
             E.append("run_manifest", {"args": {k: (str(v) if isinstance(v, Path) else v)
                                                for k, v in vars(args).items()},
@@ -392,55 +411,83 @@ def main(argv: list[str] | None = None) -> int:
                 console.print(f"published B0 {r0.body_id}")
         plan = _trial_plan(args)
         done = {rec.content["episode_id"]: rec.content for rec in E.find(kind="episode_summary")}
-        results = [dict(done[p["episode_id"]], planner=p["planner"], trial=p["trial"], seed=p["seed"])
-                   for p in plan if p["episode_id"] in done]
+        learned_after = {rec.episode_id for rec in E.find(kind="learning")}
         open_pin = store.registry.open_episode()
+        results: list[dict] = []
+        learning_log: list[dict] = []
         successes: dict[str, int] = {}
-        for r in results:
-            if r.get("success"):
-                successes[r["task"]] = successes.get(r["task"], 0) + 1
+        run_clocks = Clocks()  # the run's clocks: tau per task contract, e per evidence group
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       console=console, disable=args.quiet) as prog:
-            bar = prog.add_task("trials", total=len(plan), completed=len(results))
+            bar = prog.add_task("trials", total=len(plan), completed=0)
             from knowbody_jax.harness.checkpoint import ResumeError, last_checkpoint
 
             for p in plan:
-                if p["episode_id"] in done:
-                    continue
-                if args.protocol == "continual" and successes.get(p["task"], 0) >= 5:
+                task = p["task"]
+                if p["episode_id"] not in done and args.protocol == "continual" and successes.get(task, 0) >= 5:
                     prog.advance(bar)
                     continue
-                task = p["task"]
-                robot = MujocoRobot(task, p["seed"])
-                resume = None
-                if open_pin is not None and open_pin.episode_id == p["episode_id"]:
-                    resume = last_checkpoint(E, p["episode_id"])  # None: killed in its first round
-                knowledge, kids = ({}, [])
-                if args.protocol == "continual":
-                    knowledge, kids = experience_for(E, task)
-                digit = robot.privileged().get("digit") if task == "marker_write" else None
-                contract = contract_for(task, digit=digit)
-                prog.update(bar, description=f"{p['episode_id']}")
-                planner = _planner(p["planner"], task, args)
-                try:
-                    res = run_episode(store, robot, planner, ScriptedVerifier(robot), contract,
-                                      episode_id=p["episode_id"], knowledge=knowledge, knowledge_ids=tuple(kids),
-                                      attach_tools=ATTACH_TOOLS.get(task), rng=np.random.default_rng(p["seed"]),
-                                      resume=resume, with_images=not args.no_images,
-                                      record_experience=True)
-                except ResumeError as e:  # the checkpoint cannot be continued exactly: say so, change nothing
-                    print(f"knowbody run: --resume: episode {p['episode_id']}: {e}", file=sys.stderr)
-                    return 2
-                finally:
-                    robot.close()
-                if not args.no_strips:
-                    _strip(args.out / "strips" / f"{p['episode_id']}.png", res.final_views)
-                r = res.to_json() | {"planner": p["planner"], "trial": p["trial"], "seed": p["seed"]}
+                budget = None
+                rows: list[dict] = []
+                for j in range(args.episodes_per_task):
+                    eid = p["episode_id"] if j == 0 else f"{p['episode_id']}.e{j}"
+                    seed = p["seed"] + 250 * j  # a further episode: the scene reset (same task contract)
+                    if eid in done:  # finished before a restart: its accounting continues from its record
+                        last = E.find(kind="progress", episode=eid)
+                        if last:
+                            budget = Budget.from_json(last[-1].content["budget"])
+                        rows.append(dict(done[eid]))
+                    else:
+                        robot = MujocoRobot(task, seed)
+                        resume = None
+                        if open_pin is not None and open_pin.episode_id == eid:
+                            resume = last_checkpoint(E, eid)  # None: killed in its first round
+                        task_params, kids = ({}, [])
+                        if args.protocol == "continual":
+                            task_params, kids = experience_for(E, task)
+                        digit = robot.privileged().get("digit") if task == "marker_write" else None
+                        contract = contract_for(task, digit=digit)
+                        if budget is None:
+                            budget = Budget.for_task(contract, task, clocks=run_clocks.new_task())
+                        elif resume is None:
+                            budget.new_episode()  # a new evidence group of the same task contract
+                        prog.update(bar, description=eid)
+                        planner = _planner(p["planner"], task, args)
+                        try:
+                            res = run_episode(store, robot, planner, ScriptedVerifier(robot), contract,
+                                              episode_id=eid, budget=budget, task_params=task_params,
+                                              task_param_ids=tuple(kids), attach_tools=ATTACH_TOOLS.get(task),
+                                              rng=np.random.default_rng(seed), resume=resume,
+                                              with_images=not args.no_images, record_experience=True)
+                        except ResumeError as e:  # the checkpoint cannot be continued exactly: say so, change nothing
+                            print(f"knowbody run: --resume: episode {eid}: {e}", file=sys.stderr)
+                            return 2
+                        finally:
+                            robot.close()
+                        budget = Budget.from_json(res.budget)
+                        open_pin = None
+                        if not args.no_strips:
+                            _strip(args.out / "strips" / f"{eid}.png", res.final_views)
+                        rows.append(res.to_json())
+                    if args.protocol == "continual" and eid not in learned_after:
+                        rep = after_episode(store, eid)
+                        learned_after.add(eid)
+                        learning_log.append({"episode_id": eid, "learning": {k: rep[k] for k in (
+                            "registered", "validated", "revalidated", "published", "head")} | {
+                            "body": (rep.get("body") or {}).get("candidate_body_id")}})
+                    r = rows[-1]
+                    if r.get("success") or str(r.get("reason", "")).startswith("budget"):
+                        break
+                run_clocks = budget.clocks if budget is not None else run_clocks
+                r = dict(rows[-1]) | {
+                    "planner": p["planner"], "trial": p["trial"], "seed": p["seed"],
+                    "success": any(x.get("success") for x in rows), "rounds": int(sum(x.get("rounds", 0) for x in rows)),
+                    "episode_ids": [x["episode_id"] for x in rows],
+                    "body_ids": [x.get("body_id") for x in rows], "knowledge_ids": [x.get("knowledge_id") for x in rows]}
                 results.append(r)
-                if res.success:
+                if r["success"]:
                     successes[task] = successes.get(task, 0) + 1
                 prog.advance(bar)
-                open_pin = None
         summary = summarize(results, args.protocol)
         _print_table(summary, Console(), args.protocol)
         from knowbody_jax.studies._common import device_line
@@ -449,6 +496,10 @@ def main(argv: list[str] | None = None) -> int:
                "seed": args.seed, "summary": summary, "episodes": results, "store": str(store_dir),
                "evidence_head": E.head()[1], "evidence_seq": E.head()[0],
                "registry_head": store.registry.journal_head()[1],
+               "versions": [{"episode_id": eid, "body_id": b, "knowledge_id": k}
+                            for r in results for eid, b, k in zip(r["episode_ids"], r["body_ids"], r["knowledge_ids"])],
+               "learning": learning_log,
+               "published": store.registry.publications(),
                "wall_s": time.perf_counter() - t_start,
                "note": ("simulated FR3 tasks; scripted planners read privileged object poses; body relations "
                         "only through the body queries (KnowBody) or not at all (naive)")}

@@ -47,6 +47,7 @@ __all__ = [
     "Clocks",
     "Charge",
     "Budget",
+    "StampedEvidence",
 ]
 
 #: Section "Tasks and metrics": duck placement 30, apple pushing 30, writing 80, pouring 100.
@@ -265,6 +266,13 @@ class Budget:
         """A new evidence group of the same task (accounting carries over)."""
         self.clocks = self.clocks.new_episode()
 
+    def next_task(self, contract: TaskContract, task_name: str | None = None, *,
+                  max_interactions: int | None = None) -> Budget:
+        """The budget of the next task contract: ``tau`` + 1 and a new episode
+        on the same run clocks (``Clocks.new_task``); nothing of this task's
+        accounting carries over."""
+        return Budget.for_task(contract, task_name, clocks=self.clocks.new_task(), max_interactions=max_interactions)
+
     # -- persistence ---------------------------------------------------------
     def to_json(self) -> dict:
         return {
@@ -291,3 +299,30 @@ class Budget:
     def __repr__(self) -> str:
         parts = ", ".join(f"{r.value}={self.used[r]}/{self.limits[r]}" for r in Resource)
         return f"Budget({self.task_id!r}: {parts}; clocks={self.clocks.to_json()})"
+
+
+class StampedEvidence:
+    """An evidence store view that writes the current clocks into every
+    mapping record it appends (``content["clocks"] = clocks().to_json()``,
+    table ``tab:clocks``); reads and everything else go to ``evidence``.
+    ``clocks``: a callable returning the current ``Clocks`` (e.g.
+    ``lambda: budget.clocks``), read at each append."""
+
+    def __init__(self, evidence, clocks):
+        self._evidence = evidence
+        self._clocks = clocks
+
+    @property
+    def unwrapped(self):
+        return self._evidence
+
+    def append(self, kind: str, content, **kw):
+        if isinstance(content, Mapping) and "clocks" not in content:
+            content = dict(content) | {"clocks": self._clocks().to_json()}
+        return self._evidence.append(kind, content, **kw)
+
+    def __contains__(self, record_id) -> bool:
+        return record_id in self._evidence
+
+    def __getattr__(self, name):
+        return getattr(self._evidence, name)

@@ -44,7 +44,8 @@ from typing import Any
 import numpy as np
 
 from knowbody_jax.wire import jsonable as _jsonable  # non-finite -> null (stored records)
-from knowbody_jax.harness.clocks import Budget, Resource
+from knowbody_jax.harness import learning
+from knowbody_jax.harness.clocks import Budget, Resource, StampedEvidence
 from knowbody_jax.harness.context import BodyPin, ImageInput, PlannerInputs, compile_context
 from knowbody_jax.harness.contracts import (
     DoneDecision, GiveUpDecision, MotionDecision, ObserveDecision, TaskContract,
@@ -73,7 +74,11 @@ class EpisodeResult:
     executions: dict = dataclasses.field(default_factory=dict)
     rejections: int = 0
     learned: dict = dataclasses.field(default_factory=dict)
-    knowledge_used: dict = dataclasses.field(default_factory=dict)
+    task_params_used: dict = dataclasses.field(default_factory=dict)
+    body_id: str = ""
+    knowledge_id: str = ""
+    clocks: dict = dataclasses.field(default_factory=dict)
+    budget: dict = dataclasses.field(default_factory=dict)
     wall_s: float = 0.0
     sim_s: float = 0.0
     final_views: dict | None = None
@@ -135,8 +140,8 @@ def _sim_snapshot(robot) -> dict | None:
 
 
 def run_episode(store, robot, planner, verifier, contract: TaskContract, *, episode_id: str,
-                budget: Budget | None = None, knowledge: Mapping[str, float] | None = None,
-                knowledge_ids: tuple[str, ...] = (), cameras=("wrist", "left", "right"),
+                budget: Budget | None = None, task_params: Mapping[str, float] | None = None,
+                task_param_ids: tuple[str, ...] = (), cameras=("wrist", "left", "right"),
                 attach_tools: Mapping[str, str] | None = None, rng=None, resume: Mapping | None = None,
                 on_round: Callable[[int, str], None] | None = None, with_images: bool = True,
                 record_experience: bool = True, on_checkpoint: Callable[[int], None] | None = None) -> EpisodeResult:
@@ -146,8 +151,13 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     ``robot``: a ``harness.robot.Robot`` (``MujocoRobot``);
     ``planner``: a ``Planner`` (``ScriptedPlanner`` gets its feedback via
     ``set_feedback``); ``verifier``: ``harness.verifier.ScriptedVerifier``;
-    ``knowledge``: task parameters retrieved from earlier episodes (the
-    caller decides the protocol); ``attach_tools``: grasped object name ->
+    ``budget``: the task's ledger (one per task contract, shared by its
+    episodes; the caller advances its episode clock ``e`` for a new
+    evidence group, a resume continues the recorded one); ``task_params``:
+    task parameters retrieved from earlier episodes (the caller decides the
+    protocol), ids in ``task_param_ids``; K is the episode's pinned
+    knowledge, selected into every context (``learning.knowledge_for_context``);
+    ``attach_tools``: grasped object name ->
     functional part recorded as an attachment after a verified grasp (e.g.
     ``{"marker": "marker_tip"}``); ``resume``: the last ``progress`` record's
     content when continuing a killed process (``checkpoint.last_checkpoint``;
@@ -160,17 +170,17 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     from knowbody_jax.store.state import WorkingState
 
     t0 = time.perf_counter()
-    E = store.evidence
     rng = np.random.default_rng(0) if rng is None else rng
     loop = ckpt.LoopState()
     if resume is not None:  # refuse a checkpoint that cannot be continued before anything changes
         loop = ckpt.restore_checkpoint(resume, planner=planner, verifier=verifier, rng=rng)
     pin = store.registry.begin_episode(episode_id)  # the same pin when continuing
     budget = budget or Budget.for_task(contract, contract.task_id)
+    E = StampedEvidence(store.evidence, lambda: budget.clocks)  # every record carries (i, t, e, tau)
     M = WorkingState.fresh(episode_id)
     t = 0
     res = EpisodeResult(episode_id, contract.task_id, getattr(planner, "model", type(planner).__name__), False, 0,
-                        "", knowledge_used=dict(knowledge or {}))
+                        "", task_params_used=dict(task_params or {}))
     if resume is not None:
         budget = Budget.from_json(resume["budget"])
         M = WorkingState.from_json(resume["working_state"]) if resume.get("working_state") else M
@@ -190,19 +200,21 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                  episode_id=episode_id)
     else:
         E.append("task_contract", contract.to_json(), episode_id=episode_id,
-                 source_ids=[i for i in knowledge_ids if i in E])
+                 source_ids=[i for i in task_param_ids if i in E])
     skill = getattr(planner, "skill", None)
+    knowledge = learning.knowledge_for_context(store, pin, M)  # K pinned at the start; applicability per round
     if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
-        skill.reset(robot.privileged(), dict(knowledge or {}))
+        skill.reset(robot.privileged(), dict(task_params or {}) | learning.task_params_from_knowledge(knowledge))
     ctx = QueryContext(store, episode_id, state=M)
     executor = Executor(robot, ctx, contract.motion_limits)
     body_pin = BodyPin.from_episode_pin(pin)
     fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds,
                   execution=loop.execution, verdict=loop.verdict)
     causal: list[dict] = list(loop.causal)
-    retrieved = [{"evidence_id": i, "kind": "experience", "value": {"parameters": dict(knowledge or {})}}
-                 for i in knowledge_ids][:1]
+    retrieved = [{"evidence_id": i, "kind": "experience", "value": {"parameters": dict(task_params or {})}}
+                 for i in task_param_ids][:1]
     held_tool: str | None = loop.held_tool
+    stagnation: str | None = None  # the last stagnation review's verdict: the next context is in recovery
 
     while True:
         spent, why = budget.exhausted
@@ -220,6 +232,15 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         views = obs.get("views") or {}
         images = tuple(ImageInput.from_rgb(views[c], oid, c, captured) for c in cameras
                        if with_images and c in views)
+        knowledge = learning.knowledge_for_context(store, pin, M)
+        learned_inputs = {k: v for k, v in (("knowledge", knowledge), ("clocks", budget.summary())) if k in
+                          getattr(PlannerInputs, "__dataclass_fields__", {})}  # rendered by the context (ctx)
+        if stagnation is not None:
+            mode, mode_reason = "recovery", f"stagnation review: {stagnation}"
+        elif fb.verdict == "NEEDS_WORK":
+            mode, mode_reason = "recovery", "the verifier asked for more work"
+        else:
+            mode, mode_reason = "nominal", ""
         inputs = PlannerInputs(
             task=contract, observation_id=oid, captured_at=captured, pin=body_pin, images=images,
             scene={"observation_record": rec.record_id, "telemetry": {
@@ -227,8 +248,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 "flange_p_base_m": _jsonable(obs["p_t"])}},
             body_state={"attachments": [a.to_json() for a in M.attachments]},
             retrieved_evidence=retrieved, causal_memory=causal[:6],
-            remaining=budget.summary(), mode="recovery" if fb.verdict == "NEEDS_WORK" else "nominal",
-            mode_reason="the verifier asked for more work" if fb.verdict == "NEEDS_WORK" else "")
+            remaining=budget.summary(), mode=mode, mode_reason=mode_reason,
+            withheld_rules=knowledge["withheld"], **learned_inputs)
         context = compile_context(inputs)
         # 3. decide
         if hasattr(planner, "set_feedback"):
@@ -245,12 +266,18 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             on_round(res.rounds, out.status)
         verdict = None
         execution = None
-        if not out.ok:
+        d = out.decision if out.ok else None
+        if (isinstance(d, ObserveDecision) or getattr(d, "is_diagnostic", False)) and \
+                not (diag := budget.charge(Resource.DIAGNOSTIC_ACTION)).ok:  # diagnostic actions are charged
+            execution = f"rejected: {diag.reason}"
+        elif not out.ok:
             execution = f"rejected: decision {out.status}: {out.reason}"
         else:
             d = out.decision
             if isinstance(d, MotionDecision):
                 er = executor.execute(d)
+                if er.status != "rejected":  # dispatched: its achieved prefix is observed (t advances)
+                    budget.charge(Resource.INTERACTION)
                 erec = E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
                                 source_ids=[drec.record_id])
                 # skills read "ok" | "rejected: <why>" | "failed: <why>" (skills.base.Feedback)
@@ -259,11 +286,22 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 causal.insert(0, {"round": res.rounds, "execution": erec.record_id, "status": er.status,
                                   "reason": er.reason})
                 ms = _milestone(d) if er.status == "executed" else None
+                if ms is not None and not (vc := budget.charge(Resource.MODEL_CALL, role="verifier")).ok:
+                    res.reason = f"budget: {vc.reason}"
+                    break
                 if ms is not None:
                     v = verifier.verify(ms)
-                    verdict = v.verdict.value
-                    E.append("verification", _jsonable(v.to_json()), episode_id=episode_id,
-                             observation_id=oid, source_ids=[erec.record_id])
+                    verdict = learning.verdict_of(v)
+                    vrec = E.append("verification", _jsonable(v.to_json()), episode_id=episode_id,
+                                    observation_id=oid, source_ids=[erec.record_id])
+                    learning.record_rule_event(E, robot, task=contract.task_id, episode_id=episode_id, milestone=ms,
+                                               review=v, group=budget.clocks.e, observation_id=oid,
+                                               source_ids=[erec.record_id, vrec.record_id])
+                    if ms == "grasp" and verdict == "PASS":
+                        learning.record_fingertip_measurement(E, robot, episode_id=episode_id,
+                                                              g_version=pin.component_versions["G"],
+                                                              rng=np.random.default_rng([budget.clocks.e, res.rounds]),
+                                                              observation_id=oid, source_ids=[vrec.record_id])
                     res.verdicts.append((res.rounds, ms, verdict))
                     M, held_tool = _update_attachments(M, E, robot, ms, verdict, attach_tools or {}, held_tool,
                                                        episode_id, oid, erec.record_id, rng)
@@ -273,8 +311,11 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             elif isinstance(d, ObserveDecision):
                 execution = "ok"  # an observation moves nothing
             elif isinstance(d, DoneDecision):
+                if not (vc := budget.charge(Resource.MODEL_CALL, role="verifier")).ok:
+                    res.reason = f"budget: {vc.reason}"
+                    break
                 v = verifier.verify("completion")
-                verdict = v.verdict.value
+                verdict = learning.verdict_of(v)
                 E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid,
                          source_ids=[drec.record_id])
                 res.verdicts.append((res.rounds, "completion", verdict))
@@ -282,9 +323,11 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     res.success, res.reason = True, "verified complete"
             elif isinstance(d, GiveUpDecision):
                 res.reason = f"gave up: {d.blocker}"
-        if not res.success and budget.stagnant:
+        stagnation = None
+        if not res.success and budget.stagnant and budget.charge(Resource.MODEL_CALL, role="verifier").ok:
             v = verifier.verify("stagnation")
             E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid)
+            stagnation = f"{learning.verdict_of(v)}: {getattr(v, 'reason', None) or getattr(v, 'r', '')}"[:300]
             budget.note_progress()
         fb = Feedback(privileged=robot.privileged(), execution=execution, verdict=verdict, sensed=robot.sensed(),
                       round_index=res.rounds)
@@ -308,6 +351,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     res.sim_s = float(robot.telemetry().get("time_s", 0.0))
     res.wall_s = time.perf_counter() - t0
     res.learned = dict(skill.learned()) if skill is not None and hasattr(skill, "learned") else {}
+    res.body_id, res.knowledge_id = pin.body_id, pin.knowledge_id
+    res.clocks, res.budget = budget.clocks.to_json(), budget.to_json()
     try:
         res.final_views = robot.observe(cameras=cameras).get("views")
     except Exception:  # views are for the strip only

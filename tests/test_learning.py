@@ -1,0 +1,268 @@
+"""The four clocks across a run and K / B learning in the loop
+(``harness.clocks``, ``harness.learning``, ``knowbody run``; paper table
+``tab:clocks`` and algorithm ``alg:revision``).
+
+- clocks: a ``knowbody run`` of 2 tasks x 2 episodes (an OpenAI-compatible
+  planner served by a local scripted server: observe, done, give up) stamps
+  every record with (i, t, e, tau): e advances per episode, tau per task
+  contract, i counts planner and verifier calls per role, t per observation
+  and dispatched action; the task's budget spans its episodes (rounds and
+  diagnostic actions keep counting in the second episode);
+- K: rule events (synthetic, appended to a real store and pinned under a
+  real episode) are discovered into a frozen candidate with a registered
+  block, validated on later independent episodes (group bootstrap),
+  published at a boundary and selected into a later episode's context
+  ``knowledge`` block; after a G change the rule is withheld, refitted and
+  revalidated through ``body.revision``;
+- B: fingertip measurements under the published G yield a G candidate that
+  passes held-out validation and is published at a boundary; the next
+  episode pins it, and the rule depending on G is withheld.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from knowbody_jax.body import revision as rev
+from knowbody_jax.body.init import declared_body
+from knowbody_jax.harness import learning
+from knowbody_jax.harness.clocks import Budget, Clocks, StampedEvidence
+from knowbody_jax.harness.testing_server import ScriptedServer, reply_content
+from knowbody_jax.store import Knowledge, RuleStatus, Store
+from knowbody_jax.store.canonical import decode_array
+
+R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool axis down
+N_DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def _shared(kind, obs, body, **over):
+    d = {"kind": kind, "observation_id": obs, "body_id": body, "rationale": "test", "cited_evidence_ids": [],
+         "previous_outcome": None, "state_updates": [], "release_assessment": None, "expected_observation": None}
+    d.update(over)
+    return d
+
+
+def _observe(obs, body):
+    return _shared("observe", obs, body, expected_observation="the same scene",
+                   evidence_request={"question": "is the duck visible?", "alternatives": ["yes", "no"],
+                                     "expected_observation": "the duck in the wrist view",
+                                     "stopping_condition": "one look"}, wait_s=None)
+
+
+def test_stamped_evidence_and_budget_accounting(tmp_path):
+    c = Clocks().new_task()
+    b = Budget(max_reasoning_rounds=3, clocks=c, task_id="t")
+    with Store.open(tmp_path / "s", create=True) as st:
+        E = StampedEvidence(st.evidence, lambda: b.clocks)
+        b.charge("reasoning_round")
+        b.charge("model_call", role="verifier")
+        b.charge("interaction")
+        r = E.append("note", {"x": 1})
+        assert r.content["clocks"] == {"i": 2, "t": 1, "e": 1, "tau": 1, "calls": {"planner": 1, "verifier": 1}}
+        assert r.record_id in E and E.find(kind="note")[0].record_id == r.record_id
+        b.new_episode()  # same task: accounting and i carry over, t restarts
+        assert (b.clocks.e, b.clocks.tau, b.clocks.t, b.clocks.i) == (2, 1, 0, 2)
+        b.charge("reasoning_round", 2)
+        assert b.exhausted[0] and "reasoning-round limit 3" in b.exhausted[1]
+        nxt = b.next_task(b_contract())
+        assert (nxt.clocks.e, nxt.clocks.tau, nxt.clocks.i) == (3, 2, 0) and not any(nxt.used.values())
+
+
+def b_contract():
+    from knowbody_jax.harness.task_contracts import contract_for
+
+    return contract_for("duck_box")
+
+
+def test_run_clocks_across_two_tasks_of_two_episodes(tmp_path, monkeypatch):
+    from knowbody_jax.run import main
+
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.delenv("KNOWBODY_API_KEY", raising=False)
+    body = declared_body().body_id
+    script = []
+    for task in ("duck_box", "push_apple"):
+        e0, e1 = f"{task}.openai.t00", f"{task}.openai.t00.e1"
+        script += [reply_content(_observe(f"{e0}.o000", body)),  # a diagnostic action
+                   reply_content(_shared("done", f"{e0}.o001", body)),  # a verifier call (not complete)
+                   reply_content(_shared("give_up", f"{e0}.o002", body, blocker="scripted: first episode",
+                                         why_unresolvable="test")),
+                   reply_content(_shared("give_up", f"{e1}.o000", body, blocker="scripted: second episode",
+                                         why_unresolvable="test"))]
+    out = tmp_path / "o"
+    with ScriptedServer(script) as srv:
+        rc = main(["--planner", "openai", "--base-url", srv.base_url, "--model", "scripted-model", "--tasks",
+                   "duck_box", "push_apple", "--trials", "1", "--episodes-per-task", "2", "--body", "declared",
+                   "--out", str(out), "--quiet", "--no-images", "--no-strips", "--json", str(tmp_path / "s.json")])
+        assert srv.served == len(script)
+    assert rc == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert [r["episode_ids"] for r in s["episodes"]] == [["duck_box.openai.t00", "duck_box.openai.t00.e1"],
+                                                         ["push_apple.openai.t00", "push_apple.openai.t00.e1"]]
+    assert all(r["rounds"] == 4 for r in s["episodes"])  # the trial's rounds: both episodes
+    with Store.open(out / "store") as st:
+        E = st.evidence
+        clocks = {}
+        for task, tau, e0 in (("duck_box", 1, 1), ("push_apple", 2, 3)):
+            for j, eid in enumerate((f"{task}.openai.t00", f"{task}.openai.t00.e1")):
+                recs = [r for r in E.find(episode=eid) if isinstance(r.content, dict) and r.kind != "learning"]
+                assert recs and all("clocks" in r.content for r in recs), eid  # every record carries the clocks
+                assert {(r.content["clocks"]["e"], r.content["clocks"]["tau"]) for r in recs} == {(e0 + j, tau)}
+                clocks[eid] = recs[-1].content["clocks"]
+                obs_t = [r.content["clocks"]["t"] for r in recs if r.kind == "observation"]
+                assert obs_t == list(range(1, len(obs_t) + 1))  # t advances per observation, restarts per episode
+            first, second = clocks[f"{task}.openai.t00"], clocks[f"{task}.openai.t00.e1"]
+            # i per role: 3 planner rounds + 1 verifier call in episode 1; the task's count continues in episode 2
+            assert first["calls"] == {"planner": 3, "verifier": 1} and first["i"] == 4
+            assert second["calls"] == {"planner": 4, "verifier": 1} and second["i"] == 5
+            ver = [r for r in E.find(kind="verification", episode=f"{task}.openai.t00")]
+            assert len(ver) == 1 and ver[0].content["clocks"]["calls"]["verifier"] == 1
+            last = E.find(kind="progress", episode=f"{task}.openai.t00.e1")[-1].content["budget"]
+            assert last["used"]["reasoning_round"] == 4 and last["used"]["diagnostic_action"] == 1
+            assert last["used"]["model_call"] == 5  # a task budget spans its episodes
+        assert clocks["push_apple.openai.t00"]["tau"] == 2 and clocks["push_apple.openai.t00"]["i"] == 4
+
+
+# ------------------------------------------------------------------ K and B
+def _precise_body(envelope=0.0005):
+    """The declared body with the fingertip-centre envelope a precise probe
+    would give (the declared ~1 cm envelope leaves mm-scale gap rules
+    undetermined)."""
+    return learning.corrected_fingertip_body(declared_body(), [0.0, 0.0, 0.0], envelope=envelope,
+                                             note="fingertip probed to 0.5 mm (test)")
+
+
+def _r_tip(body, opening=0.085):
+    from knowbody_jax.body import declared
+
+    part = body.G.data["parts"][declared.FINGERTIP_PART]
+    o = decode_array(part["openings"])
+    r = decode_array(part["r_ee"])
+    return np.array([np.interp(opening, o, r[:, k]) for k in range(3)])
+
+
+def _press_events(store, episode, group, r_true, rng, n=1):
+    """press_ink rule events: ink iff the true fingertip height above the
+    paper is below 3 mm."""
+    ids = []
+    for k in range(n):
+        p = np.array([0.5, 0.0, 0.3]) + rng.normal(0, 0.02, 3)
+        h_true = rng.uniform(-0.004, 0.003) if group % 2 == 0 else rng.uniform(0.003, 0.012)  # probes both sides
+        x_j = p + R_DOWN @ r_true
+        x_o = x_j + N_DOWN * h_true
+        c = rev.approach_event(p, R_DOWN, x_o, N_DOWN, 0.085, bool(h_true < 0.003), group, h_meas_err=0.0005,
+                               context=learning.EVENTS["press_ink"]["context"], t=float(k), part=learning.PART)
+        c |= {"rule_event": "press_ink", "task": "marker_write", "feature": "gap", "body_dependencies": ["C", "G"]}
+        ids.append(store.evidence.append(learning.RULE_EVENT_KIND, c, episode_id=episode).record_id)
+    return ids
+
+
+def _episode(store, eid, group, r_true, rng, *, fingertip=None, plan=None):
+    """One pinned episode that records a press event (and optionally a
+    fingertip measurement), then the boundary step."""
+    reg = store.registry
+    pin = reg.begin_episode(eid)
+    _press_events(store, eid, group, r_true, rng)
+    if fingertip is not None:
+        r = fingertip + rng.normal(0, learning.FINGERTIP_NOISE_M, 3)
+        store.evidence.append(learning.FINGERTIP_KIND, {"part": learning.PART, "r_ee_m": r.tolist(),
+                                                        "opening_m": 0.085, "frame": "flange",
+                                                        "under_G": pin.component_versions["G"]}, episode_id=eid)
+    reg.end_episode(eid)
+    cfg = learning.LearningConfig(block=plan or rev.BlockPlan(), learn_body=fingertip is not None)
+    return pin, learning.after_episode(store, eid, config=cfg)
+
+
+def test_rule_discovered_validated_published_selected_then_withheld_and_revalidated_after_a_body_change(tmp_path):
+    body = _precise_body()
+    delta = np.array([0.0, 0.0, -0.006])  # the true fingertip is 6 mm shorter than G says
+    r_true = _r_tip(body) + delta
+    rng = np.random.default_rng(0)
+    with Store.open(tmp_path / "k", create=True) as store:
+        reg = store.registry
+        reg.publish(body, Knowledge(), note="precise body (test)")
+        # 1. episodes with one press event each; after each the boundary step; discovery needs >= 2 groups a side
+        reps = [_episode(store, f"h{g:02d}", g, r_true, rng)[1] for g in range(20)]
+        assert all(not r["registered"] and not r["discovered"] for r in reps[:7])  # < 8 groups: not tried yet
+        n_reg = next(k for k, r in enumerate(reps) if r["registered"])
+        assert reps[n_reg]["registered"][0]["rule_id"] == "rule.press_ink"
+        thr0 = reps[n_reg]["registered"][0]["threshold"]
+        # under G the fingertip reads 6 mm low, so heights read 6 mm short: the ink split (3 mm) sits near -3 mm
+        assert -0.006 < thr0 < 0.0, thr0
+        # 2. frozen and registered: validated on the next 8 independent episodes, then published at that boundary
+        n_val = [k for k, r in enumerate(reps) if r["validated"]]
+        assert n_val == [n_reg + 8], (n_reg, n_val)
+        assert all("rule.press_ink" not in r["head"]["knowledge_id"] for r in reps)  # (ids are content hashes)
+        v = reps[n_val[0]]
+        assert v["validated"][0]["passed"], v
+        assert v["published"] and v["head"]["knowledge_id"] == v["published_knowledge_id"]
+        assert all(reg.get_knowledge(r["head"]["knowledge_id"]).rules == () for r in reps[:n_val[0]])
+        rule = reg.published_knowledge().get("rule.press_ink")
+        assert rule.status is RuleStatus.ELIGIBLE and rule.validation_report_id
+        report = store.evidence.get(rule.validation_report_id).content["report"]
+        assert report["n_groups_scored"] == 8 and min(report["n_groups_branch"]) >= 2 and report["bound"] > 0
+        thr = rule.payload["threshold"]
+        # 3. a later episode pins K and sees the rule in its context's knowledge block
+        pin = reg.begin_episode("use1")
+        assert pin.knowledge_id == reg.head()[1]
+        kb = learning.knowledge_for_context(store, pin, None)
+        assert [r["rule_id"] for r in kb["applicable"]] == ["rule.press_ink"] and kb["withheld"] == []
+        a = kb["applicable"][0]
+        assert a["conditions"][0]["truth"] == "unknown" and a["conditions"][0]["acquire"]
+        assert a["branch_probabilities"]["below"] > a["branch_probabilities"]["above"]  # ink below the threshold
+        assert learning.task_params_from_knowledge(kb) == {"rule.press_ink.gap_threshold_m": pytest.approx(thr)}
+        kb_in = learning.knowledge_for_context(store, pin, None, features={"gap": (thr - 1e-4, thr + 1e-4)})
+        assert kb_in["applicable"][0]["conditions"][0]["truth"] == "true"
+        reg.end_episode("use1")
+        # 4. B learns from fingertip measurements on 4 episodes (2 fit, 2 held out)
+        outs = [_episode(store, f"b{g}", 200 + g, r_true, rng, fingertip=r_true) for g in range(4)]
+        assert all("candidate_body_id" not in o["body"] for _, o in outs[:3])
+        body_rep = outs[-1][1]["body"]
+        assert body_rep["published"] and body_rep["changed_components"] == ["G"], body_rep
+        assert body_rep["new_domain_improvement"] and body_rep["old_domain_retention"]
+        assert np.allclose(body_rep["delta_m"], delta, atol=0.002)
+        assert body_rep["refitted"] == ["rule.press_ink"]
+        new_body = reg.published_body()
+        assert new_body.body_id == body_rep["candidate_body_id"] and new_body.G.version != body.G.version
+        assert np.allclose(_r_tip(new_body), r_true, atol=0.002)
+        withheld = reg.published_knowledge().get("rule.press_ink")
+        assert withheld.status is RuleStatus.WITHHELD and withheld.version == 2
+        assert withheld.body_dependencies["G"] == new_body.G.version
+        # the refit moved the threshold by eq:gap_revision: -n^T R delta = +6 mm (to the true 3 mm split)
+        assert withheld.payload["threshold"] == pytest.approx(thr - float(N_DOWN @ R_DOWN @ delta), abs=0.002)
+        # 5. the next episode pins the new B; the rule is withheld in its context
+        pin2, rep2 = _episode(store, "w00", 300, r_true, rng)
+        assert pin2.body_id == new_body.body_id
+        kb2 = learning.knowledge_for_context(store, pin2, None)
+        assert kb2["applicable"] == [] and [w["rule_id"] for w in kb2["withheld"]] == ["rule.press_ink"]
+        assert "withheld" in kb2["withheld"][0]["reason"]
+        # 6. 8 new groups under the new body revalidate the refit; it is published again at a boundary
+        more = [rep2] + [_episode(store, f"w{g:02d}", 300 + g, r_true, rng)[1] for g in range(1, 8)]
+        rv = [k for k, r in enumerate(more) if r["revalidated"]]
+        assert rv == [7] and more[7]["revalidated"][0]["passed"] and more[7]["published"], more[7]
+        back = reg.published_knowledge().get("rule.press_ink")
+        assert back.status is RuleStatus.ELIGIBLE and back.version == 2
+        pin3 = reg.begin_episode("use2")
+        kb3 = learning.knowledge_for_context(store, pin3, None)
+        assert [r["rule_id"] for r in kb3["applicable"]] == ["rule.press_ink"] and kb3["applicable"][0]["version"] == 2
+        reg.end_episode("use2")
+        assert len(store.evidence.find(kind="learning")) == 20 + 4 + 8
+
+
+def test_no_body_candidate_without_a_significant_correction(tmp_path):
+    body = _precise_body(envelope=0.01)
+    r0 = _r_tip(body)
+    rng = np.random.default_rng(1)
+    with Store.open(tmp_path / "b", create=True) as store:
+        store.registry.publish(body, Knowledge())
+        outs = [_episode(store, f"n{g}", g, r0, rng, fingertip=r0)[1] for g in range(5)]
+        assert store.registry.published_body().body_id == body.body_id
+        assert all("candidate_body_id" not in o["body"] for o in outs)
+        assert "no significant correction" in outs[-1]["body"]["reason"]
+        # the boundary step refuses an open episode
+        store.registry.begin_episode("open")
+        with pytest.raises(rev.RevisionError):
+            learning.after_episode(store, "n4")
