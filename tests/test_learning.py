@@ -266,3 +266,28 @@ def test_no_body_candidate_without_a_significant_correction(tmp_path):
         store.registry.begin_episode("open")
         with pytest.raises(rev.RevisionError):
             learning.after_episode(store, "n4")
+
+
+def test_continual_run_summary_names_the_b_and_k_of_every_episode(tmp_path, monkeypatch):
+    from knowbody_jax.run import main
+
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.delenv("KNOWBODY_API_KEY", raising=False)
+    body = declared_body().body_id
+    script = [reply_content(_shared("give_up", f"duck_box.openai.c{k:02d}.o000", body, blocker="scripted",
+                                    why_unresolvable="test")) for k in range(2)]
+    out = tmp_path / "o"
+    with ScriptedServer(script) as srv:
+        rc = main(["--planner", "openai", "--base-url", srv.base_url, "--tasks", "duck_box", "--protocol",
+                   "continual", "--max-attempts", "2", "--body", "declared", "--out", str(out), "--quiet",
+                   "--no-images", "--no-strips", "--json", str(tmp_path / "s.json")])
+    assert rc == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    with Store.open(out / "store") as st:
+        pins = {p.episode_id: p for p in st.registry.episodes()}
+        learned = {r.episode_id for r in st.evidence.find(kind="learning")}
+    assert [v["episode_id"] for v in s["versions"]] == ["duck_box.openai.c00", "duck_box.openai.c01"]
+    for v in s["versions"]:  # the B and K each episode pinned
+        assert (v["body_id"], v["knowledge_id"]) == (pins[v["episode_id"]].body_id, pins[v["episode_id"]].knowledge_id)
+    assert learned == set(pins) and [x["episode_id"] for x in s["learning"]] == list(pins)
+    assert [e["clocks"]["tau"] for e in s["episodes"]] == [1, 2] and [e["clocks"]["e"] for e in s["episodes"]] == [1, 2]

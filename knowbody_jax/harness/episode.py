@@ -224,8 +224,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         # 1. observe
         obs = robot.observe(cameras=cameras)
         oid = f"{episode_id}.o{t:03d}"
+        budget.charge(Resource.INTERACTION)  # a new observation: t advances (its record carries the new t)
         rec = _record_observation(E, episode_id, obs, oid, label=f"round {res.rounds}")
-        budget.charge(Resource.INTERACTION)
         t += 1
         # 2. compile
         captured = _now()
