@@ -291,3 +291,42 @@ def test_continual_run_summary_names_the_b_and_k_of_every_episode(tmp_path, monk
         assert (v["body_id"], v["knowledge_id"]) == (pins[v["episode_id"]].body_id, pins[v["episode_id"]].knowledge_id)
     assert learned == set(pins) and [x["episode_id"] for x in s["learning"]] == list(pins)
     assert [e["clocks"]["tau"] for e in s["episodes"]] == [1, 2] and [e["clocks"]["e"] for e in s["episodes"]] == [1, 2]
+
+
+def test_stagnation_review_puts_the_next_context_in_recovery_and_diagnostics_are_charged(tmp_path):
+    import dataclasses
+
+    from knowbody_jax.harness.episode import run_episode
+    from knowbody_jax.harness.planners import OpenAIPlanner
+    from knowbody_jax.harness.robot import MujocoRobot
+    from knowbody_jax.harness.task_contracts import contract_for
+    from knowbody_jax.harness.verifier import ScriptedVerifier
+
+    ep = "stag"
+    body = declared_body().body_id
+    contract = dataclasses.replace(contract_for("duck_box"), stagnation_window=2, max_diagnostic_actions=2)
+    script = [reply_content(_observe(f"{ep}.o{k:03d}", body)) for k in range(3)] + [
+        reply_content(_shared("give_up", f"{ep}.o003", body, blocker="scripted", why_unresolvable="test"))]
+    with Store.open(tmp_path / "s", create=True) as store:
+        store.registry.publish(declared_body(), Knowledge())
+        robot = MujocoRobot("duck_box", 2)
+        try:
+            with ScriptedServer(script) as srv:
+                planner = OpenAIPlanner("scripted-model", base_url=srv.base_url, api_key="test-key", timeout_s=20,
+                                        max_attempts=1, sleep=lambda s: None)
+                res = run_episode(store, robot, planner, ScriptedVerifier(robot), contract, episode_id=ep,
+                                  with_images=False)
+                bodies = srv.bodies()
+        finally:
+            robot.close()
+        E = store.evidence
+        ver = E.find(kind="verification", episode=ep)
+        # a stagnation review after each 2-interaction window without progress, charged to the verifier role
+        assert [v.content["clocks"]["t"] for v in ver] == [2, 4]
+        assert [v.content["clocks"]["calls"]["verifier"] for v in ver] == [1, 2]
+        texts = [json.dumps(b["messages"]) for b in bodies]
+        assert ["stagnation review" in x for x in texts] == [False, False, True, False]  # next context: recovery
+        last = E.find(kind="progress", episode=ep)[-1].content["budget"]
+        # 2 observe decisions charged as diagnostic actions; the third is refused (limit 2) and moves nothing
+        assert last["used"]["diagnostic_action"] == 2 and res.reason.startswith("gave up")
+        assert res.clocks["calls"] == {"planner": 4, "verifier": 2}

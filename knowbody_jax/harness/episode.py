@@ -233,7 +233,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         images = tuple(ImageInput.from_rgb(views[c], oid, c, captured) for c in cameras
                        if with_images and c in views)
         knowledge = learning.knowledge_for_context(store, pin, M)
-        learned_inputs = {k: v for k, v in (("knowledge", knowledge), ("clocks", budget.summary())) if k in
+        learned_inputs = {k: v for k, v in (("knowledge", knowledge), ("clocks", budget.clocks.to_json() | budget.summary())) if k in
                           getattr(PlannerInputs, "__dataclass_fields__", {})}  # rendered by the context (ctx)
         if stagnation is not None:
             mode, mode_reason = "recovery", f"stagnation review: {stagnation}"
