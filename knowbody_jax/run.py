@@ -55,12 +55,14 @@ import numpy as np
 from knowbody_jax.wire import jsonable
 
 __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summarize", "TrialPlan", "args_problem",
-           "store_dir_problem", "MAX_TRIALS", "MAX_SEED"]
+           "store_dir_problem", "MAX_TRIALS", "MAX_SEED",
+           "MAX_EPISODES_PER_TASK"]
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
 MAX_TRIALS = 10_000  # per task and planner (and --max-attempts): beyond it a run would not finish
-MAX_SEED = 2**31 - 2**16  # derived layout seeds (seed + 1000 * task + 500 + k) stay within int32
+MAX_SEED = 2**31 - 2**16  # derived layout seeds (seed + 1000 * task + 500 + k + 250 * j) stay within int32
+MAX_EPISODES_PER_TASK = 16  # episodes j of one task contract (layout seed + 250 * j)
 
 
 def make_skill(task: str):
@@ -173,10 +175,11 @@ def args_problem(args) -> str | None:
     """Ranges and paths, checked before any work; the first problem as one line."""
     from knowbody_jax.store.cli_support import writable_dir_problem, writable_file_problem
 
-    for name, v in (("--trials", args.trials), ("--max-attempts", args.max_attempts),
-                    ("--episodes-per-task", args.episodes_per_task)):
+    for name, v in (("--trials", args.trials), ("--max-attempts", args.max_attempts)):
         if not 1 <= v <= MAX_TRIALS:
             return f"{name} must be in [1, {MAX_TRIALS}], got {v}"
+    if not 1 <= args.episodes_per_task <= MAX_EPISODES_PER_TASK:
+        return f"--episodes-per-task must be in [1, {MAX_EPISODES_PER_TASK}], got {args.episodes_per_task}"
     if not 0 <= args.seed <= MAX_SEED:
         return f"--seed must be in [0, {MAX_SEED}], got {args.seed}"
     if args.resume and args.overwrite:

@@ -330,3 +330,11 @@ def test_stagnation_review_puts_the_next_context_in_recovery_and_diagnostics_are
         # 2 observe decisions charged as diagnostic actions; the third is refused (limit 2) and moves nothing
         assert last["used"]["diagnostic_action"] == 2 and res.reason.startswith("gave up")
         assert res.clocks["calls"] == {"planner": 4, "verifier": 2}
+
+
+def test_episodes_per_task_is_checked_before_any_work(tmp_path):
+    from knowbody_jax.run import MAX_EPISODES_PER_TASK, main
+
+    for bad in (0, MAX_EPISODES_PER_TASK + 1):
+        assert main(["--episodes-per-task", str(bad), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert not (tmp_path / "o").exists()
