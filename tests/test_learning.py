@@ -155,7 +155,8 @@ def _press_events(store, episode, group, r_true, rng, n=1):
         x_o = x_j + N_DOWN * h_true
         c = rev.approach_event(p, R_DOWN, x_o, N_DOWN, 0.085, bool(h_true < 0.003), group, h_meas_err=0.0005,
                                context=learning.EVENTS["press_ink"]["context"], t=float(k), part=learning.PART)
-        c |= {"rule_event": "press_ink", "task": "marker_write", "feature": "gap", "body_dependencies": ["C", "G"]}
+        c |= {"rule_event": "press_ink", "task": "marker_write", "feature": "gap", "body_dependencies": {
+            k: store.registry.pin(episode).component_versions[k] for k in ("C", "G")}}
         ids.append(store.evidence.append(learning.RULE_EVENT_KIND, c, episode_id=episode).record_id)
     return ids
 
@@ -338,3 +339,52 @@ def test_episodes_per_task_is_checked_before_any_work(tmp_path):
     for bad in (0, MAX_EPISODES_PER_TASK + 1):
         assert main(["--episodes-per-task", str(bad), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     assert not (tmp_path / "o").exists()
+
+
+class _FakeRobot:
+    object = "duck"
+
+    def __init__(self, p, opening=0.06):
+        self.p = np.asarray(p, float)
+        self.opening = opening
+
+    def telemetry(self):
+        return {"p_t": self.p, "R_t": R_DOWN, "opening": self.opening, "time_s": 1.5}
+
+    def privileged(self):
+        return {"objects": {"duck": {"p": [0.5, 0.1, 0.03], "top": [0.5, 0.1, 0.06]},
+                            "paper": {"top_z": 0.002}}}
+
+
+def test_rule_events_from_reviews_carry_the_feature_its_dependencies_and_the_review_outcome(tmp_path):
+    from types import SimpleNamespace
+
+    from knowbody_jax.harness.verifier import Verdict
+
+    body = declared_body()
+    with Store.open(tmp_path / "s", create=True) as store:
+        store.registry.publish(body, Knowledge())
+        pin = store.registry.begin_episode("ev")
+        E = store.evidence
+        robot = _FakeRobot([0.5, 0.1, 0.2])
+        new = SimpleNamespace(s="PASS", m=[], objections=[])  # a wave-2 Review
+        old = SimpleNamespace(verdict=Verdict.NEEDS_WORK)  # a Verification
+        a = learning.record_rule_event(E, robot, task="duck_box", episode_id="ev", milestone="grasp", review=new,
+                                       group=3, component_versions=pin.component_versions)
+        b = learning.record_rule_event(E, robot, task="marker_write", episode_id="ev", milestone="contact",
+                                       review=old, group=3, component_versions=pin.component_versions)
+        assert learning.record_rule_event(E, robot, task="push_apple", episode_id="ev", milestone="contact",
+                                          review=new, group=3) is None  # not a rule event of this task
+        assert learning.record_rule_event(E, robot, task="duck_box", episode_id="ev", milestone="grasp",
+                                          review=SimpleNamespace(), group=3).content["outcome"] is None
+        assert (a.content["rule_event"], a.content["outcome"], a.content["review"]) == ("grasp_hold", True, "PASS")
+        assert (b.content["rule_event"], b.content["outcome"]) == ("press_ink", False)
+        assert a.content["body_dependencies"] == {"C": body.C.version, "G": body.G.version}
+        assert a.content["group"] == 3 and a.content["context"] != b.content["context"]
+        # the feature is the gap of eq:relations under the pinned body: fingertip height above the target
+        recs, *_ = rev.load_events(E, [a.record_id, b.record_id])
+        x, _, ok = rev.feature_values(body, recs, "gap", learning.PART)
+        tip_z = 0.2 + (R_DOWN @ _r_tip(body, 0.06))[2]
+        assert ok[:2].all() and np.allclose(x[:2], [tip_z - 0.06, tip_z - 0.002], atol=1e-6)
+        assert [r.record_id for r in learning.rule_events(E, "ev", "press_ink")] == [b.record_id]
+        store.registry.end_episode("ev")

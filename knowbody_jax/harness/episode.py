@@ -296,7 +296,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                                     observation_id=oid, source_ids=[erec.record_id])
                     learning.record_rule_event(E, robot, task=contract.task_id, episode_id=episode_id, milestone=ms,
                                                review=v, group=budget.clocks.e, observation_id=oid,
-                                               source_ids=[erec.record_id, vrec.record_id])
+                                               source_ids=[erec.record_id, vrec.record_id],
+                                               component_versions=pin.component_versions)
                     if ms == "grasp" and verdict == "PASS":
                         learning.record_fingertip_measurement(E, robot, episode_id=episode_id,
                                                               g_version=pin.component_versions["G"],

@@ -167,11 +167,13 @@ def _target(event: str, privileged: Mapping, telemetry: Mapping, obj: str | None
 
 
 def record_rule_event(E, robot, *, task: str, episode_id: str, milestone: str, review, group: int,
-                      observation_id: str | None = None, source_ids: Sequence[str] = ()):
+                      observation_id: str | None = None, source_ids: Sequence[str] = (),
+                      component_versions: Mapping[str, str] | None = None):
     """Append one ``rule_event`` record for a reviewed milestone (module
     docstring), or return None when the milestone is no rule event of this
     task or its target is unknown. ``group``: the physical evidence group
-    (the episode clock ``e``)."""
+    (the episode clock ``e``); ``component_versions``: the pinned body's
+    versions, of which the feature's dependencies (C, G) are recorded."""
     from knowbody_jax.body.revision import approach_event
 
     event = rule_event_spec(task, milestone)
@@ -187,7 +189,7 @@ def record_rule_event(E, robot, *, task: str, episode_id: str, milestone: str, r
                              int(group), context=int(spec["context"]), t=float(tel.get("time_s", 0.0)), part=PART,
                              note=f"{event}: {spec['action_relation']} -> {spec['effect']}")
     content |= {"rule_event": event, "task": task, "milestone": milestone, "feature": "gap",
-                "body_dependencies": ["C", "G"], "review": verdict, "target": spec["target"],
+                "body_dependencies": {c: (component_versions or {}).get(c) for c in ("C", "G")}, "review": verdict, "target": spec["target"],
                 "outcome_source": "the verifier's review of the milestone"}
     return E.append(RULE_EVENT_KIND, content, episode_id=episode_id, observation_id=observation_id,
                     source_ids=[s for s in source_ids if s in E])
