@@ -371,7 +371,7 @@ def test_rule_events_from_reviews_carry_the_feature_its_dependencies_and_the_rev
         old = SimpleNamespace(verdict=Verdict.NEEDS_WORK)  # a Verification
         a = learning.record_rule_event(E, robot, task="duck_box", episode_id="ev", milestone="grasp", review=new,
                                        group=3, component_versions=pin.component_versions)
-        b = learning.record_rule_event(E, robot, task="marker_write", episode_id="ev", milestone="contact",
+        b = learning.record_rule_event(E, robot, task="marker_write", episode_id="ev", milestone="milestone:contact",
                                        review=old, group=3, component_versions=pin.component_versions)
         assert learning.record_rule_event(E, robot, task="push_apple", episode_id="ev", milestone="contact",
                                           review=new, group=3) is None  # not a rule event of this task

@@ -144,7 +144,9 @@ def _outcome(verdict: str | None) -> bool | None:
 
 
 def rule_event_spec(task: str, milestone: str) -> str | None:
-    """The event type a reviewed ``milestone`` of ``task`` records, or None."""
+    """The event type a reviewed ``milestone`` of ``task`` records, or None
+    (plan phases name milestones ``grasp`` or ``milestone:<name>``)."""
+    milestone = milestone.removeprefix("milestone:")
     for name, spec in EVENTS.items():
         if spec["milestone"] == milestone and task in spec["tasks"]:
             return name
