@@ -48,6 +48,14 @@ __all__ = [
     "SURVEY_MODE",
     "pinhole_intrinsics",
     "fingertip_from_tcp",
+    "TABLE_CAMERAS",
+    "table_camera_extrinsics",
+    "CAMERA_EXTRINSIC_SIGMA",
+    "DEPTH_SIGMA",
+    "WRIST_DEPTH_RANGE_M",
+    "FINGER_CAPSULE_TCP_M",
+    "FINGER_RADIUS_M",
+    "HELD_TOOL_RADIUS_M",
 ]
 
 INSTALLATION_ID = "sim-fr3-2f85like-wristcam-v1"
@@ -119,3 +127,48 @@ def fingertip_from_tcp(R_ee_tcp, p_ee_tcp, opening: float) -> np.ndarray:
     p = np.asarray(p_ee_tcp, float).reshape(3)
     back = FINGERTIP_RETRACTION_M * float(np.clip(opening, GRIPPER_CLOSED_M, GRIPPER_STROKE_M)) / GRIPPER_STROKE_M
     return p + R @ np.array([0.0, 0.0, -back])
+
+
+# ---------------------------------------------- table cameras (calibration)
+#: Declared calibration of the two third-person table cameras: position (m)
+#: and MuJoCo ``xyaxes`` (camera x right, y up, in the base frame) as in
+#: ``sim_assets/scene.xml``, the base frame being the world frame of the
+#: scene (link0 at the origin). The harness reads them from here (it never
+#: imports the simulator); ``tests/test_observation.py`` checks them against
+#: the loaded model.
+TABLE_CAMERAS = {
+    "left": {"pos": (1.05, 0.75, 0.7),
+             "xyaxes": (-0.755689, 0.654931, 0.0, -0.317457, -0.366296, 0.874671)},
+    "right": {"pos": (1.05, -0.75, 0.7),
+              "xyaxes": (0.755689, 0.654931, -0.0, -0.317457, 0.366296, 0.874671)},
+}
+#: 1-sigma calibration uncertainty of each camera's extrinsics: position (m)
+#: and rotation (rad); the wrist camera's is of its mount on the flange.
+CAMERA_EXTRINSIC_SIGMA = {"wrist": (0.001, 0.002), "left": (0.002, 0.002), "right": (0.002, 0.002)}
+#: 1-sigma depth noise model sigma_Z = a + b Z^2 (m; Z in m), stereo-like.
+DEPTH_SIGMA = {"a_m": 0.0005, "b_per_m": 0.002}
+#: Usable range of the wrist depth (m): nearer or farther is no measurement.
+WRIST_DEPTH_RANGE_M = (0.05, 3.0)
+#: One finger of the gripper as a capsule in the tcp frame at opening 0 (m):
+#: segment end points of the +y finger (the -y finger mirrors it in y) and
+#: radius; at opening g each finger moves g / 2 out along its y and
+#: ``FINGERTIP_RETRACTION_M * g / GRIPPER_STROKE_M`` back along z.
+FINGER_CAPSULE_TCP_M = ((0.0, 0.012, -0.049), (0.0, 0.012, -0.004))
+FINGER_RADIUS_M = 0.012
+#: Radius (m) assumed for a held tool's grip-to-tip segment when predicting
+#: occlusion (M records the tip, not the tool's girth).
+HELD_TOOL_RADIUS_M = 0.012
+
+
+def table_camera_extrinsics(camera: str) -> tuple[np.ndarray, np.ndarray]:
+    """(R_base_cam (3, 3) with OpenCV axes: x right, y down, z forward;
+    p_base_cam (3,) m) of a declared table camera."""
+    if camera not in TABLE_CAMERAS:
+        raise ValueError(f"no declared table camera {camera!r}; declared: {sorted(TABLE_CAMERAS)}")
+    c = TABLE_CAMERAS[camera]
+    x, y = np.asarray(c["xyaxes"][:3], float), np.asarray(c["xyaxes"][3:], float)
+    x = x / np.linalg.norm(x)
+    y = y - x * float(x @ y)
+    y = y / np.linalg.norm(y)
+    R_mj = np.stack([x, y, np.cross(x, y)], axis=1)
+    return R_mj @ np.diag([1.0, -1.0, -1.0]), np.asarray(c["pos"], float)

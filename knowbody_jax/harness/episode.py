@@ -119,9 +119,11 @@ def _record_observation(E, episode_id: str, obs: dict, oid: str, *, label: str):
     from knowbody_jax.body.codec import observation_content
 
     views = obs.get("views") or {}
-    tel = {k: v for k, v in obs.items() if k != "views"}
+    tel = {k: v for k, v in obs.items() if k not in ("views", "depths")}
     images = {f"{c}_rgb": v for c, v in views.items() if c != "wrist"}
-    arrays = {}
+    # every camera's depth (measure_depth / visibility read them; the wrist's below)
+    arrays = {f"{c}_depth": np.asarray(v, np.float32) for c, v in (obs.get("depths") or {}).items()
+              if c != "wrist" and v is not None}
     if obs.get("rgb") is not None:
         images["wrist_rgb"] = obs["rgb"]
         arrays["wrist_depth"] = np.asarray(obs["depth"], np.float32)
@@ -253,12 +255,14 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 er = executor.execute(d)
                 erec = E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
                                 source_ids=[drec.record_id])
-                # skills read "ok" | "rejected: <why>" | "failed: <why>" (skills.base.Feedback)
-                execution = "ok" if er.status == "executed" else f"{er.status}: {er.reason}"
+                # skills read "ok" | "stopped: <why>" (observe_after ended it early) | "rejected: <why>" |
+                # "failed: <why>" (skills.base.Feedback)
+                execution = ((er.summary() if er.stopped_after is not None else "ok") if er.status == "executed"
+                             else f"{er.status}: {er.reason}")
                 res.executions[er.status] = res.executions.get(er.status, 0) + 1
                 causal.insert(0, {"round": res.rounds, "execution": erec.record_id, "status": er.status,
                                   "reason": er.reason})
-                ms = _milestone(d) if er.status == "executed" else None
+                ms = _milestone(d) if er.status == "executed" and er.stopped_after is None else None
                 if ms is not None:
                     v = verifier.verify(ms)
                     verdict = v.verdict.value
@@ -271,7 +275,12 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     if verdict == "PASS":
                         budget.note_progress()
             elif isinstance(d, ObserveDecision):
-                execution = "ok"  # an observation moves nothing
+                # an observation moves nothing; wait_s lets simulated time pass with the pose held
+                er = executor.observe(d)
+                if er.achieved or er.status != "executed":
+                    E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
+                             source_ids=[drec.record_id])
+                execution = "ok" if er.status == "executed" else f"{er.status}: {er.reason}"
             elif isinstance(d, DoneDecision):
                 v = verifier.verify("completion")
                 verdict = v.verdict.value

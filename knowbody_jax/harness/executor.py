@@ -51,11 +51,22 @@ e. **execution**: ``robot.follow_joint_path`` along each segment's timed
    ``joint_tol_rad`` from the certified end of the segment, or the achieved
    flange more than ``pos_tol_m`` / ``rot_tol_rad`` from the planned
    waypoint) - ``failed``.
+   A segment with ``observe_after`` that is not the last one ends the
+   execution after it (and its gripper command): the rest are recorded as
+   not executed (``ExecutionRecord.segments``: per segment ``executed`` or
+   ``not_executed`` with reason ``observe_after``), the status is
+   "executed" with ``stopped_after`` = that segment, and the next round
+   observes.
 f. ``ExecutionRecord``: requested (the segments' JSON), planned (flange
    waypoints, q_end, the certified joint path, durations, every gate's
    result), achieved (per segment: the robot's move result, flange pose,
    errors, gripper result), status "executed" | "rejected" | "failed",
    reason, ``moved``.
+
+``Executor.observe(decision)`` serves an ``ObserveDecision``: with
+``wait_s`` > 0 the robot holds its pose while simulated time passes
+(``Robot.wait``), bounded by ``max_wait_s`` (a longer wait is ``rejected``
+as invalid and steps nothing); the record's ``achieved`` carries the wait.
 
 ``execute`` never raises: an unexpected error becomes ``rejected`` (if
 nothing was commanded yet) or ``failed``. A rejected request issues no robot
@@ -75,16 +86,19 @@ from typing import Any
 import numpy as np
 
 from knowbody_jax._host import plain as _plain
-from knowbody_jax.harness.contracts import Displacement, MotionDecision, MotionLimits, PoseTarget
-from knowbody_jax.harness.robot import Robot, quat_wxyz_to_mat
+from knowbody_jax.harness.contracts import Displacement, MotionDecision, MotionLimits, ObserveDecision, PoseTarget
+from knowbody_jax.harness.robot import MAX_WAIT_S, Robot, quat_wxyz_to_mat
 from knowbody_jax.queries import CertifiedPath, certify_motion
 from knowbody_jax.wire import check_binding
 
-__all__ = ["Executor", "ExecutionRecord", "RetimingConfig", "STATUSES", "STAGES", "smoothstep_knot_times"]
+__all__ = ["Executor", "ExecutionRecord", "RetimingConfig", "STATUSES", "STAGES", "SEGMENT_STATES",
+           "smoothstep_knot_times"]
 
 STATUSES = ("executed", "rejected", "failed")
 #: Where a request stopped (``ExecutionRecord.stage``).
-STAGES = ("binding", "telemetry", "limits", "feasibility", "retiming", "execution")
+STAGES = ("binding", "telemetry", "limits", "feasibility", "retiming", "execution", "wait")
+#: Per-segment execution states (``ExecutionRecord.segments``).
+SEGMENT_STATES = ("executed", "not_executed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +129,11 @@ class ExecutionRecord:
     result); ``achieved``: per executed segment the robot's move result and
     gripper result, with errors to the planned waypoint; ``telemetry_before``
     / ``telemetry_after``: robot telemetry (q, opening, R_t, p_t, time_s).
+    ``segments``: per requested segment ``{"segment", "phase", "status":
+    "executed" | "not_executed", "reason"}`` (filled once execution starts;
+    ``reason`` "observe_after" for the segments after a stop);
+    ``stopped_after``: the segment whose ``observe_after`` ended the
+    execution early, or None.
     """
 
     status: str
@@ -127,6 +146,8 @@ class ExecutionRecord:
     achieved: list = dataclasses.field(default_factory=list)
     telemetry_before: dict | None = None
     telemetry_after: dict | None = None
+    segments: list = dataclasses.field(default_factory=list)
+    stopped_after: int | None = None
     wall_s: float = 0.0
 
     @property
@@ -142,6 +163,9 @@ class ExecutionRecord:
         """The outcome in the skills' feedback vocabulary (``skills.base.Feedback.execution``):
         "ok" (executed), "rejected: <reason>", "tracking_error" (a segment did not reach its
         planned waypoint) or "failed: <reason>"."""
+        if self.ok and self.stopped_after is not None:
+            return (f"stopped: observe_after at segment {self.stopped_after}; segments "
+                    f"{self.stopped_after + 1}-{len(self.segments) - 1} not executed")
         if self.ok:
             return "ok"
         if self.status == "failed" and self.stage == "execution" and self.reason.startswith("tracking failure"):
@@ -233,8 +257,9 @@ class Executor:
     def __init__(self, robot: Robot, ctx, limits: MotionLimits | None = None, *, telemetry_tol_rad: float = 1e-3,
                  opening_tol_m: float = 2e-3, pos_tol_m: float = 0.005, rot_tol_rad: float = 0.05,
                  joint_tol_rad: float = 0.01, retiming: RetimingConfig = RetimingConfig(),
-                 v_max: Sequence[float] | None = None):
+                 v_max: Sequence[float] | None = None, max_wait_s: float = MAX_WAIT_S):
         self.robot = robot
+        self.max_wait_s = float(max_wait_s)
         self.ctx = ctx
         self.limits = limits
         self.telemetry_tol_rad = float(telemetry_tol_rad)
@@ -261,6 +286,39 @@ class Executor:
         if state["commanded"]:
             tel, _ = _robot_telemetry(self.robot)
             rec.telemetry_after = _tel_json(tel)
+        rec.wall_s = time.perf_counter() - t0
+        return rec
+
+    def observe(self, decision: ObserveDecision) -> ExecutionRecord:
+        """An observe decision: hold still for ``wait_s`` (module docstring);
+        never raises. ``wait_s`` None or 0 steps nothing (executed)."""
+        t0 = time.perf_counter()
+        w = getattr(decision, "wait_s", None)
+        rec = ExecutionRecord(status="executed", reason="ok", stage=None,
+                              requested={"kind": "observe", "observation_id": getattr(decision, "observation_id", None),
+                                         "wait_s": w})
+        try:
+            if not isinstance(decision, ObserveDecision):
+                self._reject(rec, "binding", f"not an observe decision (kind {getattr(decision, 'kind', None)!r})")
+            elif w is not None and not (isinstance(w, (int, float)) and math.isfinite(w)
+                                        and 0.0 <= w <= self.max_wait_s):
+                self._reject(rec, "wait", f"invalid wait_s: {w!r} s is not within [0, {_fmt(self.max_wait_s)}] s "
+                                          "(the bound of one stationary observation)")
+            elif w:
+                before, _ = _robot_telemetry(self.robot)
+                rec.telemetry_before = _tel_json(before)
+                res = self.robot.wait(float(w))
+                rec.achieved.append({"wait": res.to_json()})
+                rec.moved = bool(getattr(res, "moved", False))
+                after, _ = _robot_telemetry(self.robot)
+                rec.telemetry_after = _tel_json(after)
+                if not res.ok:
+                    rec.status, rec.stage, rec.reason = "failed", "wait", f"wait failed: {res.reason}"
+                else:
+                    rec.reason = f"held the pose for {_fmt(res.duration_s)} s of simulated time"
+        except Exception as exc:  # never raise at the boundary
+            rec.status, rec.stage = "failed", "wait"
+            rec.reason = f"internal error: {type(exc).__name__}: {exc}"[:500]
         rec.wall_s = time.perf_counter() - t0
         return rec
 
@@ -353,8 +411,11 @@ class Executor:
         if not ok:
             return self._reject(rec, "retiming", timing["reason"], timing.get("segment"))
         # -- e. execution of exactly the certified path
+        rec.segments = [{"segment": k, "phase": s.phase, "status": "not_executed", "reason": "not reached"}
+                        for k, s in enumerate(segs)]
         for k, seg in enumerate(segs):
             state["commanded"] = True
+            rec.segments[k].update(status="executed", reason="commanded")
             qk = cert.segment_samples(k)
             # the first knot is the joints now (within the telemetry tolerance of
             # the certified start, or the settled end of the previous segment)
@@ -371,6 +432,7 @@ class Executor:
                          joint_error_to_certified_rad=e_q)
             rec.achieved.append(entry)
             if not res.ok or not (e_p <= self.pos_tol_m and e_r <= self.rot_tol_rad and e_q <= self.joint_tol_rad):
+                rec.segments[k]["reason"] = "tracking failure"
                 rec.status, rec.stage, rec.failed_segment = "failed", "execution", k
                 rec.reason = (f"tracking failure at segment {k} ({seg.phase}): robot {res.reason!r}, "
                               f"flange {_fmt(e_p)} m / {_fmt(e_r)} rad from the planned waypoint, joints "
@@ -385,6 +447,14 @@ class Executor:
                     rec.status, rec.stage, rec.failed_segment = "failed", "execution", k
                     rec.reason = f"gripper command failed at segment {k}: {g.reason}"
                     return None
+            rec.segments[k]["reason"] = "ok"
+            if seg.observe_after and k < len(segs) - 1:
+                for later in rec.segments[k + 1:]:
+                    later["reason"] = "observe_after"
+                rec.status, rec.stage, rec.stopped_after = "executed", None, k
+                rec.reason = (f"stopped after segment {k} ({seg.phase}): observe_after; segments {k + 1}-"
+                              f"{len(segs) - 1} not executed")
+                return None
         rec.status, rec.stage, rec.reason = "executed", None, "ok"
         return None
 

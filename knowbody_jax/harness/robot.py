@@ -10,8 +10,14 @@ Evaluation" (the four tasks). The harness only sees a ``Robot``:
 ``observe(cameras=("wrist", "left", "right")) -> dict``
     What ``sim.control.observe`` returns for the wrist camera (telemetry,
     ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 metric Z, ``K`` (3, 3),
-    camera pose) plus ``time_s`` and ``views`` {camera: rgb} for every
-    requested camera. No physics step.
+    camera pose) plus ``time_s``, ``views`` {camera: rgb} and ``depths``
+    {camera: (H, W) float32 metric Z} for every requested camera. No
+    physics step.
+``wait(seconds) -> WaitResult``
+    Let simulated time pass with the arm holding its pose (the position
+    actuators keep the joints now, the gripper its command); objects keep
+    moving (water settles, a dropped object falls). Bounded by
+    ``MAX_WAIT_S``; anything else is ``invalid_input`` and steps nothing.
 ``follow_joint_path(q_path (M, 7), t (M,)) -> MoveResult``
     Track a joint path: knots ``q_path`` at times ``t`` (s, from 0, strictly
     increasing; ``q_path[0]`` the joints now), linearly interpolated between
@@ -48,13 +54,15 @@ from knowbody_jax._host import mat_to_quat as mat_to_quat_wxyz, quat_to_mat as q
 from knowbody_jax.sim import control
 from knowbody_jax.sim import tasks as T
 
-__all__ = ["Robot", "MujocoRobot", "MoveResult", "GripperResult", "MANIPULATED_OBJECT", "fr3_velocity_limits",
+__all__ = ["Robot", "MujocoRobot", "MoveResult", "GripperResult", "WaitResult", "MAX_WAIT_S", "MANIPULATED_OBJECT", "fr3_velocity_limits",
            "quat_wxyz_to_mat", "mat_to_quat_wxyz"]
 
 DEFAULT_CAMERAS = ("wrist", "left", "right")
 #: The object each task manipulates (what "held" and the grasp verdicts are about).
 MANIPULATED_OBJECT = {"bread_basket": "bread", "duck_box": "duck", "push_apple": "apple",
                       "marker_write": "marker", "pour": "bottle_src"}
+#: The longest stationary wait one observe decision may ask for (s).
+MAX_WAIT_S = 10.0
 PRIVILEGED_SOURCE = "simulator ground truth (knowbody_jax.harness.robot); not available to a real robot"
 
 
@@ -113,6 +121,30 @@ class GripperResult:
         return dataclasses.asdict(self)
 
 
+@dataclasses.dataclass(frozen=True)
+class WaitResult:
+    """Outcome of ``Robot.wait``: ``ok``, ``reason`` ("ok" or
+    "invalid_input: ..."), ``requested_s``, ``duration_s`` (simulated time
+    that passed), ``steps`` (physics steps), ``time_s`` (the clock after),
+    ``q_hold`` (7,) the held joints, ``max_joint_drift_rad`` (largest
+    |q - q_hold| seen while waiting), ``moved`` (an actuator command was
+    issued: the hold setpoint)."""
+
+    ok: bool
+    reason: str
+    requested_s: float | None
+    duration_s: float = 0.0
+    steps: int = 0
+    time_s: float = math.nan
+    q_hold: np.ndarray | None = None
+    max_joint_drift_rad: float = 0.0
+    moved: bool = False
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+
+
 @runtime_checkable
 class Robot(Protocol):
     """What the harness needs of a robot (see the module docstring)."""
@@ -126,6 +158,8 @@ class Robot(Protocol):
     def follow_joint_path(self, q_path, t) -> MoveResult: ...
 
     def set_gripper(self, opening_m: float) -> GripperResult: ...
+
+    def wait(self, seconds: float) -> WaitResult: ...
 
 
 # ------------------------------------------------------------------ helpers
@@ -240,7 +274,34 @@ class MujocoRobot:
             obs["rgb"] = self._rgb("wrist")
         obs["time_s"] = float(self.data.time)
         obs["views"] = {c: (obs["rgb"] if c == "wrist" else self._rgb(c)) for c in cameras}
+        obs["depths"] = {c: (obs["depth"] if c == "wrist" else self.renderer.depth(self.data, c)) for c in cameras}
         return obs
+
+    def wait(self, seconds: float) -> WaitResult:
+        """Hold the arm at the joints now for ``seconds`` of simulated time
+        (0 < seconds <= ``MAX_WAIT_S``) while physics steps (module
+        docstring). Invalid input steps nothing."""
+        import mujoco
+
+        try:
+            s = float(seconds)
+        except (TypeError, ValueError):
+            s = math.nan
+        if not (math.isfinite(s) and 0.0 <= s <= MAX_WAIT_S):
+            return WaitResult(False, f"invalid_input: wait of {seconds!r} s is not within [0, {MAX_WAIT_S:g}] s",
+                              None if not math.isfinite(s) else s, time_s=float(self.data.time))
+        m, d, io = self.model, self.data, self.io
+        q_hold = d.qpos[io.qpos_adr].copy()
+        n = int(math.ceil(s / float(m.opt.timestep) - 1e-9))
+        t0 = float(d.time)
+        drift = 0.0
+        d.ctrl[io.act] = q_hold
+        for _ in range(n):
+            mujoco.mj_step(m, d)
+            self._on_step(m, d)
+            drift = max(drift, float(np.max(np.abs(d.qpos[io.qpos_adr] - q_hold))))
+        return WaitResult(True, "ok", s, duration_s=float(d.time) - t0, steps=n, time_s=float(d.time),
+                          q_hold=q_hold, max_joint_drift_rad=drift, moved=n > 0)
 
     def follow_joint_path(self, q_path, t, *, settle_steps: int = 80, max_settle_steps: int = 500,
                           start_tol_rad: float = 1e-3,

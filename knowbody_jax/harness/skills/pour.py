@@ -488,11 +488,11 @@ class PourSkill(StatefulSkill):
             goal = min(limit, max(k_on, k_empty) + c.tilt_margin_rad)
             steps, t = [], self.tilt
             if t < k_on - 1e-9:
-                steps += self._tilt_steps(t, min(k_on, goal), "tilt", c.hold_steps)
+                steps += self._tilt_steps(t, min(k_on, goal), "tilt", c.hold_steps, observe_last=False)
                 t = min(k_on, goal)
             while t < goal - 1e-9 and len(steps) + 1 + c.hold_steps <= 16:
                 t1 = min(goal, t + c.probe_step_rad)
-                steps += self._tilt_steps(t, t1, "tilt", c.hold_steps)
+                steps += self._tilt_steps(t, t1, "tilt", c.hold_steps, observe_last=False)  # one round: observe at its end
                 t = t1
             if steps:
                 self._goal = t
