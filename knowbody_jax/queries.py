@@ -1,4 +1,4 @@
-"""Body queries: ``image_direction``, ``active_part_relation``, ``motion_feasibility``.
+"""Body queries: ``image_direction``, ``active_part_relation``, ``motion_feasibility``, ``visibility``.
 
 Paper: appendix "Representations and Model-Facing Contracts", section "Body
 Queries" (listing ``lst:body_query``, the common body-query response);
@@ -78,6 +78,15 @@ stage and its segment, errors and clearances (``declared_scene_clearance``
 against the context's declared scene; ``scene_clearance`` of undeclared
 geometry always unknown), and a summary of the certified joint samples
 (``n_samples``, ``q_end``; ``certify_motion`` returns them in full).
+``visibility``: ``point_base_m`` [3]; optional proposed flange pose
+``p_base_flange`` [3], ``quat_base_flange_wxyz`` [4] (default the measured
+one), ``gripper_opening_m`` (default the measured one), ``camera_role``
+"wrist". Result: ``visible`` (in front, inside the image, within the depth
+range, line of sight clear of the finger capsules and the held tool),
+``occluder`` (finger_left | finger_right | held_tool | null), ``pixel_uv``,
+``depth_m``, ``reason``; ``unknown`` when the body lacks the wrist mounting,
+the tcp frame, or the finger geometry at the opening.
+
 Waypoints beyond the declared workspace box, or a path needing more than
 ``MAX_PATH_PIECES`` pieces (counted before subdividing), are ``invalid``. Orientations: a base-frame rotation acts about the flange origin
 (base axes), an ee-frame one about the flange axes, a tip-frame one about
@@ -133,6 +142,7 @@ import jax.numpy as jnp
 from jsonschema import Draft202012Validator
 
 from knowbody_jax import feasibility as feas
+from knowbody_jax.body import cameras, declared
 from knowbody_jax.body.codec import decode_body, decode_value
 from knowbody_jax.body.snapshot import BodySnapshot, float_dtype, pad_table
 from knowbody_jax.estimators import functional as fn
@@ -147,6 +157,7 @@ __all__ = [
     "image_direction",
     "active_part_relation",
     "motion_feasibility",
+    "visibility",
     "certify_motion",
     "CertifiedPath",
     "query",
@@ -192,6 +203,13 @@ _RESULT_SCHEMAS = {
                        "gap_m": {"type": ["number", "null"]},
                        "lateral_offset_m": {"type": ["number", "null"]},
                        "control_target_base": {"oneOf": [_vec(3), {"type": "null"}]}},
+    },
+    "visibility": {
+        "type": "object",
+        "required": ["visible", "camera_role", "reason", "occluder", "pixel_uv", "depth_m"],
+        "properties": {"visible": {"type": "boolean"}, "camera_role": {"const": "wrist"},
+                       "reason": {"type": "string"}, "occluder": {"type": ["string", "null"]},
+                       "pixel_uv": {"oneOf": [_vec(2), {"type": "null"}]}, "depth_m": {"type": ["number", "null"]}},
     },
     "motion_feasibility": {
         "type": "object",
@@ -305,6 +323,13 @@ def _fast_request_ok(qtype: str, r: Mapping) -> bool:
             return False
         g = r.get("gripper_opening_m", 0.0)
         return _num(g) and g >= 0
+    if qtype == "visibility":
+        g = r.get("gripper_opening_m", 0.0)
+        return (keys <= {"observation_id", "body_id", "point_base_m", "p_base_flange", "quat_base_flange_wxyz",
+                         "gripper_opening_m", "camera_role"} and _vecn(r.get("point_base_m"), 3)
+                and ("p_base_flange" not in r or _vecn(r["p_base_flange"], 3))
+                and ("quat_base_flange_wxyz" not in r or _vecn(r["quat_base_flange_wxyz"], 4))
+                and r.get("camera_role", "wrist") == "wrist" and _num(g) and g >= 0)
     if qtype == "motion_feasibility":
         segs = r.get("segments")
         return (keys <= {"observation_id", "body_id", "segments"} and type(segs) is list
@@ -639,6 +664,9 @@ class QueryContext:
 
     def motion_feasibility(self, request) -> dict:
         return motion_feasibility(self, request)
+
+    def visibility(self, request) -> dict:
+        return visibility(self, request)
 
 
 _VIEWS: dict[tuple[str, str], BodySnapshot] = {}
@@ -1326,7 +1354,14 @@ def _read_evidence(ctx: QueryContext, req: dict) -> dict:
 
 
 def _measure_depth(ctx: QueryContext, req: dict) -> dict:
-    """Camera-frame (OpenCV axes) and base-frame point of a wrist pixel."""
+    """Camera-frame (OpenCV axes) and base-frame point of a pixel of any
+    camera with known extrinsics (``body.cameras.camera_view``: the wrist
+    through C's mounting and the observation's flange pose, the table
+    cameras through their declared calibration), with an error estimate
+    (``body.cameras.point_error``: depth noise along the ray, pixel
+    quantisation, extrinsic uncertainty). ``unknown`` for a camera without
+    a depth image or extrinsics, a pixel outside the image, or no reliable
+    depth there (missing, out of range, a depth discontinuity)."""
     qt = "measure_depth"
     base = dict(observation_id=req["observation_id"], body_id=req["body_id"], bundle_id=ctx.bundle_id)
     try:
@@ -1335,37 +1370,115 @@ def _measure_depth(ctx: QueryContext, req: dict) -> dict:
                                      None if latest is None else latest.observation_id, ctx.body_id)
         if unbound is not None:
             return response(qt, "invalid", limitations=[str(unbound)], **base)
-        cam, uv = req.get("camera_role", "wrist"), req.get("pixel_uv")
-        if cam != "wrist" or "wrist_depth" not in latest.blobs:
-            return response(qt, "unknown", limitations=[f"no depth image from camera {cam!r} in the current "
+        cam_name, uv = req.get("camera_role", "wrist"), req.get("pixel_uv")
+        if not isinstance(cam_name, str) or not _vecn(uv, 2):
+            return response(qt, "invalid", limitations=["camera_role must be a string and pixel_uv two finite "
+                                                        "numbers"], **base)
+        blob = f"{cam_name}_depth"
+        if blob not in (latest.blobs or {}):
+            return response(qt, "unknown", limitations=[f"no depth image from camera {cam_name!r} in the current "
                                                        "observation"], **base)
-        if not _vecn(uv, 2):
-            return response(qt, "invalid", limitations=["pixel_uv must be two finite numbers"], **base)
-        depth = ctx.store.evidence.load_blob(latest, "wrist_depth")
+        depth = ctx.store.evidence.load_blob(latest, blob)
         H, W = depth.shape
+        R_f, p_f = cameras.flange_pose_of(latest.content)
+        cam, why = cameras.camera_view(ctx.view, cam_name, R_f, p_f, W, H)
+        if cam is None:
+            return response(qt, "unknown", limitations=[why], **base)
         u, v = float(uv[0]), float(uv[1])
         c, r = int(math.floor(u)), int(math.floor(v))
         if not (0 <= c < W and 0 <= r < H):
-            return response(qt, "invalid", limitations=[f"pixel {uv} is outside the {W}x{H} image"], **base)
+            return response(qt, "unknown", limitations=[f"pixel {uv} is outside the {W}x{H} {cam_name} image"],
+                            **base)
         Z = float(depth[r, c])
         nb = depth[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2]
-        if not (math.isfinite(Z) and Z > 0) or float(np.ptp(nb)) > 0.02 * Z:
-            return response(qt, "unknown", limitations=["no reliable depth at this pixel (missing or a depth "
-                                                        "discontinuity)"], **base)
-        intr = ctx.view.cameras["wrist"]["intrinsics"]
-        sx, sy = W / float(intr["width"]), H / float(intr["height"])
-        p_cam = _back_project([u, v], Z, (intr["fx"] * sx, intr["fy"] * sy), (intr["cx"] * sx, intr["cy"] * sy))
-        c_ = latest.content
-        R_t, p_t = np.asarray(c_["R_t"], float), np.asarray(c_["p_t"], float)
-        p_base = p_t + R_t @ (ctx.view.p_ee_cam + ctx.view.R_ee_cam @ p_cam)
+        lo, hi = declared.DEPTH_RANGE_M.get(cam_name, (0.0, math.inf))
+        if not (math.isfinite(Z) and lo <= Z <= hi) or float(np.ptp(nb)) > 0.02 * Z:
+            return response(qt, "unknown", limitations=[f"no reliable depth at this pixel (missing, outside "
+                                                       f"[{lo:g}, {hi:g}] m, or a depth discontinuity)"], **base)
+        p_cam, p_base = cam.back_project([u, v], Z)
+        err = cameras.point_error(cam, p_cam) | {"depth_span_3x3_m": _f(float(np.ptp(nb)))}
         return response(qt, "supported", result={"point_camera_m": _lst(p_cam), "point_base_m": _lst(p_base),
-                                                 "camera_role": "wrist", "axes": "opencv", "pixel_uv": [u, v]},
-                        frame="camera", unit="m", error={"depth_span_3x3_m": _f(float(np.ptp(nb)))},
+                                                 "camera_role": cam_name, "axes": "opencv", "pixel_uv": [u, v],
+                                                 "depth_m": _f(Z), "extrinsics": cam.source},
+                        frame="camera", unit="m", error=err,
                         component_versions={"C": ctx.view.versions["C"]}, source_ids=[latest.record_id],
-                        limitations=["a measurement from the current depth image; not a body component"], **base)
+                        limitations=["a measurement from the current depth image; not a body component",
+                                     f"error: {err['model']}"], **base)
     except Exception as exc:  # never raise at the boundary
         return response(qt, "invalid", limitations=[f"internal error: {type(exc).__name__}: {exc}"[:400]], **base)
 
 
+def _fingertip_ee(v: BodySnapshot, g: float) -> np.ndarray | None:
+    """G's fingertip centre (flange frame) at opening g, linear in the
+    table's valid entries (clamped to them), or None without one."""
+    t = v.part(declared.FINGERTIP_PART)
+    if t is None:
+        return None
+    valid = np.asarray(t.valid, bool)
+    if not valid.any():
+        return None
+    o, r = np.asarray(t.openings, float)[valid], np.asarray(t.r_ee, float)[valid]
+    k = np.argsort(o)
+    return np.array([np.interp(g, o[k], r[k, i]) for i in range(3)])
+
+
+@_guard("visibility")
+def visibility(b: _Bound) -> dict:
+    """Predicted visibility of a base-frame point from the wrist camera at a
+    proposed flange pose (default the measured one): projected with C's
+    wrist mounting, checked against the image bounds and the depth range,
+    and for occlusion by the fingers (declared finger capsules on C's tcp
+    frame at the opening) and the held tool (M's attachment: a segment
+    from the grip, G's fingertip centre, to the recorded tip)
+    (``body.cameras.wrist_visibility``). ``unknown`` when the body lacks a
+    needed component."""
+    v, req = b.view, b.req
+    c = b.obs.content if isinstance(b.obs.content, Mapping) else {}
+    R_m, p_m = cameras.flange_pose_of(c)
+    p_f = np.asarray(req["p_base_flange"], float) if "p_base_flange" in req else p_m
+    if "quat_base_flange_wxyz" in req:
+        q = np.asarray(req["quat_base_flange_wxyz"], float)
+        if abs(float(np.linalg.norm(q)) - 1.0) > _QUAT_TOL:
+            return _invalid(b.ctx, b.qtype, req, f"quat_base_flange_wxyz {req['quat_base_flange_wxyz']} is not a "
+                            f"unit quaternion (| |q| - 1 | > {_QUAT_TOL})")
+        R_f = _quat_to_mat(q / np.linalg.norm(q))
+    else:
+        R_f = R_m
+    cv = {"C": v.versions["C"]}
+    if R_f is None or p_f is None:
+        return b.out("unknown", component_versions=cv, limitations=[
+            f"observation {b.obs.observation_id} carries no measured flange pose and the request proposes none"])
+    g = req.get("gripper_opening_m", c.get("opening"))
+    if g is None:
+        return b.out("unknown", component_versions=cv, limitations=[
+            f"observation {b.obs.observation_id} carries no measured opening and the request gives none"])
+    st = b.ctx.state
+    attached = [a for a in (getattr(st, "attachments", ()) if st is not None else ())
+                if getattr(a.status, "value", a.status) != "released"]
+    held, srcs = None, []
+    if attached:
+        a = attached[-1]
+        grip = _fingertip_ee(v, float(g))
+        if grip is None:
+            return b.out("unknown", component_versions=cv | {"G": v.versions["G"]}, limitations=[
+                "a tool is held but the pinned geometry G has no fingertip centre: the held tool's grip is unknown"])
+        held, srcs = (grip, np.asarray(a.r_tip_ee, float)), list(a.source_ids)
+        cv["G"] = v.versions["G"]
+    res = cameras.wrist_visibility(v, req["point_base_m"], R_f, p_f, float(g), held)
+    if res["status"] != "supported":
+        return b.out("unknown", component_versions=cv, limitations=[res["reason"]])
+    result = {"visible": bool(res["visible"]), "camera_role": "wrist", "reason": res["reason"],
+              "occluder": res["occluder"], "pixel_uv": None if res["pixel_uv"] is None else _lst(res["pixel_uv"], 3),
+              "depth_m": None if res["depth_m"] is None else _f(res["depth_m"]),
+              "p_base_flange": _lst(p_f), "gripper_opening_m": _f(float(g))}
+    lim = ["a prediction from the body's camera and gripper models; scene objects other than the held tool are "
+           "not modelled as occluders", READ_ONLY]
+    return b.out("supported", result=result, error={}, frame="base", unit="m, px", component_versions=cv,
+                 source_ids=[s for s in srcs if isinstance(s, str)],
+                 support={"camera": "wrist", "depth_range_m": list(declared.DEPTH_RANGE_M["wrist"]),
+                          "occluders": ["finger_left", "finger_right"] + (["held_tool"] if held is not None else [])},
+                 limitations=lim)
+
+
 _HANDLERS = {"image_direction": image_direction, "active_part_relation": active_part_relation,
-             "motion_feasibility": motion_feasibility}
+             "motion_feasibility": motion_feasibility, "visibility": visibility}

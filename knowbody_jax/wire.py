@@ -78,7 +78,7 @@ ID_RE = re.compile(ID_PATTERN)
 QUAT_UNIT_TOL = 1e-2
 FRAMES = ("base", "ee", "tip")
 FUNCTIONAL_RELATIONS = ("grasp", "descent")
-QUERY_TYPES = ("image_direction", "active_part_relation", "motion_feasibility")
+QUERY_TYPES = ("image_direction", "active_part_relation", "motion_feasibility", "visibility")
 MAX_SEGMENTS = 16
 MAX_TEXT = 2000
 MAX_SHORT = 200
@@ -251,6 +251,17 @@ REQUEST_SCHEMAS: dict[str, dict] = {
                      "maxItems": MAX_SEGMENTS,
                      "description": "The proposed segments, in the decision contract's segment shape."},
     }, ["segments"], defs=segment_defs(complete=False)),
+    "visibility": _request({
+        "point_base_m": vec(3, "Base-frame point (m) whose visibility from the wrist camera is predicted."),
+        "p_base_flange": vec(3, "Proposed flange position (m, base frame); default the measured one."),
+        "quat_base_flange_wxyz": vec(4, "Proposed flange orientation, unit quaternion [w, x, y, z] (base "
+                                        "frame); default the measured one."),
+        "gripper_opening_m": {"type": "number", "minimum": 0,
+                              "description": "Finger opening (m) at the proposed pose (default the measured "
+                                             "one); the fingers are modelled at this opening."},
+        "camera_role": {"enum": ["wrist"], "description": "Camera whose view is predicted (wrist: the only one "
+                                                          "that moves with the flange)."},
+    }, ["point_base_m"]),
 }
 
 #: The reads a planner may call besides the body queries (served by
@@ -258,8 +269,10 @@ REQUEST_SCHEMAS: dict[str, dict] = {
 READ_REQUEST_SCHEMAS: dict[str, dict] = {
     "read_evidence": _request({"evidence_id": id_schema("The stable id of a record of E.")}, ["evidence_id"]),
     "measure_depth": _request({
-        "camera_role": {**_CAMERA_ROLE, "description": "Camera with a depth image (wrist)."},
-        "pixel_uv": vec(2, "Pixel [u, v] (continuous coordinates, pixel centres at index + 0.5)."),
+        "camera_role": {**_CAMERA_ROLE, "description": "Camera with a depth image and known extrinsics: wrist, "
+                                                       "left or right."},
+        "pixel_uv": vec(2, "Pixel [u, v] (continuous coordinates, pixel centres at index + 0.5) of that "
+                           "camera's image."),
     }, ["camera_role", "pixel_uv"]),
 }
 

@@ -44,7 +44,7 @@ from knowbody_jax.body import declared
 from knowbody_jax.body.codec import decode_value
 
 __all__ = ["CameraView", "camera_view", "point_error", "gripper_occluders", "segment_capsule_distance",
-           "flange_pose_of", "FLANGE_KEYS",
+           "flange_pose_of", "FLANGE_KEYS", "wrist_visibility",
            "CAMERAS"]
 
 CAMERAS = ("wrist", "left", "right")
@@ -215,3 +215,63 @@ def flange_pose_of(content: Mapping | None) -> tuple[np.ndarray | None, np.ndarr
             return None, None
         out.append(a)
     return out[0], out[1]
+
+
+def wrist_visibility(view, point_base, R_base_flange, p_base_flange, opening: float,
+                     held: tuple[np.ndarray, np.ndarray] | None = None, *, width: int | None = None,
+                     height: int | None = None) -> dict:
+    """Whether ``point_base`` is visible from the wrist camera with the
+    flange at (``R_base_flange``, ``p_base_flange``) and the fingers at
+    ``opening``: in front of the camera, inside the image, within the depth
+    range (``declared.DEPTH_RANGE_M``) and with its line of sight clear of
+    the finger capsules (``gripper_occluders``) and of the held tool
+    (``held``: grip and tip points in the flange frame, a capsule of
+    ``declared.HELD_TOOL_RADIUS_M``).
+
+    Returns ``{"status": "supported" | "unknown", "visible": bool | None,
+    "reason", "occluder", "pixel_uv", "depth_m", "components"}``;
+    "unknown" (visible None) when the body lacks the wrist mounting, the
+    tcp frame or the finger geometry at this opening."""
+    out = {"status": "unknown", "visible": None, "occluder": None, "pixel_uv": None, "depth_m": None,
+           "components": []}
+    cam_model = (getattr(view, "cameras", None) or {}).get("wrist")
+    if not cam_model or "intrinsics" not in cam_model:
+        return out | {"reason": "the pinned body declares no wrist camera mounting and intrinsics (C)"}
+    W = int(width if width is not None else cam_model["intrinsics"]["width"])
+    H = int(height if height is not None else cam_model["intrinsics"]["height"])
+    cam, why = camera_view(view, "wrist", R_base_flange, p_base_flange, W, H)
+    if cam is None:
+        return out | {"reason": why}
+    fingers, why = gripper_occluders(view, opening)
+    if fingers is None:
+        return out | {"reason": why}
+    out["components"] = ["C"]
+    X = np.asarray(point_base, float)
+    uv, Z = cam.project(X)
+    out["depth_m"] = Z
+    if Z <= 0.0:
+        return out | {"status": "supported", "visible": False, "reason": f"behind the wrist camera (Z = {Z:.3f} m)"}
+    out["pixel_uv"] = [float(uv[0]), float(uv[1])]
+    if not cam.in_image(uv):
+        return out | {"status": "supported", "visible": False,
+                      "reason": f"outside the {W}x{H} wrist image (pixel [{uv[0]:.1f}, {uv[1]:.1f}])"}
+    lo, hi = declared.DEPTH_RANGE_M["wrist"]
+    if not lo <= Z <= hi:
+        return out | {"status": "supported", "visible": False,
+                      "reason": f"depth {Z:.3f} m outside the wrist depth range [{lo:g}, {hi:g}] m"}
+    R_f, p_f = np.asarray(R_base_flange, float).reshape(3, 3), np.asarray(p_base_flange, float).reshape(3)
+    occ = [(n, a, b, r) for n, a, b, r in fingers]
+    if held is not None:
+        occ.append(("held_tool", np.asarray(held[0], float), np.asarray(held[1], float),
+                    declared.HELD_TOOL_RADIUS_M))
+    L = float(np.linalg.norm(X - cam.c))
+    for name, a, b, r in occ:
+        d, s = segment_capsule_distance(cam.c, X, p_f + R_f @ a, p_f + R_f @ b)
+        # an occluder between the camera and the point (not the point's own surroundings)
+        if d < r and s * L < L - r:
+            return out | {"status": "supported", "visible": False, "occluder": name,
+                          "reason": f"occluded by the {name.replace('_', ' ')} ({d * 1e3:.1f} mm from the line of "
+                                    f"sight, radius {r * 1e3:.0f} mm, {s * L:.3f} m from the camera)"}
+    return out | {"status": "supported", "visible": True,
+                  "reason": f"in the wrist image at [{uv[0]:.1f}, {uv[1]:.1f}], depth {Z:.3f} m, line of sight "
+                            "clear of the fingers" + (" and the held tool" if held is not None else "")}

@@ -52,7 +52,7 @@ __all__ = [
     "table_camera_extrinsics",
     "CAMERA_EXTRINSIC_SIGMA",
     "DEPTH_SIGMA",
-    "WRIST_DEPTH_RANGE_M",
+    "DEPTH_RANGE_M",
     "FINGER_CAPSULE_TCP_M",
     "FINGER_RADIUS_M",
     "HELD_TOOL_RADIUS_M",
@@ -147,8 +147,8 @@ TABLE_CAMERAS = {
 CAMERA_EXTRINSIC_SIGMA = {"wrist": (0.001, 0.002), "left": (0.002, 0.002), "right": (0.002, 0.002)}
 #: 1-sigma depth noise model sigma_Z = a + b Z^2 (m; Z in m), stereo-like.
 DEPTH_SIGMA = {"a_m": 0.0005, "b_per_m": 0.002}
-#: Usable range of the wrist depth (m): nearer or farther is no measurement.
-WRIST_DEPTH_RANGE_M = (0.05, 3.0)
+#: Usable depth range per camera (m): nearer or farther is no measurement.
+DEPTH_RANGE_M = {"wrist": (0.05, 3.0), "left": (0.1, 5.0), "right": (0.1, 5.0)}
 #: One finger of the gripper as a capsule in the tcp frame at opening 0 (m):
 #: segment end points of the +y finger (the -y finger mirrors it in y) and
 #: radius; at opening g each finger moves g / 2 out along its y and

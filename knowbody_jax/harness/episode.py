@@ -50,6 +50,7 @@ from knowbody_jax.harness.contracts import (
     DoneDecision, GiveUpDecision, MotionDecision, ObserveDecision, TaskContract,
 )
 from knowbody_jax.harness.skills.base import Feedback
+from knowbody_jax.harness.visibility import observation_visibility, task_points, with_visibility
 
 __all__ = ["EpisodeResult", "run_episode", "experience_for", "SIM_STATE_FIELDS"]
 
@@ -231,6 +232,9 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             retrieved_evidence=retrieved, causal_memory=causal[:6],
             remaining=budget.summary(), mode="recovery" if fb.verdict == "NEEDS_WORK" else "nominal",
             mode_reason="the verifier asked for more work" if fb.verdict == "NEEDS_WORK" else "")
+        # which task points (the functional tip, sensed objects) each camera sees now (harness.visibility)
+        points, point_sources = task_points(ctx)
+        inputs = with_visibility(inputs, observation_visibility(ctx, points, source_ids=point_sources))
         context = compile_context(inputs)
         # 3. decide
         if hasattr(planner, "set_feedback"):

@@ -96,7 +96,7 @@ __all__ = [
     "resolve_api_key",
 ]
 
-READ_ONLY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility", "read_evidence",
+READ_ONLY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility", "visibility", "read_evidence",
                    "measure_depth")
 
 _QUERY_STATUSES = ("supported", "unknown", "invalid")
@@ -113,9 +113,11 @@ _TOOL_DESCRIPTIONS: dict[str, str] = {
     "motion_feasibility": "Check endpoint reachability and sampled-path feasibility of proposed segments with the "
                           "pinned chain, measured joints and attachment revision (read-only; execution is checked "
                           "again by the gates).",
+    "visibility": "Predict whether a base-frame point will be visible from the wrist camera at a proposed flange "
+                  "pose: image bounds, depth range and occlusion by the fingers or the held tool (read-only).",
     "read_evidence": "Read one stored evidence record by its stable id (read-only).",
-    "measure_depth": "Camera-frame 3-D point of a pixel from the current depth measurement (read-only; not a body "
-                     "component).",
+    "measure_depth": "Camera-frame and base-frame 3-D point, with an error estimate, of a pixel of the wrist, left "
+                     "or right camera from the current depth measurement (read-only; not a body component).",
 }
 #: Request fields the harness fills itself: every tool call is bound to the
 #: planner call's observation and body pin, so the model may omit them (if
