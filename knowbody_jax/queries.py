@@ -1390,13 +1390,14 @@ def _measure_depth(ctx: QueryContext, req: dict) -> dict:
             return response(qt, "unknown", limitations=[f"pixel {uv} is outside the {W}x{H} {cam_name} image"],
                             **base)
         Z = float(depth[r, c])
-        nb = depth[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2]
+        nb = np.asarray(depth[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2], float)
         lo, hi = declared.DEPTH_RANGE_M.get(cam_name, (0.0, math.inf))
-        if not (math.isfinite(Z) and lo <= Z <= hi) or float(np.ptp(nb)) > 0.02 * Z:
+        if not (math.isfinite(Z) and lo <= Z <= hi) or _depth_break(nb) > 0.01 * Z + 0.003:
             return response(qt, "unknown", limitations=[f"no reliable depth at this pixel (missing, outside "
                                                        f"[{lo:g}, {hi:g}] m, or a depth discontinuity)"], **base)
         p_cam, p_base = cam.back_project([u, v], Z)
-        err = cameras.point_error(cam, p_cam) | {"depth_span_3x3_m": _f(float(np.ptp(nb)))}
+        err = cameras.point_error(cam, p_cam) | {"depth_span_3x3_m": _f(float(np.ptp(nb))),
+                                                 "depth_break_3x3_m": _f(_depth_break(nb))}
         return response(qt, "supported", result={"point_camera_m": _lst(p_cam), "point_base_m": _lst(p_base),
                                                  "camera_role": cam_name, "axes": "opencv", "pixel_uv": [u, v],
                                                  "depth_m": _f(Z), "extrinsics": cam.source},
@@ -1406,6 +1407,18 @@ def _measure_depth(ctx: QueryContext, req: dict) -> dict:
                                      f"error: {err['model']}"], **base)
     except Exception as exc:  # never raise at the boundary
         return response(qt, "invalid", limitations=[f"internal error: {type(exc).__name__}: {exc}"[:400]], **base)
+
+
+def _depth_break(nb: np.ndarray) -> float:
+    """How far the centre of a 3x3 depth patch is off the line through each
+    pair of opposite neighbours (m): ~0 on any smooth surface, however
+    slanted; a depth discontinuity makes it large. A clipped patch (image
+    border) or a non-finite value gives its span instead."""
+    if nb.shape != (3, 3) or not np.all(np.isfinite(nb)):
+        return float(np.ptp(nb)) if np.all(np.isfinite(nb)) else math.inf
+    z = nb[1, 1]
+    pairs = ((nb[0, 1], nb[2, 1]), (nb[1, 0], nb[1, 2]), (nb[0, 0], nb[2, 2]), (nb[0, 2], nb[2, 0]))
+    return float(max(abs(z - 0.5 * (a + b)) for a, b in pairs))
 
 
 def _fingertip_ee(v: BodySnapshot, g: float) -> np.ndarray | None:
