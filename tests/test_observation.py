@@ -116,6 +116,9 @@ def test_observe_with_wait_advances_time_while_the_arm_holds(rig):
     assert bad.status == "rejected" and bad.stage == "wait" and "invalid wait_s" in bad.reason
     assert float(d.time) == t1 and not bad.achieved
     assert not r.wait(-1.0).ok and not r.wait(math.nan).ok and float(d.time) == t1
+    # the decision contract states the same bound, so such a decision is refused at parse already
+    wait_schema = C.decision_schema()["$defs"]["observe_decision"]["properties"]["wait_s"]["oneOf"][0]
+    assert wait_schema["maximum"] == MAX_WAIT_S
 
 
 # ------------------------------------------------------------ observe_after

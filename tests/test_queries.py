@@ -270,7 +270,8 @@ def _bases(ctx):
     return {"image_direction": _req(ctx, direction_image=[1.0, 0.0], point_image=[160.0, 90.0]),
             "active_part_relation": _req(ctx, functional_part="fingertip_center",
                                          target={"frame": "base", "point_m": [0.5, 0.0, 0.1]}),
-            "motion_feasibility": _req(ctx, segments=[seg])}
+            "motion_feasibility": _req(ctx, segments=[seg]),
+            "visibility": _req(ctx, point_base_m=[0.5, 0.0, 0.1])}
 
 
 @st.composite
@@ -283,15 +284,19 @@ def _apply(base: dict, qtype: str, defect):
     kind, junk, bad, text, k = defect
     r = {key: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v) for key, v in base.items()}
     required = {"image_direction": "direction_image", "active_part_relation": "functional_part",
-                "motion_feasibility": "segments"}[qtype]
+                "motion_feasibility": "segments", "visibility": "point_base_m"}[qtype]
     if kind == "drop":
         r.pop(["observation_id", "body_id", required][k % 3])
     elif kind == "extra":
         r[f"unexpected_{text}"] = junk
     elif kind == "vector":
         key = {"image_direction": "direction_image", "active_part_relation": "target",
-               "motion_feasibility": "segments"}[qtype]
-        if qtype == "image_direction":
+               "motion_feasibility": "segments", "visibility": "point_base_m"}[qtype]
+        if qtype == "visibility":
+            p = list(r[key])
+            p[k % 3] = bad
+            r[key] = p if k < 4 else p[:2]
+        elif qtype == "image_direction":
             vec = list(r[key])
             vec[k % 2] = bad
             r[key] = vec if k < 4 else vec + [1.0]

@@ -15,7 +15,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
 
-from knowbody_jax import init_body, queries as Q, wire
+from knowbody_jax import queries as Q, wire
+from knowbody_jax.body.codec import record_observation
+from knowbody_jax.body.init import declared_body
 from knowbody_jax.harness import (
     TOOL_SPECS,
     BodyPin,
@@ -216,13 +218,13 @@ def world(tmp_path_factory):
     model = TASKS["bread_basket"].load_model()
     data = mujoco.MjData(model)
     TASKS["bread_basket"].reset(model, data, 0)
-    body = init_body.declared_body(model, 320, 180)
+    body = declared_body(model, 320, 180)
     store = Store.open(tmp_path_factory.mktemp("wire"), create=True)
     store.registry.publish(body, Knowledge(), note="test body")
     store.registry.begin_episode("wep")
     obs = control.observe(model, data, None)
-    init_body.record_observation(store.evidence, "wep", obs, "wep:o0")
-    init_body.record_observation(store.evidence, "wep", obs, "wep:o1")  # o0 is now stale
+    record_observation(store.evidence, "wep", obs, "wep:o0")
+    record_observation(store.evidence, "wep", obs, "wep:o1")  # o0 is now stale
     ctx = Q.QueryContext(store, "wep", validate_output="jsonschema")
     yield {"store": store, "ctx": ctx, "old": "wep:o0", "new": "wep:o1", "body": body}
     store.close()

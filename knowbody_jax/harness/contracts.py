@@ -195,7 +195,8 @@ _DEFS["motion_decision"] = _variant("motion", {
 })
 _DEFS["observe_decision"] = _variant("observe", {
     "evidence_request": {"$ref": "#/$defs/evidence_request"},
-    "wait_s": _nullable({"type": "number", "minimum": 0, "maximum": 60}),
+    # at most robot.MAX_WAIT_S: one stationary observation (the executor checks it again)
+    "wait_s": _nullable({"type": "number", "minimum": 0, "maximum": 10}),
 })
 _DEFS["done_decision"] = _variant("done", {})
 _DEFS["give_up_decision"] = _variant("give_up", {
