@@ -12,8 +12,8 @@ decision with a status and a reason.
 Tools
 -----
 ``READ_ONLY_TOOLS``: ``image_direction``, ``active_part_relation``,
-``motion_feasibility`` (the three body queries), ``read_evidence`` and
-``measure_depth``. Each call goes through the caller's ``ToolBox``, bound to
+``motion_feasibility``, ``visibility`` (the body queries), ``read_evidence``
+and ``measure_depth``. Each call goes through the caller's ``ToolBox``, bound to
 the call's observation id and body pin: arguments are validated against the
 tool's JSON schema, which is the query's own request schema
 (``wire.REQUEST_SCHEMAS``; ``tool_parameters`` makes the harness-bound
