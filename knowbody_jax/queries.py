@@ -643,9 +643,10 @@ class QueryContext:
         return isinstance(evidence_id, str) and evidence_id in self.store.evidence
 
     def call(self, name: str, arguments: Mapping[str, Any], *, observation_id: str, body_id: str) -> dict:
-        """A planner's read-only tool call: the three body queries, plus
+        """A planner's read-only tool call: the body queries, plus
         ``read_evidence`` (one E record by id) and ``measure_depth`` (the
-        camera-frame point of a pixel of the latest wrist depth image; a
+        camera- and base-frame point, with its error, of a pixel of the
+        latest depth image of the wrist, left or right camera; a
         measurement, not a body component). Never raises."""
         req = dict(arguments) if isinstance(arguments, Mapping) else {"_": arguments}
         req["observation_id"], req["body_id"] = observation_id, body_id
