@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from knowbody_jax import init_body
+from knowbody_jax.body.init import declared_body
 from knowbody_jax.harness.checkpoint import (
     LoopState, ResumeError, checkpoint_state, last_checkpoint, restore_checkpoint,
 )
@@ -59,7 +59,7 @@ class Stopped(Exception):
 
 def _store(path: Path) -> Store:
     s = Store.open(path, create=True)
-    s.registry.publish(init_body.declared_body(), Knowledge(), note="declared body (test)")
+    s.registry.publish(declared_body(), Knowledge(), note="declared body (test)")
     return s
 
 
