@@ -131,7 +131,6 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax._host import back_project as _back_project
 from knowbody_jax._host import mat_to_quat as _mat_to_quat, quat_to_mat as _quat_to_mat, slerp as _slerp
 from knowbody_jax import wire
 from knowbody_jax.wire import QUERY_TYPES, REQUEST_SCHEMAS
