@@ -51,6 +51,7 @@ from knowbody_jax.harness.contracts import (
     DoneDecision, GiveUpDecision, MotionDecision, ObserveDecision, TaskContract,
 )
 from knowbody_jax.harness.skills.base import Feedback
+from knowbody_jax.harness.visibility import observation_visibility, task_points, with_visibility
 
 __all__ = ["EpisodeResult", "run_episode", "experience_for", "SIM_STATE_FIELDS"]
 
@@ -124,9 +125,11 @@ def _record_observation(E, episode_id: str, obs: dict, oid: str, *, label: str):
     from knowbody_jax.body.codec import observation_content
 
     views = obs.get("views") or {}
-    tel = {k: v for k, v in obs.items() if k != "views"}
+    tel = {k: v for k, v in obs.items() if k not in ("views", "depths")}
     images = {f"{c}_rgb": v for c, v in views.items() if c != "wrist"}
-    arrays = {}
+    # every camera's depth (measure_depth / visibility read them; the wrist's below)
+    arrays = {f"{c}_depth": np.asarray(v, np.float32) for c, v in (obs.get("depths") or {}).items()
+              if c != "wrist" and v is not None}
     if obs.get("rgb") is not None:
         images["wrist_rgb"] = obs["rgb"]
         arrays["wrist_depth"] = np.asarray(obs["depth"], np.float32)
@@ -250,6 +253,9 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             retrieved_evidence=retrieved, causal_memory=causal[:6],
             remaining=budget.summary(), mode=mode, mode_reason=mode_reason,
             withheld_rules=knowledge["withheld"], **learned_inputs)
+        # which task points (the functional tip, sensed objects) each camera sees now (harness.visibility)
+        points, point_sources = task_points(ctx)
+        inputs = with_visibility(inputs, observation_visibility(ctx, points, source_ids=point_sources))
         context = compile_context(inputs)
         # 3. decide
         if hasattr(planner, "set_feedback"):
@@ -283,12 +289,14 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     budget.charge(Resource.INTERACTION)
                 erec = E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
                                 source_ids=[drec.record_id])
-                # skills read "ok" | "rejected: <why>" | "failed: <why>" (skills.base.Feedback)
-                execution = "ok" if er.status == "executed" else f"{er.status}: {er.reason}"
+                # skills read "ok" | "stopped: <why>" (observe_after ended it early) | "rejected: <why>" |
+                # "failed: <why>" (skills.base.Feedback)
+                execution = ((er.summary() if er.stopped_after is not None else "ok") if er.status == "executed"
+                             else f"{er.status}: {er.reason}")
                 res.executions[er.status] = res.executions.get(er.status, 0) + 1
                 causal.insert(0, {"round": res.rounds, "execution": erec.record_id, "status": er.status,
                                   "reason": er.reason})
-                ms = _milestone(d) if er.status == "executed" else None
+                ms = _milestone(d) if er.status == "executed" and er.stopped_after is None else None
                 if ms is not None and not (vc := budget.charge(Resource.MODEL_CALL, role="verifier")).ok:
                     res.reason = f"budget: {vc.reason}"
                     break
@@ -313,7 +321,12 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     if verdict == "PASS":
                         budget.note_progress()
             elif isinstance(d, ObserveDecision):
-                execution = "ok"  # an observation moves nothing
+                # an observation moves nothing; wait_s lets simulated time pass with the pose held
+                er = executor.observe(d)
+                if er.achieved or er.status != "executed":
+                    E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
+                             source_ids=[drec.record_id])
+                execution = "ok" if er.status == "executed" else f"{er.status}: {er.reason}"
             elif isinstance(d, DoneDecision):
                 if not (vc := budget.charge(Resource.MODEL_CALL, role="verifier")).ok:
                     res.reason = f"budget: {vc.reason}"

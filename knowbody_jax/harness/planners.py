@@ -12,8 +12,8 @@ decision with a status and a reason.
 Tools
 -----
 ``READ_ONLY_TOOLS``: ``image_direction``, ``active_part_relation``,
-``motion_feasibility`` (the three body queries), ``read_evidence`` and
-``measure_depth``. Each call goes through the caller's ``ToolBox``, bound to
+``motion_feasibility``, ``visibility`` (the body queries), ``read_evidence``
+and ``measure_depth``. Each call goes through the caller's ``ToolBox``, bound to
 the call's observation id and body pin: arguments are validated against the
 tool's JSON schema, which is the query's own request schema
 (``wire.REQUEST_SCHEMAS``; ``tool_parameters`` makes the harness-bound
@@ -129,7 +129,7 @@ __all__ = [
     "endpoint_warnings",
 ]
 
-READ_ONLY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility", "read_evidence",
+READ_ONLY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility", "visibility", "read_evidence",
                    "measure_depth")
 
 _QUERY_STATUSES = ("supported", "unknown", "invalid")
@@ -146,9 +146,11 @@ _TOOL_DESCRIPTIONS: dict[str, str] = {
     "motion_feasibility": "Check endpoint reachability and sampled-path feasibility of proposed segments with the "
                           "pinned chain, measured joints and attachment revision (read-only; execution is checked "
                           "again by the gates).",
+    "visibility": "Predict whether a base-frame point will be visible from the wrist camera at a proposed flange "
+                  "pose: image bounds, depth range and occlusion by the fingers or the held tool (read-only).",
     "read_evidence": "Read one stored evidence record by its stable id (read-only).",
-    "measure_depth": "Camera-frame 3-D point of a pixel from the current depth measurement (read-only; not a body "
-                     "component).",
+    "measure_depth": "Camera-frame and base-frame 3-D point, with an error estimate, of a pixel of the wrist, left "
+                     "or right camera from the current depth measurement (read-only; not a body component).",
 }
 #: Request fields the harness fills itself: every tool call is bound to the
 #: planner call's observation and body pin, so the model may omit them (if
