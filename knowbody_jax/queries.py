@@ -41,11 +41,15 @@ Request contracts (``REQUEST_SCHEMAS``)
 --------------------------------------
 Defined in ``knowbody_jax.wire`` (re-exported here), with a description on
 every field; the planner's tool specs are generated from them.
-``image_direction``: ``direction_image`` [du, dv] desired wrist-image
-direction in pixels (u right, v down; only the direction matters);
-``point_image`` [u, v] optional pixel (continuous coordinates, pixel centres
-at index + 0.5; default the image centre); ``camera_role`` optional
-(default "wrist"). Result: the unit base-frame translation direction
+``image_direction``: ``sense`` "move_content" (default) or "toward";
+move_content: ``direction_image`` [du, dv] desired motion of the wrist-image
+content at the point, in pixels (u right, v down; only the direction
+matters; the camera moves roughly the opposite way); toward: no
+direction_image, the camera moves toward what is seen at ``point_image``
+(content direction = image centre - point); ``point_image`` [u, v] pixel
+(continuous coordinates, pixel centres at index + 0.5; optional for
+move_content, default the image centre; required for toward);
+``camera_role`` optional (default "wrist"). Result: the ``sense``, the unit base-frame translation direction
 ``direction_base`` (eq:motion_query with the measured R_t of the
 observation), ``direction_ee`` (flange frame), 1-sigma angular uncertainty.
 
@@ -183,6 +187,7 @@ _RESULT_SCHEMAS = {
         "type": "object",
         "required": ["direction_base", "direction_ee", "uncertainty_deg", "point_image_px", "direction_image_px"],
         "properties": {"direction_base": _vec(3), "direction_ee": _vec(3), "uncertainty_deg": {"type": "number"},
+                       "sense": {"enum": list(wire.IMAGE_DIRECTION_SENSES)}, "meaning": {"type": "string"},
                        "point_image_px": _vec(2), "direction_image_px": _vec(2)},
     },
     "active_part_relation": {
@@ -753,10 +758,29 @@ def query(ctx: QueryContext, query_type: str, request: Any) -> dict:
 
 
 # ------------------------------------------------------------ image_direction
+_SENSE_MEANING = {
+    "move_content": "direction_base moves the flange so that the image content at point_image_px moves along "
+                    "direction_image_px; the camera moves roughly the opposite way",
+    "toward": "direction_base moves the flange toward what is seen at point_image_px: that content moves along "
+              "direction_image_px, toward the image centre (it comes under the camera)",
+}
+
+
 @_guard("image_direction")
 def image_direction(b: _Bound) -> dict:
-    """eq:motion_query: the unit base-frame translation that moves the wrist
-    image content at ``point_image`` along ``direction_image``."""
+    """eq:motion_query in one of two senses (``sense``, ``wire.IMAGE_DIRECTION_SENSES``):
+
+    - ``move_content`` (default): the unit base-frame translation that moves
+      the wrist image content at ``point_image`` along ``direction_image``
+      (the camera moves roughly the opposite way);
+    - ``toward``: the unit base-frame translation that moves the camera
+      toward what is seen at ``point_image``: eq:motion_query with the
+      content direction s = c - p, c the image centre (W/2, H/2), so the
+      point's pixel distance to the centre decreases (it comes under the
+      camera). A point at the centre (|c - p| < 0.5 px) is invalid.
+
+    The response states the sense and the image direction the content moves
+    (``direction_image_px``)."""
     v, req = b.view, b.req
     cv = {k: v.versions[k] for k in ("C", "R", "D")}
     W, H = v.image_size
@@ -765,10 +789,27 @@ def image_direction(b: _Bound) -> dict:
     if cam != "wrist":
         return b.out("unknown", limitations=[f"no supported response for camera {cam!r}: the pinned R relates "
                                              "wrist-image motion only"], **common)
-    px = np.asarray(req.get("point_image", [0.5 * W, 0.5 * H]), float)
-    s = np.asarray(req["direction_image"], float)
+    sense = req.get("sense", "move_content")
+    centre = np.array([0.5 * W, 0.5 * H])
+    if sense == "toward":
+        if "direction_image" in req:
+            return _invalid(b.ctx, b.qtype, req, "sense toward takes point_image only: direction_image is not "
+                                                 "used (the content direction is from point_image to the centre)")
+        if "point_image" not in req:
+            return _invalid(b.ctx, b.qtype, req, "sense toward requires point_image (the pixel to move toward)")
+    elif "direction_image" not in req:
+        return _invalid(b.ctx, b.qtype, req, "sense move_content requires direction_image (or use sense toward "
+                                             "with point_image)")
+    px = np.asarray(req.get("point_image", centre.tolist()), float)
     if not (0.0 <= px[0] <= W and 0.0 <= px[1] <= H):
         return _invalid(b.ctx, b.qtype, req, f"point_image {px.tolist()} is outside the {W}x{H} wrist image")
+    if sense == "toward":
+        s = centre - px
+        if not float(np.hypot(*s)) >= 0.5:
+            return _invalid(b.ctx, b.qtype, req, f"point_image {px.tolist()} is at the image centre "
+                                                 f"{centre.tolist()}: the camera is already over it")
+    else:
+        s = np.asarray(req["direction_image"], float)
     if not float(np.hypot(*s)) > 0:
         return _invalid(b.ctx, b.qtype, req, "direction_image must be a non-zero direction")
     size = b.obs.content.get("image_size") if isinstance(b.obs.content, Mapping) else None
@@ -799,6 +840,7 @@ def image_direction(b: _Bound) -> dict:
         return b.out("unknown", support=support, limitations=lim, **common)
     result = {"direction_base": _lst(res["d_base"]), "direction_ee": _lst(res["d_ee"]),
               "ee_frame": "flange", "uncertainty_deg": _f(res["uncertainty_deg"], 4),
+              "sense": sense, "meaning": _SENSE_MEANING[sense],
               "point_image_px": _lst(px, 3), "direction_image_px": _lst(s / np.linalg.norm(s)),
               "reach_error_deg": _f(res["reach_error_deg"], 4), "image_rank": res["image_rank"]}
     return b.out("supported", result=result, error={"angular_1sigma_deg": _f(res["uncertainty_deg"], 4)},

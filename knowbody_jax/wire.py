@@ -45,6 +45,7 @@ __all__ = [
     "FRAMES",
     "FUNCTIONAL_RELATIONS",
     "QUERY_TYPES",
+    "IMAGE_DIRECTION_SENSES",
     "MAX_SEGMENTS",
     "vec",
     "id_schema",
@@ -79,6 +80,9 @@ QUAT_UNIT_TOL = 1e-2
 FRAMES = ("base", "ee", "tip")
 FUNCTIONAL_RELATIONS = ("grasp", "descent")
 QUERY_TYPES = ("image_direction", "active_part_relation", "motion_feasibility")
+#: The two questions ``image_direction`` answers (its ``sense`` field): move the
+#: image content at a point along a direction, or move the camera toward a point.
+IMAGE_DIRECTION_SENSES = ("move_content", "toward")
 MAX_SEGMENTS = 16
 MAX_TEXT = 2000
 MAX_SHORT = 200
@@ -218,12 +222,22 @@ def _request(props: dict, required: Sequence[str], defs: dict | None = None) -> 
 #: the semantics); ``observation_id`` and ``body_id`` bind every request.
 REQUEST_SCHEMAS: dict[str, dict] = {
     "image_direction": _request({
-        "direction_image": vec(2, "Desired wrist-image direction [du, dv] in pixels (u right, v down); only the "
-                                  "direction matters."),
-        "point_image": vec(2, "Pixel [u, v] whose image content should move (continuous coordinates, pixel "
-                              "centres at index + 0.5); default the image centre."),
+        "sense": {"enum": list(IMAGE_DIRECTION_SENSES),
+                  "description": "Which question is asked (default move_content). move_content: the flange "
+                                 "translation that makes the image content at point_image move along "
+                                 "direction_image (the camera itself moves roughly the OPPOSITE way: to see "
+                                 "what lies right of the image, content must move left). toward: the flange "
+                                 "translation that moves the camera toward what is seen at point_image, i.e. "
+                                 "brings that point toward the image centre (under the camera); give "
+                                 "point_image and no direction_image."},
+        "direction_image": vec(2, "sense move_content only (required there): desired motion [du, dv] of the "
+                                  "image content at point_image, in pixels (u right, v down); only the direction "
+                                  "matters."),
+        "point_image": vec(2, "Pixel [u, v] (continuous coordinates, pixel centres at index + 0.5). "
+                              "move_content: the pixel whose content should move (default the image centre); "
+                              "toward: required, the pixel to move the camera toward."),
         "camera_role": {**_CAMERA_ROLE, "description": "Camera whose image the direction is in (default wrist)."},
-    }, ["direction_image"]),
+    }, []),
     "active_part_relation": _request({
         "functional_part": {"type": "string", "minLength": 1, "maxLength": 128,
                             "description": "A functional part of the pinned geometry (e.g. fingertip_center) or "

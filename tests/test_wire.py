@@ -84,7 +84,9 @@ SEG = {"frame": "base", "target": {"kind": "displacement", "translation_m": [0, 
     ("image_direction", {"direction_image": [1, 0], "point_image": [1, 2, 3]}, False),
     ("image_direction", {"direction_image": [1, 0], "extra": 1}, False),
     ("image_direction", {"direction_image": "left"}, False),
-    ("image_direction", {"point_image": [1, 2]}, False),
+    ("image_direction", {"point_image": [1, 2], "sense": "towards"}, False),
+    # the sense decides which of direction_image / point_image is needed: the query checks it (flat tool schema)
+    ("image_direction", {"point_image": [1, 2], "sense": "toward"}, True),
     ("active_part_relation", {"functional_part": "fingertip_center", "gripper_opening_m": -0.01}, False),
     ("active_part_relation", {"functional_part": "fingertip_center", "target": {
         "frame": "base", "point_m": [0, 0, 0.3], "error_m": [0.01, 0.01]}}, False),
@@ -163,7 +165,9 @@ _OPENING = (st.floats(0, 0.08) | st.just(0), st.sampled_from([-0.01, "wide", Non
 _CAMERA = (st.sampled_from(["wrist", "left"]), st.sampled_from(["", "x" * 65, 0]))
 _REQUEST_SPECS = {
     "image_direction": _obj({"direction_image": _vec(2)},
-                            {"point_image": _vec(2), "camera_role": _CAMERA, **_BINDING}),
+                            {"point_image": _vec(2), "camera_role": _CAMERA,
+                             "sense": (st.sampled_from(["move_content", "toward"]), st.just("towards")),
+                             **_BINDING}),
     "active_part_relation": _obj({"functional_part": (st.sampled_from(["fingertip_center", "x" * 128]),
                                                       st.sampled_from(["", "x" * 129, 3]))},
                                  {"approach_base": _vec(3), "gripper_opening_m": _OPENING,

@@ -139,8 +139,11 @@ _QUERY_STATUSES = ("supported", "unknown", "invalid")
 #: What each tool does (the function description); the parameters are the
 #: wire's request schemas (``wire.REQUEST_SCHEMAS``, ``READ_REQUEST_SCHEMAS``).
 _TOOL_DESCRIPTIONS: dict[str, str] = {
-    "image_direction": "Map a desired direction in the wrist image to a unit end-effector translation direction "
-                       "within the excited response subspace of the pinned body (read-only).",
+    "image_direction": "Unit flange translation direction for a wrist-image request, within the excited response "
+                       "subspace of the pinned body (read-only). Two senses: sense move_content (default) moves the "
+                       "image CONTENT at point_image along direction_image (the camera moves the other way); sense "
+                       "toward moves the camera toward what is seen at point_image (it comes toward the image "
+                       "centre). The answer states its sense.",
     "active_part_relation": "Relate a functional part (fingertip centre, held tool tip, ...) through the current "
                             "attachment to a target: gap, lateral offset and the control target (read-only).",
     "motion_feasibility": "Check endpoint reachability and sampled-path feasibility of proposed segments with the "
