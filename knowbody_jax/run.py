@@ -63,6 +63,9 @@ __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summ
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
 DEFAULT_PLANNERS = ("knowbody", "naive")  # --planners (scripted planner only)
+VARIANT_CHOICES = ("knowbody", "native")  # --variant (openai / replay planner)
+#: Trial-plan label of each variant (the knowbody label keeps the earlier episode ids).
+VARIANT_LABELS = {"knowbody": "openai", "native": "openai-native"}
 MAX_TRIALS = 10_000  # per task and planner (and --max-attempts): beyond it a run would not finish
 MAX_SEED = 2**31 - 2**16  # derived layout seeds (seed + 1000 * task + 500 + k) stay within int32
 
@@ -137,6 +140,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="--resume with a planner / base URL / model other than the stored run's")
     ep.add_argument("--replay-from", type=Path, default=None, metavar="DIR",
                     help="--planner replay: the transcript to answer from")
+    ep.add_argument("--variant", nargs="+", choices=VARIANT_CHOICES, default=None,
+                    help="--planner openai / replay: knowbody (body queries and B-derived context) and / or native "
+                         "(the same model, images, history, task and declared hardware facts, no body queries, no "
+                         "B-derived context); default both, on paired layouts (one summary row each)")
+    ep.add_argument("--reviewer", choices=("scripted", "openai"), default="scripted",
+                    help="scripted: the scripted verifier; openai: the VLM evidence reviewer (same endpoint and "
+                         "model, its own context: no planner narrative)")
+    ep.add_argument("--assistant", choices=("off", "openai"), default="off",
+                    help="openai: offer the planner the evidence assistant as the tool ask_assistant (same endpoint "
+                         "and model; text records only)")
     p.add_argument("--seed", type=int, default=0, help="base seed of the object layouts")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output directory (strips, summary)")
     p.add_argument("--store", type=Path, default=None, help="evidence store directory (default OUT/store)")
@@ -166,7 +179,8 @@ class TrialPlan:
         from knowbody_jax.harness.task_contracts import EVAL_TASKS
 
         self.tasks = [(task, EVAL_TASKS.index(task)) for task in args.tasks]
-        self.planners = list(args.planners or DEFAULT_PLANNERS) if args.planner == "scripted" else ["openai"]
+        self.planners = (list(args.planners or DEFAULT_PLANNERS) if args.planner == "scripted" else
+                         [VARIANT_LABELS[v] for v in (getattr(args, "variant", None) or VARIANT_CHOICES)])
         self.protocol, self.seed = args.protocol, args.seed
         self.trials, self.max_attempts = args.trials, args.max_attempts
 
@@ -224,6 +238,13 @@ def endpoint_args_problem(args) -> str | None:
                 "(that run has one planner)")
     if args.planners is None:
         args.planners = list(DEFAULT_PLANNERS)
+    if args.planner == "scripted" and (getattr(args, "variant", None) or args.reviewer != "scripted"
+                                       or args.assistant != "off"):
+        return "--variant, --reviewer openai and --assistant openai go with --planner openai (or replay)"
+    if getattr(args, "variant", None) is not None:
+        args.variant = list(dict.fromkeys(args.variant))  # each variant once, in the given order
+    if args.planner == "replay" and (args.reviewer != "scripted" or args.assistant != "off"):
+        return "a replay answers the planner only: --reviewer openai / --assistant openai need an endpoint"
     if not (math.isfinite(args.timeout) and 0 < args.timeout <= 3600):
         return f"--timeout must be in (0, 3600] seconds, got {args.timeout}"
     for name, v, lo, hi in (("--max-retries", args.max_retries, 0, 10),
@@ -300,15 +321,34 @@ def _planner(kind: str, task: str, args, *, transcript=None, replay=None):
         return ScriptedPlanner(make_skill(task), mode=kind)
     from knowbody_jax.harness.planners import OpenAIPlanner, RetryPolicy
 
+    variant = {label: v for v, label in VARIANT_LABELS.items()}[kind]
+    assistant = None
+    if getattr(args, "assistant", "off") == "openai":
+        from knowbody_jax.harness.assistant import EvidenceAssistant
+
+        assistant = EvidenceAssistant(args.model, base_url=args.base_url, timeout_s=args.timeout)
     opts = dict(timeout_s=args.timeout, retry=RetryPolicy(max_tries=1 + args.max_retries),
                 max_attempts=args.max_decision_attempts, max_tool_rounds=args.max_tool_rounds,
                 max_tool_calls=args.max_tool_calls, response_format=args.response_format,
-                temperature=args.temperature, max_consecutive_failures=args.max_consecutive_failures)
+                temperature=args.temperature, max_consecutive_failures=args.max_consecutive_failures,
+                variant=variant, assistant=assistant)
     if args.planner == "replay":
         from knowbody_jax.harness.transcript import ReplayPlanner
 
         return ReplayPlanner(replay, args.model, **opts)
     return OpenAIPlanner.from_env(model=args.model, base_url=args.base_url, transcript=transcript, **opts)
+
+
+def _verifier(robot, args):
+    """The run's verifier: the scripted one, or the VLM evidence reviewer
+    (``--reviewer openai``; bound to each episode by the loop)."""
+    if getattr(args, "reviewer", "scripted") == "openai":
+        from knowbody_jax.harness.reviewer import OpenAIReviewer
+
+        return OpenAIReviewer(args.model, base_url=args.base_url, timeout_s=args.timeout)
+    from knowbody_jax.harness.verifier import ScriptedVerifier
+
+    return ScriptedVerifier(robot)
 
 
 def _manifest_args(args) -> dict:
@@ -453,7 +493,6 @@ def main(argv: list[str] | None = None) -> int:
     from knowbody_jax.harness.episode import experience_for, run_episode
     from knowbody_jax.harness.robot import MujocoRobot
     from knowbody_jax.harness.task_contracts import contract_for
-    from knowbody_jax.harness.verifier import ScriptedVerifier
     from knowbody_jax.body.init import InitConfig, initialize_body
     from knowbody_jax.store import Store
 
@@ -461,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
 
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
     console = Console(stderr=True, quiet=args.quiet)
-    if args.planner == "openai":
+    if args.planner == "openai":  # the reviewer and the assistant use the same endpoint
         from knowbody_jax.harness.planners import endpoint_warnings, resolve_api_key
 
         try:
@@ -509,6 +548,7 @@ def main(argv: list[str] | None = None) -> int:
                                                "note": "--resume --override-stored-endpoint"})
             for k in ("tasks", "trials", "protocol", "max_attempts", "planners", "seed", "body"):
                 setattr(args, k, saved[k])
+            args.variant = saved.get("variant", args.variant)  # the stored run's variants (its trial plan)
         else:
             E.append("run_manifest", {"args": _manifest_args(args), "note": "knowbody run configuration"})
         if store.registry.head() is None:
@@ -562,7 +602,7 @@ def main(argv: list[str] | None = None) -> int:
                 prog.update(bar, description=f"{p['episode_id']}")
                 planner = _planner(p["planner"], task, args, transcript=transcript, replay=replay)
                 try:
-                    res = run_episode(store, robot, planner, ScriptedVerifier(robot), contract,
+                    res = run_episode(store, robot, planner, _verifier(robot, args), contract,
                                       episode_id=p["episode_id"], knowledge=knowledge, knowledge_ids=tuple(kids),
                                       attach_tools=ATTACH_TOOLS.get(task), rng=np.random.default_rng(p["seed"]),
                                       resume=resume, with_images=not args.no_images,

@@ -88,7 +88,7 @@ def planner(srv, **kw):
 def run(tmp_path, base_url, *extra, out="run", trials=1, model="scripted-model"):
     argv = ["--planner", "openai", "--model", model, "--tasks", "duck_box", "--trials", str(trials),
             "--body", "declared", "--no-strips", "--quiet", "--out", str(tmp_path / out), "--max-retries", "1",
-            *extra]
+            "--variant", "knowbody", *extra]
     if base_url is not None:
         argv[2:2] = ["--base-url", base_url]
     t0 = time.monotonic()

@@ -58,6 +58,10 @@ __all__ = [
     "CompiledContext",
     "compile_context",
     "decision_requirements",
+    "NATIVE_CONTROL_CONTRACT",
+    "BODY_DERIVED_FIELDS",
+    "BODY_DERIVED_BLOCKS",
+    "VARIANTS",
 ]
 
 
@@ -119,6 +123,26 @@ DEFAULT_CONTROL_CONTRACT = (
     "records from read_evidence; camera-frame depth from measure_depth. Every tool call is bound to this "
     "call's observation and body pin; a result whose identities differ cannot support the decision."
 )
+
+
+#: The control contract of the native variant: the same controller and gates,
+#: no body queries (the native harness has no body model to ask).
+NATIVE_CONTROL_CONTRACT = (
+    "Motions are requests of Cartesian segments, each in frame base (robot base, z up), ee (end effector) or "
+    "tip (the functional tip, mapped to the flange by the controller); units m and rad; orientations as unit "
+    "quaternions wxyz or rotation "
+    "vectors. The local controller plans each request, checks the fixed gates (IK, joint limits, workspace, "
+    "self-collision, retiming) on fresh telemetry and executes it; a rejected request moves nothing, and "
+    "achieved motion is reported apart from requested motion. Stored records come from read_evidence; "
+    "camera-frame depth from measure_depth. Every tool call is bound to this call's observation id."
+)
+#: PlannerInputs fields derived from the body model B (or from K over B): the
+#: native variant gets none of them (cleared in ``PlannerInputs``), whichever
+#: of them this version defines.
+BODY_DERIVED_FIELDS: tuple[str, ...] = ("direction_memory", "retrieved_evidence", "knowledge", "visibility")
+#: The blocks those fields fill (empty for the native variant).
+BODY_DERIVED_BLOCKS: tuple[str, ...] = ("WRIST DIRECTION MEMORY", "RETRIEVED EMBODIMENT EVIDENCE")
+VARIANTS: tuple[str, ...] = ("knowbody", "native")
 
 
 class ContextError(ValueError):
@@ -284,8 +308,20 @@ class PlannerInputs:
     continuation: Mapping[str, Any] | None = None
     withheld_rules: Sequence[Any] = ()
     archive: str = "read_evidence(evidence_id) returns any record of E by its stable id"
+    #: "knowbody" (default) or "native": native compiles no B-derived block
+    #: (``BODY_DERIVED_FIELDS`` are cleared; the control contract names no body query).
+    variant: str = "knowbody"
 
     def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ContextError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.variant == "native":
+            for f in dataclasses.fields(self):
+                if f.name in BODY_DERIVED_FIELDS:
+                    object.__setattr__(self, f.name, f.default_factory() if callable(f.default_factory)
+                                       else f.default)
+            if self.control_contract == DEFAULT_CONTROL_CONTRACT:
+                object.__setattr__(self, "control_contract", NATIVE_CONTROL_CONTRACT)
         object.__setattr__(self, "images", tuple(self.images))
         if self.mode not in ("nominal", "recovery"):
             raise ContextError(f"mode must be 'nominal' or 'recovery', got {self.mode!r}")
@@ -462,6 +498,7 @@ def _build_blocks(inp: PlannerInputs) -> list[_Block]:
         "body_pin": inp.pin.to_json(),
         "withheld_rules": list(inp.withheld_rules),
         "archive": inp.archive,
+        "variant": inp.variant,
     }
     mode = {"mode": inp.mode, "reason": inp.mode_reason or None}
     text = {

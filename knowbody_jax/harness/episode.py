@@ -195,6 +195,9 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
         skill.reset(robot.privileged(), dict(knowledge or {}))
     ctx = QueryContext(store, episode_id, state=M)
+    bind = getattr(verifier, "bind", None)  # roles: a model reviewer reads this episode's evidence (harness.reviewer)
+    if callable(bind):
+        bind(E, episode_id, criteria=contract.success_criteria, budget=budget)
     executor = Executor(robot, ctx, contract.motion_limits)
     body_pin = BodyPin.from_episode_pin(pin)
     fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds,
@@ -229,6 +232,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             retrieved_evidence=retrieved, causal_memory=causal[:6],
             remaining=budget.summary(), mode="recovery" if fb.verdict == "NEEDS_WORK" else "nominal",
             mode_reason="the verifier asked for more work" if fb.verdict == "NEEDS_WORK" else "")
+        inputs = dataclasses.replace(inputs, variant=getattr(planner, "variant", "knowbody"))  # roles: native
         context = compile_context(inputs)
         # 3. decide
         if hasattr(planner, "set_feedback"):

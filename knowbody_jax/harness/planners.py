@@ -97,6 +97,11 @@ from knowbody_jax.harness.context import CompiledContext
 
 __all__ = [
     "READ_ONLY_TOOLS",
+    "VARIANTS",
+    "BODY_QUERY_TOOLS",
+    "VARIANT_TOOLS",
+    "ASSISTANT_TOOL",
+    "offered_tools",
     "TOOL_SPECS",
     "tool_specs",
     "tool_parameters",
@@ -131,6 +136,18 @@ __all__ = [
 
 READ_ONLY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility", "read_evidence",
                    "measure_depth")
+#: The planner variants (``--variant``): ``knowbody`` offers the body queries
+#: and gets the B-derived context blocks; ``native`` is the same model with
+#: the same images, history, task and declared hardware facts, without body
+#: queries and without B-derived blocks (``PlannerInputs.variant``).
+VARIANTS = ("knowbody", "native")
+BODY_QUERY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility")
+VARIANT_TOOLS: dict[str, tuple[str, ...]] = {
+    "knowbody": READ_ONLY_TOOLS,
+    "native": tuple(t for t in READ_ONLY_TOOLS if t not in BODY_QUERY_TOOLS),
+}
+#: The evidence assistant's tool, offered only when an assistant is configured.
+ASSISTANT_TOOL = "ask_assistant"
 
 _QUERY_STATUSES = ("supported", "unknown", "invalid")
 
@@ -185,10 +202,39 @@ TOOL_SPECS: tuple[dict, ...] = tuple(
     {"type": "function", "function": {"name": name, "description": desc, "parameters": params}}
     for name, desc, params in _TOOL_DEFS)
 
+_ASSISTANT_PARAMS = {
+    "type": "object", "additionalProperties": False, "required": ["question", "evidence_ids"],
+    "properties": {
+        "question": {"type": "string", "minLength": 1, "maxLength": 2000,
+                     "description": "One focused question about the cited records."},
+        "evidence_ids": {"type": "array", "items": {"type": "string", "pattern": wire.ID_PATTERN}, "minItems": 1,
+                         "maxItems": 6, "uniqueItems": True,
+                         "description": "At most 6 stable ids of text records of E the assistant reads (no images)."},
+    },
+}
+Draft202012Validator.check_schema(_ASSISTANT_PARAMS)
+_TOOL_VALIDATORS[ASSISTANT_TOOL] = Draft202012Validator(_ASSISTANT_PARAMS)
+_ASSISTANT_SPEC = {"type": "function", "function": {
+    "name": ASSISTANT_TOOL, "parameters": _ASSISTANT_PARAMS,
+    "description": "Ask the evidence assistant (a separate model reading at most 6 cited text records, no images) "
+                   "one question. Its answer is a model_assessed candidate: it is not evidence, changes no "
+                   "authority and cannot by itself support a body relation (read-only)."}}
 
-def tool_specs() -> list[dict]:
-    """The OpenAI function-tool definitions of ``READ_ONLY_TOOLS`` (a copy)."""
-    return copy.deepcopy(list(TOOL_SPECS))
+
+def offered_tools(variant: str = "knowbody", *, assistant: bool = False) -> tuple[str, ...]:
+    """The tool names a planner call of ``variant`` offers (``VARIANT_TOOLS``,
+    plus ``ask_assistant`` when an assistant is configured)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    return VARIANT_TOOLS[variant] + ((ASSISTANT_TOOL,) if assistant else ())
+
+
+def tool_specs(variant: str = "knowbody", *, assistant: bool = False) -> list[dict]:
+    """The OpenAI function-tool definitions a planner call of ``variant``
+    offers (a copy; default the five ``READ_ONLY_TOOLS``)."""
+    names = offered_tools(variant, assistant=assistant)
+    specs = [t for t in TOOL_SPECS if t["function"]["name"] in names]
+    return copy.deepcopy(specs + ([_ASSISTANT_SPEC] if assistant else []))
 
 
 def query_response(query_type: str, status: str, *, observation_id: str, body_id: str, bundle_id: str = "",
@@ -364,10 +410,13 @@ class Planner(Protocol):
 class _CallState:
     """Mutable bookkeeping of one ``decide``."""
 
-    def __init__(self, context: CompiledContext, tools: ToolBox, budget: Budget | None):
+    def __init__(self, context: CompiledContext, tools: ToolBox, budget: Budget | None,
+                 allowed: Sequence[str] = READ_ONLY_TOOLS, assistant: Any = None):
         self.context = context
         self.tools = tools
         self.budget = budget
+        self.allowed = tuple(allowed)
+        self.assistant = assistant
         self.records: list[ToolCallRecord] = []
         self.returned_ids: set[str] = set()
         self.n_tool_calls = 0
@@ -389,9 +438,9 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
     """
     obs, body, bundle = state.context.observation_id, state.context.body_id, state.context.bundle_id
     qtype = name if isinstance(name, str) and name else "unknown_tool"
-    if name not in READ_ONLY_TOOLS:
-        return _invalid(qtype, obs, body, f"no tool named {name!r}: the only tools are the read-only "
-                        f"{', '.join(READ_ONLY_TOOLS)}; nothing was executed and no authority changed", bundle)
+    if name not in state.allowed:
+        return _invalid(qtype, obs, body, f"no tool named {name!r}: the only tools of this call are the read-only "
+                        f"{', '.join(state.allowed)}; nothing was executed and no authority changed", bundle)
     state.n_tool_calls += 1
     if max_tool_calls is not None and state.n_tool_calls > max_tool_calls:
         return _invalid(name, obs, body, f"tool-call limit {max_tool_calls} of this planner call reached; "
@@ -417,6 +466,8 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
     unbound = wire.check_binding(a_obs, a_body, obs, body)
     if unbound is not None:
         return _invalid(name, obs, body, str(unbound), bundle)
+    if name == ASSISTANT_TOOL:
+        return _ask_assistant(state, args)
     if name == "read_evidence":
         eid = args["evidence_id"]
         known = False
@@ -462,6 +513,37 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
         ids = [x for x in out.get("source_ids") or () if isinstance(x, str)]
         state.returned_ids.update(i for i in ids if _safe_has(state.tools, i))
     return out
+
+
+def _ask_assistant(state: _CallState, args: Mapping[str, Any]) -> dict:
+    """``ask_assistant``: the cited records are read through the call's tool
+    box (unknown ids are invalid), handed to the assistant (text only) and
+    its answer returned as a ``model_assessed`` candidate."""
+    obs, body, bundle = state.context.observation_id, state.context.body_id, state.context.bundle_id
+    if state.assistant is None:
+        return _invalid(ASSISTANT_TOOL, obs, body, "no evidence assistant is configured", bundle)
+    records = []
+    for eid in args["evidence_ids"]:
+        if not _safe_has(state.tools, eid):
+            return _invalid(ASSISTANT_TOOL, obs, body, f"unknown evidence id {eid!r}: no such record in E", bundle)
+        try:
+            got = state.tools.call("read_evidence", {"evidence_id": eid}, observation_id=obs, body_id=body)
+        except Exception as exc:
+            return _invalid(ASSISTANT_TOOL, obs, body, f"reading {eid!r} failed: {type(exc).__name__}: {exc}", bundle)
+        if not isinstance(got, Mapping) or got.get("status") != "supported":
+            return _invalid(ASSISTANT_TOOL, obs, body, f"evidence {eid!r} could not be read", bundle)
+        records.append({"evidence_id": eid, "record": got.get("result")})
+    try:
+        ans = state.assistant.ask(args["question"], records, budget=state.budget)
+    except Exception as exc:  # the assistant never crashes the planner call
+        return _invalid(ASSISTANT_TOOL, obs, body, f"assistant error: {type(exc).__name__}: {exc}", bundle)
+    ans = ans.to_json() if hasattr(ans, "to_json") else dict(ans)
+    status = "supported" if ans.get("status") == "answered" else "unknown"
+    return query_response(ASSISTANT_TOOL, status, observation_id=obs, body_id=body, bundle_id=bundle, result=ans,
+                          error=None if status == "supported" else "unknown",
+                          source_ids=list(args["evidence_ids"]), limitations=[
+                              "model_assessed candidate from the evidence assistant: not evidence, changes no "
+                              "authority, cannot by itself support a body relation"])
 
 
 def _safe_has(tools: ToolBox, eid: str) -> bool:
@@ -749,15 +831,20 @@ def functional_parts_of(tools: Any) -> tuple[str, ...]:
 
 
 def planner_instruction(*, observation_id: str, body_id: str, functional_parts: Sequence[str], max_tool_calls: int,
-                        max_tool_rounds: int, max_attempts: int, response_format: str = "none") -> str:
+                        max_tool_rounds: int, max_attempts: int, response_format: str = "none",
+                        variant: str = "knowbody") -> str:
     """The system message of one planner request: the canonical frozen-planner
     instruction (``PLANNER_INSTRUCTION``, our words for listing
     ``lst:planner_prompt``) followed by the answer contract a model needs
     when it knows nothing but this request: the decision schema itself (top
     level, not only inside a tool's ``$defs``), the binding, the per-call
     tool budget, the price of a rejected answer and the functional-part
-    names of the pinned body."""
+    names of the pinned body. ``variant`` native leaves out the
+    functional-part names (they come from the body model's G)."""
     from knowbody_jax.harness.context import PLANNER_INSTRUCTION
+
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
 
     parts = ", ".join(functional_parts) if functional_parts else "(none: the pinned body declares no functional part)"
     schema = json.dumps(decision_schema(for_model=True), sort_keys=True, separators=(",", ":"))
@@ -783,9 +870,9 @@ def planner_instruction(*, observation_id: str, body_id: str, functional_parts: 
         f"an unknown evidence id) is never executed; it costs one reasoning round of the task budget, exactly like "
         f"an accepted one, and you are asked again with the reasons (at most {max_attempts} decisions for this "
         "request).\n"
-        f"- Functional-part names valid for active_part_relation and functional_contract.functional_part (the "
-        f"pinned body {body_id} and its current attachments): {parts}.\n"
-        "DECISION SCHEMA (JSON Schema 2020-12)\n" + schema)
+        + (f"- Functional-part names valid for active_part_relation and functional_contract.functional_part (the "
+           f"pinned body {body_id} and its current attachments): {parts}.\n" if variant == "knowbody" else "")
+        + "DECISION SCHEMA (JSON Schema 2020-12)\n" + schema)
 
 
 # ------------------------------------------------------------------ planner
@@ -812,7 +899,12 @@ class OpenAIPlanner:
     (``harness.transcript.TranscriptWriter``) that gets every HTTP try.
     ``sleep`` is called with each backoff delay; ``on_rejection`` with each
     ``Rejection`` as it happens. ``client`` replaces the ``openai.OpenAI``
-    instance (tests).
+    instance (tests). ``variant`` (``VARIANTS``): ``knowbody`` (default)
+    offers the body queries; ``native`` offers only ``read_evidence`` and
+    ``measure_depth`` (the episode loop then compiles the context without
+    B-derived blocks, ``PlannerInputs.variant``). ``assistant``: an
+    evidence assistant (``harness.assistant``) offered as the tool
+    ``ask_assistant``; None (default) offers no such tool.
     """
 
     name = "openai"
@@ -823,8 +915,11 @@ class OpenAIPlanner:
                  temperature: float | None = None, extra_body: Mapping[str, Any] | None = None,
                  max_consecutive_failures: int = 3, max_answer_bytes: int = MAX_ANSWER_BYTES,
                  transcript: Any = None, sleep: Callable[[float], None] = time.sleep,
-                 on_rejection: Callable[[Rejection], None] | None = None, client: Any = None):
+                 on_rejection: Callable[[Rejection], None] | None = None, client: Any = None,
+                 variant: str = "knowbody", assistant: Any = None):
         response_format = "none" if response_format is None else response_format
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         if response_format not in RESPONSE_FORMATS:
             raise ValueError(f"response_format must be one of {RESPONSE_FORMATS}, got {response_format!r}")
         if max_attempts < 1 or max_tool_rounds < 0 or max_tool_calls < 0:
@@ -835,6 +930,10 @@ class OpenAIPlanner:
             raise ValueError("retry.max_tries >= 1, max_consecutive_failures >= 1 and max_answer_bytes >= 1 "
                              "are required")
         self.model = model
+        self.variant = variant
+        self.assistant = assistant
+        self.tools = offered_tools(variant, assistant=assistant is not None)
+        self._tool_specs = tool_specs(variant, assistant=assistant is not None)
         self.base_url = base_url
         self.timeout_s = float(timeout_s)
         self.retry = retry
@@ -874,7 +973,7 @@ class OpenAIPlanner:
         return planner_instruction(observation_id=context.observation_id, body_id=context.body_id,
                                    functional_parts=functional_parts_of(tools), max_tool_calls=self.max_tool_calls,
                                    max_tool_rounds=self.max_tool_rounds, max_attempts=self.max_attempts,
-                                   response_format=self.response_format)
+                                   response_format=self.response_format, variant=self.variant)
 
     # -- one HTTP try ----------------------------------------------------------
     def _send(self, kwargs: dict, binding: Mapping[str, Any]) -> str:
@@ -907,7 +1006,8 @@ class OpenAIPlanner:
     # -- one request with retries ----------------------------------------------
     def _request(self, messages: list[dict], *, final_only: bool, counters: dict,
                  binding: Mapping[str, Any]) -> str:
-        kwargs: dict[str, Any] = {"model": self.model, "messages": messages, "tools": list(TOOL_SPECS)}
+        kwargs: dict[str, Any] = {"model": self.model, "messages": messages,
+                                  "tools": copy.deepcopy(self._tool_specs)}
         if final_only:
             kwargs["tool_choice"] = "none"
         if self.response_format == "json_object":
@@ -957,7 +1057,7 @@ class OpenAIPlanner:
     # -- the call ------------------------------------------------------------
     def decide(self, context: CompiledContext, tools: ToolBox, *, budget: Budget | None = None) -> PlannerResult:
         t0 = time.monotonic()
-        state = _CallState(context, tools, budget)
+        state = _CallState(context, tools, budget, allowed=self.tools, assistant=self.assistant)
         messages: list[dict] = [copy.deepcopy(m) for m in context.messages]
         instruction = self.instruction(context, tools)
         if messages and messages[0].get("role") == "system":

@@ -235,6 +235,8 @@ def replay_argv(run_args: Mapping[str, Any], transcript: Path, out: Path, *, sto
         if v is not None:
             argv += ["--" + k.replace("_", "-"), str(v)]
     argv += ["--" + k.replace("_", "-") for k in _FLAG_OPTS if run_args.get(k)]
+    if run_args.get("variant"):  # roles: the recorded variants, in order
+        argv += ["--variant", *[str(v) for v in run_args["variant"]]]
     if store is not None:
         argv += ["--store", str(store)]
     if overwrite:
