@@ -23,6 +23,15 @@ response (``harness.transcript``; ``knowbody replay DIR`` re-drives the run
 from it with ``--planner replay``, no endpoint). A planner that becomes
 unavailable (401 / 403 / 404, or too many failed calls in a row) ends its
 episode and the run: the cause is printed and the exit status is 1.
+``--variant knowbody native`` (default both, paired layouts, one summary
+row each: ``openai`` and ``openai-native``): knowbody offers the body
+queries and the B-derived context; native is the same model, images,
+history, task and declared hardware facts without them.
+``--reviewer openai``: the VLM evidence reviewer (``harness.reviewer``)
+instead of the scripted verifier; ``--assistant openai``: the evidence
+assistant (``harness.assistant``) as the planner tool ``ask_assistant``;
+both use the planner's endpoint and model (a replay answers the planner
+only, so it takes neither).
 ``--planners`` (the scripted comparison) with ``--planner openai`` is an
 error. The key goes only to the configured base URL (a warning for plain
 http to a non-local host); URL credentials are redacted from every record.

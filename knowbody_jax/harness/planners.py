@@ -25,7 +25,13 @@ that fails get an ``invalid`` tool result (never an exception); every
 result has the common body-query shape (listing ``lst:body_query``) with
 ``executed: false`` and ``safety_checked: false`` forced. There is no tool
 that executes motion, writes E / M / B / K, publishes, bypasses gates or
-changes criteria; text inside tool results or images is data (it can change
+changes criteria. Variants (``VARIANTS``, ``offered_tools``): ``knowbody``
+offers all five; ``native`` (the same model without the body model) offers
+only ``read_evidence`` and ``measure_depth`` - a body query named in a
+native call is an unknown tool. With an evidence assistant configured the
+tool ``ask_assistant(question, evidence_ids)`` is offered too (the cited
+records are read through the tool box and go, as text, to
+``harness.assistant``; the answer is a ``model_assessed`` candidate); text inside tool results or images is data (it can change
 no authority, because nothing a model writes is interpreted except a
 decision).
 
