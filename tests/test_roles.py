@@ -237,7 +237,32 @@ def test_native_context_has_no_body_derived_block():
     with pytest.raises(ValueError):
         PlannerInputs(**common, variant="naive")
     assert set(offered_tools("native")) == {"read_evidence", "measure_depth"}
-    assert BODY_QUERIES & {t["function"]["name"] for t in tool_specs("knowbody")} == BODY_QUERIES - {"visibility"}
+    assert BODY_QUERIES & {t["function"]["name"] for t in tool_specs("knowbody")} >= BODY_QUERIES - {"visibility"}
+
+
+def test_a_native_planner_refuses_a_body_query_it_was_not_offered():
+    """A model that calls image_direction anyway gets an invalid result (no
+    such tool in this call) and nothing reaches the tool box."""
+    from knowbody_jax.harness.planners import DictToolBox
+
+    task = C.TaskContract("duck_box_2", "Put the duck into the box", ("duck inside the box",), "grasp", None, None,
+                          None, 5, 30, C.MotionLimits(max_translation_m=0.1, max_rotation_rad=0.6))
+    ctx = compile_context(PlannerInputs(task=task, observation_id="o1", captured_at="t",
+                                        pin=BodyPin("b1", "kn_1", "cfg_1", {}), variant="native"))
+    script = [reply_tool_calls(tool_call("image_direction", {"direction_image": [1, 0]})),
+              reply_content(_decision("give_up", "o1", "b1", blocker="x", why_unresolvable="y"))]
+    box = DictToolBox(handlers={"image_direction": {"result": {"direction_base": [1, 0, 0]}}})
+    with ScriptedServer(script, lifetime_s=60) as srv:
+        pl = OpenAIPlanner("scripted-model", base_url=srv.base_url, api_key="k", variant="native",
+                           sleep=lambda s: None)
+        out = pl.decide(ctx, box)
+        bodies = srv.bodies()
+    assert out.ok and box.calls == []
+    assert out.tool_calls[0].status == "invalid" and "no tool named 'image_direction'" in \
+        out.tool_calls[0].result["limitations"][0]
+    assert all(_tools(b) == {"read_evidence", "measure_depth"} for b in bodies)
+    with pytest.raises(ValueError):
+        OpenAIPlanner("m", base_url=srv.base_url, api_key="k", variant="naive")
 
 
 def test_both_variants_run_paired_episodes_against_a_local_server(tmp_path):

@@ -147,7 +147,8 @@ READ_ONLY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibilit
 #: the same images, history, task and declared hardware facts, without body
 #: queries and without B-derived blocks (``PlannerInputs.variant``).
 VARIANTS = ("knowbody", "native")
-BODY_QUERY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility")
+#: Tools that answer from the body model (``visibility`` is V's query, where this version has it).
+BODY_QUERY_TOOLS = ("image_direction", "active_part_relation", "motion_feasibility", "visibility")
 VARIANT_TOOLS: dict[str, tuple[str, ...]] = {
     "knowbody": READ_ONLY_TOOLS,
     "native": tuple(t for t in READ_ONLY_TOOLS if t not in BODY_QUERY_TOOLS),
