@@ -209,6 +209,9 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
         skill.reset(robot.privileged(), dict(task_params or {}) | learning.task_params_from_knowledge(knowledge))
     ctx = QueryContext(store, episode_id, state=M)
+    bind = getattr(verifier, "bind", None)  # roles: a model reviewer reads this episode's evidence (harness.reviewer)
+    if callable(bind):
+        bind(E, episode_id, criteria=contract.success_criteria, budget=budget)
     executor = Executor(robot, ctx, contract.motion_limits)
     body_pin = BodyPin.from_episode_pin(pin)
     fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds,
@@ -256,6 +259,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         # which task points (the functional tip, sensed objects) each camera sees now (harness.visibility)
         points, point_sources = task_points(ctx)
         inputs = with_visibility(inputs, observation_visibility(ctx, points, source_ids=point_sources))
+        inputs = dataclasses.replace(inputs, variant=getattr(planner, "variant", "knowbody"))  # roles: native
         context = compile_context(inputs)
         # 3. decide
         if hasattr(planner, "set_feedback"):
