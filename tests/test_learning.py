@@ -94,7 +94,7 @@ def test_run_clocks_across_two_tasks_of_two_episodes(tmp_path, monkeypatch):
                                          why_unresolvable="test"))]
     out = tmp_path / "o"
     with ScriptedServer(script) as srv:
-        rc = main(["--planner", "openai", "--base-url", srv.base_url, "--model", "scripted-model", "--tasks",
+        rc = main(["--planner", "openai", "--variant", "knowbody", "--base-url", srv.base_url, "--model", "scripted-model", "--tasks",
                    "duck_box", "push_apple", "--trials", "1", "--episodes-per-task", "2", "--body", "declared",
                    "--out", str(out), "--quiet", "--no-images", "--no-strips", "--json", str(tmp_path / "s.json")])
         assert srv.served == len(script)
@@ -279,7 +279,7 @@ def test_continual_run_summary_names_the_b_and_k_of_every_episode(tmp_path, monk
                                     why_unresolvable="test")) for k in range(2)]
     out = tmp_path / "o"
     with ScriptedServer(script) as srv:
-        rc = main(["--planner", "openai", "--base-url", srv.base_url, "--tasks", "duck_box", "--protocol",
+        rc = main(["--planner", "openai", "--variant", "knowbody", "--base-url", srv.base_url, "--tasks", "duck_box", "--protocol",
                    "continual", "--max-attempts", "2", "--body", "declared", "--out", str(out), "--quiet",
                    "--no-images", "--no-strips", "--json", str(tmp_path / "s.json")])
     assert rc == 0
