@@ -46,8 +46,9 @@ direction in pixels (u right, v down; only the direction matters);
 ``point_image`` [u, v] optional pixel (continuous coordinates, pixel centres
 at index + 0.5; default the image centre); ``camera_role`` optional
 (default "wrist"). Result: the unit base-frame translation direction
-``direction_base`` (eq:motion_query with the measured R_t of the
-observation), ``direction_ee`` (flange frame), 1-sigma angular uncertainty.
+``direction_base`` (eq:motion_query with the measured ``R_base_flange`` of
+the observation), ``direction_flange`` (flange frame), 1-sigma angular
+uncertainty.
 
 ``active_part_relation``: ``functional_part`` (G's parts, e.g.
 ``fingertip_center``, or the ``functional_part`` of an attached tool in M);
@@ -62,7 +63,7 @@ the target at the current orientation (eq:functional_inverse).
 
 ``motion_feasibility``: ``segments`` (1..16), the decision contract's segment
 (``wire.segment_defs``; here only ``frame`` and ``target`` are required):
-``frame`` "base" (the flange origin, base axes), "ee" (relative to the
+``frame`` "base" (the flange origin, base axes), "flange" (relative to the
 segment-start flange frame) or "tip" (the functional tip - fingertip centre
 at the opening in effect, or the attached tool's tip - whose pose maps to
 the flange by eq:functional_inverse); ``target`` {kind "pose", position_m,
@@ -80,15 +81,16 @@ geometry always unknown), and a summary of the certified joint samples
 (``n_samples``, ``q_end``; ``certify_motion`` returns them in full).
 Waypoints beyond the declared workspace box, or a path needing more than
 ``MAX_PATH_PIECES`` pieces (counted before subdividing), are ``invalid``. Orientations: a base-frame rotation acts about the flange origin
-(base axes), an ee-frame one about the flange axes, a tip-frame one about
+(base axes), a flange-frame one about the flange axes, a tip-frame one about
 the tip point.
 
 Observation contract
 --------------------
 The latest ``observation`` record of the episode carries the measured
-telemetry in its content: ``q`` (7,), ``opening`` (m), ``R_t`` (3, 3) and
-``p_t`` (3,) (flange pose in the base frame) - what
-``sim.control.observe`` returns (``body.codec.observation_content`` stores exactly that). A
+telemetry in its content: ``q`` (7,), ``opening`` (m), ``R_base_flange`` (3,
+3) and ``p_base_flange`` (3,) (flange pose in the base frame), ``p_base_tcp``
+(declared tcp) - what ``sim.control.observe`` returns, under the frame-pair
+names of ``body.codec.OBSERVATION_KEYS`` (``observation_content``). A
 missing field makes the queries that need it ``unknown``.
 
 Numerical cores
@@ -181,14 +183,14 @@ _STR_MAP = {"type": "object", "additionalProperties": {"type": "string"}}
 _RESULT_SCHEMAS = {
     "image_direction": {
         "type": "object",
-        "required": ["direction_base", "direction_ee", "uncertainty_deg", "point_image_px", "direction_image_px"],
-        "properties": {"direction_base": _vec(3), "direction_ee": _vec(3), "uncertainty_deg": {"type": "number"},
+        "required": ["direction_base", "direction_flange", "uncertainty_deg", "point_image_px", "direction_image_px"],
+        "properties": {"direction_base": _vec(3), "direction_flange": _vec(3), "uncertainty_deg": {"type": "number"},
                        "point_image_px": _vec(2), "direction_image_px": _vec(2)},
     },
     "active_part_relation": {
         "type": "object",
-        "required": ["functional_part", "functional_point_base", "opening_m", "offset_ee"],
-        "properties": {"functional_point_base": _vec(3), "offset_ee": _vec(3), "opening_m": {"type": "number"},
+        "required": ["functional_part", "functional_point_base", "opening_m", "offset_flange"],
+        "properties": {"functional_point_base": _vec(3), "offset_flange": _vec(3), "opening_m": {"type": "number"},
                        "gap_m": {"type": ["number", "null"]},
                        "lateral_offset_m": {"type": ["number", "null"]},
                        "control_target_base": {"oneOf": [_vec(3), {"type": "null"}]}},
@@ -328,7 +330,7 @@ def _fast_orientation_ok(o) -> bool:
 
 
 def _fast_segment_ok(x) -> bool:
-    if type(x) is not dict or not set(x) <= _SEG_KEYS or x.get("frame") not in ("base", "ee", "tip"):
+    if type(x) is not dict or not set(x) <= _SEG_KEYS or x.get("frame") not in wire.FRAMES:
         return False
     t = x.get("target")
     if type(t) is not dict:
@@ -681,7 +683,7 @@ class _Bound:
             vals = {n: np.asarray(c[n], float) for n in names}
         except (TypeError, ValueError):
             return None, f"observation {self.obs.observation_id} telemetry is malformed"
-        shapes = {"q": (7,), "R_t": (3, 3), "p_t": (3,), "opening": ()}
+        shapes = {"q": (7,), "R_base_flange": (3, 3), "p_base_flange": (3,), "opening": ()}
         for n, v in vals.items():
             if n in shapes and v.shape != shapes[n] or not np.all(np.isfinite(v)):
                 return None, f"observation {self.obs.observation_id} telemetry {n} is malformed or non-finite"
@@ -776,12 +778,12 @@ def image_direction(b: _Bound) -> dict:
         return b.out("unknown", limitations=[f"camera mode mismatch: observation image {tuple(size)} vs the pinned "
                                              f"response's {W}x{H} (a new camera mode is a new configuration)"],
                      **common)
-    tel, why = b.telemetry("R_t")
+    tel, why = b.telemetry("R_base_flange")
     if why:
         return b.out("unknown", limitations=[why], **common)
     if v.response is None:
         return b.out("unknown", limitations=["the pinned body has no response component R"], **common)
-    res = unpack_direction(image_direction_core(v.response, px, s, tel["R_t"], v.response_config))
+    res = unpack_direction(image_direction_core(v.response, px, s, tel["R_base_flange"], v.response_config))
     st, rs = res["status"], res["reason"]
     box = v.support_box
     support = {"camera": "wrist", "image_size_px": [W, H],
@@ -797,8 +799,8 @@ def image_direction(b: _Bound) -> dict:
         if word == "invalid":
             return _invalid(b.ctx, b.qtype, req, lim[0])
         return b.out("unknown", support=support, limitations=lim, **common)
-    result = {"direction_base": _lst(res["d_base"]), "direction_ee": _lst(res["d_ee"]),
-              "ee_frame": "flange", "uncertainty_deg": _f(res["uncertainty_deg"], 4),
+    result = {"direction_base": _lst(res["d_base"]), "direction_flange": _lst(res["d_ee"]),
+              "flange_frame": "panda_link8", "uncertainty_deg": _f(res["uncertainty_deg"], 4),
               "point_image_px": _lst(px, 3), "direction_image_px": _lst(s / np.linalg.norm(s)),
               "reach_error_deg": _f(res["reach_error_deg"], 4), "image_rank": res["image_rank"]}
     return b.out("supported", result=result, error={"angular_1sigma_deg": _f(res["uncertainty_deg"], 4)},
@@ -870,8 +872,8 @@ def _target(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | None,
     if cam not in cams:
         return None, None, f"no camera {cam!r} in the pinned configuration", lim, srcs
     if cam == "wrist":
-        R_bc = tel["R_t"] @ v.R_ee_cam
-        p_bc = tel["p_t"] + tel["R_t"] @ v.p_ee_cam
+        R_bc = tel["R_base_flange"] @ v.R_ee_cam
+        p_bc = tel["p_base_flange"] + tel["R_base_flange"] @ v.p_ee_cam
     else:
         R_bc = np.asarray(decode_value(cams[cam]["R_base_cam"]), float)
         p_bc = np.asarray(decode_value(cams[cam]["p_base_cam"]), float)
@@ -885,7 +887,7 @@ def active_part_relation(b: _Bound) -> dict:
     functional part through the current attachment."""
     v, req = b.view, b.req
     part = req["functional_part"]
-    tel, why = b.telemetry("R_t", "p_t", "opening")
+    tel, why = b.telemetry("R_base_flange", "p_base_flange", "opening")
     cv = {k: v.versions[k] for k in ("C", "G", "D")}
     common = dict(frame="base", unit="m", source_ids=v.geometry_source_ids)
     if why:
@@ -899,19 +901,19 @@ def active_part_relation(b: _Bound) -> dict:
     x_o, x_err, why, lim, tsrc = _target(b, tel)
     if why:
         return _invalid(b.ctx, b.qtype, req, why)
-    n = np.asarray(req["approach_base"], float) if "approach_base" in req else tel["R_t"] @ v.R_ee_tcp[:, 2]
+    n = np.asarray(req["approach_base"], float) if "approach_base" in req else tel["R_base_flange"] @ v.R_ee_tcp[:, 2]
     if not float(np.linalg.norm(n)) > 0:
         return _invalid(b.ctx, b.qtype, req, "approach_base must be non-zero")
     g_star = float(req.get("gripper_opening_m", g))
     has_t = x_o is not None
-    xo = x_o if has_t else tel["p_t"]
+    xo = x_o if has_t else tel["p_base_flange"]
     xe = x_err if has_t else np.zeros(3)
-    r = unpack_active_part(active_part_core(table, g, g_star, tel["p_t"], tel["R_t"], xo, xe, n,
+    r = unpack_active_part(active_part_core(table, g, g_star, tel["p_base_flange"], tel["R_base_flange"], xo, xe, n,
                                             np.zeros(3), 0.0, b.ctx.functional_config))
     rng = v.part_range.get(part) if desc["source"] == "G" else (g, g)
     support = {"functional_part": part, "offset_source": desc, "opening_m": _f(g, 5),
                "measured_openings_m": [_f(rng[0], 5), _f(rng[1], 5)] if rng and math.isfinite(rng[0]) else None,
-               "opening_tolerance_m": b.ctx.functional_config.opening_tol, "ee_frame": "flange"}
+               "opening_tolerance_m": b.ctx.functional_config.opening_tol, "flange_frame": "panda_link8"}
     if r["point_status"] != Status.SUPPORTED:
         reason = describe(fn.Reason, r["point_reason"])
         if r["point_status"] == Status.INVALID:
@@ -919,8 +921,8 @@ def active_part_relation(b: _Bound) -> dict:
         return b.out("unknown", component_versions=cv, support=support,
                      limitations=[f"{reason}: opening {g:.4f} m outside the measured openings "
                                   f"{support['measured_openings_m']} m of {part!r}"], **common)
-    result = {"functional_part": part, "opening_m": _f(g, 5), "offset_ee": _lst(r["r_ee"]),
-              "offset_envelope_ee": _lst(r["envelope"]), "functional_point_base": _lst(r["x"]),
+    result = {"functional_part": part, "opening_m": _f(g, 5), "offset_flange": _lst(r["r_ee"]),
+              "offset_envelope_flange": _lst(r["envelope"]), "functional_point_base": _lst(r["x"]),
               "approach_base": _lst(n / np.linalg.norm(n)), "target_base": None, "gap_m": None,
               "lateral_offset_m": None, "control_target_base": None}
     error = {"functional_point_half_width_m": _lst(r["err"])}
@@ -949,7 +951,7 @@ def _waypoints(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | No
     """Flange waypoints (W, 3), (W, 4) wxyz from the segments, or an error.
     Returns (p, quat, error, uses_tip, limitations)."""
     v = b.view
-    R, p = tel["R_t"].copy(), tel["p_t"].copy()
+    R, p = tel["R_base_flange"].copy(), tel["p_base_flange"].copy()
     g = float(tel["opening"])
     ps, qs, lim = [], [], []
     uses_tip = False
@@ -968,7 +970,7 @@ def _waypoints(b: _Bound, tel: dict) -> tuple[np.ndarray | None, np.ndarray | No
             else:
                 p = p + np.asarray(tgt["translation_m"], float)
                 R = R if Rq is None else Rq @ R
-        elif frame == "ee":
+        elif frame == "flange":
             t = np.asarray(tgt["position_m" if tgt["kind"] == "pose" else "translation_m"], float)
             p = p + R @ t
             R = R if Rq is None else R @ Rq
@@ -1207,10 +1209,10 @@ def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath
     v = b.view
     cv = {k: v.versions[k] for k in ("C", "D")}
     common = dict(frame="base", unit="m, rad")
-    tel, why = b.telemetry("q", "R_t", "p_t", "opening")
+    tel, why = b.telemetry("q", "R_base_flange", "p_base_flange", "opening")
     if why:
         return b.out("unknown", component_versions=cv, limitations=[why], **common), None
-    tel["quat_t"] = _mat_to_quat(tel["R_t"])
+    tel["quat_t"] = _mat_to_quat(tel["R_base_flange"])
     P, Q, why, uses_tip, lim = _waypoints(b, tel)
     if why:
         if "quaternion" in why:
@@ -1224,14 +1226,14 @@ def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath
     why = _outside_workspace(P, cfg)
     if why:
         return _invalid(b.ctx, b.qtype, b.req, why), None
-    counts, n_samples = _piece_counts(tel["p_t"], tel["quat_t"], P, Q, cfg)
+    counts, n_samples = _piece_counts(tel["p_base_flange"], tel["quat_t"], P, Q, cfg)
     if sum(counts) > MAX_PATH_PIECES:
         return _invalid(b.ctx, b.qtype, b.req, f"the path needs {sum(counts)} sampled pieces ({n_samples} samples; "
                         f"> {MAX_PATH_PIECES} pieces): propose shorter segments"), None
     st = b.ctx.state
     attached = [a for a in (getattr(st, "attachments", ()) if st is not None else ())
                 if getattr(a.status, "value", a.status) != "released"]
-    P2, Q2, owner = _subdivide(tel["p_t"], tel["quat_t"], P, Q, cfg, counts)
+    P2, Q2, owner = _subdivide(tel["p_base_flange"], tel["quat_t"], P, Q, cfg, counts)
     scene = _scene_of(b)
     n_declared = int(np.sum(np.asarray(scene.plane_mask))) + int(np.sum(np.asarray(scene.box_mask)))
     res, path = _check_one_path(v, tel["q"], P2, Q2, not attached, cfg, scene, with_path)
@@ -1356,7 +1358,7 @@ def _measure_depth(ctx: QueryContext, req: dict) -> dict:
         sx, sy = W / float(intr["width"]), H / float(intr["height"])
         p_cam = _back_project([u, v], Z, (intr["fx"] * sx, intr["fy"] * sy), (intr["cx"] * sx, intr["cy"] * sy))
         c_ = latest.content
-        R_t, p_t = np.asarray(c_["R_t"], float), np.asarray(c_["p_t"], float)
+        R_t, p_t = np.asarray(c_["R_base_flange"], float), np.asarray(c_["p_base_flange"], float)
         p_base = p_t + R_t @ (ctx.view.p_ee_cam + ctx.view.R_ee_cam @ p_cam)
         return response(qt, "supported", result={"point_camera_m": _lst(p_cam), "point_base_m": _lst(p_base),
                                                  "camera_role": "wrist", "axes": "opencv", "pixel_uv": [u, v]},

@@ -76,7 +76,7 @@ ID_RE = re.compile(ID_PATTERN)
 #: | |q| - 1 | above this is not a unit quaternion (the decision parse and the queries; a
 #: quaternion within it is normalised).
 QUAT_UNIT_TOL = 1e-2
-FRAMES = ("base", "ee", "tip")
+FRAMES = ("base", "flange", "tip")
 FUNCTIONAL_RELATIONS = ("grasp", "descent")
 QUERY_TYPES = ("image_direction", "active_part_relation", "motion_feasibility")
 MAX_SEGMENTS = 16
@@ -130,7 +130,7 @@ def strip_annotations(schema: Any) -> Any:
 
 
 # ------------------------------------------------------------------- segment
-_FRAME_DOC = ("base: the flange origin, base axes; ee: relative to the segment-start flange frame; tip: the "
+_FRAME_DOC = ("base: the flange origin, base axes; flange: relative to the segment-start flange frame; tip: the "
               "functional tip (fingertip centre at the opening in effect, or the attached tool's tip), mapped to "
               "the flange by the pinned body (eq:functional_inverse)")
 
@@ -155,18 +155,18 @@ def segment_defs(complete: bool) -> dict:
         "pose_target": obj_schema({
             "kind": {"const": "pose"},
             "position_m": vec(3, "Position (m): base coordinates for frame base / tip, the offset in the "
-                                 "segment-start flange frame for frame ee."),
-            "orientation": nullable(orient, "Flange orientation (base axes for base / tip, relative for ee); "
+                                 "segment-start flange frame for frame flange."),
+            "orientation": nullable(orient, "Flange orientation (base axes for base / tip, relative for flange); "
                                             "null keeps the current one."),
         }, required=req("kind", "position_m"),
             description="Pose target (m): frame base = flange origin in base coordinates; tip = the functional "
-                        "part in base coordinates (flange orientation in base axes); ee = relative to the "
+                        "part in base coordinates (flange orientation in base axes); flange = relative to the "
                         "segment-start flange frame. Orientation null keeps the current one."),
         "displacement": obj_schema({
             "kind": {"const": "displacement"},
             "translation_m": vec(3, "Translation (m) expressed in `frame`."),
             "rotation": nullable(orient, "Rotation expressed in `frame` (base: about the flange origin in base "
-                                         "axes; ee: about the flange axes; tip: about the tip point); null = "
+                                         "axes; flange: about the flange axes; tip: about the tip point); null = "
                                          "none."),
         }, required=req("kind", "translation_m"),
             description="Relative motion expressed in `frame` (m, rad); rotation null = none."),

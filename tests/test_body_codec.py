@@ -92,7 +92,7 @@ def test_observation_record_round_trip(model, tmp_path):
         rec = codec.record_observation(s.evidence, "ep", obs, "ep:o0", label="t")
         got = s.evidence.get(rec.record_id)
         assert canonical_json(got.content) == canonical_json(content)
-        np.testing.assert_array_equal(np.asarray(got.content["R_t"]), obs["R_t"])
+        np.testing.assert_array_equal(np.asarray(got.content["R_base_flange"]), obs["R_t"])
         np.testing.assert_array_equal(s.evidence.load_blob(got, "wrist_depth"), obs["depth"])
         # encode(decode(encode)) is the same content
         assert canonical_json(codec.observation_content(got.content, label="t", image_size=(6, 4))) == \

@@ -267,7 +267,7 @@ def test_pinning_through_the_registry(b0, tmp_path):
         r = Q.QueryContext(store, "p2").active_part_relation({"observation_id": "p2:o0", "body_id": cand.body_id,
                                                               "functional_part": "fingertip_center"})
         assert r["status"] == "supported" and r["component_versions"]["G"] == cand.G.version
-        dz = r["result"]["offset_ee"][2] - body_offset_z(body)
+        dz = r["result"]["offset_flange"][2] - body_offset_z(body)
         assert dz == pytest.approx(-0.004, abs=1e-5)
 
 

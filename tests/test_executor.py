@@ -178,7 +178,7 @@ def test_over_limit_motions_are_rejected_naming_the_limit(rig):
     snap = rig.snapshot()
     cases = [
         ([seg("base", disp([0.0, 0.0, -0.08]))], "max_translation_m"),
-        ([seg("ee", disp([0.0, 0.0, 0.0], [0.0, 0.0, 0.5]))], "max_rotation_rad"),
+        ([seg("flange", disp([0.0, 0.0, 0.0], [0.0, 0.0, 0.5]))], "max_rotation_rad"),
         ([seg("base", disp([0.0, 0.0, -0.01]))] * 3, "max_segments"),
         ([seg("base", disp([0.0, 0.0, -0.01]), gripper=0.09)], "gripper_opening_m"),
         ([seg("base", pose([p0[0], p0[1], 0.01]))], "workspace_base_m"),
@@ -328,7 +328,7 @@ TRACK_TOL_RAD = 0.02
 def test_executed_joints_stay_on_the_certified_path(rig):
     target_tip = np.array([0.45, 0.05, 0.18])
     motions = [[seg("tip", pose(target_tip, DOWN), phase="approach")],
-               [seg("base", disp([0.0, -0.05, -0.03])), seg("ee", disp([0.0, 0.0, 0.0], [0.0, 0.0, 0.4]))]]
+               [seg("base", disp([0.0, -0.05, -0.03])), seg("flange", disp([0.0, 0.0, 0.0], [0.0, 0.0, 0.4]))]]
     for segs in motions:
         rig.observe()
         rec_robot = _Recorder(rig.robot)

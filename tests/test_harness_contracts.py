@@ -260,7 +260,7 @@ def test_binding_checks_ids_and_limits():
         "gripper": [seg(gripper={"opening_m": 0.09})],
         "workspace": [{**seg(frame="base"), "target": {"kind": "pose", "position_m": [0.5, 0.0, 0.9],
                                                        "orientation": None}}],
-        "ee-frame pose": [{**seg(frame="ee"), "target": {"kind": "pose", "position_m": [0.2, 0.0, 0.0],
+        "flange-frame pose": [{**seg(frame="flange"), "target": {"kind": "pose", "position_m": [0.2, 0.0, 0.0],
                                                          "orientation": None}}],
     }
     for label, segs in limits.items():

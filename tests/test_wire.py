@@ -153,7 +153,7 @@ _TARGET = _either(_obj({"kind": (st.just("pose"), st.just("displacement")), "pos
 _FC = _obj({"relation": (st.sampled_from(["grasp", "descent"]), st.just("poke")), "functional_part": _SHORT,
             "target_ref": _SHORT, "clearance_m": (st.none() | _num, st.just("far")),
             "source_ids": _array(_ID, 0, 3)})
-_SEGMENT = _obj({"frame": (st.sampled_from(["base", "ee", "tip"]), st.just("world")), "target": _TARGET},
+_SEGMENT = _obj({"frame": (st.sampled_from(["base", "flange", "tip"]), st.just("world")), "target": _TARGET},
                 {"gripper": _nullable(_obj({"opening_m": (st.floats(0, 0.08), st.just(-0.01))})),
                  "phase": _TEXT64, "expected_effect": _TEXT, "observe_after": (st.booleans(), st.just(1)),
                  "functional_contract": _nullable(_FC)})

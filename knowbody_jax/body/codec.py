@@ -15,8 +15,10 @@ x`` (``tests/test_body_codec.py``).
 
 Observation records (the E side of the codec): ``observation_content``
 turns ``sim.control.observe``-style telemetry into the JSON content the
-queries read (q, opening, R_t, p_t, ...; images are blobs, never content)
-and ``record_observation`` appends one to E.
+queries read (q, opening, ``R_base_flange``, ``p_base_flange``,
+``R_base_tcp``, ``p_base_tcp``, ...: keys name the frame pair, see
+``OBSERVATION_KEYS``; images are blobs, never content) and
+``record_observation`` appends one to E.
 """
 
 from __future__ import annotations
@@ -50,9 +52,15 @@ __all__ = [
     "decode_body",
     "observation_content",
     "record_observation",
+    "OBSERVATION_KEYS",
 ]
 
 RESPONSE_LEAVES = ("a", "b", "c", "U", "rank", "cov_abc", "support_box", "motion_range", "status", "reason")
+#: Telemetry key (``sim.control.observe``, ``harness.robot``) -> observation-record
+#: key: one frame vocabulary (base, flange = panda_link8, tcp = declared tool
+#: centre point, cam = the observing camera), the pair named as <to>_<from>.
+OBSERVATION_KEYS = {"R_t": "R_base_flange", "p_t": "p_base_flange", "R_ee": "R_base_tcp", "p_ee": "p_base_tcp",
+                    "R_cam": "R_base_cam", "p_cam": "p_base_cam"}
 
 
 def decode_value(v):
@@ -188,9 +196,10 @@ def decode_body(body, dtype=None) -> BodySnapshot:
 # ------------------------------------------------------- observations (E)
 def observation_content(obs: Mapping, *, label: str = "", image_size: tuple[int, int] | None = None) -> dict:
     """The content of an ``observation`` record from ``sim.control.observe``-
-    style telemetry (q, opening, R_t, p_t, ...: what the queries read)."""
-    c = jsonable(obs) | {"label": label, "ee_frame": declared.EE_FRAME, "depth_unit": "m",
-                         "camera_axes_R_cam": "mujoco"}
+    style telemetry (q, opening, poses under ``OBSERVATION_KEYS``' names:
+    what the queries read). Idempotent on its own output."""
+    c = {OBSERVATION_KEYS.get(k, k): v for k, v in jsonable(obs).items()}
+    c |= {"label": label, "flange_frame": declared.EE_FRAME, "depth_unit": "m", "camera_axes_R_base_cam": "mujoco"}
     if image_size is not None:
         c["image_size"] = [int(image_size[0]), int(image_size[1])]
     elif obs.get("rgb") is not None:

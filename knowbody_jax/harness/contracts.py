@@ -24,12 +24,12 @@ written by the harness after source checks), ``release_assessment`` and
 required (nullable where the paper makes them optional) and no other field
 is allowed (``additionalProperties: false`` everywhere).
 
-A motion segment declares ``frame`` (``base`` | ``ee`` | ``tip``), a
+A motion segment declares ``frame`` (``base`` | ``flange`` | ``tip``), a
 ``target`` that is either a pose (``kind: "pose"``, ``position_m`` and an
 optional orientation) or a displacement (``kind: "displacement"``,
 ``translation_m`` and an optional rotation). Frames (the same semantics as
 ``knowbody_jax.queries.motion_feasibility`` and the executor): ``base`` =
-the flange origin, position and orientation in base coordinates; ``ee`` =
+the flange origin, position and orientation in base coordinates; ``flange`` =
 relative to the segment-start flange frame; ``tip`` = the functional part
 (fingertip centre at the opening in effect, or the attached tool's part),
 its position in base coordinates and the flange orientation in base axes,
@@ -688,7 +688,7 @@ class FunctionalContract:
 
 @dataclasses.dataclass(frozen=True)
 class Segment:
-    frame: str  # "base" | "ee" | "tip"
+    frame: str  # "base" | "flange" | "tip"
     target: PoseTarget | Displacement
     gripper: GripperCommand | None
     phase: str
@@ -906,18 +906,18 @@ def _check_limits(d: Decision, lim: MotionLimits) -> list[str]:
             ori = t.rotation
         else:
             # base: the flange origin in base coordinates; tip: the functional part in base
-            # coordinates (both absolute); ee: an offset in the segment-start flange frame
+            # coordinates (both absolute); flange: an offset in the segment-start flange frame
             if s.frame in ("base", "tip") and lim.workspace_base_m is not None:
                 for axis, v, (lo, hi) in zip("xyz", t.position_m, lim.workspace_base_m):
                     if not lo <= v <= hi:
                         out.append(f"limit: {where}.target.position_m: {axis} = {_fmt(v)} m is outside the declared "
                                    f"base-frame workspace [{_fmt(lo)}, {_fmt(hi)}] m")
-            if s.frame == "ee" and lim.max_translation_m is not None:
+            if s.frame == "flange" and lim.max_translation_m is not None:
                 dist = math.sqrt(sum(v * v for v in t.position_m))
                 if dist > lim.max_translation_m:
                     out.append(f"limit: {where}.target.position_m: a {s.frame}-frame pose {_fmt(dist)} m away "
                                f"exceeds the declared max {_fmt(lim.max_translation_m)} m per segment")
-            ori = t.orientation if s.frame == "ee" else None  # base / tip orientations are absolute
+            ori = t.orientation if s.frame == "flange" else None  # base / tip orientations are absolute
         if ori is not None and lim.max_rotation_rad is not None:
             ang = ori.angle_rad()
             if ang > lim.max_rotation_rad:

@@ -405,14 +405,14 @@ class Executor:
                 if not lo <= s.gripper.opening_m <= hi:
                     out.append((k, f"limit gripper_opening_m: segment {k} commands {_fmt(s.gripper.opening_m)} m "
                                    f"outside the declared [{_fmt(lo)}, {_fmt(hi)}] m"))
-            rel = isinstance(t, Displacement) or s.frame == "ee"
+            rel = isinstance(t, Displacement) or s.frame == "flange"
             if rel and lim.max_translation_m is not None:
                 v = t.translation_m if isinstance(t, Displacement) else t.position_m
                 dist = float(np.linalg.norm(v))
                 if dist > lim.max_translation_m:
                     out.append((k, f"limit max_translation_m: segment {k} moves {_fmt(dist)} m > the declared "
                                    f"{_fmt(lim.max_translation_m)} m"))
-            ori = t.rotation if isinstance(t, Displacement) else (t.orientation if s.frame == "ee" else None)
+            ori = t.rotation if isinstance(t, Displacement) else (t.orientation if s.frame == "flange" else None)
             if ori is not None and lim.max_rotation_rad is not None and ori.angle_rad() > lim.max_rotation_rad:
                 out.append((k, f"limit max_rotation_rad: segment {k} rotates {_fmt(ori.angle_rad())} rad > the "
                                f"declared {_fmt(lim.max_rotation_rad)} rad"))

@@ -5,6 +5,16 @@ Paper, section "Evidence Interpretation and Episode State" and appendix
 sensor-grounded updates and source-checked proposals; an entity, camera,
 gripper, body or attachment change stales *only* the claims that depend on it.
 
+Planner proposals (the decision contract's ``state_updates``) enter M only
+through ``WorkingState.propose``: an update must cite evidence ids that exist
+in E (``lookup``), it is recorded with its epistemic status (a planner's
+update is at most ``model_assessed``: only sensor records are ``observed``)
+and its dependencies (one ``entity`` per subject ref); a refused update is
+kept in ``refused`` with its reason, so the next call can see why. Motions
+that touch an object record it (``touch``): claims about that object made
+before are stale, and a claim citing an observation older than the motion
+that last touched its subject is stale at birth (``stale_note``).
+
 Dependencies are revision counters. ``WorkingState.revisions`` maps a
 dependency key ``(kind, name)`` - kind one of ``entity``, ``camera``,
 ``gripper``, ``attachment``, ``body`` - to its current revision. A claim
@@ -41,6 +51,9 @@ __all__ = [
     "PendingTest",
     "WorkingState",
     "StaleDependency",
+    "RefusedUpdate",
+    "PLANNER_EPISTEMIC",
+    "MAX_REFUSED",
 ]
 
 DEPENDENCY_KINDS = ("entity", "camera", "gripper", "attachment", "body")
@@ -48,9 +61,16 @@ DEPENDENCY_KINDS = ("entity", "camera", "gripper", "attachment", "body")
 
 class EpistemicStatus(str, enum.Enum):
     OBSERVED = "observed"          # read directly from a current view or sensor
-    INFERRED = "inferred"          # derived from observations (model- or program-assessed)
+    INFERRED = "inferred"          # derived from observations (program-assessed)
+    MODEL_ASSESSED = "model_assessed"  # a model's reading of the evidence (a planner's proposal)
     HYPOTHESIS = "hypothesis"      # proposed, awaiting a discriminating test
     UNKNOWN = "unknown"            # cannot be determined from present evidence
+
+
+#: The statuses a planner's proposal may carry (decision contract ``epistemic_status``).
+PLANNER_EPISTEMIC = ("model_assessed", "hypothesis", "unknown")
+#: Refused proposals kept in M (the newest).
+MAX_REFUSED = 16
 
 
 class AttachmentStatus(str, enum.Enum):
@@ -125,6 +145,9 @@ class SceneClaim:
     unit: str | None = None
     uncertainty: Any = None
     t: int | None = None
+    origin: str = "harness"  # "harness" (sensors, programs) | "planner" (a source-checked proposal)
+    decision_id: str | None = None  # the decision record that proposed it
+    stale_note: str = ""  # stale at birth: why (it cites evidence older than a change of its subject)
 
     def __post_init__(self):
         object.__setattr__(self, "epistemic_status", EpistemicStatus(self.epistemic_status))
@@ -160,6 +183,9 @@ class SceneClaim:
             "unit": self.unit,
             "uncertainty": self.uncertainty,
             "t": self.t,
+            "origin": self.origin,
+            "decision_id": self.decision_id,
+            "stale_note": self.stale_note,
         }
 
     @classmethod
@@ -171,6 +197,7 @@ class SceneClaim:
             depends_on=tuple(Dependency.from_json(x) for x in d.get("depends_on", ())),
             source_ids=tuple(d.get("source_ids", ())), observation_id=d.get("observation_id"),
             frame=d.get("frame"), unit=d.get("unit"), uncertainty=d.get("uncertainty"), t=d.get("t"),
+            origin=d.get("origin", "harness"), decision_id=d.get("decision_id"), stale_note=d.get("stale_note", ""),
         )
 
 
@@ -188,8 +215,8 @@ def _vec3(v, label):
 class Attachment:
     """A held tool and its grip-to-tip relation (temporary: lives in M, not B).
 
-    ``r_tip_ee`` (3,), metres, end-effector frame: offset from the
-    end-effector origin to the tool's functional part; ``envelope`` (3,)
+    ``r_tip_ee`` (3,), metres, flange frame: offset from the flange origin
+    to the tool's functional part; ``envelope`` (3,)
     non-negative half-widths of its error box. ``revision`` is this
     attachment's dependency revision (a regrasp is a new revision).
     """
@@ -201,7 +228,7 @@ class Attachment:
     functional_part: str
     r_tip_ee: tuple[float, float, float] | None = None
     envelope: tuple[float, float, float] | None = None
-    frame: str = "ee"
+    frame: str = "flange"
     unit: str = "m"
     source_observation_id: str | None = None
     source_ids: tuple[str, ...] = ()
@@ -236,7 +263,7 @@ class Attachment:
     @classmethod
     def from_json(cls, d: Mapping) -> Attachment:
         return cls(d["attachment_id"], int(d["revision"]), AttachmentStatus(d["status"]), d["tool"],
-                   d["functional_part"], d.get("r_tip_ee"), d.get("envelope"), d.get("frame", "ee"),
+                   d["functional_part"], d.get("r_tip_ee"), d.get("envelope"), d.get("frame", "flange"),
                    d.get("unit", "m"), d.get("source_observation_id"), tuple(d.get("source_ids", ())))
 
 
@@ -342,6 +369,51 @@ class PendingTest:
                    tuple(d.get("hypothesis_ids", ())), d.get("status", "pending"), tuple(d.get("result_ids", ())))
 
 
+@dataclasses.dataclass(frozen=True)
+class RefusedUpdate:
+    """A planner's state update that did not enter M, and why (shown to the
+    next planner call)."""
+
+    update: Any
+    reason: str
+    observation_id: str | None = None
+    decision_id: str | None = None
+    t: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "update", normalize(self.update))
+
+    def to_json(self) -> dict:
+        return {"update": self.update, "reason": self.reason, "observation_id": self.observation_id,
+                "decision_id": self.decision_id, "t": self.t}
+
+    @classmethod
+    def from_json(cls, d: Mapping) -> RefusedUpdate:
+        return cls(d["update"], d["reason"], d.get("observation_id"), d.get("decision_id"), int(d.get("t", 0)))
+
+
+def _refusal(u: Any, lookup) -> str | None:
+    """Why a proposed update cannot enter M (None: it can)."""
+    if not isinstance(u, Mapping):
+        return f"an update must be an object, got {type(u).__name__}"
+    refs = u.get("subject_refs")
+    if not isinstance(refs, (list, tuple)) or not refs or not all(isinstance(r, str) and r for r in refs):
+        return "subject_refs must be a non-empty list of names"
+    if not isinstance(u.get("relation"), str) or not u["relation"]:
+        return "relation must be a non-empty string"
+    ep = u.get("epistemic_status")
+    if ep not in PLANNER_EPISTEMIC:
+        return (f"epistemic_status {ep!r}: a planner's update is one of {', '.join(PLANNER_EPISTEMIC)} (only sensor "
+                "records are observed)")
+    src = u.get("source_ids")
+    if not isinstance(src, (list, tuple)) or not src:
+        return "cites no evidence: a state update must cite the evidence ids (in E) it rests on"
+    missing = [i for i in src if not isinstance(i, str) or lookup(i) is None]
+    if missing:
+        return f"cites {', '.join(map(repr, missing[:4]))}, not evidence ids in E"
+    return None
+
+
 def _replace_by(items: tuple, attr: str, new) -> tuple:
     key = getattr(new, attr)
     kept = tuple(x for x in items if getattr(x, attr) != key)
@@ -368,6 +440,8 @@ class WorkingState:
     hypotheses: tuple[Hypothesis, ...] = ()
     counterevidence: tuple[Counterevidence, ...] = ()
     pending_tests: tuple[PendingTest, ...] = ()
+    touches: tuple[tuple[str, str, int], ...] = ()  # ((entity, execution id, its E seq), ...) the last per entity
+    refused: tuple[RefusedUpdate, ...] = ()  # the newest MAX_REFUSED refused proposals, oldest first
 
     @classmethod
     def fresh(cls, episode_id: str, revisions: Mapping[tuple[str, str], int] | None = None) -> WorkingState:
@@ -451,13 +525,73 @@ class WorkingState:
         return tuple(out)
 
     def is_stale(self, claim_id: str) -> bool:
-        return bool(self.stale_reasons(claim_id))
+        return bool(self.stale_reasons(claim_id)) or bool(self.claim(claim_id).stale_note)
+
+    def stale_reason(self, claim_id: str) -> str:
+        """Why a claim is stale, in words ("" when current)."""
+        c = self.claim(claim_id)
+        touched = {n: by for n, by, _ in self.touches}
+        out = [c.stale_note] if c.stale_note else []
+        for r in self.stale_reasons(claim_id):
+            by = f" (moved by {touched[r.name]})" if r.kind == "entity" and r.name in touched else ""
+            out.append(f"{r.kind} {r.name!r} changed since the claim (revision {r.claimed} -> {r.current}){by}")
+        return "; ".join(out)
 
     def stale_claims(self) -> tuple[SceneClaim, ...]:
-        return tuple(c for c in self.claims if self.stale_reasons(c.claim_id))
+        return tuple(c for c in self.claims if self.is_stale(c.claim_id))
 
     def current_claims(self) -> tuple[SceneClaim, ...]:
-        return tuple(c for c in self.claims if not self.stale_reasons(c.claim_id))
+        return tuple(c for c in self.claims if not self.is_stale(c.claim_id))
+
+    # -- planner proposals and motions ---------------------------------------
+    def touch(self, entity: str, *, by: str, seq: int) -> WorkingState:
+        """A motion (execution record ``by``, E sequence number ``seq``) moved
+        or contacted ``entity``: a new entity revision (its claims go stale)."""
+        s = self.bump("entity", entity)
+        kept = tuple(x for x in self.touches if x[0] != entity)
+        return dataclasses.replace(s, touches=tuple(sorted(kept + ((entity, str(by), int(seq)),))))
+
+    def propose(self, updates: Iterable[Any], *, lookup, observation_id: str | None = None,
+                decision_id: str | None = None) -> tuple[WorkingState, list[str], list[RefusedUpdate]]:
+        """Source-check the planner's proposed updates (decision contract
+        ``state_updates``) and add the accepted ones as scene claims.
+
+        ``lookup(id)``: the E record of an evidence id, None when E has none
+        (it needs ``.seq`` and ``.kind``). An update is refused (kept in
+        ``refused`` with its reason) when it cites no evidence, cites an id
+        not in E, or is malformed. An accepted one becomes a claim
+        ``planner:<relation>:<subjects>`` (superseding the same relation of
+        the same subjects), depending on every subject entity at its current
+        revision; a claim citing an observation older than the motion that
+        last touched one of its subjects is stale at birth. Returns (M',
+        accepted claim ids, refused updates)."""
+        s = self
+        accepted, refused = [], []
+        touched = {n: (by, seq) for n, by, seq in self.touches}
+        for u in updates:
+            u = u.to_json() if hasattr(u, "to_json") else u
+            why = _refusal(u, lookup)
+            if why is not None:
+                r = RefusedUpdate(u if isinstance(u, Mapping) else repr(u), why, observation_id, decision_id, s.t)
+                refused.append(r)
+                continue
+            refs = tuple(dict.fromkeys(u["subject_refs"]))
+            recs = [lookup(i) for i in u["source_ids"]]
+            obs_seqs = [r.seq for r in recs if getattr(r, "kind", None) == "observation"]
+            notes = []
+            for ref in refs:
+                if ref in touched and obs_seqs and max(obs_seqs) < touched[ref][1]:
+                    notes.append(f"it cites an observation older than {touched[ref][0]}, which touched {ref!r}")
+            cid = f"planner:{u['relation']}:{'+'.join(refs)}"
+            claim = SceneClaim(cid, refs, u["relation"], u.get("value"), u["epistemic_status"],
+                               depends_on=tuple(Dependency("entity", r) for r in refs),
+                               source_ids=tuple(u["source_ids"]), observation_id=observation_id, origin="planner",
+                               decision_id=decision_id, stale_note="; ".join(notes))
+            s = s.add_claim(claim)
+            accepted.append(cid)
+        if refused:
+            s = dataclasses.replace(s, refused=(s.refused + tuple(refused))[-MAX_REFUSED:])
+        return s, accepted, refused
 
     # -- attachments -----------------------------------------------------
     def attachment(self, attachment_id: str) -> Attachment:
@@ -471,7 +605,7 @@ class WorkingState:
         grip-to-tip estimate). Stales the claims that depend on it."""
         rev = self.revision("attachment", attachment_id) + 1
         att = Attachment(attachment_id, rev, AttachmentStatus(status), tool, functional_part, r_tip_ee,
-                         envelope, "ee", "m", source_observation_id, tuple(source_ids))
+                         envelope, "flange", "m", source_observation_id, tuple(source_ids))
         return dataclasses.replace(self, attachments=_replace_by(self.attachments, "attachment_id", att),
                                    revisions=self._with_revision("attachment", attachment_id, rev))
 
@@ -528,8 +662,10 @@ class WorkingState:
         for c in self.claims:
             d = c.to_json()
             reasons = self.stale_reasons(c.claim_id)
-            d["stale"] = bool(reasons)
+            d["stale"] = self.is_stale(c.claim_id)
             d["stale_because"] = [dataclasses.asdict(r) for r in reasons]
+            d["status"] = "stale" if d["stale"] else "current"
+            d["stale_reason"] = self.stale_reason(c.claim_id) or None
             claims.append(d)
         return {
             "episode_id": self.episode_id,
@@ -541,6 +677,8 @@ class WorkingState:
             "hypotheses": [h.to_json() for h in self.hypotheses],
             "counterevidence": [c.to_json() for c in self.counterevidence],
             "pending_tests": [p.to_json() for p in self.pending_tests],
+            "touches": [{"entity": n, "by": by, "seq": q} for n, by, q in self.touches],
+            "refused": [r.to_json() for r in self.refused],
         }
 
     @classmethod
@@ -561,6 +699,8 @@ class WorkingState:
                                          key=lambda c: c.counter_id)),
             pending_tests=tuple(sorted((PendingTest.from_json(x) for x in d.get("pending_tests", ())),
                                        key=lambda p: p.test_id)),
+            touches=tuple(sorted((x["entity"], x["by"], int(x["seq"])) for x in d.get("touches", ()))),
+            refused=tuple(RefusedUpdate.from_json(x) for x in d.get("refused", ())),
         )
         for a in s.attachments:
             if s.revision("attachment", a.attachment_id) != a.revision:
