@@ -42,6 +42,7 @@ __all__ = [
     "FINGERTIP_OPEN_FROM_BASE_M",
     "FINGERTIP_RETRACTION_M",
     "FINGER_SLIDE_COS",
+    "FINGER_CLOSING_AXIS_TCP",
     "TCP_FROM_FLANGE_M",
     "CAMERA_FOVY_DEG",
     "WRIST_MODE",
@@ -89,6 +90,10 @@ FINGERTIP_RETRACTION_M = FINGERTIP_CLOSED_FROM_BASE_M - FINGERTIP_OPEN_FROM_BASE
 #: Each pad moves half the opening out and (half stroke : retraction) back: the
 #: opening per unit of pad travel is cos(atan(retraction / half stroke)).
 FINGER_SLIDE_COS = (GRIPPER_STROKE_M / 2) / math.hypot(GRIPPER_STROKE_M / 2, FINGERTIP_RETRACTION_M)
+#: The fingers open and close along the gripper (tcp) frame's y axis (the
+#: finger slides of the 2F-85 lie in the tcp y-z plane); the flange-frame
+#: closing axis is R_flange_tcp @ this.
+FINGER_CLOSING_AXIS_TCP = (0.0, 1.0, 0.0)
 #: Declared TCP: the closed fingertip centre, on the flange z axis.
 TCP_FROM_FLANGE_M = COUPLING_PLATE_M + FINGERTIP_CLOSED_FROM_BASE_M  # 0.15 m nominal
 

@@ -15,7 +15,9 @@ round depends on (``checkpoint_state``):
   checks);
 - ``loop``: the previous round's execution outcome and verdict (the
   skill's next feedback), the held tool, the causal memory, the result
-  tallies and the attachment-measurement RNG's state;
+  tallies, the attachment-measurement RNG's state and the episode memory
+  (``harness.memory.EpisodeMemory``: recent decisions, outcomes, tool
+  digests, reviews, direction answers, notices);
 - ``held``: what the robot holds (the simulator's held object, M's
   attached tools, the loop's held tool).
 
@@ -56,6 +58,7 @@ class LoopState:
     verdicts: tuple = ()
     executions: Mapping[str, int] = dataclasses.field(default_factory=dict)
     rejections: int = 0
+    memory: Mapping[str, Any] | None = None  # harness.memory.EpisodeMemory.to_json()
 
 
 def attached_tools(M) -> list[str]:
@@ -102,7 +105,8 @@ def checkpoint_state(*, planner, verifier, rng, loop: LoopState, robot, M) -> di
         "loop": {"execution": loop.execution, "verdict": loop.verdict, "held_tool": loop.held_tool,
                  "causal": list(loop.causal), "verdicts": [list(v) for v in loop.verdicts],
                  "executions": dict(loop.executions), "rejections": int(loop.rejections),
-                 "rng": None if rng is None else encode_state(rng.bit_generator.state, "$.rng")},
+                 "rng": None if rng is None else encode_state(rng.bit_generator.state, "$.rng"),
+                 "memory": None if loop.memory is None else dict(loop.memory)},
         "held": held_record(robot, M, loop.held_tool),
     }
 
@@ -159,7 +163,8 @@ def restore_checkpoint(resume: Mapping[str, Any], *, planner, verifier, rng) -> 
     return LoopState(execution=loop.get("execution"), verdict=loop.get("verdict"), held_tool=loop.get("held_tool"),
                      causal=tuple(loop.get("causal") or ()),
                      verdicts=tuple(tuple(v) for v in loop.get("verdicts") or ()),
-                     executions=dict(loop.get("executions") or {}), rejections=int(loop.get("rejections") or 0))
+                     executions=dict(loop.get("executions") or {}), rejections=int(loop.get("rejections") or 0),
+                     memory=loop.get("memory"))
 
 
 def check_held(resume: Mapping[str, Any], robot, M, held_tool: str | None) -> dict:

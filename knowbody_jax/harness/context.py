@@ -58,6 +58,9 @@ __all__ = [
     "CompiledContext",
     "compile_context",
     "decision_requirements",
+    "milestone_reviews",
+    "open_objections",
+    "rule_items",
 ]
 
 
@@ -110,8 +113,9 @@ PLANNER_INSTRUCTION = (
 )
 
 DEFAULT_CONTROL_CONTRACT = (
-    "Motions are requests of Cartesian segments, each in frame base (robot base, z up), ee (end effector) or "
-    "tip (the current functional part through the active attachment); units m and rad; orientations as unit "
+    "Motions are requests of Cartesian segments, each in frame base (the flange origin in robot-base "
+    "coordinates, z up), flange (relative to the segment-start flange frame) or tip (the current functional "
+    "part through the active attachment, in base coordinates); units m and rad; orientations as unit "
     "quaternions wxyz or rotation vectors. The local controller plans each request, checks the fixed gates "
     "(IK, joint limits, workspace, self-collision, retiming) on fresh telemetry and executes it; a rejected "
     "request moves nothing, and achieved motion is reported apart from requested motion. Body relations come "
@@ -256,6 +260,16 @@ class PlannerInputs:
     ``remaining``, ``active_risks``, ``continuation``, ``withheld_rules``
     and ``archive`` (18, with the task's criteria and the body pin).
     List items are given most relevant first; trimming removes from the end.
+
+    Filled by other parts of the harness and rendered here (WAVE2 interface
+    1): ``visibility`` and ``perception`` (CURRENT SCENE), ``reviews``
+    (reviewer outputs v = (s, o, q, I, r, m, I_resolved) plus ``objections``,
+    newest first: milestone verdicts in GRASP ATTEMPT MILESTONES, open
+    objections in CONTRADICTIONS and the method context's active risks),
+    ``knowledge`` (``{"applicable": [...], "withheld": [...]}``: applicable
+    rules with three-valued conditions in RETRIEVED EMBODIMENT EVIDENCE,
+    withheld ones in the method context) and ``clocks`` (the clocks of the
+    method context's remaining accounting; RUNTIME LIMITS states the limits).
     """
 
     task: TaskContract
@@ -284,6 +298,11 @@ class PlannerInputs:
     continuation: Mapping[str, Any] | None = None
     withheld_rules: Sequence[Any] = ()
     archive: str = "read_evidence(evidence_id) returns any record of E by its stable id"
+    visibility: Sequence[Mapping] = ()
+    reviews: Sequence[Mapping] = ()
+    knowledge: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    clocks: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    perception: Sequence[Mapping] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "images", tuple(self.images))
@@ -432,7 +451,7 @@ def decision_requirements(observation_id: str, body_id: str) -> str:
         "state_updates [{subject_refs, relation, value, epistemic_status: model_assessed|hypothesis|unknown, "
         "source_ids}] (proposals only), release_assessment (string|null), expected_observation (string|null).\n"
         f'motion: + plan {{plan_id, source_observation_id="{observation_id}", strategy, segments [{{frame: '
-        'base|ee|tip, target: {kind:"pose", position_m [x,y,z], orientation} or {kind:"displacement", '
+        'base|flange|tip, target: {kind:"pose", position_m [x,y,z], orientation} or {kind:"displacement", '
         "translation_m [x,y,z], rotation}, where orientation/rotation is null, {quaternion_wxyz [w,x,y,z]} or "
         "{rotation_vector_rad [x,y,z]}; gripper null|{opening_m}; phase; expected_effect; observe_after "
         "(bool); functional_contract null|{relation: grasp|descent, functional_part, target_ref, clearance_m, "
@@ -445,6 +464,70 @@ def decision_requirements(observation_id: str, body_id: str) -> str:
     )
 
 
+_MILESTONE_EVENTS = ("grasp", "release", "milestone")
+
+
+def _review_event(v: Mapping) -> str:
+    ev = v.get("event") or v.get("q") or ""
+    return str(ev)
+
+
+def milestone_reviews(reviews: Sequence[Mapping]) -> list[dict]:
+    """GRASP ATTEMPT MILESTONES items from reviewer outputs (newest first):
+    the milestone reviews' verdict s, scope q, reason r, unmet requirements
+    m, cited evidence I and raised objections."""
+    out = []
+    for v in reviews:
+        ev = _review_event(v)
+        if ev.split(":")[0].split("@")[0] not in _MILESTONE_EVENTS:
+            continue
+        out.append({k: x for k, x in {
+            "milestone": ev, "verdict": v.get("s"), "scope": v.get("q"), "observation_id": v.get("o"),
+            "reason": v.get("r"), "unmet": list(v.get("m") or ()), "round": v.get("round"),
+            "evidence_id": v.get("evidence_id"), "source_ids": list(v.get("I") or ()),
+            "objections": [o.get("id") for o in v.get("objections") or () if isinstance(o, Mapping)] or None,
+        }.items() if x is not None})
+    return out
+
+
+def open_objections(reviews: Sequence[Mapping]) -> list[dict]:
+    """Objections raised by reviews and not resolved by a later one
+    (``I_resolved``), newest first; completion needs none open."""
+    resolved = {i for v in reviews for i in (v.get("I_resolved") or ())}
+    out, seen = [], set()
+    for v in reviews:
+        for o in v.get("objections") or ():
+            if not isinstance(o, Mapping) or o.get("id") in resolved or o.get("id") in seen:
+                continue
+            seen.add(o.get("id"))
+            out.append({"objection_id": o.get("id"), "text": o.get("text"), "raised_by": _review_event(v),
+                        "verdict": v.get("s"), "source_ids": list(o.get("source_ids") or ())})
+    return out
+
+
+def rule_items(knowledge: Mapping[str, Any]) -> list[dict]:
+    """RETRIEVED EMBODIMENT EVIDENCE items of the applicable rules of K:
+    statement, conditions with their three-valued truth (true / false /
+    unknown) and, for undetermined ones, the evidence to acquire."""
+    out = []
+    for r in (knowledge or {}).get("applicable") or ():
+        conds = []
+        for c in r.get("conditions") or ():
+            d = {"feature": c.get("feature"), "interval": c.get("interval"), "value": c.get("value"),
+                 "truth": c.get("truth", "unknown")}
+            if d["truth"] == "unknown":
+                d["acquire"] = c.get("acquire") or "no acquisition stated: the rule stays undetermined"
+            conds.append(d)
+        undetermined = [c["feature"] for c in conds if c["truth"] == "unknown"]
+        out.append({"kind": "rule", "rule_id": r.get("rule_id"), "statement": r.get("statement"),
+                    "conditions": conds,
+                    "applies": ("undetermined" if undetermined else
+                                "yes" if all(c["truth"] == "true" for c in conds) else "no"),
+                    "branch_probabilities": r.get("branch_probabilities"),
+                    "source_ids": list(r.get("source_ids") or ())})
+    return out
+
+
 def _build_blocks(inp: PlannerInputs) -> list[_Block]:
     t = inp.task
     limits = dict(inp.runtime_limits)
@@ -453,14 +536,23 @@ def _build_blocks(inp: PlannerInputs) -> list[_Block]:
              for im in inp.images if im.mandatory]
     scene = {"observation_id": inp.observation_id, "captured_at": inp.captured_at, "views": views,
              **dict(inp.scene)}
+    if inp.perception:
+        scene["perception"] = list(inp.perception)
+    if inp.visibility:
+        scene["visibility"] = list(inp.visibility)
+    objections = open_objections(inp.reviews)
+    remaining = dict(inp.remaining)
+    if inp.clocks:
+        remaining["clocks"] = dict(inp.clocks)
     method = {
         "task_id": t.task_id,
         "success_criteria": list(t.success_criteria),
-        "remaining": dict(inp.remaining),
-        "active_risks": list(inp.active_risks),
+        "remaining": remaining,
+        "active_risks": list(inp.active_risks) + [
+            {"open_objection": o["objection_id"], "text": o["text"]} for o in objections],
         "continuation": inp.continuation,
         "body_pin": inp.pin.to_json(),
-        "withheld_rules": list(inp.withheld_rules),
+        "withheld_rules": list(inp.withheld_rules) + list((inp.knowledge or {}).get("withheld") or ()),
         "archive": inp.archive,
     }
     mode = {"mode": inp.mode, "reason": inp.mode_reason or None}
@@ -481,10 +573,10 @@ def _build_blocks(inp: PlannerInputs) -> list[_Block]:
     }
     lists = {
         "WRIST DIRECTION MEMORY": inp.direction_memory,
-        "GRASP ATTEMPT MILESTONES": inp.grasp_milestones,
-        "RETRIEVED EMBODIMENT EVIDENCE": inp.retrieved_evidence,
+        "GRASP ATTEMPT MILESTONES": list(inp.grasp_milestones) + milestone_reviews(inp.reviews),
+        "RETRIEVED EMBODIMENT EVIDENCE": rule_items(inp.knowledge) + list(inp.retrieved_evidence),
         "RECENT CAUSAL MEMORY": inp.causal_memory,
-        "CONTRADICTIONS": inp.contradictions,
+        "CONTRADICTIONS": objections + list(inp.contradictions),
     }
     blocks = []
     for spec in BLOCKS:

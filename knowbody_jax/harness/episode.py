@@ -45,7 +45,8 @@ import numpy as np
 
 from knowbody_jax.wire import jsonable as _jsonable  # non-finite -> null (stored records)
 from knowbody_jax.harness.clocks import Budget, Resource
-from knowbody_jax.harness.context import BodyPin, ImageInput, PlannerInputs, compile_context
+from knowbody_jax.harness.context import BodyPin, ImageInput, compile_context
+from knowbody_jax.harness.memory import EpisodeMemory, build_planner_inputs, touched_objects
 from knowbody_jax.harness.contracts import (
     DoneDecision, GiveUpDecision, MotionDecision, ObserveDecision, TaskContract,
 )
@@ -129,6 +130,13 @@ def _record_observation(E, episode_id: str, obs: dict, oid: str, *, label: str):
                     episode_id=episode_id, observation_id=oid, images=images or None, arrays=arrays or None)
 
 
+def _held(robot) -> str | None:
+    """What the fingers hold now (the robot's sensed ``held_object``), None if unknown."""
+    sensed = getattr(robot, "sensed", None)
+    held = sensed().get("held_object") if callable(sensed) else None
+    return held if isinstance(held, str) else None
+
+
 def _sim_snapshot(robot) -> dict | None:
     snap = getattr(robot, "snapshot", None)
     return snap() if callable(snap) else None
@@ -200,6 +208,10 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds,
                   execution=loop.execution, verdict=loop.verdict)
     causal: list[dict] = list(loop.causal)
+    memory = EpisodeMemory.from_json(loop.memory) if loop.memory else EpisodeMemory(episode_id)
+    if resume is not None:
+        memory.continuation = {"resumed_from_round": res.rounds, "t": t, "note": "process restarted; the same "
+                               "episode continues from its last checkpoint"}
     retrieved = [{"evidence_id": i, "kind": "experience", "value": {"parameters": dict(knowledge or {})}}
                  for i in knowledge_ids][:1]
     held_tool: str | None = loop.held_tool
@@ -220,15 +232,11 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         views = obs.get("views") or {}
         images = tuple(ImageInput.from_rgb(views[c], oid, c, captured) for c in cameras
                        if with_images and c in views)
-        inputs = PlannerInputs(
-            task=contract, observation_id=oid, captured_at=captured, pin=body_pin, images=images,
-            scene={"observation_record": rec.record_id, "telemetry": {
-                "q_rad": _jsonable(obs["q"]), "opening_m": float(obs["opening"]),
-                "flange_p_base_m": _jsonable(obs["p_t"])}},
-            body_state={"attachments": [a.to_json() for a in M.attachments]},
-            retrieved_evidence=retrieved, causal_memory=causal[:6],
-            remaining=budget.summary(), mode="recovery" if fb.verdict == "NEEDS_WORK" else "nominal",
-            mode_reason="the verifier asked for more work" if fb.verdict == "NEEDS_WORK" else "")
+        M = M.advance(max(t, M.t))
+        inputs = build_planner_inputs(
+            contract=contract, observation_id=oid, captured_at=captured, pin=body_pin, view=ctx.view,
+            obs_record=rec, M=M, memory=memory, budget=budget, planner=planner, images=images,
+            retrieved=retrieved)
         context = compile_context(inputs)
         # 3. decide
         if hasattr(planner, "set_feedback"):
@@ -241,15 +249,24 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             break
         res.rounds += int(out.attempts)
         res.rejections += len(out.rejections)
+        memory.note_decision(out, round_index=res.rounds, observation_id=oid, decision_id=drec.record_id)
+        if out.ok and out.decision.state_updates:  # proposals enter M only through its source checks
+            M, accepted, refused = M.propose(out.decision.state_updates, observation_id=oid,
+                                             decision_id=drec.record_id,
+                                             lookup=lambda i: E.get(i) if isinstance(i, str) and i in E else None)
+            memory.note_updates(accepted, refused)
+            ctx.set_state(M)
         if on_round is not None:
             on_round(res.rounds, out.status)
         verdict = None
         execution = None
         if not out.ok:
             execution = f"rejected: decision {out.status}: {out.reason}"
+            memory.note_outcome({"status": "no decision", "reason": out.reason})
         else:
             d = out.decision
             if isinstance(d, MotionDecision):
+                held_before = _held(robot)
                 er = executor.execute(d)
                 erec = E.append("execution", _jsonable(er.to_json()), episode_id=episode_id, observation_id=oid,
                                 source_ids=[drec.record_id])
@@ -258,12 +275,20 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 res.executions[er.status] = res.executions.get(er.status, 0) + 1
                 causal.insert(0, {"round": res.rounds, "execution": erec.record_id, "status": er.status,
                                   "reason": er.reason})
+                memory.note_outcome({"execution_id": erec.record_id, "status": er.status, "reason": er.reason})
+                if er.status == "executed":  # claims about what the motion touched go stale
+                    for obj in touched_objects(d, held_before=held_before, held_after=_held(robot),
+                                               known={r for c in M.claims for r in c.subject_refs}):
+                        M = M.touch(obj, by=erec.record_id, seq=erec.seq)
+                    ctx.set_state(M)
                 ms = _milestone(d) if er.status == "executed" else None
                 if ms is not None:
                     v = verifier.verify(ms)
                     verdict = v.verdict.value
-                    E.append("verification", _jsonable(v.to_json()), episode_id=episode_id,
-                             observation_id=oid, source_ids=[erec.record_id])
+                    vrec = E.append("verification", _jsonable(v.to_json()), episode_id=episode_id,
+                                    observation_id=oid, source_ids=[erec.record_id])
+                    memory.note_review(v, event=ms, observation_id=oid, evidence_id=vrec.record_id,
+                                       source_ids=[erec.record_id], round_index=res.rounds)
                     res.verdicts.append((res.rounds, ms, verdict))
                     M, held_tool = _update_attachments(M, E, robot, ms, verdict, attach_tools or {}, held_tool,
                                                        episode_id, oid, erec.record_id, rng)
@@ -272,11 +297,19 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                         budget.note_progress()
             elif isinstance(d, ObserveDecision):
                 execution = "ok"  # an observation moves nothing
+                memory.note_outcome({"status": "observed", "reason": "an observation moves nothing"})
             elif isinstance(d, DoneDecision):
                 v = verifier.verify("completion")
                 verdict = v.verdict.value
-                E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid,
-                         source_ids=[drec.record_id])
+                vrec = E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid,
+                                source_ids=[drec.record_id])
+                memory.note_outcome({"status": "completion reviewed", "verdict": verdict})
+                memory.note_review(v, event="completion", observation_id=oid, evidence_id=vrec.record_id,
+                                   source_ids=[drec.record_id], round_index=res.rounds)
+                if verdict != "PASS":
+                    memory.note_notice("contradiction", f"the planner judged the task done; the reviewer said "
+                                       f"{verdict}: {getattr(v, 'reason', '')}", source_ids=[vrec.record_id],
+                                       round_index=res.rounds)
                 res.verdicts.append((res.rounds, "completion", verdict))
                 if verdict == "PASS":
                     res.success, res.reason = True, "verified complete"
@@ -284,14 +317,19 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 res.reason = f"gave up: {d.blocker}"
         if not res.success and budget.stagnant:
             v = verifier.verify("stagnation")
-            E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid)
+            vrec = E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid)
+            r = memory.note_review(v, event="stagnation", observation_id=oid, evidence_id=vrec.record_id,
+                                   round_index=res.rounds)
+            memory.note_notice("stagnation", f"no verified progress for {budget.since_progress} interactions; "
+                               f"the reviewer said {r['s']}: {r['r']}", source_ids=[vrec.record_id],
+                               round_index=res.rounds)
             budget.note_progress()
         fb = Feedback(privileged=robot.privileged(), execution=execution, verdict=verdict, sensed=robot.sensed(),
                       round_index=res.rounds)
         state = ckpt.checkpoint_state(
             planner=planner, verifier=verifier, rng=rng, robot=robot, M=M,
             loop=ckpt.LoopState(execution, verdict, held_tool, tuple(causal), tuple(res.verdicts), res.executions,
-                                res.rejections))
+                                res.rejections, memory=memory.to_json()))
         E.append("progress", {"episode_id": episode_id, "rounds": res.rounds, "t": t,
                               "budget": budget.to_json(), "working_state": M.to_json(),
                               "sim_state": _jsonable(_sim_snapshot(robot)), "privileged_sim_state": True,
@@ -338,7 +376,7 @@ def _update_attachments(M, E, robot, milestone: str, verdict: str, attach_tools:
             r_meas = np.asarray(r_true, float) + rng.normal(0.0, ATTACHMENT_NOISE_M, 3)
             env = (3 * ATTACHMENT_NOISE_M,) * 3
             mrec = E.append("attachment_measurement", {
-                "tool": tool, "functional_part": part, "r_tip_ee_m": r_meas.tolist(), "frame": "ee",
+                "tool": tool, "functional_part": part, "r_flange_tip_m": r_meas.tolist(), "frame": "flange",
                 "envelope_m": list(env),
                 "method": (f"simulated measurement of the held tool's tip: simulator truth + N(0, "
                            f"{ATTACHMENT_NOISE_M * 1e3:.1f} mm) per axis (stands in for triangulating the tip "
