@@ -5,7 +5,13 @@ Per round (one planner decision):
 
 1. observe: telemetry + the three views, appended to E as an
    ``observation`` record (the interaction clock t advances);
-2. compile the context (18 blocks, bounded, images with ids and hashes);
+2. compile the context (18 blocks, bounded, images with ids and hashes),
+   assembled by ``harness.memory.build_planner_inputs`` from the pinned
+   body, the observation record, M and the episode memory (recent
+   decisions, outcomes, tool digests, reviews; saved in the checkpoint);
+   the planner's ``state_updates`` enter M only through its source checks
+   (``WorkingState.propose``), and an executed motion stales the claims
+   about what it touched;
 3. the planner decides (tools bound to this observation and the episode
    pin; the decision is validated before anything acts on it); the
    ``decision`` record (every tool call, every rejection) goes to E;
@@ -304,12 +310,11 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                 vrec = E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid,
                                 source_ids=[drec.record_id])
                 memory.note_outcome({"status": "completion reviewed", "verdict": verdict})
-                memory.note_review(v, event="completion", observation_id=oid, evidence_id=vrec.record_id,
-                                   source_ids=[drec.record_id], round_index=res.rounds)
+                r = memory.note_review(v, event="completion", observation_id=oid, evidence_id=vrec.record_id,
+                                       source_ids=[drec.record_id], round_index=res.rounds)
                 if verdict != "PASS":
                     memory.note_notice("contradiction", f"the planner judged the task done; the reviewer said "
-                                       f"{verdict}: {getattr(v, 'reason', '')}", source_ids=[vrec.record_id],
-                                       round_index=res.rounds)
+                                       f"{verdict}: {r['r']}", source_ids=[vrec.record_id], round_index=res.rounds)
                 res.verdicts.append((res.rounds, "completion", verdict))
                 if verdict == "PASS":
                     res.success, res.reason = True, "verified complete"

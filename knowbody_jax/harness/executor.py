@@ -170,13 +170,16 @@ def _tel_json(tel: Mapping | None) -> dict | None:
 
 def _obs_telemetry(rec) -> tuple[dict | None, str | None]:
     c = rec.content if isinstance(getattr(rec, "content", None), Mapping) else {}
+    from knowbody_jax.body.codec import OBSERVATION_KEYS  # the record names poses by frame pair
+
     shapes = {"q": (7,), "opening": (), "R_t": (3, 3), "p_t": (3,)}
     out = {}
     for k, shp in shapes.items():
-        if c.get(k) is None:
-            return None, f"observation {rec.observation_id} carries no measured {k}"
+        rk = OBSERVATION_KEYS.get(k, k)
+        if c.get(rk) is None:
+            return None, f"observation {rec.observation_id} carries no measured {rk}"
         try:
-            v = np.asarray(c[k], float)
+            v = np.asarray(c[rk], float)
         except (TypeError, ValueError):
             return None, f"observation {rec.observation_id} telemetry {k} is malformed"
         if v.shape != shp or not np.all(np.isfinite(v)):
