@@ -146,8 +146,13 @@ def test_after_a_grasp_the_planner_sees_its_rationale_the_verdict_and_its_accept
     grasp = [v for v in res.verdicts if v[1] == "grasp" and v[2] == "PASS"]
     assert grasp, res.verdicts
     decisions = store.evidence.find(kind="decision", episode="mem1")
-    k = next(j for j, d in enumerate(decisions) if d.content["decision"]["plan"]["segments"][-1]["phase"] == "grasp"
-             if d.content["decision"] and d.content["decision"]["kind"] == "motion")
+    E = store.evidence
+    prog = E.find(kind="progress", episode="mem1")[-1].content  # the memory travels in the checkpoint
+    mem = EpisodeMemory.from_json(prog["checkpoint"]["loop"]["memory"])
+    review = next(r for r in mem.reviews if r["event"] == "grasp" and r["s"] == "PASS")
+    vpass = E.get(review["evidence_id"])
+    grasp_decision = E.get(E.get(vpass.source_ids[0]).source_ids[0])  # verification <- execution <- decision
+    k = [d.record_id for d in decisions].index(grasp_decision.record_id)
     after = planner.contexts[k + 1]  # the call after the grasp
     text = after.text()
     blocks = {b.name: b for b in after.blocks}
@@ -164,11 +169,7 @@ def test_after_a_grasp_the_planner_sees_its_rationale_the_verdict_and_its_accept
                  "GRASP ATTEMPT MILESTONES", "RECENT CAUSAL MEMORY", "EFFICIENCY TARGET"):
         assert blocks[name].status != "empty", name
     assert after.n_chars <= after.config.hard_chars
-    # the memory travels in the checkpoint
-    prog = store.evidence.find(kind="progress", episode="mem1")[-1].content
-    mem = EpisodeMemory.from_json(prog["checkpoint"]["loop"]["memory"])
-    assert mem.reviews and any(r["event"] == "grasp" and r["s"] == "PASS" for r in mem.reviews)
-    assert prog["working_state"]["refused"]
+    assert prog["working_state"]["refused"] and vpass.kind == "verification"
 
 
 # ------------------------------------------------------------------ constructed state

@@ -15,7 +15,10 @@ images. When the text exceeds the target, optional blocks are trimmed in
 ``drop_order`` (lowest priority first): list blocks lose their last items
 first (give items most relevant first; a trimmed block names the omitted
 evidence ids, which stay reachable through ``read_evidence``), other optional
-blocks are replaced by "(omitted for length)". Mandatory blocks (the control
+blocks are replaced by "(omitted for length)". A first pass keeps the first
+items of the episode's own lists (``keep_first``: the newest decisions,
+milestone verdicts and direction answers); only if that is not enough does a
+second pass drop them too. Mandatory blocks (the control
 contract, runtime limits, task, current scene, current body state,
 contradictions, mode, decision requirements and the authoritative task
 method context) are never trimmed: if they do not fit the hard bound, or the
@@ -95,9 +98,12 @@ BLOCKS: tuple[_BlockSpec, ...] = (
 BLOCK_NAMES: tuple[str, ...] = tuple(b.name for b in BLOCKS)
 MANDATORY_BLOCKS: tuple[str, ...] = tuple(b.name for b in BLOCKS if b.mandatory)
 #: Optional blocks, lowest priority (trimmed first) to highest.
+#: Historical material goes first; the episode's recent decisions (with their
+#: outcomes and verdicts) and the body's facts last (the embodiment block
+#: states what a query can name).
 DEFAULT_DROP_ORDER: tuple[str, ...] = (
-    "RETRIEVED EMBODIMENT EVIDENCE", "GRASP ATTEMPT MILESTONES", "COVERAGE", "EFFICIENCY TARGET",
-    "WRIST DIRECTION MEMORY", "RECENT CAUSAL MEMORY", "SCALE FACTS", "CONTROLLER FACTS", "RIG FACTS",
+    "RETRIEVED EMBODIMENT EVIDENCE", "COVERAGE", "EFFICIENCY TARGET", "SCALE FACTS", "CONTROLLER FACTS",
+    "WRIST DIRECTION MEMORY", "GRASP ATTEMPT MILESTONES", "RECENT CAUSAL MEMORY", "RIG FACTS",
 )
 
 #: Our faithful paraphrase of the canonical frozen-planner instruction (listing lst:planner_prompt).
@@ -115,13 +121,12 @@ PLANNER_INSTRUCTION = (
 DEFAULT_CONTROL_CONTRACT = (
     "Motions are requests of Cartesian segments, each in frame base (the flange origin in robot-base "
     "coordinates, z up), flange (relative to the segment-start flange frame) or tip (the current functional "
-    "part through the active attachment, in base coordinates); units m and rad; orientations as unit "
-    "quaternions wxyz or rotation vectors. The local controller plans each request, checks the fixed gates "
-    "(IK, joint limits, workspace, self-collision, retiming) on fresh telemetry and executes it; a rejected "
-    "request moves nothing, and achieved motion is reported apart from requested motion. Body relations come "
-    "only from the read-only tools image_direction, active_part_relation and motion_feasibility; stored "
-    "records from read_evidence; camera-frame depth from measure_depth. Every tool call is bound to this "
-    "call's observation and body pin; a result whose identities differ cannot support the decision."
+    "part, in base coordinates); units m and rad; orientations as unit quaternions wxyz or rotation vectors. "
+    "The local controller plans each request, checks the fixed gates on fresh telemetry and executes it; a "
+    "rejected request moves nothing, and achieved motion is reported apart from requested motion. Body "
+    "relations come only from the read-only tools image_direction, active_part_relation and "
+    "motion_feasibility; stored records from read_evidence; depth from measure_depth. Every tool call is bound "
+    "to this call's observation and body pin."
 )
 
 
@@ -149,6 +154,10 @@ class ContextConfig:
     drop_order: tuple[str, ...] = DEFAULT_DROP_ORDER
     image_detail: str | None = None  # OpenAI's "detail" of image parts; None = not sent
     max_omitted_ids: int = 24  # omitted evidence ids listed per trimmed block
+    #: list items a first trimming pass keeps (the newest decisions and verdicts
+    #: outrank older history of lower-priority blocks); a second pass may drop them
+    keep_first: tuple[tuple[str, int], ...] = (("WRIST DIRECTION MEMORY", 1), ("GRASP ATTEMPT MILESTONES", 2),
+                                               ("RECENT CAUSAL MEMORY", 2))
 
     def __post_init__(self):
         if not 0 < self.target_chars <= self.hard_chars:
@@ -158,6 +167,9 @@ class ContextConfig:
         bad = [n for n in self.drop_order if n not in BLOCK_NAMES or n in MANDATORY_BLOCKS]
         if bad:
             raise ValueError(f"drop_order may name optional blocks only; bad: {bad}")
+        bad = [n for n, k in self.keep_first if n not in self.drop_order or not isinstance(k, int) or k < 0]
+        if bad:
+            raise ValueError(f"keep_first names optional blocks of drop_order with a count >= 0; bad: {bad}")
 
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -481,10 +493,12 @@ def milestone_reviews(reviews: Sequence[Mapping]) -> list[dict]:
         ev = _review_event(v)
         if ev.split(":")[0].split("@")[0] not in _MILESTONE_EVENTS:
             continue
+        r = v.get("r")
         out.append({k: x for k, x in {
-            "milestone": ev, "verdict": v.get("s"), "scope": v.get("q"), "observation_id": v.get("o"),
-            "reason": v.get("r"), "unmet": list(v.get("m") or ()), "round": v.get("round"),
-            "evidence_id": v.get("evidence_id"), "source_ids": list(v.get("I") or ()),
+            "milestone": ev, "verdict": v.get("s"), "scope": v.get("q") if v.get("q") != ev else None,
+            "observation_id": v.get("o"), "reason": r[:157] + "..." if isinstance(r, str) and len(r) > 160 else r,
+            "unmet": list(v.get("m") or ()) or None, "round": v.get("round"),
+            "evidence_id": v.get("evidence_id"), "source_ids": list(v.get("I") or ())[:4],
             "objections": [o.get("id") for o in v.get("objections") or () if isinstance(o, Mapping)] or None,
         }.items() if x is not None})
     return out
@@ -625,21 +639,23 @@ def compile_context(inputs: PlannerInputs, config: ContextConfig = ContextConfig
 
     by_name = {b.spec.name: j for j, b in enumerate(blocks)}
     n = total()
-    for name in config.drop_order:
-        if n <= config.target_chars:
-            break
-        j = by_name[name]
-        b = blocks[j]
-        if b.items is None:
-            if b.body:
-                b.omitted = True
+    keep = dict(config.keep_first)
+    for floor in (keep, {}):  # pass 1 keeps each list's first items, pass 2 may drop them too
+        for name in config.drop_order:
+            if n <= config.target_chars:
+                break
+            j = by_name[name]
+            b = blocks[j]
+            if b.items is None:
+                if b.body and not b.omitted:
+                    b.omitted = True
+                    rendered[j] = b.render(config.max_omitted_ids)
+                    n = total()
+                continue
+            while b.kept > floor.get(name, 0) and n > config.target_chars:
+                b.kept -= 1
                 rendered[j] = b.render(config.max_omitted_ids)
                 n = total()
-            continue
-        while b.kept > 0 and n > config.target_chars:
-            b.kept -= 1
-            rendered[j] = b.render(config.max_omitted_ids)
-            n = total()
     if n > config.hard_chars:
         sizes = sorted(((len(rendered[by_name[m]]), m) for m in MANDATORY_BLOCKS), reverse=True)
         big = [m for _, m in sizes]

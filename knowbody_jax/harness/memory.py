@@ -84,16 +84,17 @@ MAX_DECISIONS = 8  # recent decisions kept (and shown, newest first)
 MAX_DIRECTIONS = 6
 MAX_REVIEWS = 12
 MAX_NOTICES = 8
-_RATIONALE_CHARS = 400
-_DIGEST_KEYS = 8
+_RATIONALE_CHARS = 260
+_DIGEST_KEYS = 6
+_DIGEST_SKIP = ("flange_frame", "direction_image_px", "point_image_px", "fail_piece", "fail_sample")
 
 #: The frames a decision, a tool and a record name (WAVE2 interface 2).
 FRAME_GLOSSARY = {
     "base": "robot base, z up",
-    "flange": "panda_link8 (p_base_flange, R_base_flange); segment frame flange = relative to the start flange",
-    "tcp": "declared tool centre point, the closed fingertip centre (p_base_tcp)",
-    "tip": "the functional part named (p_base_tip = p_base_flange + R_base_flange r_flange_tip)",
-    "camera": "OpenCV axes x right, y down, z forward",
+    "flange": "panda_link8; segment frame flange = relative to the start flange",
+    "tcp": "declared tool centre point (closed fingertip centre)",
+    "tip": "the part named: p_base_tip = p_base_flange + R_base_flange r_flange_tip",
+    "camera": "OpenCV: x right, y down, z forward",
 }
 
 
@@ -159,13 +160,17 @@ def tool_digest(call: Any) -> dict:
         args = d.get("arguments")
     if isinstance(args, Mapping):
         args = {k: v for k, v in args.items() if k not in ("observation_id", "body_id")}
+    if d.get("name") == "motion_feasibility" and isinstance(args, Mapping):  # the segments are in "requested"
+        args = {"segments": len(args.get("segments") or ())}
     out = {"tool": d.get("name"), "arguments": _short(json.dumps(args, sort_keys=True, separators=(",", ":"))
-                                                      if not isinstance(args, str) else args, 240),
+                                                      if not isinstance(args, str) else args, 120),
            "status": res.get("status")}
     body = res.get("result")
     if isinstance(body, Mapping):
         kept = {}
         for k, v in body.items():
+            if k in _DIGEST_SKIP:
+                continue
             dv = _digest_value(v)
             if dv is not None:
                 kept[k] = dv
@@ -199,14 +204,14 @@ def _direction(call: Any, round_index: int, observation_id: str) -> dict | None:
             out[k] = _r(body[k], 3)
     if res.get("status") != "supported":
         out["withheld_because"] = _short((res.get("limitations") or ["unknown"])[0], 200)
-    out["note"] = "direction_base holds for the flange orientation of that observation"
+    out["note"] = "direction_base at that observation's flange orientation"
     return out
 
 
 def _segment_summary(seg: Mapping) -> dict:
     t = seg.get("target") or {}
     v = t.get("position_m", t.get("translation_m"))
-    out = {"frame": seg.get("frame"), "target": t.get("kind"), "xyz_m": _r(v) if v is not None else None,
+    out = {"frame": seg.get("frame"), t.get("kind", "target"): _r(v, 3) if v is not None else None,
            "phase": seg.get("phase")}
     if seg.get("gripper"):
         out["opening_m"] = _r(seg["gripper"].get("opening_m"))
@@ -278,9 +283,9 @@ class EpisodeMemory:
         if accepted:
             last["accepted_state_updates"] = list(accepted)
         if refused:
-            last["refused_state_updates"] = [{"relation": (r.update or {}).get("relation")
-                                              if isinstance(r.update, Mapping) else None, "reason": r.reason}
-                                             for r in refused]
+            last["refused_state_updates"] = [
+                f"{(r.update or {}).get('relation') if isinstance(r.update, Mapping) else '?'}: "
+                f"{_short(r.reason, 60)}" for r in refused]
 
     def note_review(self, v: Any, *, event: str, observation_id: str | None = None, evidence_id: str | None = None,
                     source_ids: Sequence[str] = (), round_index: int | None = None) -> dict:
@@ -432,8 +437,7 @@ def embodiment_facts(view, content: Mapping, M=None, *, depth_cameras: Iterable[
                        "p_flange_tcp_m": _r(p_ft) if p_ft is not None else None,
                        "gripper_model": grip.get("model")},
         "cameras": cams,
-        "cameras_note": ("K_px = [W, H, fx, fy, cx, cy]; wrist pose: the pinned body's mount estimate; fixed views: "
-                         "the scene's declared calibration; depth: whether this observation carries its depth"),
+        "cameras_note": "K_px [W,H,fx,fy,cx,cy]; wrist: B's mount estimate; fixed views: declared calibration",
     }
     return out
 
@@ -497,7 +501,6 @@ def body_state(view, content: Mapping, M=None, *, last_execution: Mapping | None
     if q is not None:
         qmin, qmax = np.asarray(view.chain.q_min, float), np.asarray(view.chain.q_max, float)
         head = np.minimum(q - qmin, qmax - q)
-        out["q_rad"] = _r(q, 3)
         out["joint_limit_headroom_rad"] = _r(head, 3)
         out["nearest_limit"] = {"joint": int(np.argmin(head)) + 1, "headroom_rad": _r(head.min(), 3)}
     out["attachments"] = [a.to_json() for a in getattr(M, "attachments", ())] if M is not None else []
@@ -531,8 +534,9 @@ def _m_projection(M) -> dict:
                        "stale_reason": M.stale_reason(c.claim_id) or None, "source_ids": list(c.source_ids)})
     claims.sort(key=lambda c: c["status"] != "current")
     m = {"t": M.t, "claims": claims[:12],
-         "refused_updates": [{"update": r.update, "reason": r.reason, "decision_id": r.decision_id}
-                             for r in M.refused[-4:]][::-1],
+         "refused_updates": [{"relation": r.update.get("relation") if isinstance(r.update, Mapping) else None,
+                              "subjects": r.update.get("subject_refs") if isinstance(r.update, Mapping) else None,
+                              "reason": r.reason, "decision_id": r.decision_id} for r in M.refused[-2:]][::-1],
          "attachments": [{"id": a.revision_id, "tool": a.tool, "part": a.functional_part, "status": a.status.value}
                          for a in M.attachments],
          "progress": [p.to_json() for p in M.progress]}
@@ -606,7 +610,8 @@ def build_planner_inputs(*, contract: TaskContract, observation_id: str, capture
         eff["tool_calls_last_call"] = last.get("n_tool_calls", 0)
     eff["target"] = ("reach the next verified milestone in as few rounds as the evidence allows; query a relation "
                      "only when it decides the next motion")
-    causal = [_m_projection(M)] + list(reversed(memory.decisions))
+    recent = list(reversed(memory.decisions))  # the newest in full, older ones compact (full records in E)
+    causal = [_m_projection(M)] + [_older(e) if j else e for j, e in enumerate(recent)]
     mode, why = _mode(memory, budget)
     return PlannerInputs(
         task=contract, observation_id=observation_id, captured_at=captured_at, pin=pin, images=tuple(images),
@@ -628,6 +633,15 @@ def build_planner_inputs(*, contract: TaskContract, observation_id: str, capture
         continuation=dict(continuation) if continuation is not None else memory.continuation,
         visibility=tuple(visibility), reviews=tuple(memory.reviews_newest_first() if reviews is None else reviews),
         knowledge=dict(knowledge or {}), clocks=dict(clocks or {}), perception=tuple(perception))
+
+
+def _older(entry: Mapping) -> dict:
+    """An older decision's projection: its tool results as tool: status only."""
+    e = dict(entry)
+    if e.get("tool_results"):
+        e["tool_results"] = [f"{t.get('tool')}: {t.get('status')}" for t in e["tool_results"]]
+    e.pop("requested", None) if e.get("outcome", {}).get("status") == "executed" else None
+    return e
 
 
 def _remaining(budget) -> dict:
