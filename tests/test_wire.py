@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
 
-from knowbody_jax import init_body, queries as Q, wire
+from knowbody_jax import queries as Q, wire
+from knowbody_jax.body import codec as body_codec, init as init_body
 from knowbody_jax.harness import (
     TOOL_SPECS,
     BodyPin,
@@ -221,8 +222,8 @@ def world(tmp_path_factory):
     store.registry.publish(body, Knowledge(), note="test body")
     store.registry.begin_episode("wep")
     obs = control.observe(model, data, None)
-    init_body.record_observation(store.evidence, "wep", obs, "wep:o0")
-    init_body.record_observation(store.evidence, "wep", obs, "wep:o1")  # o0 is now stale
+    body_codec.record_observation(store.evidence, "wep", obs, "wep:o0")
+    body_codec.record_observation(store.evidence, "wep", obs, "wep:o1")  # o0 is now stale
     ctx = Q.QueryContext(store, "wep", validate_output="jsonschema")
     yield {"store": store, "ctx": ctx, "old": "wep:o0", "new": "wep:o1", "body": body}
     store.close()
