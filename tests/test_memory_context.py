@@ -288,7 +288,6 @@ def test_embodiment_block_is_the_pinned_body(store):
         part[k] = decode_array(v).tolist() if isinstance(v, dict) else v
     body2 = dataclasses.replace(body, G=BodyComponent("G", G, body.G.provenance))
     view2 = decode_body(body2)
-    content = inputs.body_state  # unused; use the same observation content for both
     from knowbody_jax.body.codec import observation_content
 
     c = observation_content(_obs_content(z=0.40, opening=0.04))
@@ -301,4 +300,4 @@ def test_embodiment_block_is_the_pinned_body(store):
                                atol=1e-4)
     ft = f1["fingers"]["fingertip_vs_opening"][declared.FINGERTIP_PART]
     assert ft["moves_along_approach_m"] == pytest.approx(-declared.FINGERTIP_RETRACTION_M, abs=1e-4)
-    assert content["opening_m"] == pytest.approx(0.04)
+    assert inputs.body_state["opening_m"] == pytest.approx(0.04)  # CURRENT BODY STATE reads the record
