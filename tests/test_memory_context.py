@@ -301,3 +301,27 @@ def test_embodiment_block_is_the_pinned_body(store):
     ft = f1["fingers"]["fingertip_vs_opening"][declared.FINGERTIP_PART]
     assert ft["moves_along_approach_m"] == pytest.approx(-declared.FINGERTIP_RETRACTION_M, abs=1e-4)
     assert inputs.body_state["opening_m"] == pytest.approx(0.04)  # CURRENT BODY STATE reads the record
+
+
+def test_memory_is_saved_and_restored_with_the_checkpoint():
+    from knowbody_jax.harness.checkpoint import LoopState, checkpoint_state, restore_checkpoint
+
+    mem = EpisodeMemory("c1")
+    mem.note_review({"s": "PASS", "q": "grasp", "r": "both pads on the duck", "m": [], "I": [], "I_resolved": [],
+                     "objections": []}, event="grasp", observation_id="c1.o001", round_index=2)
+    mem.note_notice("stagnation", "no progress")
+
+    class Bare:  # a planner / verifier / robot without saved state
+        def sensed(self):
+            return {}
+
+    ck = checkpoint_state(planner=Bare(), verifier=Bare(), rng=None, robot=Bare(), M=WorkingState.fresh("c1"),
+                          loop=LoopState(memory=mem.to_json()))
+    back = restore_checkpoint(json.loads(json.dumps({"episode_id": "c1", "checkpoint": ck})), planner=Bare(),
+                              verifier=Bare(), rng=None)
+    assert EpisodeMemory.from_json(back.memory) == mem
+    assert EpisodeMemory.from_json(back.memory).last_verdict == "PASS"
+    # an older checkpoint without memory restores an empty one
+    ck.pop("loop")
+    assert restore_checkpoint({"episode_id": "c1", "checkpoint": ck | {"loop": {}}}, planner=Bare(), verifier=Bare(),
+                              rng=None).memory is None
