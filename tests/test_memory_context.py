@@ -245,7 +245,8 @@ def test_every_sourced_block_is_filled_mid_episode_within_bounds(store):
     text = ctx.text()
     assert ctx.n_chars <= ctx.config.hard_chars
     # the K rule with a three-valued condition and what to acquire; the withheld rule in the method context
-    assert '"truth":"unknown"' in text and "measure_depth on the duck's top" in text and '"applies":"undetermined"' in text
+    assert '"truth":"unknown"' in text and "measure_depth on the duck's top" in text
+    assert '"applies":"undetermined"' in text
     method = text.split("[18] AUTHORITATIVE TASK METHOD CONTEXT")[1]
     assert "rule-2" in method and "obj1" in method  # withheld rule, open objection as an active risk
     contra = text.split("[14] CONTRADICTIONS")[1].split("[15]")[0]

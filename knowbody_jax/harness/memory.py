@@ -598,7 +598,8 @@ def build_planner_inputs(*, contract: TaskContract, observation_id: str, capture
         if isinstance(v, int):
             limits[key] = v
     limits = {k: v for k, v in limits.items() if v is not None}
-    limits["accounting"] = "each final answer, valid or rejected, costs a reasoning round; each tool call an analysis call"
+    limits["accounting"] = ("each final answer, valid or rejected, costs a reasoning round; each tool call an "
+                            "analysis call")
     eff: dict[str, Any] = {}
     if budget is not None:
         rr = _res("REASONING_ROUND")
@@ -615,14 +616,8 @@ def build_planner_inputs(*, contract: TaskContract, observation_id: str, capture
     mode, why = _mode(memory, budget)
     return PlannerInputs(
         task=contract, observation_id=observation_id, captured_at=captured_at, pin=pin, images=tuple(images),
-        scene={"observation_record": obs_record.record_id,
-               "telemetry": {"p_base_flange_m": _r(content.get("p_base_flange")) if content.get("p_base_flange")
-                             is not None else None,
-                             "p_base_tcp_m": _r(content.get("p_base_tcp")) if content.get("p_base_tcp") is not None
-                             else None,
-                             "opening_m": _r(content["opening"]) if isinstance(content.get("opening"), (int, float))
-                             else None},
-               "depth_cameras": sorted(depth_cams)},
+        scene={"observation_record": obs_record.record_id, "depth_cameras": sorted(depth_cams),
+               "measured_state": "CURRENT BODY STATE (from this observation record)"},
         body_state=body_state(view, content, M, last_execution=(last or {}).get("outcome")),
         direction_memory=list(reversed(memory.directions)),
         rig_facts=embodiment_facts(view, content, M, depth_cameras=depth_cams),
@@ -640,7 +635,8 @@ def _older(entry: Mapping) -> dict:
     e = dict(entry)
     if e.get("tool_results"):
         e["tool_results"] = [f"{t.get('tool')}: {t.get('status')}" for t in e["tool_results"]]
-    e.pop("requested", None) if e.get("outcome", {}).get("status") == "executed" else None
+    if (e.get("outcome") or {}).get("status") == "executed":  # what was achieved is in the later state
+        e.pop("requested", None)
     return e
 
 
