@@ -21,6 +21,9 @@ The loop itself lives in modules that touch the simulator and the queries
 - ``executor``: ``Executor`` (gates S on fresh telemetry, retiming, records);
 - ``verifier``: ``ScriptedVerifier`` (separate context, scoped verdicts);
 - ``scripted``: ``ScriptedPlanner`` (KnowBody and naive modes) over ``skills``;
+- ``memory``: ``EpisodeMemory`` (the episode's decisions, outcomes, tool
+  digests, reviews, direction answers; checkpointed) and
+  ``build_planner_inputs`` (every context block from its source);
 - ``episode``: ``run_episode`` (algorithm alg:online_loop, checkpoints,
   experience).
 
