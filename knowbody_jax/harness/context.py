@@ -15,7 +15,10 @@ images. When the text exceeds the target, optional blocks are trimmed in
 ``drop_order`` (lowest priority first): list blocks lose their last items
 first (give items most relevant first; a trimmed block names the omitted
 evidence ids, which stay reachable through ``read_evidence``), other optional
-blocks are replaced by "(omitted for length)". Mandatory blocks (the control
+blocks are replaced by "(omitted for length)". A first pass keeps the first
+items of the episode's own lists (``keep_first``: the newest decisions,
+milestone verdicts and direction answers); only if that is not enough does a
+second pass drop them too. Mandatory blocks (the control
 contract, runtime limits, task, current scene, current body state,
 contradictions, mode, decision requirements and the authoritative task
 method context) are never trimmed: if they do not fit the hard bound, or the
@@ -62,6 +65,9 @@ __all__ = [
     "BODY_DERIVED_FIELDS",
     "BODY_DERIVED_BLOCKS",
     "VARIANTS",
+    "milestone_reviews",
+    "open_objections",
+    "rule_items",
 ]
 
 
@@ -96,9 +102,12 @@ BLOCKS: tuple[_BlockSpec, ...] = (
 BLOCK_NAMES: tuple[str, ...] = tuple(b.name for b in BLOCKS)
 MANDATORY_BLOCKS: tuple[str, ...] = tuple(b.name for b in BLOCKS if b.mandatory)
 #: Optional blocks, lowest priority (trimmed first) to highest.
+#: Historical material goes first; the episode's recent decisions (with their
+#: outcomes and verdicts) and the body's facts last (the embodiment block
+#: states what a query can name).
 DEFAULT_DROP_ORDER: tuple[str, ...] = (
-    "RETRIEVED EMBODIMENT EVIDENCE", "GRASP ATTEMPT MILESTONES", "COVERAGE", "EFFICIENCY TARGET",
-    "WRIST DIRECTION MEMORY", "RECENT CAUSAL MEMORY", "SCALE FACTS", "CONTROLLER FACTS", "RIG FACTS",
+    "RETRIEVED EMBODIMENT EVIDENCE", "COVERAGE", "EFFICIENCY TARGET", "SCALE FACTS", "CONTROLLER FACTS",
+    "WRIST DIRECTION MEMORY", "GRASP ATTEMPT MILESTONES", "RECENT CAUSAL MEMORY", "RIG FACTS",
 )
 
 #: Our faithful paraphrase of the canonical frozen-planner instruction (listing lst:planner_prompt).
@@ -114,14 +123,14 @@ PLANNER_INSTRUCTION = (
 )
 
 DEFAULT_CONTROL_CONTRACT = (
-    "Motions are requests of Cartesian segments, each in frame base (robot base, z up), ee (end effector) or "
-    "tip (the current functional part through the active attachment); units m and rad; orientations as unit "
-    "quaternions wxyz or rotation vectors. The local controller plans each request, checks the fixed gates "
-    "(IK, joint limits, workspace, self-collision, retiming) on fresh telemetry and executes it; a rejected "
-    "request moves nothing, and achieved motion is reported apart from requested motion. Body relations come "
-    "only from the read-only tools image_direction, active_part_relation and motion_feasibility; stored "
-    "records from read_evidence; camera-frame depth from measure_depth. Every tool call is bound to this "
-    "call's observation and body pin; a result whose identities differ cannot support the decision."
+    "Motions are requests of Cartesian segments, each in frame base (the flange origin in robot-base "
+    "coordinates, z up), flange (relative to the segment-start flange frame) or tip (the current functional "
+    "part, in base coordinates); units m and rad; orientations as unit quaternions wxyz or rotation vectors. "
+    "The local controller plans each request, checks the fixed gates on fresh telemetry and executes it; a "
+    "rejected request moves nothing, and achieved motion is reported apart from requested motion. Body "
+    "relations come only from the read-only tools image_direction, active_part_relation and "
+    "motion_feasibility; stored records from read_evidence; depth from measure_depth. Every tool call is bound "
+    "to this call's observation and body pin."
 )
 
 
@@ -169,6 +178,10 @@ class ContextConfig:
     drop_order: tuple[str, ...] = DEFAULT_DROP_ORDER
     image_detail: str | None = None  # OpenAI's "detail" of image parts; None = not sent
     max_omitted_ids: int = 24  # omitted evidence ids listed per trimmed block
+    #: list items a first trimming pass keeps (the newest decisions and verdicts
+    #: outrank older history of lower-priority blocks); a second pass may drop them
+    keep_first: tuple[tuple[str, int], ...] = (("WRIST DIRECTION MEMORY", 1), ("GRASP ATTEMPT MILESTONES", 2),
+                                               ("RECENT CAUSAL MEMORY", 2))
 
     def __post_init__(self):
         if not 0 < self.target_chars <= self.hard_chars:
@@ -178,6 +191,9 @@ class ContextConfig:
         bad = [n for n in self.drop_order if n not in BLOCK_NAMES or n in MANDATORY_BLOCKS]
         if bad:
             raise ValueError(f"drop_order may name optional blocks only; bad: {bad}")
+        bad = [n for n, k in self.keep_first if n not in self.drop_order or not isinstance(k, int) or k < 0]
+        if bad:
+            raise ValueError(f"keep_first names optional blocks of drop_order with a count >= 0; bad: {bad}")
 
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -280,6 +296,16 @@ class PlannerInputs:
     ``remaining``, ``active_risks``, ``continuation``, ``withheld_rules``
     and ``archive`` (18, with the task's criteria and the body pin).
     List items are given most relevant first; trimming removes from the end.
+
+    Filled by other parts of the harness and rendered here (WAVE2 interface
+    1): ``visibility`` and ``perception`` (CURRENT SCENE), ``reviews``
+    (reviewer outputs v = (s, o, q, I, r, m, I_resolved) plus ``objections``,
+    newest first: milestone verdicts in GRASP ATTEMPT MILESTONES, open
+    objections in CONTRADICTIONS and the method context's active risks),
+    ``knowledge`` (``{"applicable": [...], "withheld": [...]}``: applicable
+    rules with three-valued conditions in RETRIEVED EMBODIMENT EVIDENCE,
+    withheld ones in the method context) and ``clocks`` (the clocks of the
+    method context's remaining accounting; RUNTIME LIMITS states the limits).
     """
 
     task: TaskContract
@@ -308,6 +334,11 @@ class PlannerInputs:
     continuation: Mapping[str, Any] | None = None
     withheld_rules: Sequence[Any] = ()
     archive: str = "read_evidence(evidence_id) returns any record of E by its stable id"
+    visibility: Sequence[Mapping] = ()
+    reviews: Sequence[Mapping] = ()
+    knowledge: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    clocks: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    perception: Sequence[Mapping] = ()
     #: "knowbody" (default) or "native": native compiles no B-derived block
     #: (``BODY_DERIVED_FIELDS`` are cleared; the control contract names no body query).
     variant: str = "knowbody"
@@ -468,7 +499,7 @@ def decision_requirements(observation_id: str, body_id: str) -> str:
         "state_updates [{subject_refs, relation, value, epistemic_status: model_assessed|hypothesis|unknown, "
         "source_ids}] (proposals only), release_assessment (string|null), expected_observation (string|null).\n"
         f'motion: + plan {{plan_id, source_observation_id="{observation_id}", strategy, segments [{{frame: '
-        'base|ee|tip, target: {kind:"pose", position_m [x,y,z], orientation} or {kind:"displacement", '
+        'base|flange|tip, target: {kind:"pose", position_m [x,y,z], orientation} or {kind:"displacement", '
         "translation_m [x,y,z], rotation}, where orientation/rotation is null, {quaternion_wxyz [w,x,y,z]} or "
         "{rotation_vector_rad [x,y,z]}; gripper null|{opening_m}; phase; expected_effect; observe_after "
         "(bool); functional_contract null|{relation: grasp|descent, functional_part, target_ref, clearance_m, "
@@ -481,6 +512,72 @@ def decision_requirements(observation_id: str, body_id: str) -> str:
     )
 
 
+_MILESTONE_EVENTS = ("grasp", "release", "milestone")
+
+
+def _review_event(v: Mapping) -> str:
+    ev = v.get("event") or v.get("q") or ""
+    return str(ev)
+
+
+def milestone_reviews(reviews: Sequence[Mapping]) -> list[dict]:
+    """GRASP ATTEMPT MILESTONES items from reviewer outputs (newest first):
+    the milestone reviews' verdict s, scope q, reason r, unmet requirements
+    m, cited evidence I and raised objections."""
+    out = []
+    for v in reviews:
+        ev = _review_event(v)
+        if ev.split(":")[0].split("@")[0] not in _MILESTONE_EVENTS:
+            continue
+        r = v.get("r")
+        out.append({k: x for k, x in {
+            "milestone": ev, "verdict": v.get("s"), "scope": v.get("q") if v.get("q") != ev else None,
+            "observation_id": v.get("o"), "reason": r[:157] + "..." if isinstance(r, str) and len(r) > 160 else r,
+            "unmet": list(v.get("m") or ()) or None, "round": v.get("round"),
+            "evidence_id": v.get("evidence_id"), "source_ids": list(v.get("I") or ())[:4],
+            "objections": [o.get("id") for o in v.get("objections") or () if isinstance(o, Mapping)] or None,
+        }.items() if x is not None})
+    return out
+
+
+def open_objections(reviews: Sequence[Mapping]) -> list[dict]:
+    """Objections raised by reviews and not resolved by a later one
+    (``I_resolved``), newest first; completion needs none open."""
+    resolved = {i for v in reviews for i in (v.get("I_resolved") or ())}
+    out, seen = [], set()
+    for v in reviews:
+        for o in v.get("objections") or ():
+            if not isinstance(o, Mapping) or o.get("id") in resolved or o.get("id") in seen:
+                continue
+            seen.add(o.get("id"))
+            out.append({"objection_id": o.get("id"), "text": o.get("text"), "raised_by": _review_event(v),
+                        "verdict": v.get("s"), "source_ids": list(o.get("source_ids") or ())})
+    return out
+
+
+def rule_items(knowledge: Mapping[str, Any]) -> list[dict]:
+    """RETRIEVED EMBODIMENT EVIDENCE items of the applicable rules of K:
+    statement, conditions with their three-valued truth (true / false /
+    unknown) and, for undetermined ones, the evidence to acquire."""
+    out = []
+    for r in (knowledge or {}).get("applicable") or ():
+        conds = []
+        for c in r.get("conditions") or ():
+            d = {"feature": c.get("feature"), "interval": c.get("interval"), "value": c.get("value"),
+                 "truth": c.get("truth", "unknown")}
+            if d["truth"] == "unknown":
+                d["acquire"] = c.get("acquire") or "no acquisition stated: the rule stays undetermined"
+            conds.append(d)
+        undetermined = [c["feature"] for c in conds if c["truth"] == "unknown"]
+        out.append({"kind": "rule", "rule_id": r.get("rule_id"), "statement": r.get("statement"),
+                    "conditions": conds,
+                    "applies": ("undetermined" if undetermined else
+                                "yes" if all(c["truth"] == "true" for c in conds) else "no"),
+                    "branch_probabilities": r.get("branch_probabilities"),
+                    "source_ids": list(r.get("source_ids") or ())})
+    return out
+
+
 def _build_blocks(inp: PlannerInputs) -> list[_Block]:
     t = inp.task
     limits = dict(inp.runtime_limits)
@@ -489,14 +586,23 @@ def _build_blocks(inp: PlannerInputs) -> list[_Block]:
              for im in inp.images if im.mandatory]
     scene = {"observation_id": inp.observation_id, "captured_at": inp.captured_at, "views": views,
              **dict(inp.scene)}
+    if inp.perception:
+        scene["perception"] = list(inp.perception)
+    if inp.visibility:
+        scene["visibility"] = list(inp.visibility)
+    objections = open_objections(inp.reviews)
+    remaining = dict(inp.remaining)
+    if inp.clocks:
+        remaining["clocks"] = dict(inp.clocks)
     method = {
         "task_id": t.task_id,
         "success_criteria": list(t.success_criteria),
-        "remaining": dict(inp.remaining),
-        "active_risks": list(inp.active_risks),
+        "remaining": remaining,
+        "active_risks": list(inp.active_risks) + [
+            {"open_objection": o["objection_id"], "text": o["text"]} for o in objections],
         "continuation": inp.continuation,
         "body_pin": inp.pin.to_json(),
-        "withheld_rules": list(inp.withheld_rules),
+        "withheld_rules": list(inp.withheld_rules) + list((inp.knowledge or {}).get("withheld") or ()),
         "archive": inp.archive,
         "variant": inp.variant,
     }
@@ -518,10 +624,10 @@ def _build_blocks(inp: PlannerInputs) -> list[_Block]:
     }
     lists = {
         "WRIST DIRECTION MEMORY": inp.direction_memory,
-        "GRASP ATTEMPT MILESTONES": inp.grasp_milestones,
-        "RETRIEVED EMBODIMENT EVIDENCE": inp.retrieved_evidence,
+        "GRASP ATTEMPT MILESTONES": list(inp.grasp_milestones) + milestone_reviews(inp.reviews),
+        "RETRIEVED EMBODIMENT EVIDENCE": rule_items(inp.knowledge) + list(inp.retrieved_evidence),
         "RECENT CAUSAL MEMORY": inp.causal_memory,
-        "CONTRADICTIONS": inp.contradictions,
+        "CONTRADICTIONS": objections + list(inp.contradictions),
     }
     blocks = []
     for spec in BLOCKS:
@@ -570,21 +676,23 @@ def compile_context(inputs: PlannerInputs, config: ContextConfig = ContextConfig
 
     by_name = {b.spec.name: j for j, b in enumerate(blocks)}
     n = total()
-    for name in config.drop_order:
-        if n <= config.target_chars:
-            break
-        j = by_name[name]
-        b = blocks[j]
-        if b.items is None:
-            if b.body:
-                b.omitted = True
+    keep = dict(config.keep_first)
+    for floor in (keep, {}):  # pass 1 keeps each list's first items, pass 2 may drop them too
+        for name in config.drop_order:
+            if n <= config.target_chars:
+                break
+            j = by_name[name]
+            b = blocks[j]
+            if b.items is None:
+                if b.body and not b.omitted:
+                    b.omitted = True
+                    rendered[j] = b.render(config.max_omitted_ids)
+                    n = total()
+                continue
+            while b.kept > floor.get(name, 0) and n > config.target_chars:
+                b.kept -= 1
                 rendered[j] = b.render(config.max_omitted_ids)
                 n = total()
-            continue
-        while b.kept > 0 and n > config.target_chars:
-            b.kept -= 1
-            rendered[j] = b.render(config.max_omitted_ids)
-            n = total()
     if n > config.hard_chars:
         sizes = sorted(((len(rendered[by_name[m]]), m) for m in MANDATORY_BLOCKS), reverse=True)
         big = [m for _, m in sizes]
