@@ -263,9 +263,9 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             contract=contract, observation_id=oid, captured_at=captured, pin=body_pin, view=ctx.view,
             obs_record=rec, M=M, memory=memory, budget=budget, planner=planner, images=images,
             retrieved=retrieved, knowledge=knowledge, clocks=budget.clocks.to_json() | budget.summary(),
-            visibility=observation_visibility(ctx, points, source_ids=point_sources))
-        inputs = dataclasses.replace(inputs, withheld_rules=tuple(knowledge["withheld"]),
-                                     variant=getattr(planner, "variant", "knowbody"))  # native: no B-derived block
+            visibility=observation_visibility(ctx, points, source_ids=point_sources),
+            variant=getattr(planner, "variant", "knowbody"))  # native: declared facts, no B-derived block
+        inputs = dataclasses.replace(inputs, withheld_rules=tuple(knowledge["withheld"]))
         if stagnation is not None:  # a stagnation review acts: the next call is in recovery
             inputs = dataclasses.replace(inputs, mode="recovery", mode_reason=f"stagnation review: {stagnation}")
         context = compile_context(inputs)

@@ -442,6 +442,62 @@ def embodiment_facts(view, content: Mapping, M=None, *, depth_cameras: Iterable[
     return out
 
 
+def declared_rig_facts(view, content: Mapping, M=None, *, depth_cameras: Iterable[str] = ()) -> dict:
+    """RIG FACTS for the native variant: declared hardware only (the
+    configuration C with its declared TCP, the 2F-85 datasheet stroke and
+    fingertip, declared camera intrinsics and table-camera calibration); no
+    estimated G, R or wrist mount, and no body query is named."""
+    from knowbody_jax.body import declared
+
+    R_bf = _tel(content, "R_base_flange", (3, 3))
+    p_bf = _tel(content, "p_base_flange", (3,))
+    g = content.get("opening")
+    g = float(g) if isinstance(g, (int, float)) and math.isfinite(g) else declared.GRIPPER_CLOSED_M
+    R_ft = np.asarray(view.R_ee_tcp, float)
+    C = view.meta.body.C.data if getattr(view.meta, "body", None) is not None else {}
+    tcp = C.get("tcp") or {}
+    from knowbody_jax.body.codec import decode_value
+
+    p_ft = (np.asarray(decode_value(tcp["p_ee_tcp"]), float) if "p_ee_tcp" in tcp
+            else R_ft @ np.array([0.0, 0.0, declared.TCP_FROM_FLANGE_M]))
+    tip = lambda o: declared.fingertip_from_tcp(R_ft, p_ft, o)  # noqa: E731
+    closing = R_ft @ np.asarray(declared.FINGER_CLOSING_AXIS_TCP, float)
+    parts = [{"name": declared.FINGERTIP_PART, "source": "datasheet (declared TCP, 2F-85 fingertip retraction)",
+              "r_flange_tip_m_now": _r(tip(g)),
+              "p_base_tip_m_now": _r(p_bf + R_bf @ tip(g)) if R_bf is not None and p_bf is not None else None}]
+    for a in getattr(M, "attachments", ()) if M is not None else ():
+        if a.status.value == "attached":
+            parts.append({"name": a.functional_part, "source": f"attachment {a.revision_id} (tool {a.tool})",
+                          "r_flange_tip_m": _r(a.r_tip_ee) if a.r_tip_ee is not None else None})
+    depth = set(depth_cameras)
+    cams = {"wrist": {"role": "on the hand, moves with the flange (mount: not declared)", "depth": "wrist" in depth,
+                      "K_px": [_r(v, 1) for v in _intrinsics_list("wrist", *declared.WRIST_MODE)]}}
+    for name in declared.TABLE_CAMERAS:
+        R_bc, p_bc = declared.table_camera_extrinsics(name)
+        cams[name] = {"role": "fixed view of the table (declared calibration)", "depth": name in depth,
+                      "R_base_cam": _r(np.asarray(R_bc, float), 3), "p_base_cam_m": _r(np.asarray(p_bc, float), 3)}
+    return {
+        "frames": FRAME_GLOSSARY,
+        "functional_parts": parts,
+        "fingers": {"closing_axis_flange": _r(closing, 4),
+                    "closing_axis_base_now": _r(R_bf @ closing, 4) if R_bf is not None else None,
+                    "stroke_m": [declared.GRIPPER_CLOSED_M, declared.GRIPPER_STROKE_M], "opening_now_m": _r(g),
+                    "fingertip_vs_opening": {"closed": _r(tip(declared.GRIPPER_CLOSED_M)),
+                                             "open": _r(tip(declared.GRIPPER_STROKE_M))}},
+        "hand_mount": {"tcp_yaw_about_flange_z_deg": _r(math.degrees(math.atan2(R_ft[1, 0], R_ft[0, 0])), 2),
+                       "p_flange_tcp_m": _r(p_ft), "gripper_model": declared.GRIPPER_MODEL},
+        "cameras": cams,
+        "cameras_note": "K_px [W,H,fx,fy,cx,cy], declared; camera frames: OpenCV (x right, y down, z forward)",
+    }
+
+
+def _intrinsics_list(camera: str, width: int, height: int) -> list:
+    from knowbody_jax.body import declared
+
+    k = declared.pinhole_intrinsics(camera, width, height)
+    return [k.get(n) for n in ("width", "height", "fx", "fy", "cx", "cy")]
+
+
 def controller_facts(view) -> dict:
     """CONTROLLER FACTS: B's chain limits and what the local controller does."""
     ch = view.chain
@@ -572,7 +628,8 @@ def build_planner_inputs(*, contract: TaskContract, observation_id: str, capture
                          images: Sequence[ImageInput] = (), retrieved: Sequence[Any] = (),
                          visibility: Sequence[Mapping] = (), reviews: Sequence[Mapping] | None = None,
                          knowledge: Mapping | None = None, clocks: Mapping | None = None,
-                         perception: Sequence[Mapping] = (), continuation: Mapping | None = None) -> PlannerInputs:
+                         perception: Sequence[Mapping] = (), continuation: Mapping | None = None,
+                         variant: str = "knowbody") -> PlannerInputs:
     """``PlannerInputs`` for one planner call, every block from its source
     (module docstring). ``view``: the pinned ``BodySnapshot``;
     ``obs_record``: the current ``observation`` record of E; ``M``: the
@@ -620,14 +677,15 @@ def build_planner_inputs(*, contract: TaskContract, observation_id: str, capture
                "measured_state": "CURRENT BODY STATE (from this observation record)"},
         body_state=body_state(view, content, M, last_execution=(last or {}).get("outcome")),
         direction_memory=list(reversed(memory.directions)),
-        rig_facts=embodiment_facts(view, content, M, depth_cameras=depth_cams),
+        rig_facts=(declared_rig_facts if variant == "native" else embodiment_facts)(view, content, M,
+                                                                                   depth_cameras=depth_cams),
         controller_facts=controller_facts(view), scale_facts=scale_facts(view), runtime_limits=limits,
-        coverage=coverage_facts(view, content), retrieved_evidence=list(retrieved), causal_memory=causal,
+        coverage=coverage_facts(view, content) if variant != "native" else {}, retrieved_evidence=list(retrieved), causal_memory=causal,
         contradictions=_contradiction_notices(memory, M), efficiency=eff, mode=mode, mode_reason=why,
         remaining=_remaining(budget),
         continuation=dict(continuation) if continuation is not None else memory.continuation,
         visibility=tuple(visibility), reviews=tuple(memory.reviews_newest_first() if reviews is None else reviews),
-        knowledge=dict(knowledge or {}), clocks=dict(clocks or {}), perception=tuple(perception))
+        knowledge=dict(knowledge or {}), clocks=dict(clocks or {}), perception=tuple(perception), variant=variant)
 
 
 def _older(entry: Mapping) -> dict:
