@@ -1123,7 +1123,7 @@ MAX_PATH_PIECES = 64
 _ARMS: dict[tuple, tuple] = {}
 
 
-def _query_arm(v: BodySnapshot, config: feas.FeasibilityConfig):
+def query_arm(v: BodySnapshot, config: feas.FeasibilityConfig):
     """The solver arm of the view's chain (no attachment: the flange is the
     tip), built once per body, dtype and site (``feasibility.prepare_arm``)."""
     key = (v.body_id, str(np.dtype(v.dtype)), config.site)
@@ -1137,7 +1137,7 @@ def _query_arm(v: BodySnapshot, config: feas.FeasibilityConfig):
     return arm
 
 
-def _check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig, scene=None,
+def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig, scene=None,
                     with_path: bool = False):
     """``feasibility.check_path`` (one path, jitted) on the view's cached arm
     with the waypoint count padded to ``feasibility.bucket_shape``'s
@@ -1156,10 +1156,10 @@ def _check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: f
         qq[:, 0] = 1.0
         mm = np.zeros(Wb, bool)
         pp[:W], qq[:W], mm[:W] = P, Q, True
-    arm, att_fin, att_ok = _query_arm(v, config)
+    arm, att_fin, att_ok = query_arm(v, config)
     scene = feas.declared_scene(dtype=dt) if scene is None else scene
     if not with_path:
-        f, i = _feasibility_packed(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
+        f, i = feasibility_packed(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
                                    scene, config=config)
         return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq), None
     f, i, qp, pm = _feasibility_path(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
@@ -1176,7 +1176,7 @@ _FEAS_FLOATS = ("end_pos_err", "end_rot_err", "worst_pos_err", "worst_rot_err", 
 
 
 class _FeasibilityOut:
-    """Named view of ``_feasibility_packed``'s two arrays (FeasibilityResult
+    """Named view of ``feasibility_packed``'s two arrays (FeasibilityResult
     names), as Python ints / floats."""
 
     def __init__(self, f: np.ndarray, i: np.ndarray, nq: int):
@@ -1189,7 +1189,7 @@ class _FeasibilityOut:
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, scene,
+def feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, scene,
                         config: feas.FeasibilityConfig):
     """``feasibility.check_path_arm`` (one path, no q_path) with the verdict
     packed into one float and one int array: reading 19 result leaves to the
@@ -1202,7 +1202,7 @@ def _feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat
 @functools.partial(jax.jit, static_argnames=("config",))
 def _feasibility_path(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, scene,
                       config: feas.FeasibilityConfig):
-    """``_feasibility_packed`` plus the joint samples (q_path, path_mask):
+    """``feasibility_packed`` plus the joint samples (q_path, path_mask):
     the same verdict (the same core), for the executor."""
     r = feas.check_path_arm(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, config=config,
                             with_path=True, scene=scene)
@@ -1304,7 +1304,7 @@ def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath
     P2, Q2, owner = _subdivide(tel["p_base_flange"], tel["quat_t"], P, Q, cfg, counts)
     scene = _scene_of(b)
     n_declared = int(np.sum(np.asarray(scene.plane_mask))) + int(np.sum(np.asarray(scene.box_mask)))
-    res, path = _check_one_path(v, tel["q"], P2, Q2, not attached, cfg, scene, with_path)
+    res, path = check_one_path(v, tel["q"], P2, Q2, not attached, cfg, scene, with_path)
     g = lambda x: np.asarray(x)  # noqa: E731
     status, reason = int(g(res.status)), int(g(res.reason))
     support = {"chain": v.versions["C"], "joint_state_observation": b.obs.observation_id,

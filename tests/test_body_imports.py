@@ -57,3 +57,29 @@ def test_no_static_import_of_sim_in_queries_and_harness_and_no_private_cross_imp
             full = f"{mod}.{name}" if name else mod
             assert "init_body" not in full and full not in ("knowbody_jax.revision",), (path, full)
             assert not (mod == "knowbody_jax" and name == "revision"), path
+
+
+def test_no_module_imports_another_modules_private_name():
+    """``from knowbody_jax.x import _name`` and ``module._name`` attribute
+    reads of another knowbody module are refused (private names stay in their
+    module; shared helpers are public). Imports from the package-private
+    ``_host`` / ``_pytree`` / ``_gl`` / ``_xla`` modules of public names are fine."""
+    bad = []
+    for path in sorted(PKG.rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        aliases = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("knowbody_jax"):
+                for a in node.names:
+                    if a.name.startswith("_") and not a.name.startswith("__"):
+                        bad.append((path.name, node.module, a.name))
+                    aliases[a.asname or a.name] = f"{node.module}.{a.name}"
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name.startswith("knowbody_jax"):
+                        aliases[a.asname or a.name] = a.name
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+                bad.append((path.name, aliases[node.value.id], node.attr))
+    assert not bad, bad

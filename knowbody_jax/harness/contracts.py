@@ -317,7 +317,7 @@ def _pairs(pairs):
 
 def load_json_strict(text: str | bytes) -> Any:
     """``json.loads`` that rejects duplicate keys; ``NaN``, ``Infinity`` and
-    overflowing numbers come back as markers that ``_non_finite_paths`` finds."""
+    overflowing numbers come back as markers that ``non_finite_paths`` finds."""
     if isinstance(text, bytes):
         text = text.decode("utf-8")
     return json.loads(text, parse_constant=_NonFinite, parse_float=_parse_float, object_pairs_hook=_pairs)
@@ -330,7 +330,7 @@ def _path(parts) -> str:
     return out
 
 
-def _non_finite_paths(obj: Any, parts=()) -> list[str]:
+def non_finite_paths(obj: Any, parts=()) -> list[str]:
     if isinstance(obj, _NonFinite):
         return [f"{_path(parts)} is {obj.text}"]
     if isinstance(obj, float) and not math.isfinite(obj):
@@ -341,12 +341,12 @@ def _non_finite_paths(obj: Any, parts=()) -> list[str]:
             if not isinstance(k, str):
                 out.append(f"{_path(parts)} has a non-string key {k!r}")
                 continue
-            out += _non_finite_paths(v, (*parts, k))
+            out += non_finite_paths(v, (*parts, k))
         return out
     if isinstance(obj, (list, tuple)):
         out = []
         for j, v in enumerate(obj):
-            out += _non_finite_paths(v, (*parts, j))
+            out += non_finite_paths(v, (*parts, j))
         return out
     return []
 
@@ -367,7 +367,7 @@ def _load(text_or_obj: Any) -> tuple[Any, list[str]]:
         obj = text_or_obj
     else:
         return None, [f"json: $: expected a JSON object (text or mapping), got {type(text_or_obj).__name__}"]
-    bad = _non_finite_paths(obj)
+    bad = non_finite_paths(obj)
     if bad:
         return None, [f"non_finite: {b}; numbers must be finite (state an unknown value in words)"
                       for b in bad]
@@ -416,7 +416,7 @@ def _explain(err: jsonschema.ValidationError) -> list[str]:
     return [f"schema: {where}: {err.message}"]
 
 
-def _schema_errors(validator: Draft202012Validator, obj: Any) -> list[str]:
+def schema_errors(validator: Draft202012Validator, obj: Any) -> list[str]:
     out: list[str] = []
     for err in sorted(validator.iter_errors(obj), key=lambda e: (list(map(str, e.absolute_path)), e.message)):
         out += _explain(err)
@@ -489,7 +489,7 @@ class TaskContract:
 
     def __post_init__(self):
         object.__setattr__(self, "success_criteria", _t(self.success_criteria))
-        errors = _schema_errors(_TASK_VALIDATOR, self._raw())
+        errors = schema_errors(_TASK_VALIDATOR, self._raw())
         if errors:
             raise ContractError("task contract", errors)
 
@@ -517,7 +517,7 @@ def parse_task_contract(text_or_obj: Any) -> tuple[TaskContract | None, list[str
     obj, errors = _load(text_or_obj)
     if errors:
         return None, errors
-    errors = _schema_errors(_TASK_VALIDATOR, obj)
+    errors = schema_errors(_TASK_VALIDATOR, obj)
     if errors:
         return None, errors
     ml = obj.get("motion_limits")
@@ -543,10 +543,10 @@ class EvidenceRecord:
 
     def __post_init__(self):
         object.__setattr__(self, "source_ids", _t(self.source_ids))
-        errors = [f"non_finite: {b}" for b in _non_finite_paths(self.value)]
+        errors = [f"non_finite: {b}" for b in non_finite_paths(self.value)]
         if not errors:
             try:
-                errors = _schema_errors(_EVIDENCE_VALIDATOR, jsonable(self.to_json(), nan="raise", unknown="raise"))
+                errors = schema_errors(_EVIDENCE_VALIDATOR, jsonable(self.to_json(), nan="raise", unknown="raise"))
             except (TypeError, ValueError) as exc:
                 errors = [f"json: {exc}"]
         if errors:
@@ -576,7 +576,7 @@ def parse_evidence_record(text_or_obj: Any) -> tuple[EvidenceRecord | None, list
     obj, errors = _load(text_or_obj)
     if errors:
         return None, errors
-    errors = _schema_errors(_EVIDENCE_VALIDATOR, obj)
+    errors = schema_errors(_EVIDENCE_VALIDATOR, obj)
     if errors:
         return None, errors
     return EvidenceRecord(**{**obj, "source_ids": tuple(obj["source_ids"])}), []
@@ -972,7 +972,7 @@ def parse_decision(text_or_obj: Any, binding: DecisionBinding | None = None) -> 
         obj, errors = _load(text_or_obj)
         if errors:
             return None, errors
-        errors = _schema_errors(_DECISION_VALIDATOR, obj)
+        errors = schema_errors(_DECISION_VALIDATOR, obj)
         if errors:
             return None, errors
         decision = _build(obj)

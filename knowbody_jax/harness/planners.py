@@ -93,8 +93,8 @@ from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.contracts import (
     Decision,
     EvidenceRecord,
-    _non_finite_paths,
-    _schema_errors,
+    non_finite_paths,
+    schema_errors,
     decision_schema,
     load_json_strict,
     parse_decision,
@@ -416,7 +416,7 @@ class Planner(Protocol):
 
 
 # ------------------------------------------------------------ tool execution
-class _CallState:
+class CallState:
     """Mutable bookkeeping of one ``decide``."""
 
     def __init__(self, context: CompiledContext, tools: ToolBox, budget: Budget | None,
@@ -439,7 +439,7 @@ class _CallState:
             return False
 
 
-def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls: int | None = None) -> dict:
+def run_tool(state: CallState, name: str, raw_arguments: Any, *, max_tool_calls: int | None = None) -> dict:
     """Execute one model tool call through the bound ``ToolBox``; never raises.
 
     Returns the (sanitised) body-query response that is sent back to the
@@ -462,12 +462,12 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
         args = load_json_strict(raw_arguments) if isinstance(raw_arguments, (str, bytes)) else raw_arguments
     except (ValueError, RecursionError) as exc:
         return _invalid(name, obs, body, f"malformed arguments: {exc}", bundle)
-    bad = _non_finite_paths(args)
+    bad = non_finite_paths(args)
     if bad:
         return _invalid(name, obs, body, "non-finite arguments: " + "; ".join(bad), bundle)
     if not isinstance(args, Mapping):
         return _invalid(name, obs, body, f"arguments must be a JSON object, got {type(args).__name__}", bundle)
-    errors = _schema_errors(_TOOL_VALIDATORS[name], dict(args))
+    errors = schema_errors(_TOOL_VALIDATORS[name], dict(args))
     if errors:
         return _invalid(name, obs, body, "invalid arguments: " + "; ".join(errors), bundle)
     args = dict(args)
@@ -492,7 +492,7 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
         return _invalid(name, obs, body, f"tool error: {type(exc).__name__}: {exc}", bundle)
     if not isinstance(raw, Mapping):
         return _invalid(name, obs, body, f"tool returned {type(raw).__name__}, not a mapping", bundle)
-    bad = _non_finite_paths(raw)
+    bad = non_finite_paths(raw)
     if bad:
         return _invalid(name, obs, body, "tool returned non-finite numbers: " + "; ".join(bad[:4]), bundle)
     try:
@@ -524,7 +524,7 @@ def run_tool(state: _CallState, name: str, raw_arguments: Any, *, max_tool_calls
     return out
 
 
-def _ask_assistant(state: _CallState, args: Mapping[str, Any]) -> dict:
+def _ask_assistant(state: CallState, args: Mapping[str, Any]) -> dict:
     """``ask_assistant``: the cited records are read through the call's tool
     box (unknown ids are invalid), handed to the assistant (text only) and
     its answer returned as a ``model_assessed`` candidate."""
@@ -1066,7 +1066,7 @@ class OpenAIPlanner:
     # -- the call ------------------------------------------------------------
     def decide(self, context: CompiledContext, tools: ToolBox, *, budget: Budget | None = None) -> PlannerResult:
         t0 = time.monotonic()
-        state = _CallState(context, tools, budget, allowed=self.tools, assistant=self.assistant)
+        state = CallState(context, tools, budget, allowed=self.tools, assistant=self.assistant)
         messages: list[dict] = [copy.deepcopy(m) for m in context.messages]
         instruction = self.instruction(context, tools)
         if messages and messages[0].get("role") == "system":

@@ -47,7 +47,7 @@ from typing import Any
 from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.context import CompiledContext
 from knowbody_jax.harness.contracts import parse_decision
-from knowbody_jax.harness.planners import PlannerResult, Rejection, ToolBox, ToolCallRecord, _CallState, run_tool
+from knowbody_jax.harness.planners import PlannerResult, Rejection, ToolBox, ToolCallRecord, CallState, run_tool
 from knowbody_jax.harness.skills.base import (
     Done, Feedback, GiveUp, Round, Skill, SkillStateError, Step, check_state_header, decode_state, encode_state,
 )
@@ -122,7 +122,7 @@ class ScriptedPlanner:
             spent, why = budget.exhausted
             if spent:
                 return PlannerResult("exhausted", None, why, (), (), 0, content=None, **base)
-        state = _CallState(context, tools, budget)
+        state = CallState(context, tools, budget)
         fb = self._feedback
         cited: list[str] = []
         obj: dict | None = None
@@ -189,7 +189,7 @@ class ScriptedPlanner:
             })
         return segs
 
-    def _decision(self, out, state: _CallState, obs: str, body: str, cited: list[str]) -> tuple[dict | None, str]:
+    def _decision(self, out, state: CallState, obs: str, body: str, cited: list[str]) -> tuple[dict | None, str]:
         if isinstance(out, Done):
             d = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; {out.rationale}")
             d.update(kind="done")
@@ -240,7 +240,7 @@ class ScriptedPlanner:
         return d, ""
 
 
-def _tool(state: _CallState, name: str, arguments: dict) -> dict:
+def _tool(state: CallState, name: str, arguments: dict) -> dict:
     """``run_tool`` plus the call's ``ToolCallRecord`` (as a VLM call records it)."""
     text = json.dumps(arguments, allow_nan=False)
     res = run_tool(state, name, text)

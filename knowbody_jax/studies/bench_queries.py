@@ -9,7 +9,7 @@ For ``image_direction``, ``active_part_relation`` and ``motion_feasibility``
   structural check; ``--jsonschema`` uses jsonschema on every response);
 * ``core``: the jitted numerical core through the query's padding and
   unpacking, host arrays in, host arrays out (``queries.image_direction_core``
-  / ``active_part_core`` / ``queries._check_one_path``);
+  / ``active_part_core`` / ``queries.check_one_path``);
 * ``compute``: the jitted core alone on prepared inputs, timed to
   ``jax.block_until_ready`` (no padding, no unpacking); ``full - compute``
   is the Python side (request checks, waypoints, response, validation);
@@ -118,6 +118,7 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
         jax.config.update("jax_enable_x64", True)
     import mujoco
 
+    from knowbody_jax._host import mat_to_quat
     from knowbody_jax import feasibility as F
     from knowbody_jax.body.codec import record_observation
     from knowbody_jax.body.init import declared_body
@@ -166,7 +167,7 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     z3 = np.zeros(3)
     n_app = R_t @ v.R_ee_tcp[:, 2]
     P = (p_t + np.array([0.0, 0.0, 0.03]))[None]
-    Qt = Q._mat_to_quat(R_t)[None]
+    Qt = mat_to_quat(R_t)[None]
     fcfg = ctx.feasibility_config
     dt = np.dtype(v.dtype)
     scene = jax.tree_util.tree_map(lambda x: np.asarray(x, dt) if x.dtype != bool else x, ctx.scene)
@@ -176,17 +177,17 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
         "active_part_relation": lambda: Q.unpack_active_part(Q.active_part_core(
             tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0,
             ctx.functional_config)),
-        "motion_feasibility": lambda: Q._check_one_path(v, q, P, Qt, True, fcfg, scene),
+        "motion_feasibility": lambda: Q.check_one_path(v, q, P, Qt, True, fcfg, scene),
     }
     # compute only: the jitted cores on prepared inputs, to block_until_ready
     dir_in = (v.response, np.array([0.5 * W, 0.45 * H]), np.array([1.0, 0.3]), R_t)
     part_in = (tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0)
-    arm = Q._query_arm(v, fcfg)
+    arm = Q.query_arm(v, fcfg)
     feas_in = (*arm, np.asarray(q, dt), True, np.asarray(P, dt), np.asarray(Qt, dt), np.ones(1, bool), scene)
     computes = {
         "image_direction": lambda: jax.block_until_ready(Q.image_direction_core(*dir_in, v.response_config)),
         "active_part_relation": lambda: jax.block_until_ready(Q.active_part_core(*part_in, ctx.functional_config)),
-        "motion_feasibility": lambda: jax.block_until_ready(Q._feasibility_packed(*feas_in, config=fcfg)),
+        "motion_feasibility": lambda: jax.block_until_ready(Q.feasibility_packed(*feas_in, config=fcfg)),
     }
     # the previous single-path design: the batched scan core on a batch of one
     scan_in = (v.chain, np.asarray(q, dt)[None], np.eye(3, dtype=dt), np.zeros(3, dt), True, np.asarray(P, dt)[None],
