@@ -304,11 +304,16 @@ def test_the_instruction_states_the_schema_budget_price_and_parts(context):
 VOLATILE = {"created_at", "captured_at", "time", "wall_s", "elapsed_s", "context_sha256", "journal_head"}
 
 
-def _strip(x):
+def _strip(x, ids=None):
+    """Drop volatile keys; evidence ids (content hashes over timestamped
+    records) become their order of first appearance in that store."""
+    ids = {} if ids is None else ids
     if isinstance(x, dict):
-        return {k: _strip(v) for k, v in x.items() if k not in VOLATILE}
+        return {k: _strip(v, ids) for k, v in x.items() if k not in VOLATILE}
     if isinstance(x, list):
-        return [_strip(v) for v in x]
+        return [_strip(v, ids) for v in x]
+    if isinstance(x, str) and re.fullmatch(r"ev_[0-9a-f]{16,64}", x):
+        return f"ev#{ids.setdefault(x, len(ids))}"
     return x
 
 
@@ -349,7 +354,8 @@ def test_a_transcript_replays_to_the_same_decisions_and_store(tmp_path, capsys, 
     assert [d["status"] for d in da] == ["valid", "valid"] and len(da[0]["rejections"]) == 2
     assert [(d["decision"], d["rejections"], d["tool_calls"]) for d in da] == \
         [(d["decision"], d["rejections"], d["tool_calls"]) for d in db]
-    sa, sb = [_strip(list(r)) for r in a], [_strip(list(r)) for r in b]
+    ia, ib = {}, {}
+    sa, sb = [_strip(list(r), ia) for r in a], [_strip(list(r), ib) for r in b]
     diffs = [(x, y) for x, y in zip(sa, sb) if x != y]
     assert len(sa) == len(sb) and not diffs, diffs[:3]
 
