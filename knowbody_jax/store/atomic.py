@@ -19,7 +19,7 @@ import sqlite3
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["write_text_atomic", "create_sqlite_exclusive", "connect", "check_database_file", "SQLITE_MAGIC"]
+__all__ = ["fsync_dir", "write_text_atomic", "create_sqlite_exclusive", "connect", "check_database_file", "SQLITE_MAGIC"]
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -28,7 +28,9 @@ def _tmp_name(path: Path) -> Path:
     return path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(6)}.tmp"
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a directory (so a rename into it is durable); a no-op where the
+    platform has no directory file descriptors."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:  # pragma: no cover - platforms without directory fds
@@ -56,7 +58,7 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def connect(path: str | os.PathLike, *, readonly: bool = False, timeout_s: float = 30.0) -> sqlite3.Connection:
@@ -100,7 +102,7 @@ def create_sqlite_exclusive(path: str | os.PathLike, init: Callable[[sqlite3.Con
             os.link(tmp, path)
         except FileExistsError:
             return False
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
         return True
     finally:
         for p in (tmp, Path(str(tmp) + "-wal"), Path(str(tmp) + "-shm")):

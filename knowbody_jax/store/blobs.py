@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from knowbody_jax.store.atomic import fsync_dir
 from knowbody_jax.store.canonical import sha256_hex
 
 __all__ = [
@@ -88,19 +89,6 @@ class BlobRef:
         )
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
 class BlobStore:
     """Blob files under ``root`` (created on first write)."""
 
@@ -142,7 +130,7 @@ class BlobStore:
         finally:
             os.close(fd)
         os.replace(tmp, final)
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
 
     def put_image(self, image: Any, color: str = "rgb") -> BlobRef:
         """PNG-encode a uint8/uint16 image (H, W) or (H, W, 1|3|4); lossless."""
