@@ -48,6 +48,7 @@ __all__ = [
     "SURVEY_MODE",
     "pinhole_intrinsics",
     "fingertip_from_tcp",
+    "TABLE_CAMERAS",
 ]
 
 INSTALLATION_ID = "sim-fr3-2f85like-wristcam-v1"
@@ -119,3 +120,16 @@ def fingertip_from_tcp(R_ee_tcp, p_ee_tcp, opening: float) -> np.ndarray:
     p = np.asarray(p_ee_tcp, float).reshape(3)
     back = FINGERTIP_RETRACTION_M * float(np.clip(opening, GRIPPER_CLOSED_M, GRIPPER_STROKE_M)) / GRIPPER_STROKE_M
     return p + R @ np.array([0.0, 0.0, -back])
+
+
+# ------------------------------------------------ table cameras (extrinsics)
+#: Declared mounting of the two third-person cameras in the base frame
+#: (sim_assets/scene.xml ``<camera name="left"/"right">``): ``p_base_cam``
+#: (m) and the camera axes as the columns of ``R_base_cam`` (x right, y up,
+#: z backward: MuJoCo's camera convention; OpenCV's is (x, -y, -z)).
+TABLE_CAMERAS = {
+    "left": {"p_base_cam": (1.05, 0.75, 0.7),
+             "xyaxes": ((-0.755689, 0.654931, 0.0), (-0.317457, -0.366296, 0.874671))},
+    "right": {"p_base_cam": (1.05, -0.75, 0.7),
+              "xyaxes": ((0.755689, 0.654931, 0.0), (-0.317457, 0.366296, 0.874671))},
+}

@@ -240,6 +240,8 @@ class MujocoRobot:
             obs["rgb"] = self._rgb("wrist")
         obs["time_s"] = float(self.data.time)
         obs["views"] = {c: (obs["rgb"] if c == "wrist" else self._rgb(c)) for c in cameras}
+        # metric depth Z of every view (perception back-projects the table cameras too)
+        obs["depths"] = {c: (obs["depth"] if c == "wrist" else self.renderer.depth(self.data, c)) for c in cameras}
         return obs
 
     def follow_joint_path(self, q_path, t, *, settle_steps: int = 80, max_settle_steps: int = 500,
