@@ -237,6 +237,19 @@ def summarize(results: list[dict], protocol: str) -> dict:
     return out
 
 
+def judge_verifier_agreement(results: list[dict]) -> dict:
+    """How often the reviewer's completion verdict (sensed evidence,
+    ``verifier_success``) differs from the judge's (privileged ground truth,
+    the reported ``success``): the count and the episode ids, split into
+    reviewer-passed-but-failed (false PASS) and reviewer-missed-a-success."""
+    judged = [r for r in results if r.get("verifier_success") is not None]
+    false_pass = [r["episode_id"] for r in judged if r["verifier_success"] and not r["success"]]
+    missed = [r["episode_id"] for r in judged if r["success"] and not r["verifier_success"]]
+    return {"episodes_judged": len(judged), "disagreements": len(false_pass) + len(missed),
+            "disagreement_episode_ids": sorted(false_pass + missed), "verifier_pass_judge_fail": false_pass,
+            "judge_pass_verifier_not": missed}
+
+
 def _print_table(summary: dict, console, protocol: str) -> None:
     from rich.table import Table
 
@@ -423,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
                 prog.update(bar, description=f"{p['episode_id']}")
                 planner = _planner(p["planner"], task, args)
                 try:
-                    res = run_episode(store, robot, planner, ScriptedVerifier(robot), contract,
+                    res = run_episode(store, robot, planner, ScriptedVerifier(robot, contract=contract), contract,
                                       episode_id=p["episode_id"], knowledge=knowledge, knowledge_ids=tuple(kids),
                                       attach_tools=ATTACH_TOOLS.get(task), rng=np.random.default_rng(p["seed"]),
                                       resume=resume, with_images=not args.no_images,
@@ -443,15 +456,21 @@ def main(argv: list[str] | None = None) -> int:
                 open_pin = None
         summary = summarize(results, args.protocol)
         _print_table(summary, Console(), args.protocol)
+        agreement = judge_verifier_agreement(results)
+        Console().print(f"judge / reviewer disagreements: {agreement['disagreements']} of "
+                        f"{agreement['episodes_judged']} episodes"
+                        + (f" ({', '.join(agreement['disagreement_episode_ids'])})" if agreement["disagreements"] else ""))
         from knowbody_jax.studies._common import device_line
 
         out = {"device": device_line(), "protocol": args.protocol, "planner": args.planner, "trials": args.trials, "tasks": args.tasks,
-               "seed": args.seed, "summary": summary, "episodes": results, "store": str(store_dir),
+               "seed": args.seed, "summary": summary, "judge_verifier": agreement, "episodes": results, "store": str(store_dir),
                "evidence_head": E.head()[1], "evidence_seq": E.head()[0],
                "registry_head": store.registry.journal_head()[1],
                "wall_s": time.perf_counter() - t_start,
-               "note": ("simulated FR3 tasks; scripted planners read privileged object poses; body relations "
-                        "only through the body queries (KnowBody) or not at all (naive)")}
+               "note": ("simulated FR3 tasks; scripted planners and the reviewer read only sensed object estimates "
+                        "(perception from the RGB-D views); success is the judge's verdict from the simulator's "
+                        "ground truth; body relations only through the body queries (KnowBody) or not at all "
+                        "(naive)")}
         args.out.mkdir(parents=True, exist_ok=True)
         text = json.dumps(jsonable(out, nan="null", unknown="str"), indent=1, allow_nan=False)
         (args.out / "summary.json").write_text(text)

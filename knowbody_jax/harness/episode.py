@@ -50,6 +50,8 @@ from knowbody_jax.harness.contracts import (
     DoneDecision, GiveUpDecision, MotionDecision, ObserveDecision, TaskContract,
 )
 from knowbody_jax.harness.skills.base import Feedback
+from knowbody_jax.harness import perception as _perception  # sensed scene (perc)
+from knowbody_jax.harness.judge import judge as _judge, record_judgement  # the reported success metric (perc)
 
 __all__ = ["EpisodeResult", "run_episode", "experience_for", "SIM_STATE_FIELDS"]
 
@@ -78,6 +80,8 @@ class EpisodeResult:
     sim_s: float = 0.0
     final_views: dict | None = None
     resumed: bool = False
+    verifier_success: bool | None = None  # the reviewer's completion verdict (``success`` is the judge's)
+    judge_disagrees: bool = False
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -192,13 +196,15 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         E.append("task_contract", contract.to_json(), episode_id=episode_id,
                  source_ids=[i for i in knowledge_ids if i in E])
     skill = getattr(planner, "skill", None)
+    percept = None  # perception of the latest observation (harness.perception; no privileged state)
     if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
-        skill.reset(robot.privileged(), dict(knowledge or {}))
+        percept = _perception.perceive(robot.observe(cameras=cameras), contract.task_id, f"{episode_id}.init")
+        skill.reset(_sensed_for_skill(contract, percept), dict(knowledge or {}))
     ctx = QueryContext(store, episode_id, state=M)
     executor = Executor(robot, ctx, contract.motion_limits)
     body_pin = BodyPin.from_episode_pin(pin)
-    fb = Feedback(privileged=robot.privileged(), sensed=robot.sensed(), round_index=res.rounds,
-                  execution=loop.execution, verdict=loop.verdict)
+    fb = Feedback(round_index=res.rounds, execution=loop.execution, verdict=loop.verdict)
+    reviews: list[dict] = []
     causal: list[dict] = list(loop.causal)
     retrieved = [{"evidence_id": i, "kind": "experience", "value": {"parameters": dict(knowledge or {})}}
                  for i in knowledge_ids][:1]
@@ -215,6 +221,10 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         rec = _record_observation(E, episode_id, obs, oid, label=f"round {res.rounds}")
         budget.charge(Resource.INTERACTION)
         t += 1
+        percept = _perception.perceive(obs, contract.task_id, oid, prev=percept)
+        E.append("perception", {"items": percept.items(), "state": _jsonable(
+            {k: v for k, v in percept.state.items() if k != "ink_points_base"})},
+            episode_id=episode_id, observation_id=oid, source_ids=[rec.record_id])
         # 2. compile
         captured = _now()
         views = obs.get("views") or {}
@@ -229,10 +239,12 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             retrieved_evidence=retrieved, causal_memory=causal[:6],
             remaining=budget.summary(), mode="recovery" if fb.verdict == "NEEDS_WORK" else "nominal",
             mode_reason="the verifier asked for more work" if fb.verdict == "NEEDS_WORK" else "")
+        inputs = _with_sensed(inputs, percept, reviews)
         context = compile_context(inputs)
         # 3. decide
         if hasattr(planner, "set_feedback"):
-            planner.set_feedback(dataclasses.replace(fb, round_index=res.rounds))
+            planner.set_feedback(dataclasses.replace(fb, sensed=_sensed_for_skill(contract, percept),
+                                                     round_index=res.rounds))
         out = planner.decide(context, ctx, budget=budget)
         drec = E.append("decision", _jsonable(out.to_json()) | {"context": context.summary()},
                         episode_id=episode_id, observation_id=oid, source_ids=[rec.record_id])
@@ -265,8 +277,10 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     E.append("verification", _jsonable(v.to_json()), episode_id=episode_id,
                              observation_id=oid, source_ids=[erec.record_id])
                     res.verdicts.append((res.rounds, ms, verdict))
+                    reviews.insert(0, _jsonable(v.to_json()))
                     M, held_tool = _update_attachments(M, E, robot, ms, verdict, attach_tools or {}, held_tool,
-                                                       episode_id, oid, erec.record_id, rng)
+                                                       episode_id, oid, erec.record_id, rng,
+                                                       sensed=percept.state if percept is not None else {})
                     ctx.set_state(M)
                     if verdict == "PASS":
                         budget.note_progress()
@@ -286,8 +300,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             v = verifier.verify("stagnation")
             E.append("verification", _jsonable(v.to_json()), episode_id=episode_id, observation_id=oid)
             budget.note_progress()
-        fb = Feedback(privileged=robot.privileged(), execution=execution, verdict=verdict, sensed=robot.sensed(),
-                      round_index=res.rounds)
+        fb = Feedback(execution=execution, verdict=verdict, round_index=res.rounds)
         state = ckpt.checkpoint_state(
             planner=planner, verifier=verifier, rng=rng, robot=robot, M=M,
             loop=ckpt.LoopState(execution, verdict, held_tool, tuple(causal), tuple(res.verdicts), res.executions,
@@ -302,9 +315,14 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         if res.success or res.reason.startswith("gave up"):
             break
 
-    ok, details = robot.success()
-    if ok != res.success:  # the verifier is the authority on completion; record any disagreement
-        details = dict(details) | {"note": "simulator success differs from the verifier's completion verdict"}
+    # the judge (privileged, apart from the reviewer) decides the reported success
+    judgement = _judge(robot)
+    ok, details = judgement.success, dict(judgement.details)
+    res.verifier_success, res.success = res.success, bool(ok)
+    res.judge_disagrees = res.verifier_success != res.success
+    record_judgement(E, judgement, episode_id=episode_id, verifier_success=bool(res.verifier_success))
+    if res.judge_disagrees:
+        details = details | {"note": "the judge's verdict differs from the reviewer's completion verdict"}
     res.sim_s = float(robot.telemetry().get("time_s", 0.0))
     res.wall_s = time.perf_counter() - t0
     res.learned = dict(skill.learned()) if skill is not None and hasattr(skill, "learned") else {}
@@ -324,12 +342,36 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
     return res
 
 
+def _sensed_for_skill(contract: TaskContract, percept) -> dict:
+    """What the skills read (``Feedback.sensed``): the perceived scene
+    (``perception.skill_scene``), the sensed task state and the task text."""
+    if percept is None:
+        return {}
+    return (_perception.skill_scene(contract.task_id, percept) | dict(percept.state)
+            | {"description": contract.task})
+
+
+def _with_sensed(inputs: PlannerInputs, percept, reviews: list) -> PlannerInputs:
+    """Hand the perception items and the reviews to the context (WAVE2 item
+    1 fields where PlannerInputs has them; else in the scene block)."""
+    names = {f.name for f in dataclasses.fields(inputs)}
+    items = percept.items() if percept is not None else []
+    upd: dict[str, Any] = {}
+    if "perception" in names:
+        upd["perception"] = items
+    else:
+        upd["scene"] = dict(inputs.scene) | {"perception": _jsonable(items)}
+    if "reviews" in names:
+        upd["reviews"] = list(reviews[:6])
+    return dataclasses.replace(inputs, **upd)
+
+
 def _update_attachments(M, E, robot, milestone: str, verdict: str, attach_tools: Mapping[str, str],
-                        held_tool: str | None, episode_id: str, oid: str, source: str, rng):
+                        held_tool: str | None, episode_id: str, oid: str, source: str, rng, *, sensed=None):
     """A verified grasp of a tool records an attachment in M from a measured
     grip-to-tip offset; a verified release releases it."""
     if milestone == "grasp" and verdict == "PASS" and attach_tools:
-        sensed = robot.sensed()
+        sensed = dict(sensed or {})
         held = sensed.get("held_object") or sensed.get("held")
         tool = held if isinstance(held, str) else next(iter(attach_tools))
         part = attach_tools.get(tool)

@@ -10,8 +10,9 @@ charges one reasoning round.
 
 ``ScriptedPlanner(skill, mode="knowbody")``
     Task knowledge comes from the task's skill (``harness.skills``), which
-    reads the simulator's privileged object poses; every decision says so in
-    its rationale. Body relations come only from the body queries: the
+    reads only sensed state: the object estimates ``harness.perception``
+    makes from the RGB-D views (plus declared sizes) and sensed task state;
+    every decision says so in its rationale. Body relations come only from the body queries: the
     skill's acting-part targets are sent in the ``tip`` frame (the harness
     maps the functional part to the flange with the pinned body,
     eq:functional_inverse), ``active_part_relation`` supplies the cited
@@ -24,10 +25,10 @@ charges one reasoning round.
     queries and commands the flange as if it were the acting part (targets
     in the ``base`` frame, no feasibility check).
 
-The episode runner hands the planner its feedback (privileged poses,
+The episode runner hands the planner its feedback (the perceived scene,
 previous execution and verdict, sensed task state) through
-``set_feedback`` before each call; it is not part of the compiled context,
-because a VLM planner must not see privileged simulator state.
+``set_feedback`` before each call; no privileged simulator state reaches
+the planner or its skill (the judge, ``harness.judge``, alone reads it).
 
 ``state_dict()`` / ``load_state_dict(d)``: the planner's mode and its
 skill's whole state machine (``skills.base.StatefulSkill``), versioned
@@ -52,11 +53,12 @@ from knowbody_jax.harness.skills.base import (
     Done, Feedback, GiveUp, Round, Skill, SkillStateError, Step, check_state_header, decode_state, encode_state,
 )
 
-__all__ = ["ScriptedPlanner", "PRIVILEGED_NOTE", "milestone_phase", "MODES"]
+__all__ = ["ScriptedPlanner", "SENSED_NOTE", "PRIVILEGED_NOTE", "milestone_phase", "MODES"]
 
 MODES = ("knowbody", "naive")
-PRIVILEGED_NOTE = ("scripted planner: object poses read from the simulator's privileged state "
-                   "(not available to a real robot)")
+SENSED_NOTE = ("scripted planner: object positions estimated from the RGB-D views (perception), "
+               "no privileged simulator state")
+PRIVILEGED_NOTE = SENSED_NOTE  # the wave-1 name
 _GRASP_PHASES = ("grasp",)
 
 
@@ -80,7 +82,7 @@ class ScriptedPlanner:
         self.mode = mode
         self.max_replans = int(max_replans)
         self.model = f"scripted-{mode}"
-        self._feedback = Feedback(privileged={})
+        self._feedback = Feedback()
         self.last_round: Round | Done | GiveUp | None = None
 
     # -- runner interface ---------------------------------------------------
@@ -134,7 +136,7 @@ class ScriptedPlanner:
                 break
             fb = dataclasses.replace(fb, execution=f"rejected: {why_not}", verdict=None)
         if obj is None:  # every replan was infeasible: say so as a give-up with the last reason
-            obj = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; no feasible plan after "
+            obj = self._shared(obs, body, cited, f"{SENSED_NOTE}; no feasible plan after "
                                f"{self.max_replans + 1} tries")
             obj.update(kind="give_up", blocker=f"no feasible motion: {why_not}",
                        why_unresolvable="the body queries report every candidate plan infeasible from the current "
@@ -191,18 +193,18 @@ class ScriptedPlanner:
 
     def _decision(self, out, state: _CallState, obs: str, body: str, cited: list[str]) -> tuple[dict | None, str]:
         if isinstance(out, Done):
-            d = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; {out.rationale}")
+            d = self._shared(obs, body, cited, f"{SENSED_NOTE}; {out.rationale}")
             d.update(kind="done")
             return d, ""
         if isinstance(out, GiveUp):
-            d = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; giving up")
+            d = self._shared(obs, body, cited, f"{SENSED_NOTE}; giving up")
             d.update(kind="give_up", blocker=out.blocker[:2000] or "blocked",
                      why_unresolvable=(out.why_unresolvable or "the skill has no recovery for this state")[:2000])
             return d, ""
         if not isinstance(out, Round):
             return None, f"skill returned {type(out).__name__}"
         if out.kind == "observe":
-            d = self._shared(obs, body, cited, f"{PRIVILEGED_NOTE}; {out.rationale or 'observe'}")
+            d = self._shared(obs, body, cited, f"{SENSED_NOTE}; {out.rationale or 'observe'}")
             d.update(kind="observe", wait_s=None, evidence_request={
                 "question": (out.question or "what changed after the last motion?")[:2000],
                 "alternatives": ["the expected effect happened", "it did not happen"],
@@ -227,7 +229,7 @@ class ScriptedPlanner:
                               f"{r.get('fail_segment')}")
             fc_sources += [s for s in feas.get("source_ids") or () if state.knows(s)]
         cited.extend(fc_sources)
-        rationale = f"{PRIVILEGED_NOTE}; {out.rationale or 'next phase'}"
+        rationale = f"{SENSED_NOTE}; {out.rationale or 'next phase'}"
         if self.mode == "knowbody":
             rationale += "; acting-part targets in the tip frame (body queries), feasibility checked"
         else:

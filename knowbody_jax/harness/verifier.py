@@ -1,58 +1,44 @@
-"""The verifier: a separate context that judges milestones, scoped.
+"""The reviewer: a separate context that judges milestones from sensed evidence.
 
-Paper: section "Body-Conditioned Interaction" and the online loop
-(alg:online): after a milestone the harness asks a verifier, in a context
-separate from the planner's, for a scoped verdict PASS / NEEDS_WORK /
-BLOCKED; completion is checked by the verifier after a ``done`` decision.
+Paper: the online loop (alg:online) and the context table's reviewer
+output v = (s, o, q, I, r, m, I_resolved): after a milestone the harness
+asks a reviewer, in a context separate from the planner's, for a scoped
+verdict; completion is checked after a ``done`` decision. ``s`` is PASS /
+NEEDS_WORK / BLOCKED, ``o`` the observation the verdict is about, ``q``
+its scope, ``I`` the evidence cited, ``r`` the reason, ``m`` the unmet
+requirements (PASS requires m == []), ``I_resolved`` the earlier
+objections this review resolves.
 
-``verify(event, *, scope=None) -> Verification`` is the whole interface:
-the verifier is given the event and the scope only - never the planner's
-text, rationale or expected observation - so its verdict cannot be talked
-into agreeing. ``ScriptedVerifier`` decides from the simulator state of a
-``MujocoRobot`` (privileged ground truth, labelled so in every verdict's
-details). A VLM verifier sits behind the same ``verify`` signature: it would
-take fresh views from the robot (``robot.observe``), the event and the scope
-(and the task contract's success criteria), ask its own model in its own
-context, and return the same ``Verification``.
+``ScriptedVerifier`` sees what a VLM reviewer would: a sensing-only view of
+the robot (``perception.SensingRobot``: telemetry and fresh RGB-D views,
+never the simulator's privileged state) and the task contract. For every
+``verify`` it takes a fresh observation, runs ``harness.perception`` on it
+and decides from the estimates (with their errors) and telemetry:
 
-Events
-------
-``"grasp"``      the scoped object (default: the task's manipulated object,
-                 ``robot.MANIPULATED_OBJECT``) is between the pads and
-                 touched by both -> PASS; otherwise NEEDS_WORK with what is
-                 missing (e.g. the gripper closed on nothing). Whether it is
-                 lifted off its support (no contact with anything but the
-                 robot, at least ``lift_min_m`` above its initial height) is
-                 in the details; with ``grasp_requires_lift=True`` it is
-                 required too. (The task skills close the gripper and lift
-                 in separate rounds for the marker and the bottle - milestones
-                 ``grasp`` then ``lift`` - and in one round for the duck.)
-``"release"``    nothing holds the object (neither pad touches it) and it is
-                 at rest (speed < ``tasks.REST_SPEED``) -> PASS.
-``"milestone:<name>"``  ``grasp``; ``lift`` (held and lifted off its
-                 support); ``release`` / ``place``; ``contact`` (marker_write:
-                 new ink since the previous ink check; other tasks: the robot
-                 touches the object; a dot - one new point - is contact);
-                 ``stroke`` / ``ink`` (``min_new_ink`` new points since the
-                 previous ink check); ``write`` (the trace reads as the target
-                 digit, ``tasks.digit_score``); ``poured`` / ``pour`` (at
-                 least the task's success fraction of the water in the
-                 target); ``completion`` / ``success``; any other name is
-                 NEEDS_WORK with ``details["checked"] = False``.
-``"stagnation"`` PASS when the task's progress measure (distance of the
-                 object to its goal, ink points, water in the target)
-                 improved by at least its threshold since the previous
-                 stagnation check (or the start), else NEEDS_WORK.
-``"completion"`` ``Task.success`` -> PASS, else NEEDS_WORK (or BLOCKED).
+- PASS needs affirmative current evidence for every requirement; an
+  estimate that is unknown (not seen, occluded) or too uncertain to decide
+  gives NEEDS_WORK ("unclear"), never a pass;
+- BLOCKED: the object is seen off the table or out of reach (no admissible
+  motion recovers it), or the reviewer has no way to assess the event
+  (e.g. no digit to read);
+- a NEEDS_WORK raises an objection ``{"id", "text", "source_ids"}`` on its
+  requirement key (e.g. ``grasp:duck``); objections stay open until a
+  later review of the same key passes (then listed in ``I_resolved``).
+  Completion needs a PASS with no open objections: open ones are unmet
+  requirements of the completion review.
 
-Every event but a successful completion returns BLOCKED when the object is
-off the table (below its top by ``off_table_m`` or outside its extent) or
-out of the arm's reach (horizontal distance from the base above
-``reach_m``): no admissible motion can recover it.
-
-``scope``: None (the event's default), or a string; a scope that names a
-body of the scene selects the object judged (e.g. ``"duck"``). The scope
-is echoed in the verdict.
+Events: ``grasp`` (the object is seen at the fingertips and the fingers
+stopped short of closed; with ``grasp_requires_lift`` it must also have
+risen), ``milestone:lift`` (held and risen ``lift_min_m`` above where it
+rested: its estimate moved up with the gripper), ``release`` (fingers open,
+the object seen away from the fingertips and resting low), ``contact``
+(marker: new ink pixels on the paper; other tasks: the object seen moved
+``contact_move_m`` since the previous contact check), ``stroke`` /
+``ink`` (``min_new_ink`` new ink pixels), ``write`` (the ink trace's extent
+on the paper fits the declared digit's), ``pour`` / ``poured`` (sensed
+water in the target >= the task's fraction of the declared amount),
+``stagnation`` (the sensed progress measure improved), ``completion``
+(the task's success criteria from the estimates).
 """
 
 from __future__ import annotations
@@ -60,22 +46,30 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
+from knowbody_jax.body import declared
+from knowbody_jax.harness.perception import Percept, SensingRobot, perceive
+from knowbody_jax.harness.task_contracts import OBJECT_APPEARANCE, TASK_STATE_APPEARANCE
 from knowbody_jax.wire import jsonable
-from knowbody_jax.sim import tasks as T
 
-__all__ = ["Verdict", "Verification", "ScriptedVerifier", "EVENTS"]
+__all__ = ["Verdict", "Review", "Verification", "ScriptedVerifier", "EVENTS"]
 
 EVENTS = ("grasp", "release", "milestone:<name>", "stagnation", "completion")
-# the scene table (sim_assets/scene.xml: box 0.65 x 0.7 x 0.02 half sizes at x = 0.45, top z = 0)
 TABLE_X = (-0.20, 1.10)
 TABLE_Y = (-0.70, 0.70)
-#: FR3 reach (m): the flange reaches ~0.855 m from joint 2; with the gripper
-#: pointing down an object farther than this (horizontally) is out of reach.
+#: FR3 reach (m) with the tool pointing down (horizontal distance from the base).
 REACH_M = 0.80
+#: Relative error of two estimates of nearby objects from the same views (m):
+#: their shared camera biases cancel (used for "inside" / "over" decisions).
+RELATIVE_ERROR_M = 0.01
+POUR_FRACTION = 0.5
+_MANIPULATED = {"duck_box": "duck", "push_apple": "apple", "marker_write": "marker", "pour": "bottle_src"}
+_GOAL = {"duck_box": "paper_box", "push_apple": "paper_region", "marker_write": "paper", "pour": "bottle_dst"}
 
 
 class Verdict(str, enum.Enum):
@@ -88,323 +82,436 @@ class Verdict(str, enum.Enum):
 
 
 @dataclasses.dataclass(frozen=True)
-class Verification:
-    """A scoped verdict: ``verdict``, ``scope`` (what was judged), ``reason``
-    (words), ``details`` (the checked quantities; ``privileged`` says
-    whether they came from simulator ground truth)."""
+class Review:
+    """Reviewer output v = (s, o, q, I, r, m, I_resolved) (module docstring)
+    plus the ``objections`` it raises and the checked quantities
+    (``details``; ``privileged`` is always False)."""
 
-    verdict: Verdict
-    scope: str
-    reason: str
-    details: dict = dataclasses.field(default_factory=dict)
+    s: str
+    o: str
+    q: str
+    I: tuple[str, ...]
+    r: str
+    m: tuple[str, ...]
+    I_resolved: tuple[str, ...] = ()
+    objections: tuple[Mapping[str, Any], ...] = ()
+    details: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.s not in ("PASS", "NEEDS_WORK", "BLOCKED"):
+            raise ValueError(f"review status must be PASS, NEEDS_WORK or BLOCKED, got {self.s!r}")
+        if self.s == "PASS" and self.m:
+            raise ValueError("a PASS review has unmet requirements: " + "; ".join(self.m))
+
+    # compatibility names (wave-1 ``Verification``)
+    @property
+    def verdict(self) -> Verdict:
+        return Verdict(self.s)
+
+    @property
+    def scope(self) -> str:
+        return self.q
+
+    @property
+    def reason(self) -> str:
+        return self.r
 
     @property
     def passed(self) -> bool:
-        return self.verdict == Verdict.PASS
+        return self.s == "PASS"
 
     def to_json(self) -> dict:
-        return {"verdict": self.verdict.value, "scope": self.scope, "reason": self.reason,
-                "details": jsonable(self.details)}
+        return {"s": self.s, "o": self.o, "q": self.q, "I": list(self.I), "r": self.r, "m": list(self.m),
+                "I_resolved": list(self.I_resolved), "objections": [dict(x) for x in self.objections],
+                "verdict": self.s, "scope": self.q, "reason": self.r, "details": jsonable(dict(self.details))}
+
+
+Verification = Review
+
+
+def _digit_from_text(text: str) -> str | None:
+    m = re.search(r"digit\s+(?:is\s+)?'?(\w)", text or "")
+    return m.group(1) if m else None
 
 
 class ScriptedVerifier:
-    """Milestone checks from the simulator state of ``robot`` (a
-    ``harness.robot.MujocoRobot``); see the module docstring.
+    """Reviews from sensed evidence (module docstring).
 
-    ``lift_min_m``: height gain of the object's body origin over its pose
-    after the task's reset (``robot.info["initial_poses"]``) that counts as
-    lifted;
-    ``grasp_requires_lift``: the ``grasp`` event also requires the lift;
-    ``min_new_ink``: ink points a ``stroke`` must add (marker; a ``contact``
-    needs one);
-    ``reach_m`` / ``off_table_m``: the BLOCKED thresholds; ``between_margin``:
-    how far (fraction of the pad gap) the object's centre of mass may project
-    outside the pad-to-pad segment and still be "between the pads".
+    ``robot``: any robot; only its sensing view (``SensingRobot``) is kept.
+    ``task``: the task name (default: from ``robot.name`` "backend:task");
+    ``contract``: the ``TaskContract`` (the digit of the writing task is read
+    from its text; ``digit`` overrides). Thresholds: ``lift_min_m``,
+    ``contact_move_m``, ``min_new_ink`` (ink pixels), ``reach_m``,
+    ``off_table_m``.
     """
 
     name = "scripted"
+    STATE_VERSION = 2
 
-    def __init__(self, robot, *, lift_min_m: float = 0.005, reach_m: float = REACH_M, off_table_m: float = 0.05,
-                 between_margin: float = 0.25, grasp_requires_lift: bool = False, min_new_ink: int = 3):
-        self.robot = robot
+    def __init__(self, robot, *, task: str | None = None, contract=None, digit: str | None = None,
+                 lift_min_m: float = 0.015, reach_m: float = REACH_M, off_table_m: float = 0.05,
+                 grasp_requires_lift: bool = False, min_new_ink: int = 3, contact_move_m: float = 0.01):
+        self.robot = robot if isinstance(robot, SensingRobot) else SensingRobot(robot)
+        name = str(getattr(self.robot, "name", ""))
+        self.task = task or (contract.task_id if contract is not None else name.split(":", 1)[-1])
+        self.digit = digit or (_digit_from_text(contract.task) if contract is not None else None)
         self.grasp_requires_lift = bool(grasp_requires_lift)
-        self.min_new_ink = int(min_new_ink)
-        self._ink_ref = self._ink_count()
         self.lift_min_m = float(lift_min_m)
         self.reach_m = float(reach_m)
         self.off_table_m = float(off_table_m)
-        self.between_margin = float(between_margin)
-        # object heights after the task's reset (body origins), else at construction
-        init = ((getattr(robot, "info", None) or {}).get("initial_poses") or {}).get("objects") or {}
-        self._initial_z: dict[str, float] = {}
-        self._contact_ref: dict[str, np.ndarray] = {}
-        self.contact_move_m = 0.01
-        for b in robot.task.objects:
-            if not b.startswith("water"):
-                p = (init.get(b) or {}).get("p")
-                self._initial_z[b] = float(p[2]) if p is not None else float(self._origin(b)[2])
-        self._progress_ref = self._progress()
+        self.min_new_ink = int(min_new_ink)
+        self.contact_move_m = float(contact_move_m)
+        self.object = _MANIPULATED.get(self.task)
+        self._n = 0
+        self._last: Percept | None = None
+        self._objections: dict[str, dict] = {}  # requirement key -> open objection
+        self._n_obj = 0
+        self._rest_z: dict[str, float] = {}
+        self._contact_ref: dict[str, list[float]] = {}
+        self._ink_ref = 0
+        self._progress_ref: float | None = None
+        p = self._observe()
+        for k, e in p.estimates.items():
+            if e.known:
+                self._rest_z[k] = float(e.p_base[2])
+                if k == self.object:  # the first contact check compares with where it was seen at the start
+                    self._contact_ref[k] = [float(x) for x in e.p_base]
+        self._ink_ref = int(p.state.get("ink_px") or 0)
+        self._progress_ref = self._progress(p)
 
     # -------------------------------------------------------------- resume
-    STATE_VERSION = 1
-
     def state_dict(self) -> dict:
-        """The references later checks compare against (ink at the last ink
-        check, object positions at the last contact check, progress at the
-        last stagnation check), JSON-able, for the episode checkpoint."""
-        return {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.robot.task.name,
-                "ink_ref": int(self._ink_ref),
-                "contact_ref": {k: [float(x) for x in v] for k, v in self._contact_ref.items()},
-                "progress_ref": [float(self._progress_ref[0]), float(self._progress_ref[1]),
-                                 str(self._progress_ref[2])]}
+        """JSON-able references (resting heights, contact reference, ink and
+        progress at the last checks, open objections, counters)."""
+        return {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.task,
+                "n": self._n, "n_obj": self._n_obj, "rest_z": dict(self._rest_z),
+                "contact_ref": {k: list(v) for k, v in self._contact_ref.items()}, "ink_ref": int(self._ink_ref),
+                "progress_ref": self._progress_ref, "objections": {k: dict(v) for k, v in self._objections.items()}}
 
     def load_state_dict(self, d) -> None:
-        """Restore ``state_dict()``; a state of another verifier, version or
-        task raises ``ValueError`` (nothing is changed then)."""
-        want = {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.robot.task.name}
+        """Restore ``state_dict()``; another verifier, version or task raises
+        ``ValueError`` (nothing is changed then)."""
+        want = {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.task}
         bad = [f"{k} {d.get(k)!r} (expected {v!r})" for k, v in want.items() if d.get(k) != v]
         if bad:
             raise ValueError("verifier state does not fit: " + "; ".join(bad))
-        ref = d["progress_ref"]
+        self._n, self._n_obj = int(d["n"]), int(d["n_obj"])
+        self._rest_z = {str(k): float(v) for k, v in d["rest_z"].items()}
+        self._contact_ref = {str(k): [float(x) for x in v] for k, v in d["contact_ref"].items()}
         self._ink_ref = int(d["ink_ref"])
-        self._contact_ref = {str(k): np.asarray(v, float) for k, v in d["contact_ref"].items()}
-        self._progress_ref = (float(ref[0]), float(ref[1]), str(ref[2]))
+        self._progress_ref = None if d["progress_ref"] is None else float(d["progress_ref"])
+        self._objections = {str(k): dict(v) for k, v in d["objections"].items()}
+
+    @property
+    def open_objections(self) -> list[dict]:
+        return [dict(v) for v in self._objections.values()]
 
     # -------------------------------------------------------------- public
-    def verify(self, event: str, *, scope: str | None = None) -> Verification:
-        """Judge ``event`` (see ``EVENTS``) within ``scope``; never raises."""
+    def verify(self, event: str, *, scope: str | None = None, evidence_ids: Sequence[str] = ()) -> Review:
+        """Review ``event`` (see ``EVENTS``) within ``scope`` from a fresh
+        observation; never raises (a broken check is NEEDS_WORK)."""
         try:
-            return self._verify(event, scope)
+            p = self._observe()
+        except Exception as exc:
+            return Review("BLOCKED", "", str(scope or event), tuple(evidence_ids),
+                          f"no observation could be taken: {type(exc).__name__}: {exc}"[:500],
+                          ("a fresh observation",))
+        try:
+            return self._review(event, scope, p, tuple(evidence_ids))
         except Exception as exc:  # a broken check is not a pass
-            return Verification(Verdict.NEEDS_WORK, str(scope or event),
-                                 f"verifier error: {type(exc).__name__}: {exc}"[:500],
-                                 {"checked": False, "privileged": True})
+            return Review("NEEDS_WORK", p.observation_id, str(scope or event), (p.observation_id,),
+                          f"reviewer error: {type(exc).__name__}: {exc}"[:500], ("a working check",))
 
     # ------------------------------------------------------------ helpers
-    def _model(self):
-        return self.robot.model, self.robot.data
+    def _observe(self) -> Percept:
+        self._n += 1
+        obs = self.robot.observe()
+        p = perceive(obs, self.task, f"review.o{self._n:03d}", prev=self._last)
+        self._last = p
+        return p
 
-    def _body_exists(self, name: str) -> bool:
-        import mujoco
-
-        m, _ = self._model()
-        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name) >= 0
-
-    def _com(self, body: str) -> np.ndarray:
-        import mujoco
-
-        m, d = self._model()
-        return d.xipos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)].copy()
-
-    def _origin(self, body: str) -> np.ndarray:
-        import mujoco
-
-        m, d = self._model()
-        return d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)].copy()
-
-    def _speed(self, body: str) -> float:
-        m, d = self._model()
-        try:
-            return T.free_speed(m, d, body)
-        except (ValueError, KeyError):
-            return 0.0
-
-    def _pads(self) -> tuple[np.ndarray, np.ndarray]:
-        import mujoco
-
-        m, d = self._model()
-        return tuple(d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g)].copy() for g in T.PAD_GEOMS)
-
-    def _object(self, scope: str | None) -> str | None:
-        if isinstance(scope, str) and not scope.startswith("milestone") and self._body_exists(scope):
-            return scope
-        return self.robot.object
-
-    def _blocked(self, obj: str | None) -> str | None:
-        if obj is None:
+    def _tip(self, p: Percept) -> np.ndarray | None:
+        tel = self.robot.telemetry()
+        R, pf = tel.get("R_t"), tel.get("p_t")
+        if R is None or pf is None:
             return None
-        p = self._com(obj)
-        if p[2] < -self.off_table_m or not (TABLE_X[0] <= p[0] <= TABLE_X[1] and TABLE_Y[0] <= p[1] <= TABLE_Y[1]):
-            return f"the {obj} is off the table (at {np.round(p, 3).tolist()} m)"
-        r = float(np.hypot(p[0], p[1]))
-        if r > self.reach_m:
-            return f"the {obj} is out of reach ({r:.3f} m from the base > {self.reach_m:.2f} m)"
+        back = declared.FINGERTIP_RETRACTION_M * float(np.clip(tel.get("opening", 0.0), 0.0,
+                                                                declared.GRIPPER_STROKE_M)) / declared.GRIPPER_STROKE_M
+        return np.asarray(pf, float) + np.asarray(R, float) @ np.array([0.0, 0.0, declared.TCP_FROM_FLANGE_M - back])
+
+    def _size(self, obj: str) -> float:
+        return 0.5 * float(OBJECT_APPEARANCE[self.task][obj]["max_extent_m"])
+
+    def _finish(self, key: str, status: str, p: Percept, q: str, cited: Sequence[str], r: str,
+                m: Sequence[str], details: Mapping) -> Review:
+        """Objection bookkeeping: a PASS resolves the key's open objection, a
+        NEEDS_WORK opens (or keeps) one."""
+        resolved: tuple[str, ...] = ()
+        raised: tuple[dict, ...] = ()
+        if status == "PASS" and key in self._objections:
+            resolved = (self._objections.pop(key)["id"],)
+        elif status == "NEEDS_WORK" and key:
+            if key not in self._objections:
+                self._n_obj += 1
+                self._objections[key] = {"id": f"objection-{self._n_obj:03d}", "text": f"{q}: {r}"[:500],
+                                         "source_ids": [p.observation_id], "key": key}
+                raised = (dict(self._objections[key]),)
+        det = dict(details) | {"privileged": False, "perception": p.items(),
+                               "open_objections": [v["id"] for v in self._objections.values()]}
+        return Review(status, p.observation_id, q, tuple(dict.fromkeys([p.observation_id, *cited])), r[:2000],
+                      tuple(m), resolved, raised, det)
+
+    def _blocked(self, p: Percept, obj: str | None) -> str | None:
+        e = None if obj is None else p.estimates.get(obj)
+        if e is None or not e.known:
+            return None
+        x, y, z = (float(v) for v in e.p_base)
+        if z < -self.off_table_m or not (TABLE_X[0] <= x <= TABLE_X[1] and TABLE_Y[0] <= y <= TABLE_Y[1]):
+            return f"the {obj} is seen off the table (at {np.round(e.p_base, 3).tolist()} m)"
+        if math.hypot(x, y) > self.reach_m:
+            return f"the {obj} is seen out of reach ({math.hypot(x, y):.3f} m from the base > {self.reach_m:.2f} m)"
         return None
 
-    def _state(self, obj: str) -> dict:
-        left, right = self.robot.touching_pads(obj)
-        contacts = self.robot.object_contacts(obj)
-        pl, pr = self._pads()
-        com = self._com(obj)
-        a = pr - pl
-        t = float((com - pl) @ a / max(float(a @ a), 1e-12))
-        z = float(self._origin(obj)[2])
-        lift = z - self._initial_z.get(obj, z)
-        return {"object": obj, "left_pad_touches": left, "right_pad_touches": right,
-                "between_pads": bool(-self.between_margin <= t <= 1.0 + self.between_margin),
-                "pad_axis_fraction": t, "contacts": contacts, "support_contacts": contacts["other"],
-                "height_gain_m": lift, "com_base_m": com, "speed_m_s": self._speed(obj),
-                "opening_m": self.robot.sensed()["opening_m"], "privileged": True}
-
-    def _progress(self) -> tuple[float, float, str]:
-        """(remaining (lower is better), threshold of a real improvement, unit)."""
-        task = self.robot.task.name
-        m, d = self._model()
-        if task == "marker_write":
-            ink = self.robot.ink
-            return (-float(len(ink.points)) if ink is not None else 0.0), 5.0, "-ink points"
-        if task == "pour":
-            return -float(self.robot.sensed()["water_in_target"]), 1.0, "-water in target"
-        goal_site = {"duck_box": "box_inner", "bread_basket": "basket_inner"}.get(task)
-        obj = self.robot.object
-        if goal_site is not None:
-            local, _ = T.site_box_local(m, d, goal_site, self._com(obj)[None, :])
-            return float(np.linalg.norm(local[0])), 0.01, "m to the container"
-        if task == "push_apple":
-            local, _ = T.geom_local(m, d, "paper_region", self._com(obj)[None, :])
-            return float(np.linalg.norm(local[0, :2])), 0.01, "m to the paper"
-        return 0.0, 1.0, "none"
-
     # --------------------------------------------------------------- events
-    def _verify(self, event: str, scope: str | None) -> Verification:
+    def _review(self, event: str, scope: str | None, p: Percept, cited: tuple[str, ...]) -> Review:
+        obj = scope if (isinstance(scope, str) and scope in OBJECT_APPEARANCE.get(self.task, {})) else self.object
+        q = scope if isinstance(scope, str) and scope else (f"{event}:{obj}" if obj else str(event))
         if not isinstance(event, str) or not event:
-            return Verification(Verdict.NEEDS_WORK, str(scope), f"unknown event {event!r}", {"checked": False})
-        obj = self._object(scope)
-        label = scope if isinstance(scope, str) and scope else (f"{event}:{obj}" if obj else event)
-        if event == "completion":
-            return self._completion(label, obj)
-        blocked = self._blocked(obj)
-        if blocked:
-            return Verification(Verdict.BLOCKED, label, blocked, {"object": obj, "privileged": True})
-        if event.startswith("milestone:"):
-            name = event.split(":", 1)[1].strip().lower()
-            return self._milestone(name, label, obj)
-        if event == "grasp":
-            return self._grasp(label, obj)
-        if event == "release":
-            return self._release(label, obj)
-        if event == "stagnation":
-            return self._stagnation(label)
-        return Verification(Verdict.NEEDS_WORK, label, f"unknown event {event!r}; events: {', '.join(EVENTS)}",
-                            {"checked": False})
-
-    def _ink_count(self) -> int:
-        ink = getattr(self.robot, "ink", None)
-        return 0 if ink is None else int(len(ink.points))
-
-    def _grasp(self, label: str, obj: str | None, *, require_lift: bool | None = None) -> Verification:
-        need_lift = self.grasp_requires_lift if require_lift is None else require_lift
-        if obj is None:
-            return Verification(Verdict.NEEDS_WORK, label, "no object to grasp in this task", {"checked": False})
-        s = self._state(obj)
-        lifted = not s["support_contacts"] and s["height_gain_m"] >= self.lift_min_m
-        s["lifted"] = lifted
-        if not (s["left_pad_touches"] or s["right_pad_touches"]):
-            other = self.robot.held_object()
-            why = (f"the pads hold the {other}, not the {obj}" if other else
-                   f"the gripper closed on nothing: neither pad touches the {obj}")
-            return Verification(Verdict.NEEDS_WORK, label, why, s)
-        if not (s["left_pad_touches"] and s["right_pad_touches"]):
-            side = "left" if s["left_pad_touches"] else "right"
-            return Verification(Verdict.NEEDS_WORK, label, f"only the {side} pad touches the {obj}", s)
-        if not s["between_pads"]:
-            return Verification(Verdict.NEEDS_WORK, label, f"the {obj} is not between the pads", s)
-        if lifted:
-            return Verification(Verdict.PASS, label, f"the {obj} is held between both pads and lifted "
-                                f"{s['height_gain_m'] * 1000:.0f} mm off its support", s)
-        why = (f"the {obj} still rests on {', '.join(s['support_contacts'])}" if s["support_contacts"]
-               else f"the {obj} is only {s['height_gain_m'] * 1000:.1f} mm above its start")
-        if need_lift:
-            return Verification(Verdict.NEEDS_WORK, label, f"held but not lifted: {why}", s)
-        return Verification(Verdict.PASS, label, f"the {obj} is held between both pads (not lifted yet: {why})", s)
-
-    def _new_ink(self, label: str, need: int) -> Verification:
-        n = self._ink_count()
-        new, self._ink_ref = n - self._ink_ref, n
-        d = {"n_ink_points": n, "new_ink_points": new, "min_new_ink": need, "privileged": True}
-        ok = new >= need
-        return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
-                            f"{new} new ink points since the last ink check ({n} in all)", d)
-
-    def _release(self, label: str, obj: str | None) -> Verification:
-        if obj is None:
-            return Verification(Verdict.NEEDS_WORK, label, "no object in this task", {"checked": False})
-        s = self._state(obj)
-        if s["left_pad_touches"] or s["right_pad_touches"]:
-            return Verification(Verdict.NEEDS_WORK, label, f"the {obj} still touches a pad", s)
-        if s["speed_m_s"] >= T.REST_SPEED:
-            return Verification(Verdict.NEEDS_WORK, label, f"the {obj} is still moving "
-                                f"({s['speed_m_s']:.3f} m/s)", s)
-        return Verification(Verdict.PASS, label, f"the {obj} is released and at rest", s)
-
-    def _milestone(self, name: str, label: str, obj: str | None) -> Verification:
-        task = self.robot.task.name
+            return self._finish("", "NEEDS_WORK", p, q, cited, f"unknown event {event!r}", ("a known event",), {})
+        if event != "completion":
+            why = self._blocked(p, obj)
+            if why:
+                return self._finish("", "BLOCKED", p, q, cited, why, ("the object within reach on the table",), {})
+        name = event.split(":", 1)[1].strip().lower() if event.startswith("milestone:") else event
         if name in ("grasp", "grasped"):
-            return self._grasp(label, obj)
+            return self._grasp(p, q, cited, obj, self.grasp_requires_lift)
         if name in ("lift", "lifted"):
-            return self._grasp(label, obj, require_lift=True)
+            return self._grasp(p, q, cited, obj, True)
         if name in ("release", "released", "place", "placed"):
-            return self._release(label, obj)
+            return self._release(p, q, cited, obj)
         if name in ("completion", "success", "done"):
-            return self._completion(label, obj)
-        if task == "marker_write" and name in ("contact", "stroke", "ink", "inked"):
-            return self._new_ink(label, 1 if name == "contact" else self.min_new_ink)
-        if task == "marker_write" and name in ("write", "written", "digit"):
-            sensed = self.robot.sensed()
-            self._ink_ref = int(sensed["ink_points"])
-            d = {k: sensed[k] for k in ("ink_points", "ink_strokes", "ink_digit_score", "ink_digit_passed",
-                                        "ink_digit_reason", "digit")} | {"privileged": True}
-            ok = bool(sensed["ink_digit_passed"])
-            return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
-                                f"the trace {'reads' if ok else 'does not read'} as {sensed['digit']!r} "
-                                f"(score {sensed['ink_digit_score']}, reason {sensed['ink_digit_reason']})", d)
-        if task == "pour" and name in ("pour", "poured", "pouring"):
-            sensed = self.robot.sensed()
-            n, tot = sensed["water_in_target"], sensed["water_n"]
-            need = getattr(self.robot.task, "success_fraction", 0.5)
-            d = {k: v for k, v in sensed.items() if k.startswith("water")} | {"required_fraction": need,
-                                                                             "privileged": True}
-            ok = tot > 0 and n / tot >= need
-            return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label,
-                                f"{n} of {tot} water spheres in the target (need {need:.0%})", d)
+            return self._completion(p, q, cited)
+        if name == "stagnation":
+            return self._stagnation(p, q, cited)
+        if self.task == "marker_write" and name in ("contact", "stroke", "ink", "inked"):
+            return self._new_ink(p, q, cited, 1 if name == "contact" else self.min_new_ink)
+        if self.task == "marker_write" and name in ("write", "written", "digit"):
+            return self._write(p, q, cited, key=f"write:{self.task}")
+        if self.task == "pour" and name in ("pour", "poured", "pouring"):
+            return self._poured(p, q, cited, key=f"pour:{self.task}")
         if name == "contact" and obj is not None:
-            # contact happened: the robot touches the object now, or the object moved >= contact_move_m
-            # since the previous contact check (a push leaves the apple behind the pusher)
-            s = self._state(obj)
-            touch = bool(s["contacts"]["pads"] or s["contacts"]["robot"])
-            p_now = np.asarray(self._origin(obj), float)
-            ref = self._contact_ref.get(obj)
-            if ref is None:
-                init = ((getattr(self.robot, "info", None) or {}).get("initial_poses") or {}).get("objects") or {}
-                ref = np.asarray((init.get(obj) or {}).get("p", p_now), float)
-            moved = float(np.linalg.norm(p_now[:2] - ref[:2]))
-            self._contact_ref[obj] = p_now
-            ok = touch or moved >= self.contact_move_m
-            s = s | {"moved_since_last_check_m": moved, "contact_move_m": self.contact_move_m}
-            why = (f"the robot touches the {obj}" if touch else f"the {obj} moved {moved * 1e3:.1f} mm since the "
-                   f"last check" + ("" if ok else f" (< {self.contact_move_m * 1e3:.0f} mm) and is not touched"))
-            return Verification(Verdict.PASS if ok else Verdict.NEEDS_WORK, label, why, s)
-        return Verification(Verdict.NEEDS_WORK, label, f"no scripted check for milestone {name!r} in task {task!r}",
-                            {"checked": False, "privileged": True})
+            return self._contact(p, q, cited, obj)
+        return self._finish("", "BLOCKED", p, q, cited, f"no sensed check for milestone {name!r} in task {self.task!r}",
+                            (f"a way to assess {name!r}",), {"checked": False})
 
-    def _stagnation(self, label: str) -> Verification:
-        ref = self._progress_ref
-        now = self._progress()
-        gain = ref[0] - now[0]
-        d = {"progress_before": ref[0], "progress_now": now[0], "improvement": gain, "threshold": now[1],
-             "unit": now[2], "privileged": True}
+    def _grasp(self, p: Percept, q: str, cited, obj: str | None, need_lift: bool) -> Review:
+        key = f"{'lift' if need_lift else 'grasp'}:{obj}"
+        if obj is None:
+            return self._finish("", "BLOCKED", p, q, cited, "no object to grasp in this task", ("an object",), {})
+        e = p.estimates.get(obj)
+        opening = float(p.telemetry.get("opening_m", math.nan))
+        tip = self._tip(p)
+        if e is None or not e.known or tip is None:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, f"unclear: the {obj} is not seen now "
+                                f"({e.reason if e is not None else 'no estimate'})", (f"the {obj} seen",), {})
+        d = float(np.linalg.norm(e.p_base - tip))
+        near = d <= self._size(obj) + float(e.error_m)
+        closed_on_something = math.isfinite(opening) and 0.004 < opening < declared.GRIPPER_STROKE_M - 0.01
+        rise = float(e.p_base[2]) - self._rest_z.get(obj, float(e.p_base[2]))
+        details = {"object": obj, "object_to_tip_m": d, "near_tip": near, "opening_m": opening,
+                   "fingers_stopped_short": closed_on_something, "rise_m": rise, "error_m": e.error_m}
+        m = []
+        if not near:
+            m.append(f"the {obj} at the fingertips (seen {d * 1e3:.0f} mm away)")
+        if not closed_on_something:
+            m.append("fingers stopped on the object (opening "
+                     + ("closed" if opening <= 0.004 else f"{opening * 1e3:.0f} mm") + ")")
+        if need_lift and rise < self.lift_min_m:
+            m.append(f"the {obj} lifted with the gripper (rose {rise * 1e3:.0f} mm < {self.lift_min_m * 1e3:.0f} mm)")
+        if m:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, "not held: " + "; ".join(m), m, details)
+        return self._finish(key, "PASS", p, q, cited, f"the {obj} is seen at the fingertips ({d * 1e3:.0f} mm), the "
+                            f"fingers stopped at {opening * 1e3:.0f} mm" + (f", risen {rise * 1e3:.0f} mm"
+                                                                            if need_lift else ""), [], details)
+
+    def _resting(self, obj: str, e) -> bool:
+        app = OBJECT_APPEARANCE[self.task][obj]
+        rest = self._rest_z.get(obj)
+        return rest is None or float(e.p_base[2]) <= rest + 0.08 + (0.0 if app["shape"] != "sphere" else 0.0)
+
+    def _release(self, p: Percept, q: str, cited, obj: str | None) -> Review:
+        key = f"release:{obj}"
+        if obj is None:
+            return self._finish("", "BLOCKED", p, q, cited, "no object in this task", ("an object",), {})
+        e = p.estimates.get(obj)
+        opening = float(p.telemetry.get("opening_m", math.nan))
+        tip = self._tip(p)
+        if e is None or not e.known or tip is None:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, f"unclear: the {obj} is not seen now",
+                                (f"the {obj} seen",), {})
+        d = float(np.linalg.norm(e.p_base - tip))
+        m = []
+        if not (math.isfinite(opening) and opening >= 0.5 * declared.GRIPPER_STROKE_M):
+            m.append(f"fingers open (opening {opening * 1e3:.0f} mm)")
+        if d <= self._size(obj) * 0.6:
+            m.append(f"the {obj} away from the fingertips (seen {d * 1e3:.0f} mm)")
+        details = {"object": obj, "object_to_tip_m": d, "opening_m": opening}
+        if m:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, "not released: " + "; ".join(m), m, details)
+        return self._finish(key, "PASS", p, q, cited, f"fingers open, the {obj} seen {d * 1e3:.0f} mm from the "
+                            "fingertips", [], details)
+
+    def _contact(self, p: Percept, q: str, cited, obj: str) -> Review:
+        key = f"contact:{obj}"
+        e = p.estimates.get(obj)
+        if e is None or not e.known:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, f"unclear: the {obj} is not seen now",
+                                (f"the {obj} seen",), {})
+        ref = self._contact_ref.get(obj)
+        moved = float(np.linalg.norm(e.p_base[:2] - np.asarray(ref[:2], float))) if ref is not None else 0.0
+        self._contact_ref[obj] = [float(x) for x in e.p_base]
+        details = {"object": obj, "moved_since_last_check_m": moved, "contact_move_m": self.contact_move_m}
+        if moved >= self.contact_move_m:
+            return self._finish(key, "PASS", p, q, cited, f"the {obj} is seen moved {moved * 1e3:.0f} mm since the "
+                                "last check", [], details)
+        m = [f"the {obj} moved by the contact (seen {moved * 1e3:.1f} mm < {self.contact_move_m * 1e3:.0f} mm)"]
+        return self._finish(key, "NEEDS_WORK", p, q, cited, "no contact effect seen: " + m[0], m, details)
+
+    def _new_ink(self, p: Percept, q: str, cited, need: int) -> Review:
+        n = p.state.get("ink_px")
+        if n is None:
+            return self._finish("ink", "NEEDS_WORK", p, q, cited, f"unclear: {p.state.get('ink_reason')}",
+                                ("the paper seen in the top view",), {})
+        new, self._ink_ref = int(n) - self._ink_ref, int(n)
+        d = {"ink_px": int(n), "new_ink_px": new, "min_new_ink": need}
+        if new >= need:
+            return self._finish("ink", "PASS", p, q, cited, f"{new} new ink pixels on the paper ({n} in all)", [], d)
+        m = [f"at least {need} new ink pixels on the paper (seen {new})"]
+        return self._finish("ink", "NEEDS_WORK", p, q, cited, m[0], m, d)
+
+    def _write(self, p: Percept, q: str, cited, key: str) -> Review:
+        if self.digit is None:
+            return self._finish("", "BLOCKED", p, q, cited, "no digit to assess (no task contract text)",
+                                ("the requested digit",), {})
+        ext, n = p.state.get("ink_extent_m"), p.state.get("ink_px")
+        if ext is None or n is None:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, f"unclear: no ink trace seen on the paper "
+                                f"({p.state.get('ink_reason')})", ("an ink trace seen on the paper",), {})
+        self._ink_ref = int(n)
+        H = float(TASK_STATE_APPEARANCE["marker_write"]["ink"]["digit_height_m"])
+        width, height = sorted(ext)  # paper-frame extents (the digit's up axis is the longer one)
+        m = []
+        if height < 0.5 * H:
+            m.append(f"a trace about the digit's height ({height * 1e3:.0f} mm < {0.5 * H * 1e3:.0f} mm)")
+        if self.digit == "1" and width > 0.5 * height:
+            m.append(f"a narrow trace for '1' (width {width * 1e3:.0f} mm > half its height)")
+        if self.digit == "7" and width < 0.3 * height:
+            m.append(f"a top bar for '7' (width {width * 1e3:.0f} mm < 0.3 x its height)")
+        d = {"ink_px": int(n), "extent_m": [width, height], "digit": self.digit}
+        if m:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, f"the trace does not read as {self.digit!r}: "
+                                + "; ".join(m), m, d)
+        return self._finish(key, "PASS", p, q, cited, f"the trace's extent ({width * 1e3:.0f} x {height * 1e3:.0f} mm) "
+                            f"fits {self.digit!r}", [], d)
+
+    def _poured(self, p: Percept, q: str, cited, key: str) -> Review:
+        n, tot = p.state.get("water_in_target"), p.state.get("water_n")
+        if n is None or not tot:
+            return self._finish(key, "NEEDS_WORK", p, q, cited, "unclear: the target bottle is not seen",
+                                ("the target bottle seen",), {})
+        need = POUR_FRACTION * tot
+        d = {"water_in_target_sensed": n, "water_n": tot, "required": need}
+        if n >= need:
+            return self._finish(key, "PASS", p, q, cited, f"about {n} of {tot} water spheres seen in the target", [], d)
+        m = [f"at least {need:.0f} of {tot} water spheres seen in the target (seen about {n})"]
+        return self._finish(key, "NEEDS_WORK", p, q, cited, m[0], m, d)
+
+    def _progress(self, p: Percept) -> float | None:
+        t = self.task
+        if t == "marker_write":
+            n = p.state.get("ink_px")
+            return None if n is None else -float(n)
+        if t == "pour":
+            n = p.state.get("water_in_target")
+            return None if n is None else -float(n)
+        obj, goal = _MANIPULATED.get(t), _GOAL.get(t)
+        a, g = p.estimates.get(obj), p.estimates.get(goal)
+        if a is None or g is None or not (a.known and g.known):
+            return None
+        return float(np.linalg.norm((a.p_base - g.p_base)[:2]))
+
+    def _stagnation(self, p: Percept, q: str, cited) -> Review:
+        now, ref = self._progress(p), self._progress_ref
+        if now is None or ref is None:
+            self._progress_ref = now if now is not None else ref
+            return self._finish("", "NEEDS_WORK", p, q, cited, "unclear: the progress measure is not sensed now",
+                                ("a sensed progress measure",), {})
+        gain = ref - now
+        thr = 5.0 if self.task in ("marker_write",) else (1.0 if self.task == "pour" else 0.01)
         self._progress_ref = now
-        if gain >= now[1]:
-            return Verification(Verdict.PASS, label, f"progress: improved by {gain:.4g} ({now[2]})", d)
-        return Verification(Verdict.NEEDS_WORK, label, f"stagnating: improved by {gain:.4g} ({now[2]}) since the "
-                            f"last check, below {now[1]:.4g}", d)
+        d = {"progress_before": ref, "progress_now": now, "improvement": gain, "threshold": thr}
+        if gain >= thr:
+            return self._finish("", "PASS", p, q, cited, f"progress: improved by {gain:.4g}", [], d)
+        return self._finish("", "NEEDS_WORK", p, q, cited, f"stagnating: improved by {gain:.4g} < {thr:.4g}",
+                            [f"progress of at least {thr:.4g}"], d)
 
-    def _completion(self, label: str, obj: str | None) -> Verification:
-        ok, details = self.robot.success()
-        d = {"success": bool(ok), "task_details": details, "privileged": True}
-        if ok:
-            return Verification(Verdict.PASS, label, "Task.success holds", d)
-        blocked = self._blocked(obj)
-        if blocked:
-            return Verification(Verdict.BLOCKED, label, blocked, d)
-        return Verification(Verdict.NEEDS_WORK, label, "Task.success does not hold", d)
+    def _completion(self, p: Percept, q: str, cited) -> Review:
+        key = f"completion:{self.task}"
+        t = self.task
+        obj, goal = _MANIPULATED.get(t), _GOAL.get(t)
+        m: list[str] = []
+        d: dict[str, Any] = {}
+        if t == "marker_write":
+            rv = self._write(p, q, cited, key="write:" + t)
+            m += list(rv.m)
+            d.update(rv.details)
+        elif t == "pour":
+            rv = self._poured(p, q, cited, key="pour:" + t)
+            m += list(rv.m)
+            d.update(rv.details)
+        else:
+            a, g = p.estimates.get(obj), p.estimates.get(goal)
+            if a is None or g is None or not (a.known and g.known):
+                miss = [n for n, e in ((obj, a), (goal, g)) if e is None or not e.known]
+                m.append(f"unclear: {', '.join(miss)} not seen")
+            else:
+                sc = OBJECT_APPEARANCE[t][goal]
+                yaw = g.yaw or 0.0
+                c, s = math.cos(yaw), math.sin(yaw)
+                loc = np.array([[c, s], [-s, c]]) @ (a.p_base[:2] - g.p_base[:2])
+                if t == "duck_box":
+                    half = np.asarray(sc["geometry"]["inner_half_size"][:2], float)
+                    body_r = OBJECT_APPEARANCE[t][obj]["geometry"]["body_radius"]
+                    inside = bool(np.all(np.abs(loc) <= half - RELATIVE_ERROR_M))
+                    low = float(a.p_base[2]) <= float(sc["geometry"]["inner_centre_z"]) + 0.035 + body_r
+                    d.update(local_xy_m=loc.tolist(), inside=inside, low=low)
+                    if not inside:
+                        m.append(f"the duck inside the box (seen at {np.round(loc * 1e3).tolist()} mm from its centre, "
+                                 f"inner half {half[0] * 1e3:.0f} mm less {RELATIVE_ERROR_M * 1e3:.0f} mm)")
+                    if not low:
+                        m.append(f"the duck resting in the box (seen {a.p_base[2] * 1e3:.0f} mm high)")
+                else:  # push_apple
+                    half = np.asarray(sc["half_size_m"], float)
+                    over = bool(np.all(np.abs(loc) <= half - RELATIVE_ERROR_M))
+                    r = OBJECT_APPEARANCE[t][obj]["radius_m"]
+                    on_table = float(a.p_base[2]) <= r + 0.015
+                    d.update(local_xy_m=loc.tolist(), over_paper=over, on_table=on_table)
+                    if not over:
+                        m.append(f"the apple over the paper (seen at {np.round(loc * 1e3).tolist()} mm from its "
+                                 "centre)")
+                    if not on_table:
+                        m.append(f"the apple resting on the table (centre seen {a.p_base[2] * 1e3:.0f} mm high)")
+            tip = self._tip(p)
+            if a is not None and a.known and tip is not None and t == "duck_box":
+                dist = float(np.linalg.norm(a.p_base - tip))
+                opening = float(p.telemetry.get("opening_m", math.nan))
+                if dist <= 0.6 * self._size(obj) and opening < 0.5 * declared.GRIPPER_STROKE_M:
+                    m.append("the gripper no longer holding the duck")
+        others = [v for k, v in self._objections.items() if k != key and not k.startswith("completion")]
+        m_final = list(m) + [f"open objection {v['id']}: {v['text']}" for v in others]
+        status = "PASS" if not m_final else "NEEDS_WORK"
+        if m and self._blocked(p, obj):
+            status = "BLOCKED"
+        reason = ("the success criteria are seen to hold and no objection is open" if status == "PASS"
+                  else "; ".join(m_final))
+        return self._finish(key, status, p, q, cited, reason, m_final, d)

@@ -3,8 +3,10 @@
 A skill is the task-specific half of the scripted planner (the other half,
 ``harness.scripted``, turns a skill's rounds into contract decisions, gets
 body relations from the body queries and never from the simulator). A skill
-may read the simulator's privileged object poses (``Task.privileged_poses``)
-and task-specific sensed state; the planner says so in every record.
+reads only sensed state: the object estimates of ``harness.perception``
+(``Feedback.sensed["objects"]``, the fields of ``perception.skill_scene``:
+estimated positions plus declared sizes) and sensed task state (grasp
+evidence, ink, water); never the simulator's privileged state.
 
 Vocabulary
 ----------
@@ -24,10 +26,10 @@ interaction loop, rather than a robot motion segment"): ``kind`` "motion"
 ("grasp", "release", "contact", ...) at which the verifier is called.
 
 ``Feedback``: what the planner saw before deciding the next round: the
-current privileged poses, the previous round's execution outcome and
-verifier verdict, and task-specific sensed state.
+current sensed scene (object estimates), the previous round's execution
+outcome and verifier verdict, and task-specific sensed state.
 
-A skill is a small state machine: ``reset(privileged, knowledge)`` at the
+A skill is a small state machine: ``reset(scene, knowledge)`` at the
 start of an episode, then ``next_round(feedback)`` until it returns ``Done``
 or ``GiveUp``. ``knowledge`` maps named task parameters (e.g. a learnt
 press depth) to values validated in earlier episodes; a skill with a
@@ -67,6 +69,7 @@ __all__ = [
     "DOWN_QUAT", "down_quat", "quat_to_mat", "mat_to_quat",
     "true_part_offset_ee", "execute_round_oracle", "OracleOutcome",
     "StatefulSkill", "SkillStateError", "encode_state", "decode_state", "check_state_header", "STATE_TAG",
+    "reobserve_if_unknown",
 ]
 
 
@@ -131,17 +134,18 @@ class GiveUp:
 class Feedback:
     """What the planner knows before the next round.
 
-    ``privileged``: ``Task.privileged_poses`` now; ``execution``: the
+    ``execution``: the
     previous round's outcome ("ok", "rejected: <reason>", "tracking_error",
     None before the first round); ``verdict``: the verifier's "PASS" /
     "NEEDS_WORK" / "BLOCKED" for the previous round's milestone (None if
-    not called); ``sensed``: task-specific sensed state (e.g. ``ink_points``,
-    ``water_in_target``, ``held``); ``tip_p_base``: the acting part's
+    not called); ``sensed``: the sensed scene and task state from
+    perception (``objects``: ``perception.skill_scene``'s object fields,
+    ``unknown``: objects not seen; ``held``, ``ink_px``, ``water_in_target``
+    ...; images + telemetry only); ``tip_p_base``: the acting part's
     position as the harness believes it (base frame, m; None if unknown);
     ``round_index``: rounds used so far in the episode.
     """
 
-    privileged: Mapping[str, Any]
     execution: str | None = None
     verdict: str | None = None
     sensed: Mapping[str, Any] = dataclasses.field(default_factory=dict)
@@ -152,7 +156,7 @@ class Feedback:
 class Skill(Protocol):
     task: str
 
-    def reset(self, privileged: Mapping[str, Any], knowledge: Mapping[str, float]) -> None: ...
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None: ...
 
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]: ...
 
@@ -311,6 +315,17 @@ class StatefulSkill:
         values = {k: decode_state(state[k], f"$.{k}") for k in self.STATE_FIELDS}  # all decoded before any is set
         for k, v in values.items():
             setattr(self, k, v)
+
+
+def reobserve_if_unknown(feedback: Feedback, names: Sequence[str]) -> Round | None:
+    """An observe round when any of ``names`` has no sensed estimate now
+    (not seen, occluded); None when all are known."""
+    objs = (feedback.sensed or {}).get("objects") or {}
+    missing = [n for n in names if n not in objs]
+    if not missing:
+        return None
+    return Round("observe", rationale=f"re-observe: no sensed estimate of {', '.join(missing)} (not seen or occluded)",
+                 question=f"where is the {missing[0]}?", expected_observation=f"the {missing[0]} in view")
 
 
 # ---------------------------------------------------------------- geometry

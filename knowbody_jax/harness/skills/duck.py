@@ -2,12 +2,12 @@
 
 Task (a) of the paper's real-robot evaluation ("place a yellow duck into a
 paper box", reasoning-round limit 30). The skill is the task half of the
-scripted planner (``skills.base``): it reads the simulator's privileged
-poses, the previous round's execution outcome and verdict and one sensed
+scripted planner (``skills.base``): it reads the sensed object estimates
+(``harness.perception``), the previous round's execution outcome and verdict and one sensed
 value, and emits one ``Round`` per planner decision. All steps move the
 ``fingertip_center`` (base frame, m) with the tool axis pointing down.
 
-Privileged input (``Task.privileged_poses``)
+Sensed scene (``Feedback.sensed["objects"]``, ``perception.skill_scene``)
     ``objects.duck``: ``body_centre`` / ``body_radius`` (the body sphere),
     ``head_centre`` / ``head_radius``, ``yaw``; ``objects.paper_box.inner``:
     the inner volume's ``p``, ``R``, ``half_size``. The skill never reads
@@ -18,8 +18,7 @@ Privileged input (``Task.privileged_poses``)
 Sensed input (``Feedback.sensed``)
     ``held``: the duck is between both pads (bool, or the held object's
     name as the harness's robot reports it). Optional: without it the skill
-    uses the verdict, and failing that the duck's height in the privileged
-    poses.
+    uses the verdict, and failing that the duck's sensed height.
 
 Milestones (the verifier's "PASS" / "NEEDS_WORK" / "BLOCKED")
     ``grasp``: after approach, descend, close and lift, the duck touches
@@ -67,7 +66,9 @@ from typing import Any, Union
 import numpy as np
 
 from knowbody_jax.body import declared
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat
+from knowbody_jax.harness.skills.base import (
+    Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat, reobserve_if_unknown,
+)
 
 __all__ = ["DuckSkill", "DuckConfig", "GRASP_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
 
@@ -146,7 +147,7 @@ class DuckSkill(StatefulSkill):
         self.reset({}, {})
 
     # ----------------------------------------------------------- protocol
-    def reset(self, privileged: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
         k = (knowledge or {}).get(GRASP_DEPTH_KEY)
         self._known = None if k is None or not math.isfinite(float(k)) else float(k)
         self._depth = self._known  # depth to use next; None: probe (set below)
@@ -167,10 +168,10 @@ class DuckSkill(StatefulSkill):
 
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]:
         cfg = self.config
-        objs = (feedback.privileged or {}).get("objects") or {}
-        if "duck" not in objs or "paper_box" not in objs:
-            return GiveUp("no duck or paper box in the privileged poses",
-                          "the skill needs objects.duck and objects.paper_box")
+        again = reobserve_if_unknown(feedback, ("duck", "paper_box"))
+        if again is not None:
+            return again
+        objs = feedback.sensed["objects"]
         duck, box = objs["duck"], objs["paper_box"]
         body = np.asarray(duck["body_centre"], float)
         if feedback.verdict == "BLOCKED":

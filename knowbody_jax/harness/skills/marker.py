@@ -2,17 +2,16 @@
 
 Task (c) of the paper's real-robot evaluation ("grasp a marker and write a
 digit", reasoning-round limit 80). The skill is the task half of the
-scripted planner (``skills.base``): it reads the simulator's privileged
+scripted planner (``skills.base``): it reads the sensed
 poses (marker, holder, paper and the target digit), the previous round's
 execution outcome and verdict, and two sensed values, and emits one
 ``Round`` per planner decision.
 
-Privileged input (``Task.privileged_poses`` plus the target digit)
+Sensed scene (``perception.skill_scene``) plus the target digit
     ``objects.marker.p`` / ``top`` (m, base frame), ``objects.paper.p``,
     ``top_z``, ``digit_right``, ``digit_up``, ``half_size``; the digit as
-    ``privileged["digit"]`` (the harness copies ``reset``'s ``info["digit"]``
-    there; ``privileged_poses`` alone does not carry it) or, failing that,
-    parsed from ``privileged["description"]``. The skill never reads the
+    ``scene["digit"]`` (the harness parses it from the task contract's
+    text) or, failing that, parsed from ``scene["description"]``. The skill never reads the
     marker tip's true position: where the tip meets the paper it finds by
     contact (ink), as a real planner must.
 
@@ -113,18 +112,18 @@ class MarkerConfig:
     min_ink_fraction: float = 0.25  # of the points a fully inked chunk would leave (0.5 mm spacing)
 
 
-def _digit_from(privileged: Mapping[str, Any]) -> str | None:
-    d = privileged.get("digit")
+def _digit_from(scene: Mapping[str, Any]) -> str | None:
+    d = scene.get("digit")
     if d is not None:
         return str(d)
-    m = re.search(r"digit\s+(\S)", str(privileged.get("description", "")))
+    m = re.search(r"digit\s+(?:is\s+)?'?(\w)", str(scene.get("description", "")))
     return m.group(1) if m else None
 
 
 class MarkerSkill(StatefulSkill):
     """Scripted writer for ``marker_write`` (see the module docstring).
 
-    ``reset(privileged, knowledge)`` then ``next_round(feedback)`` until
+    ``reset(scene, knowledge)`` then ``next_round(feedback)`` until
     ``Done`` / ``GiveUp``; ``learned()`` -> ``{"marker.press_depth_m": m}``
     once contact was established in the episode. ``stats`` counts rounds per
     phase, probes and re-strokes. ``state_dict()`` / ``load_state_dict()``
@@ -144,12 +143,12 @@ class MarkerSkill(StatefulSkill):
         self._state = "idle"
 
     # ------------------------------------------------------------ protocol
-    def reset(self, privileged: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
         from knowbody_jax.sim.tasks import DIGIT_TEMPLATES, template_points
 
         c = self.config
-        objs = privileged["objects"]
-        self.digit = _digit_from(privileged)
+        objs = scene["objects"]
+        self.digit = _digit_from(scene)
         self._marker_xy = np.asarray(objs["marker"]["p"], float)[:2]
         self._marker_top_z = float(np.asarray(objs["marker"]["top"], float)[2])
         paper = objs["paper"]
@@ -245,7 +244,7 @@ class MarkerSkill(StatefulSkill):
             p = (*self._marker_xy, self._marker_top_z + c.approach_clearance_m)
             return Round("motion", (Step("approach", p, self._quat, GRIPPER_OPEN, "fingers open above the marker",
                                          functional_part="fingertip_center"),),
-                         rationale="approach above the marker in its holder (privileged marker pose)",
+                         rationale="approach above the marker in its holder (sensed marker estimate)",
                          expected_observation="gripper open, centred above the marker")
         if st == "grasp":
             if failed:
@@ -262,7 +261,7 @@ class MarkerSkill(StatefulSkill):
                 expected_observation="fingers stopped on the marker (blocked short of closed)")
         if st == "lift":
             if failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False:
-                marker = (fb.privileged.get("objects") or {}).get("marker") or {}
+                marker = (fb.sensed.get("objects") or {}).get("marker") or {}
                 upright = "top" in marker and float(marker["top"][2]) > self._marker_top_z - c.upright_tolerance_m
                 if self._grasp_tries < c.max_grasp_tries and upright:  # open, back up, grasp where it is now
                     self._marker_xy = np.asarray(marker["p"], float)[:2]

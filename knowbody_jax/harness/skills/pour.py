@@ -43,7 +43,7 @@ A grasp not confirmed (execution failure, verifier not PASS, or ``held``
 false after the grasp or the lift) is retried - open, back off, approach
 again - up to ``max_grasp_tries`` times, then ``GiveUp``.
 
-Reads only ``feedback.privileged`` (``Task.privileged_poses``: bottle poses
+Reads only ``feedback.sensed["objects"]`` (perception: bottle poses
 and sizes), ``feedback.execution``, ``feedback.verdict``, ``feedback.sensed``
 (keys ``SENSED_KEYS``) and, for the very first move, ``feedback.tip_p_base``.
 Milestones: ``MILESTONES``. Knowledge: ``KNOWLEDGE_KEYS`` (plus
@@ -167,7 +167,7 @@ class PourSkill(StatefulSkill):
         self.reset({"objects": {}}, {})
 
     # ------------------------------------------------------------ protocol
-    def reset(self, privileged: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
         self.knowledge = {k: float(v) for k, v in dict(knowledge or {}).items() if k in KNOWLEDGE_KEYS
                           or k == "pour.spout_offset_m"}
         self._learned: dict[str, float] = {}
@@ -231,7 +231,7 @@ class PourSkill(StatefulSkill):
 
     # ------------------------------------------------------------ helpers
     def _objs(self, fb: Feedback) -> dict:
-        return dict(fb.privileged or {}).get("objects", {})
+        return dict(fb.sensed or {}).get("objects", {})
 
     def _step(self, phase, p, R, grip=None, speed=None, effect="", observe=False) -> Step:
         self.last_p, self.last_R = np.asarray(p, float).copy(), np.asarray(R, float).copy()
@@ -258,7 +258,7 @@ class PourSkill(StatefulSkill):
         return 2.0 * float(objs["bottle_src"]["outer_half_size"][2])
 
     def _update_hold(self, objs) -> None:
-        """Bottle pose in the command frame, from the privileged bottle pose
+        """Bottle pose in the command frame, from the sensed bottle pose
         and the last command (absorbs offset bias and slip in the grasp)."""
         Rb, pb = self._bottle(objs)
         self.T_cb = (self.last_R.T @ Rb, self.last_R.T @ (pb - self.last_p))
@@ -328,7 +328,8 @@ class PourSkill(StatefulSkill):
     def _next(self, fb: Feedback) -> Union[Round, Done, GiveUp]:
         objs = self._objs(fb)
         if "bottle_src" not in objs or "bottle_dst" not in objs:
-            return GiveUp("no bottle poses in the privileged state", "the pour skill needs both bottles' poses")
+            return Round("observe", rationale="re-observe: no sensed estimate of both bottles",
+                         question="where are the bottles?", expected_observation="both bottles in view")
         if self.n_water is None and "water" in objs:
             self.n_water = int(objs["water"]["n"])
         self.prev_ok = self._commit(fb, objs) if self._last_kind == "motion" else True

@@ -3,12 +3,12 @@
 Task (b) of the paper's real-robot evaluation ("push an apple onto a
 white-paper region", reasoning-round limit 30). The skill is the task half
 of the scripted planner (``skills.base``): it reads the simulator's
-privileged poses and the previous round's execution outcome and verdict,
+sensed object estimates and the previous round's execution outcome and verdict,
 and emits one ``Round`` per planner decision. All steps move the
 ``fingertip_center`` (base frame, m), closed fingers, tool axis down; the
 apple is never grasped.
 
-Privileged input (``Task.privileged_poses``)
+Sensed scene (``Feedback.sensed["objects"]``, ``perception.skill_scene``)
     ``objects.apple``: ``p`` (centre), ``radius``; ``objects.paper_region``:
     ``p``, ``R``, ``half_size``. Sensed input: none (``Feedback.sensed`` is
     not read).
@@ -55,7 +55,9 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat
+from knowbody_jax.harness.skills.base import (
+    Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat, reobserve_if_unknown,
+)
 from knowbody_jax.harness.skills.duck import execution_ok, grasp_yaw
 
 __all__ = ["PushSkill", "PushConfig", "OVERSHOOT_KEY", "SENSED_KEYS", "MILESTONES"]
@@ -106,7 +108,7 @@ class PushSkill(StatefulSkill):
         self.reset({}, {})
 
     # ----------------------------------------------------------- protocol
-    def reset(self, privileged: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
         k = (knowledge or {}).get(OVERSHOOT_KEY)
         self._known = None if k is None or not math.isfinite(float(k)) else float(k)
         self._pending: str | None = None
@@ -126,10 +128,10 @@ class PushSkill(StatefulSkill):
 
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]:
         cfg = self.config
-        objs = (feedback.privileged or {}).get("objects") or {}
-        if "apple" not in objs or "paper_region" not in objs:
-            return GiveUp("no apple or paper region in the privileged poses",
-                          "the skill needs objects.apple and objects.paper_region")
+        again = reobserve_if_unknown(feedback, ("apple", "paper_region"))
+        if again is not None:
+            return again
+        objs = feedback.sensed["objects"]
         apple, paper = objs["apple"], objs["paper_region"]
         a = np.asarray(apple["p"], float)
         goal = np.asarray(paper["p"], float)
