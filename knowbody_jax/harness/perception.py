@@ -212,8 +212,13 @@ def _regions(view: CameraView, mask: np.ndarray, app: Mapping) -> list[np.ndarra
             P = P[P[:, 2] <= app["max_point_z_m"]]
         if len(P) < 3:
             continue
+        # mixed pixels at depth edges back-project between the object and what is behind it: drop points
+        # farther from the region's median than the object's declared size
+        P = P[np.linalg.norm(P - np.median(P, axis=0), axis=1) <= 0.75 * app["max_extent_m"]]
+        if len(P) < 3:
+            continue
         top = float(np.percentile(P[:, 2], 98))
-        ext = float(np.max(np.ptp(P[:, :2], axis=0)))
+        ext = float(np.max(np.percentile(P[:, :2], 98, axis=0) - np.percentile(P[:, :2], 2, axis=0)))
         if top < app["min_top_z_m"] or ext > app["max_extent_m"]:
             continue
         cands.append(P)
