@@ -1,6 +1,8 @@
 """Duck and push skills (harness.skills.duck / .push): full duck_box and
-push_apple episodes in C MuJoCo through the oracle executor, with a tiny
-verifier and sensed state read from the simulator; true, biased (+-3 mm)
+push_apple episodes in C MuJoCo through the oracle executor; the skills see
+only the perceived scene (``harness.perception`` on the rendered RGB-D
+views), the test's tiny reviewer (simulator state, the test's stand-in for
+the harness's reviewer) gives verdicts and ``held``; true, biased (+-3 mm)
 and naive (flange as the acting part) offsets; knowledge saves rounds."""
 
 import knowbody_jax  # noqa: F401
@@ -11,6 +13,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from knowbody_jax.harness import perception
+from knowbody_jax.harness.robot import MujocoRobot
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.duck import GRASP_DEPTH_KEY, DuckSkill, grasp_yaw
 from knowbody_jax.harness.skills.push import OVERSHOOT_KEY, PushSkill
@@ -86,12 +90,15 @@ def run_episode(task_name, seed, knowledge=None, offset_fn=None, round_limit=ROU
     verifier (verdict None). ``after_round(k, rnd, m, d)``: an intervention
     after round k's execution (before the verdict)."""
     task = tasks.TASKS[task_name]
-    m, chain = _model(task_name)
-    d = mujoco.MjData(m)
-    info = task.reset(m, d, np.random.default_rng(seed))
+    robot = MujocoRobot(task_name, seed)
+    m, d, chain, info = robot.model, robot.data, robot.chain, robot.info
+
+    def scene(k):
+        return perception.skill_scene(task_name, perception.perceive(robot.observe(), task_name, f"o{k}"))
+
     skill = SKILLS[task_name]()
-    skill.reset(task.privileged_poses(m, d), dict(knowledge or {}))
-    fb = Feedback(privileged=task.privileged_poses(m, d), sensed=sensed(m, d, task_name))
+    skill.reset(scene(0), dict(knowledge or {}))
+    fb = Feedback(sensed=scene(0) | sensed(m, d, task_name))
     verdicts, end, rounds = [], "budget", 0
     obj = OBJECT[task_name]
     while rounds < round_limit:
@@ -112,11 +119,11 @@ def run_episode(task_name, seed, knowledge=None, offset_fn=None, round_limit=ROU
         sens = sensed(m, d, task_name)
         execution = "ok" if res.ok else res.reason
         if harness_style:
-            sens = {"held": obj if sens["held"] else None, "privileged": True}
+            sens = {"held": obj if sens["held"] else None}
             execution = "executed" if res.ok else f"failed: {res.reason}"
-        fb = Feedback(privileged=task.privileged_poses(m, d), execution=execution, verdict=verdict, sensed=sens,
-                      round_index=rounds)
+        fb = Feedback(execution=execution, verdict=verdict, sensed=scene(rounds) | sens, round_index=rounds)
     ok, details = task.success(m, d, info)
+    robot.close()
     return {"success": bool(ok and end == "done"), "sim_success": bool(ok), "rounds": rounds, "end": end,
             "learned": skill.learned(), "skill": skill, "verdicts": verdicts, "details": details,
             "give_up": out.blocker if isinstance(out, GiveUp) else None}
@@ -219,11 +226,8 @@ def test_harness_style_feedback_without_verifier():
 
 
 def _poses(task_name, seed=11):
-    task = tasks.TASKS[task_name]
-    m, _ = _model(task_name)
-    d = mujoco.MjData(m)
-    task.reset(m, d, seed)
-    return task.privileged_poses(m, d)
+    with MujocoRobot(task_name, seed) as robot:
+        return perception.skill_scene(task_name, perception.perceive(robot.observe(), task_name, "o0"))
 
 
 def _moved(priv, obj, key, p):
@@ -244,19 +248,19 @@ def test_give_up_with_a_concrete_blocker(task_name, obj, key):
     skill = SKILLS[task_name]()
     for p, words in (((0.5, 0.0, -0.4), "fell off the table"), ((1.05, 0.2, 0.036), "out of reach")):
         skill.reset(priv, {})
-        out = skill.next_round(Feedback(privileged=_moved(priv, obj, key, p)))
+        out = skill.next_round(Feedback(sensed=_moved(priv, obj, key, p)))
         assert isinstance(out, GiveUp) and words in out.blocker, out
     # a blocked milestone, and repeated failed executions
     skill.reset(priv, {})
-    assert isinstance(skill.next_round(Feedback(privileged=priv)), Round)
-    assert isinstance(skill.next_round(Feedback(privileged=priv, verdict="BLOCKED")), GiveUp)
+    assert isinstance(skill.next_round(Feedback(sensed=priv)), Round)
+    assert isinstance(skill.next_round(Feedback(sensed=priv, verdict="BLOCKED")), GiveUp)
     skill.reset(priv, {})
-    outs = [skill.next_round(Feedback(privileged=priv, execution=None if k == 0 else "tracking_error"))
+    outs = [skill.next_round(Feedback(sensed=priv, execution=None if k == 0 else "tracking_error"))
             for k in range(4)]
     assert all(isinstance(o, Round) for o in outs[:3]) and isinstance(outs[3], GiveUp), outs
     assert "failed" in outs[3].blocker
     # the first round of a fresh episode is a motion round of the acting part
     skill.reset(priv, {})
-    rnd = skill.next_round(Feedback(privileged=priv))
+    rnd = skill.next_round(Feedback(sensed=priv))
     assert rnd.kind == "motion" and rnd.milestone in ("grasp", "contact")
     assert all(st.functional_part == "fingertip_center" for st in rnd.steps)

@@ -287,6 +287,8 @@ class ScriptedVerifier:
             return self._grasp(p, q, cited, obj, self.grasp_requires_lift)
         if name in ("lift", "lifted"):
             return self._grasp(p, q, cited, obj, True)
+        if name in ("place", "placed") and self.task == "push_apple":  # nothing is held: placed = over the goal
+            return self._completion(p, q, cited, key=f"placed:{obj}", final=False)
         if name in ("release", "released", "place", "placed"):
             return self._release(p, q, cited, obj)
         if name in ("completion", "success", "done"):
@@ -455,8 +457,12 @@ class ScriptedVerifier:
         return self._finish("", "NEEDS_WORK", p, q, cited, f"stagnating: improved by {gain:.4g} < {thr:.4g}",
                             [f"progress of at least {thr:.4g}"], d)
 
-    def _completion(self, p: Percept, q: str, cited) -> Review:
-        key = f"completion:{self.task}"
+    def _completion(self, p: Percept, q: str, cited, *, key: str | None = None, final: bool = True) -> Review:
+        """The task's success criteria from the estimates; ``final``: the
+        episode's completion review (open objections are unmet requirements;
+        those about the final state - release, placement, ink, write, pour -
+        are re-checked here and resolved by a PASS)."""
+        key = key or f"completion:{self.task}"
         t = self.task
         obj, goal = _MANIPULATED.get(t), _GOAL.get(t)
         m: list[str] = []
@@ -507,11 +513,16 @@ class ScriptedVerifier:
                 opening = float(p.telemetry.get("opening_m", math.nan))
                 if dist <= 0.6 * self._size(obj) and opening < 0.5 * declared.GRIPPER_STROKE_M:
                     m.append("the gripper no longer holding the duck")
-        others = [v for k, v in self._objections.items() if k != key and not k.startswith("completion")]
+        final_state = ("completion", "release:", "placed:", "ink", "write:", "pour:")
+        others = [v for k, v in self._objections.items() if final and not k.startswith(final_state)]
         m_final = list(m) + [f"open objection {v['id']}: {v['text']}" for v in others]
         status = "PASS" if not m_final else "NEEDS_WORK"
         if m and self._blocked(p, obj):
             status = "BLOCKED"
-        reason = ("the success criteria are seen to hold and no objection is open" if status == "PASS"
-                  else "; ".join(m_final))
-        return self._finish(key, status, p, q, cited, reason, m_final, d)
+        reason = ("the success criteria are seen to hold" + (" and no objection is open" if final else "")
+                  if status == "PASS" else "; ".join(m_final))
+        rv = self._finish(key, status, p, q, cited, reason, m_final, d)
+        if status == "PASS" and final:  # the final state is seen: objections about it are resolved
+            done = tuple(self._objections.pop(k)["id"] for k in list(self._objections) if k.startswith(final_state))
+            rv = dataclasses.replace(rv, I_resolved=tuple(rv.I_resolved) + done)
+        return rv
