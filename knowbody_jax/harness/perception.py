@@ -59,7 +59,7 @@ from knowbody_jax.body import declared
 from knowbody_jax.harness.task_contracts import OBJECT_APPEARANCE, TASK_STATE_APPEARANCE
 
 __all__ = ["CameraView", "ObjectEstimate", "Percept", "views_from_observation", "segment", "estimate_object",
-           "perceive", "skill_scene", "sense_task_state", "DEPTH_NOISE_M", "MIN_ERROR_M", "SensingRobot"]
+           "perceive", "skill_scene", "sense_task_state", "grasp_evidence", "DEPTH_NOISE_M", "MIN_ERROR_M", "SensingRobot"]
 
 _MJ_TO_CV = np.array([1.0, -1.0, -1.0])
 #: Declared depth noise (1 sigma, m) of the RGB-D cameras: 1 mm + 0.5 % of Z.
@@ -328,7 +328,7 @@ def _flange(obs: Mapping[str, Any]) -> np.ndarray | None:
     return None if p is None else np.asarray(p, float)
 
 
-def _grasp_evidence(obj: str, now: ObjectEstimate | None, prev: Percept | None, obs: Mapping) -> dict:
+def grasp_evidence(obj: str, now: ObjectEstimate | None, prev: Percept | None, obs: Mapping) -> dict:
     """Held iff the object's estimate moved with the flange between the
     previous and this observation (the flange moved >= 2 cm, the object's
     displacement matches it within both estimates' errors + 1 cm) and the
@@ -388,7 +388,7 @@ def sense_task_state(task: str, views: Mapping[str, CameraView], est: Mapping[st
     obj = MANIPULATED_OBJECT.get(task)
     out: dict[str, Any] = {"source": "perception (RGB-D views + telemetry)", "task": task}
     if obj is not None:
-        out.update(_grasp_evidence(obj, est.get(obj), prev, obs))
+        out.update(grasp_evidence(obj, est.get(obj), prev, obs))
         out["held_object"] = obj if out.get("held") else None
     if task == "marker_write":
         out.update(_ink(views, est.get("paper"), prev))
