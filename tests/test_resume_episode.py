@@ -143,8 +143,8 @@ def test_stopped_and_resumed_episode_ends_like_the_uninterrupted_one(tmp_path, t
 
 
 def test_state_codec_round_trips_exactly_and_refuses_unknown_values():
-    fb = Feedback(privileged={"objects": {"m": {"p": np.array([0.1, -0.0, 1e-17])}}}, execution="ok",
-                  sensed={"held": True, "n": np.int64(3)}, tip_p_base=(0.1, 0.2, 0.3), round_index=4)
+    fb = Feedback(execution="ok",
+                  sensed={"held": True, "n": np.int64(3), "objects": {"m": {"p": np.array([0.1, -0.0, 1e-17])}}}, tip_p_base=(0.1, 0.2, 0.3), round_index=4)
     rnd = Round("motion", (Step("write", (0.1, 0.2, 0.3), (1.0, 0.0, 0.0, 0.0), 0.0),), milestone="stroke")
     x = {"a": (1, 2.5, None), "inf": -math.inf, "big": 2 ** 80, "arr": np.arange(6, dtype=np.int32).reshape(2, 3),
          "f32": np.array([0.1], np.float32), "fb": fb, "rnd": rnd, "nested": [[(0, 1)], {"k": np.float64(0.3)}]}
@@ -155,8 +155,8 @@ def test_state_codec_round_trips_exactly_and_refuses_unknown_values():
     assert back["arr"].dtype == np.int32 and back["arr"].shape == (2, 3) and np.array_equal(back["arr"], x["arr"])
     assert back["f32"].dtype == np.float32 and back["f32"][0] == x["f32"][0]
     assert isinstance(back["fb"], Feedback) and back["fb"].tip_p_base == (0.1, 0.2, 0.3)
-    p = back["fb"].privileged["objects"]["m"]["p"]
-    assert np.array_equal(p, fb.privileged["objects"]["m"]["p"]) and math.copysign(1.0, p[1]) == -1.0
+    p = back["fb"].sensed["objects"]["m"]["p"]
+    assert np.array_equal(p, fb.sensed["objects"]["m"]["p"]) and math.copysign(1.0, p[1]) == -1.0
     assert back["rnd"] == rnd and back["nested"] == [[(0, 1)], {"k": 0.3}]
     for bad in ({"s": {1, 2}}, {1: "non-string key"}, {"o": object()}, np.array(["text"])):
         with pytest.raises(SkillStateError):
@@ -165,10 +165,17 @@ def test_state_codec_round_trips_exactly_and_refuses_unknown_values():
 
 @pytest.fixture(scope="module")
 def privileged():
+    """The perceived scene of each task (what the skills read), plus the
+    task text (the marker's digit)."""
+    from knowbody_jax.harness import perception
+    from knowbody_jax.harness.task_contracts import contract_for
+
     out = {}
     for task in ("marker_write", "pour", "duck_box", "push_apple"):
         with MujocoRobot(task, SEED) as r:
-            out[task] = r.privileged()
+            digit = r.info.get("digit")
+            out[task] = perception.skill_scene(task, perception.perceive(r.observe(), task, "o0")) | {
+                "description": contract_for(task, digit=digit).task}
     return out
 
 
@@ -177,7 +184,7 @@ def privileged():
 def test_every_skill_saves_and_restores_its_whole_state_machine(cls, task, privileged):
     a = cls()
     a.reset(privileged[task], {})
-    a.next_round(Feedback(privileged=privileged[task], sensed={"held": False, "ink_points": 0}))
+    a.next_round(Feedback(sensed=privileged[task] | {"held": False, "ink_points": 0}))
     d = a.state_dict()
     canonical_json(d)  # JSON-able, as the progress record stores it
     b = cls()
@@ -185,7 +192,7 @@ def test_every_skill_saves_and_restores_its_whole_state_machine(cls, task, privi
     assert b.state_dict() == d
     assert b.current_phase() == a.current_phase()
     # both continue identically
-    fb = Feedback(privileged=privileged[task], execution="ok", verdict="PASS", sensed={"held": True, "ink_points": 0})
+    fb = Feedback(execution="ok", verdict="PASS", sensed=privileged[task] | {"held": True, "ink_points": 0})
     assert encode_state(a.next_round(fb)) == encode_state(b.next_round(fb))
     assert a.state_dict() == b.state_dict()
 

@@ -8,6 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from knowbody_jax.harness import perception
+from knowbody_jax.harness.robot import MujocoRobot
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.marker import MILESTONES, PRESS_DEPTH_KEY, SENSED_KEYS, MarkerSkill
 from knowbody_jax.sim import control, tasks
@@ -79,19 +81,19 @@ def run_episode(seed, knowledge=None, offset_fn=None, round_limit=ROUND_LIMIT, d
     """One episode: returns dict(success, rounds (decisions incl. the final
     Done/GiveUp), end ("done"/"give_up"/"budget"), learned, score, skill,
     milestones [(name, verdict)])."""
-    m, chain = _model()
-    d = mujoco.MjData(m)
-    info = TASK.reset(m, d, np.random.default_rng(seed))
+    robot = MujocoRobot("marker_write", seed)  # the skill sees the perceived scene of its views
+    m, d, chain, info = robot.model, robot.data, robot.chain, robot.info
     if digit is not None:
         info["digit"] = digit
     ink = info["ink"]
 
     def priv():
-        return {**TASK.privileged_poses(m, d), "digit": info["digit"], "description": info["description"]}
+        scene = perception.skill_scene("marker_write", perception.perceive(robot.observe(), "marker_write", "o"))
+        return scene | {"digit": info["digit"], "description": info["description"]}
 
     skill = MarkerSkill()
     skill.reset(priv(), knowledge or {})
-    fb = Feedback(privileged=priv(), sensed=sensed(m, d, ink))
+    fb = Feedback(sensed=priv() | sensed(m, d, ink))
     end, rounds, log = "budget", 0, []
     while rounds < round_limit:
         out = skill.next_round(fb)
@@ -107,10 +109,11 @@ def run_episode(seed, knowledge=None, offset_fn=None, round_limit=ROUND_LIMIT, d
             assert out.milestone in MILESTONES
             verdict = verify(out.milestone, m, d, info, before)
             log.append((out.milestone, verdict))
-        fb = Feedback(privileged=priv(), execution="ok" if res.ok else res.reason, verdict=verdict,
-                      sensed=sensed(m, d, ink), round_index=rounds,
+        fb = Feedback(execution="ok" if res.ok else res.reason, verdict=verdict,
+                      sensed=priv() | sensed(m, d, ink), round_index=rounds,
                       tip_p_base=None if res.final_part_p_base is None else tuple(res.final_part_p_base))
     ok, det = TASK.success(m, d, info)
+    robot.close()
     return {"success": bool(ok), "rounds": rounds, "end": end, "learned": skill.learned(), "score": det.get("score"),
             "skill": skill, "milestones": log, "digit": info["digit"], "ink": len(ink.points)}
 
@@ -167,8 +170,8 @@ def test_sensed_keys_and_unknown_digit_gives_up():
 
 
 # ------------------------------------------- skill logic on a fake world (no physics)
-def _fake_privileged(digit):
-    return {"privileged": True, "digit": digit, "objects": {
+def _fake_scene(digit):
+    return {"digit": digit, "objects": {
         "marker": {"p": [0.45, 0.15, 0.065], "top": [0.45, 0.15, 0.13]},
         "paper": {"p": [0.55, -0.1, 0.0], "top_z": 0.001, "digit_right": [0.0, -1.0, 0.0], "digit_up": [1.0, 0.0, 0.0],
                   "half_size": [0.075, 0.105, 0.0005]}}}
@@ -180,12 +183,13 @@ def run_fake(digit, ink_below, knowledge=None, skip_every=0, sense_ink=True):
     ``skip_every``: the first write chunk leaves no ink (a lost contact).
     Returns (end, rounds, skill, write_points [(x, y, z)])."""
     skill = MarkerSkill()
-    skill.reset(_fake_privileged(digit), knowledge or {})
+    skill.reset(_fake_scene(digit), knowledge or {})
     ink, verdict, rounds, pts = 0, None, 0, []
     last = np.zeros(3)
     while rounds < ROUND_LIMIT:
-        out = skill.next_round(Feedback(_fake_privileged(digit), "ok" if rounds else None, verdict,
-                                        {"held": True, "ink_points": ink} if sense_ink else {"held": True},
+        out = skill.next_round(Feedback("ok" if rounds else None, verdict,
+                                        _fake_scene(digit) | ({"held": True, "ink_points": ink} if sense_ink
+                                                              else {"held": True}),
                                         round_index=rounds))
         rounds += 1
         if isinstance(out, (Done, GiveUp)):
@@ -256,21 +260,21 @@ def test_no_ink_gives_up_within_budget_and_lost_contact_restrokes_deeper():
 def test_rejected_plan_is_replanned_with_another_wrist_yaw():
     from knowbody_jax.harness.skills.base import quat_to_mat
 
-    priv = _fake_privileged("1")
+    priv = _fake_scene("1")
     skill = MarkerSkill()
     skill.reset(priv, {})
-    first = skill.next_round(Feedback(priv))
-    again = skill.next_round(Feedback(priv, execution="rejected: motion_feasibility: path at segment 0"))
+    first = skill.next_round(Feedback(sensed=priv))
+    again = skill.next_round(Feedback(sensed=priv, execution="rejected: motion_feasibility: path at segment 0"))
     assert again.steps[0].phase == first.steps[0].phase == "approach"
     assert again.steps[0].position_m == first.steps[0].position_m
     Ra, Rb = quat_to_mat(first.steps[0].quaternion_wxyz), quat_to_mat(again.steps[0].quaternion_wxyz)
     np.testing.assert_allclose(Ra[:, 2], [0.0, 0.0, -1.0], atol=1e-9)  # tool axis down in both
     np.testing.assert_allclose(Rb[:, 2], [0.0, 0.0, -1.0], atol=1e-9)
     assert abs(Ra[:, 0] @ Rb[:, 0]) < 1e-9  # fingers turned a quarter turn
-    grasp = skill.next_round(Feedback(priv, execution="ok"))  # accepted: the new yaw is kept
+    grasp = skill.next_round(Feedback(sensed=priv, execution="ok"))  # accepted: the new yaw is kept
     assert grasp.milestone == "grasp" and grasp.steps[0].quaternion_wxyz == again.steps[0].quaternion_wxyz
     assert sum(skill.stats["rounds"].values()) == 2  # the rejected plan is not counted
     skill.reset(priv, {})
-    skill.next_round(Feedback(priv))
-    outs = [skill.next_round(Feedback(priv, execution="rejected: ik")) for _ in range(3)]
+    skill.next_round(Feedback(sensed=priv))
+    outs = [skill.next_round(Feedback(sensed=priv, execution="rejected: ik")) for _ in range(3)]
     assert isinstance(outs[-1], GiveUp) and all(isinstance(o, Round) for o in outs[:-1])

@@ -194,7 +194,7 @@ def test_tilt_steps_keep_the_spout_at_the_pour_point():
             "bottle_dst": {"p": [0.5, 0.2, 0.0], "inner": {"p": c_t.tolist(), "half_size": [0.035, 0.035, 0.042]}},
             "water": {"n": 30}}
     skill.reset({"objects": objs}, {})
-    rnd = skill.next_round(Feedback(privileged={"objects": objs}))
+    rnd = skill.next_round(Feedback(sensed={"objects": objs}))
     assert rnd.kind == "motion" and rnd.steps[-1].phase == "descend"
     # pretend the bottle is held 3 mm off centre and 2 deg turned in the command frame
     from knowbody_jax.harness.skills.pour import _rot
@@ -221,8 +221,8 @@ def test_tilt_steps_keep_the_spout_at_the_pour_point():
 def test_missing_poses_give_up():
     skill = PourSkill()
     skill.reset({"objects": {}}, {})
-    out = skill.next_round(Feedback(privileged={"objects": {}}))
-    assert isinstance(out, GiveUp) and "bottle" in out.blocker
+    out = skill.next_round(Feedback(sensed={"objects": {}}))
+    assert isinstance(out, Round) and out.kind == "observe" and "bottle" in out.rationale  # re-observe
 
 
 # ------------------------------------------------ the decision logic, no physics
@@ -244,7 +244,7 @@ def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, m
             "water": {"n": 30}}
     skill = PourSkill()
     skill.reset({"objects": objs}, knowledge or {})
-    tilt, fb, kinds, rejections = 0.0, Feedback(privileged={"objects": objs}), [], 0
+    tilt, fb, kinds, rejections = 0.0, Feedback(sensed={"objects": objs}), [], 0
     for _ in range(max_rounds):
         out = skill.next_round(fb)
         if not isinstance(out, Round):
@@ -267,8 +267,9 @@ def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, m
         src = 30 if tilt < onset_deg - 1e-6 else (mid if tilt < empty_deg - 1e-6 else 0)
         verdict = {"grasp": "PASS", "lift": "PASS", "release": "PASS",
                    "poured": "PASS" if 30 - src >= 15 else "NEEDS_WORK"}.get(out.milestone)
-        fb = Feedback(privileged={"objects": objs}, execution=ex if out.kind == "motion" else None, verdict=verdict,
-                      sensed={"held": True, "water_in_source": src, "water_in_target": 30 - src, "water_spilled": 0})
+        fb = Feedback(execution=ex if out.kind == "motion" else None, verdict=verdict,
+                      sensed={"objects": objs, "held": True, "water_in_source": src, "water_in_target": 30 - src,
+                              "water_spilled": 0})
     raise AssertionError("no Done/GiveUp within the round budget")
 
 
@@ -313,7 +314,7 @@ def test_rejected_plans_are_replanned_with_variants():
             "bottle_dst": {"p": [0.5, 0.15, 0.0], "inner": {"p": [0.5, 0.15, 0.048], "half_size": [0.035, 0.035, 0.042]}}}
     skill = PourSkill()
     skill.reset({"objects": objs}, {})
-    fb = Feedback(privileged={"objects": objs}, tip_p_base=(0.31, 0.0, 0.45))
+    fb = Feedback(sensed={"objects": objs}, tip_p_base=(0.31, 0.0, 0.45))
     first = skill.next_round(fb)
     yaw0 = skill.grasp_yaw
     again = skill.next_round(dataclasses.replace(fb, execution="rejected: motion_feasibility: joint_limits"))

@@ -261,6 +261,12 @@ def _camera_estimate(view: CameraView, P: np.ndarray, app: Mapping) -> dict:
         bias = r / 4.0 + 0.003
         spread = float(np.sqrt(np.mean(np.sum((P[:, :2] - cen[:2]) ** 2, axis=1))))
         extras["points"] = P
+        if len(P) >= 5:  # the horizontal outline's orientation (mod 90 deg for a square body)
+            import cv2
+
+            top_pts = P[P[:, 2] >= top - 0.03][:, :2]
+            if len(top_pts) >= 5:
+                yaw = math.radians(cv2.minAreaRect(top_pts.astype(np.float32))[2])
     else:  # footprint
         import cv2
 
@@ -359,10 +365,12 @@ def grasp_evidence(obj: str, now: ObjectEstimate | None, prev: Percept | None, o
     tol = float(now.error_m) + float(before.error_m) + 0.01
     gap = float(np.linalg.norm(d_o - d_f))
     out["moved_with_flange_m"] = gap
-    out["held"] = bool(gap <= tol)
+    # between tol and 3 tol (a turned object's reference point moves too): unknown, not "dropped"
+    out["held"] = True if gap <= tol else (False if gap > 3.0 * tol else None)
     out["held_reason"] = (f"the {obj} moved with the flange (|d_obj - d_flange| {gap * 1e3:.0f} mm <= "
                           f"{tol * 1e3:.0f} mm)" if out["held"] else
-                          f"the {obj} did not follow the flange ({gap * 1e3:.0f} mm > {tol * 1e3:.0f} mm)")
+                          f"the {obj} did not follow the flange ({gap * 1e3:.0f} mm > {tol * 1e3:.0f} mm)"
+                          + ("" if out["held"] is False else ": unclear"))
     return out
 
 
@@ -506,9 +514,11 @@ def skill_scene(task: str, percept: Percept) -> dict:
                        tip=[float(p[0]), float(p[1]), float(p[2]) - g["centre_to_tip"]])
         elif name == "bottle_src":
             origin = p
-            rec.update(p=origin.tolist(), R=np.eye(3).tolist(), outer_half_size=list(g["outer_half_size"]),
+            Rb = _rz(e.yaw or 0.0)  # upright, yaw from the outline (mod 90 deg: a square body)
+            rec.update(p=origin.tolist(), R=Rb.tolist(), yaw=e.yaw, orientation_sensed=False,
+                       outer_half_size=list(g["outer_half_size"]),
                        inner={"p": [float(origin[0]), float(origin[1]), float(origin[2]) + g["inner_centre_z"]],
-                              "R": np.eye(3).tolist(), "half_size": list(g["inner_half_size"])})
+                              "R": Rb.tolist(), "half_size": list(g["inner_half_size"])})
         objs[name] = rec
     if task == "pour":
         w = TASK_STATE_APPEARANCE["pour"]["water"]

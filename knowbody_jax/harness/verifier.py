@@ -130,7 +130,7 @@ Verification = Review
 
 
 def _digit_from_text(text: str) -> str | None:
-    m = re.search(r"digit\s+(?:is\s+)?'?(\w)", text or "")
+    m = re.search(r"digit is '?(\w)", text or "") or re.search(r"digit\s+(\d)", text or "")
     return m.group(1) if m else None
 
 

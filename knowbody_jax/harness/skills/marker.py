@@ -116,7 +116,8 @@ def _digit_from(scene: Mapping[str, Any]) -> str | None:
     d = scene.get("digit")
     if d is not None:
         return str(d)
-    m = re.search(r"digit\s+(?:is\s+)?'?(\w)", str(scene.get("description", "")))
+    text = str(scene.get("description", ""))
+    m = re.search(r"digit is '?(\w)", text) or re.search(r"digit\s+(\S)", text)
     return m.group(1) if m else None
 
 

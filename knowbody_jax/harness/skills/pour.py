@@ -260,6 +260,8 @@ class PourSkill(StatefulSkill):
     def _update_hold(self, objs) -> None:
         """Bottle pose in the command frame, from the sensed bottle pose
         and the last command (absorbs offset bias and slip in the grasp)."""
+        if self.T_cb is not None and not objs["bottle_src"].get("orientation_sensed", True):
+            return  # no orientation estimate of the held bottle: keep the grasp transform (rigid grasp)
         Rb, pb = self._bottle(objs)
         self.T_cb = (self.last_R.T @ Rb, self.last_R.T @ (pb - self.last_p))
 
