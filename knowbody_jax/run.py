@@ -459,11 +459,13 @@ def main(argv: list[str] | None = None) -> int:
         agreement = judge_verifier_agreement(results)
         Console().print(f"judge / reviewer disagreements: {agreement['disagreements']} of "
                         f"{agreement['episodes_judged']} episodes"
-                        + (f" ({', '.join(agreement['disagreement_episode_ids'])})" if agreement["disagreements"] else ""))
+                        + (f" ({', '.join(agreement['disagreement_episode_ids'])})"
+                           if agreement["disagreements"] else ""))
         from knowbody_jax.studies._common import device_line
 
         out = {"device": device_line(), "protocol": args.protocol, "planner": args.planner, "trials": args.trials, "tasks": args.tasks,
-               "seed": args.seed, "summary": summary, "judge_verifier": agreement, "episodes": results, "store": str(store_dir),
+               "seed": args.seed, "summary": summary, "judge_verifier": agreement, "episodes": results,
+               "store": str(store_dir),
                "evidence_head": E.head()[1], "evidence_seq": E.head()[0],
                "registry_head": store.registry.journal_head()[1],
                "wall_s": time.perf_counter() - t_start,

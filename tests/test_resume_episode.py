@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from knowbody_jax import init_body
+from knowbody_jax.body import init as init_body
 from knowbody_jax.harness.checkpoint import (
     LoopState, ResumeError, checkpoint_state, last_checkpoint, restore_checkpoint,
 )

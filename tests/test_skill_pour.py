@@ -1,8 +1,10 @@
 """Pouring skill (harness.skills.pour) run against the oracle executor in C
 MuJoCo: full episodes with the true acting-part geometry, with a 3 mm
 biased offset, with the naive flange-as-acting-part offset, and with the
-pour parameters supplied as knowledge. The sensed state and the verifier
-below are computed from the simulator state only."""
+pour parameters supplied as knowledge. The skill sees the perceived scene
+(harness.perception on the rendered views); the water counts, ``held`` and
+the tiny verifier below are the test's stand-in for the reviewer, computed
+from the simulator state."""
 
 import knowbody_jax  # noqa: F401
 
@@ -14,6 +16,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from knowbody_jax.harness import perception
+from knowbody_jax.harness.robot import MujocoRobot
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.pour import KNOWLEDGE_KEYS, MILESTONES, SENSED_KEYS, PourConfig, PourSkill
 from knowbody_jax.sim import control
@@ -79,11 +83,15 @@ def zero_offset(model, data, part):
 
 
 def run_episode(m, chain, seed, knowledge=None, offset_fn=None, max_rounds=ROUND_LIMIT) -> dict:
-    d = mujoco.MjData(m)
-    info = TASK.reset(m, d, seed)
+    robot = MujocoRobot("pour", seed)
+    m, d, chain, info = robot.model, robot.data, robot.chain, robot.info
+
+    def scene():
+        return perception.skill_scene("pour", perception.perceive(robot.observe(), "pour", "o"))
+
     skill = PourSkill()
-    skill.reset(TASK.privileged_poses(m, d), knowledge or {})
-    fb = Feedback(privileged=TASK.privileged_poses(m, d), sensed=_Recorder(sensed_state(m, d)))
+    skill.reset(scene(), knowledge or {})
+    fb = Feedback(sensed=scene() | _Recorder(sensed_state(m, d)))
     t0, sim0, log, out = time.perf_counter(), d.time, [], None
     for i in range(max_rounds):
         out = skill.next_round(fb)
@@ -94,9 +102,10 @@ def run_episode(m, chain, seed, knowledge=None, offset_fn=None, max_rounds=ROUND
         log.append({"kind": out.kind, "milestone": out.milestone, "steps": len(out.steps),
                     "phase": out.steps[0].phase if out.steps else "observe",
                     "execution": res.reason, "verdict": verdict, **sensed_state(m, d)})
-        fb = Feedback(privileged=TASK.privileged_poses(m, d), execution=res.reason if out.kind == "motion" else None,
-                      verdict=verdict, sensed=_Recorder(sensed_state(m, d)), round_index=i + 1)
+        fb = Feedback(execution=res.reason if out.kind == "motion" else None,
+                      verdict=verdict, sensed=_Recorder(scene() | sensed_state(m, d)), round_index=i + 1)
     ok, det = TASK.success(m, d, info)
+    robot.close()
     R, p = body_pose(m, d, "bottle_src")
     return {"success": ok, "details": det, "final": out, "rounds": len(log) + (0 if isinstance(out, Round) else 1),
             "log": log, "learned": skill.learned(), "sim_s": d.time - sim0, "wall_s": time.perf_counter() - t0,
@@ -147,7 +156,7 @@ def test_true_geometry_episodes_succeed(episodes, name):
     ep = episodes(name)
     _assert_clean_success(ep)
     assert ep["details"]["in_target"] >= 15
-    assert _Recorder.read <= set(SENSED_KEYS), _Recorder.read
+    assert _Recorder.read - {"objects"} <= set(SENSED_KEYS), _Recorder.read  # + the perceived scene
 
 
 def test_probing_learns_the_flow_tilts(episodes):

@@ -197,6 +197,10 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                  source_ids=[i for i in knowledge_ids if i in E])
     skill = getattr(planner, "skill", None)
     percept = None  # perception of the latest observation (harness.perception; no privileged state)
+    if resume is not None:  # continue comparing with the last perceived observation
+        last = E.find(kind="perception", episode=episode_id)
+        if last:
+            percept = _perception.Percept.from_record(last[-1].content, last[-1].content.get("observation_id", ""))
     if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
         percept = _perception.perceive(robot.observe(cameras=cameras), contract.task_id, f"{episode_id}.init")
         skill.reset(_sensed_for_skill(contract, percept), dict(knowledge or {}))
@@ -222,8 +226,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         budget.charge(Resource.INTERACTION)
         t += 1
         percept = _perception.perceive(obs, contract.task_id, oid, prev=percept)
-        E.append("perception", {"items": percept.items(), "state": _jsonable(
-            {k: v for k, v in percept.state.items() if k != "ink_points_base"})},
+        E.append("perception", {"items": percept.items(), "telemetry": _jsonable(percept.telemetry),
+                                "state": _jsonable({k: v for k, v in percept.state.items() if k != "ink_points_base"})},
             episode_id=episode_id, observation_id=oid, source_ids=[rec.record_id])
         # 2. compile
         captured = _now()

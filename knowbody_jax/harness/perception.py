@@ -59,7 +59,8 @@ from knowbody_jax.body import declared
 from knowbody_jax.harness.task_contracts import OBJECT_APPEARANCE, TASK_STATE_APPEARANCE
 
 __all__ = ["CameraView", "ObjectEstimate", "Percept", "views_from_observation", "segment", "estimate_object",
-           "perceive", "skill_scene", "sense_task_state", "grasp_evidence", "DEPTH_NOISE_M", "MIN_ERROR_M", "SensingRobot"]
+           "perceive", "skill_scene", "sense_task_state", "grasp_evidence", "DEPTH_NOISE_M", "MIN_ERROR_M",
+           "SensingRobot"]
 
 _MJ_TO_CV = np.array([1.0, -1.0, -1.0])
 #: Declared depth noise (1 sigma, m) of the RGB-D cameras: 1 mm + 0.5 % of Z.
@@ -140,6 +141,20 @@ class Percept:
     def items(self) -> list[dict]:
         """The WAVE2 ``perception`` items (JSON)."""
         return [e.to_json() for e in self.estimates.values()]
+
+    @classmethod
+    def from_record(cls, content: Mapping[str, Any], observation_id: str) -> "Percept":
+        """Rebuild a percept from a ``perception`` evidence record's content
+        (the previous observation a resumed episode compares with)."""
+        est = {}
+        for it in content.get("items") or ():
+            p = it.get("p_base")
+            est[it["object"]] = ObjectEstimate(it["object"], None if p is None else np.asarray(p, float),
+                                               it.get("error_m"), it.get("status", "unknown"), it.get("camera", ""),
+                                               tuple(it.get("source_ids") or ()), it.get("reason", ""), it.get("yaw"),
+                                               it.get("top_z"), dict(it.get("n_px") or {}))
+        state = dict(content.get("state") or {})
+        return cls(observation_id, est, state, dict(content.get("telemetry") or {}))
 
 
 # ----------------------------------------------------------------- views
