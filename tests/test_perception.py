@@ -56,8 +56,9 @@ def _est(p, err=0.005):
     return perception.ObjectEstimate("duck", np.asarray(p, float), err, "supported", "wrist", ("o",))
 
 
-def _percept(p_obj, p_flange, state=None):
-    return perception.Percept("o0", {"duck": _est(p_obj)}, state or {}, {"p_base_flange": list(p_flange)})
+def _percept(p_obj, p_flange, state=None, opening=0.04):
+    return perception.Percept("o0", {"duck": _est(p_obj)}, state or {},
+                              {"p_base_flange": list(p_flange), "opening_m": opening})
 
 
 def test_grasp_evidence_needs_the_object_to_move_with_the_flange():
@@ -71,6 +72,9 @@ def test_grasp_evidence_needs_the_object_to_move_with_the_flange():
     assert perception.grasp_evidence("duck", _est([0.5, 0.0, 0.14]), None, moved)["held"] is None
     closed = perception.grasp_evidence("duck", _est([0.5, 0.0, 0.14]), prev, moved | {"opening": 0.0})
     assert closed["held"] is False
+    # fingers open at the earlier view (before the grasp): the approach moved the flange, not the object
+    before_grasp = _percept([0.5, 0.0, 0.04], [0.5, 0.0, 0.25], opening=0.085)
+    assert perception.grasp_evidence("duck", _est([0.5, 0.0, 0.04]), before_grasp, moved)["held"] is None
     unseen = perception.ObjectEstimate("duck", None, None, "unknown", "wrist")
     assert perception.grasp_evidence("duck", unseen, prev, moved)["held"] is None
 

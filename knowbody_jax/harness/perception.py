@@ -351,9 +351,10 @@ def _flange(obs: Mapping[str, Any]) -> np.ndarray | None:
 
 def grasp_evidence(obj: str, now: ObjectEstimate | None, prev: Percept | None, obs: Mapping) -> dict:
     """Held iff the object's estimate moved with the flange between the
-    previous and this observation (the flange moved >= 2 cm, the object's
-    displacement matches it within both estimates' errors + 1 cm) and the
-    fingers are not fully closed; unknown when either estimate is unknown
+    previous and this observation (the fingers were already closed on
+    something then, the flange moved >= 2 cm, the object's displacement
+    matches it within both estimates' errors + 1 cm) and the fingers are
+    not fully closed; unknown when either estimate is unknown
     or the flange did not move (then only proximity is reported)."""
     opening = float(obs.get("opening", math.nan))
     pf = _flange(obs)
@@ -370,6 +371,11 @@ def grasp_evidence(obj: str, now: ObjectEstimate | None, prev: Percept | None, o
     pf0 = None if prev is None else _flange(prev.telemetry)
     if before is None or not before.known or pf0 is None or pf is None:
         out["held_reason"] = "no earlier estimate to compare: grasp unknown"
+        return out
+    open0 = float(prev.telemetry.get("opening_m", math.nan))
+    if not (math.isfinite(open0) and 0.004 < open0 < declared.GRIPPER_STROKE_M - 0.01):
+        out["held_reason"] = ("the fingers were open (or closed on nothing) at the earlier observation: nothing "
+                              "to follow yet, grasp unknown")
         return out
     d_f = pf - pf0
     d_o = now.p_base - before.p_base
