@@ -10,8 +10,8 @@ Evaluation" (the four tasks). The harness only sees a ``Robot``:
 ``observe(cameras=("wrist", "left", "right")) -> dict``
     What ``sim.control.observe`` returns for the wrist camera (telemetry,
     ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 metric Z, ``K`` (3, 3),
-    camera pose) plus ``time_s`` and ``views`` {camera: rgb} for every
-    requested camera. No physics step.
+    camera pose) plus ``time_s``, ``views`` {camera: rgb} and ``depths``
+    {camera: metric Z} for every requested camera. No physics step.
 ``follow_joint_path(q_path (M, 7), t (M,)) -> MoveResult``
     Track a joint path: knots ``q_path`` at times ``t`` (s, from 0, strictly
     increasing; ``q_path[0]`` the joints now), linearly interpolated between
