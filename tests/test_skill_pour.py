@@ -1,8 +1,10 @@
 """Pouring skill (harness.skills.pour) run against the oracle executor in C
 MuJoCo: full episodes with the true acting-part geometry, with a 3 mm
 biased offset, with the naive flange-as-acting-part offset, and with the
-pour parameters supplied as knowledge. The sensed state and the verifier
-below are computed from the simulator state only."""
+pour parameters supplied as knowledge. The skill sees the perceived scene
+(harness.perception on the rendered views); the water counts, ``held`` and
+the tiny verifier below are the test's stand-in for the reviewer, computed
+from the simulator state."""
 
 import knowbody_jax  # noqa: F401
 
@@ -14,6 +16,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from knowbody_jax.harness import perception
+from knowbody_jax.harness.robot import MujocoRobot
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.pour import KNOWLEDGE_KEYS, MILESTONES, SENSED_KEYS, PourConfig, PourSkill
 from knowbody_jax.sim import control
@@ -79,11 +83,15 @@ def zero_offset(model, data, part):
 
 
 def run_episode(m, chain, seed, knowledge=None, offset_fn=None, max_rounds=ROUND_LIMIT) -> dict:
-    d = mujoco.MjData(m)
-    info = TASK.reset(m, d, seed)
+    robot = MujocoRobot("pour", seed)
+    m, d, chain, info = robot.model, robot.data, robot.chain, robot.info
+
+    def scene():
+        return perception.skill_scene("pour", perception.perceive(robot.observe(), "pour", "o"))
+
     skill = PourSkill()
-    skill.reset(TASK.privileged_poses(m, d), knowledge or {})
-    fb = Feedback(privileged=TASK.privileged_poses(m, d), sensed=_Recorder(sensed_state(m, d)))
+    skill.reset(scene(), knowledge or {})
+    fb = Feedback(sensed=scene() | _Recorder(sensed_state(m, d)))
     t0, sim0, log, out = time.perf_counter(), d.time, [], None
     for i in range(max_rounds):
         out = skill.next_round(fb)
@@ -94,9 +102,10 @@ def run_episode(m, chain, seed, knowledge=None, offset_fn=None, max_rounds=ROUND
         log.append({"kind": out.kind, "milestone": out.milestone, "steps": len(out.steps),
                     "phase": out.steps[0].phase if out.steps else "observe",
                     "execution": res.reason, "verdict": verdict, **sensed_state(m, d)})
-        fb = Feedback(privileged=TASK.privileged_poses(m, d), execution=res.reason if out.kind == "motion" else None,
-                      verdict=verdict, sensed=_Recorder(sensed_state(m, d)), round_index=i + 1)
+        fb = Feedback(execution=res.reason if out.kind == "motion" else None,
+                      verdict=verdict, sensed=_Recorder(scene() | sensed_state(m, d)), round_index=i + 1)
     ok, det = TASK.success(m, d, info)
+    robot.close()
     R, p = body_pose(m, d, "bottle_src")
     return {"success": ok, "details": det, "final": out, "rounds": len(log) + (0 if isinstance(out, Round) else 1),
             "log": log, "learned": skill.learned(), "sim_s": d.time - sim0, "wall_s": time.perf_counter() - t0,
@@ -147,7 +156,7 @@ def test_true_geometry_episodes_succeed(episodes, name):
     ep = episodes(name)
     _assert_clean_success(ep)
     assert ep["details"]["in_target"] >= 15
-    assert _Recorder.read <= set(SENSED_KEYS), _Recorder.read
+    assert _Recorder.read - {"objects"} <= set(SENSED_KEYS), _Recorder.read  # + the perceived scene
 
 
 def test_probing_learns_the_flow_tilts(episodes):
@@ -194,7 +203,7 @@ def test_tilt_steps_keep_the_spout_at_the_pour_point():
             "bottle_dst": {"p": [0.5, 0.2, 0.0], "inner": {"p": c_t.tolist(), "half_size": [0.035, 0.035, 0.042]}},
             "water": {"n": 30}}
     skill.reset({"objects": objs}, {})
-    rnd = skill.next_round(Feedback(privileged={"objects": objs}))
+    rnd = skill.next_round(Feedback(sensed={"objects": objs}))
     assert rnd.kind == "motion" and rnd.steps[-1].phase == "descend"
     # pretend the bottle is held 3 mm off centre and 2 deg turned in the command frame
     from knowbody_jax.harness.skills.pour import _rot
@@ -221,8 +230,8 @@ def test_tilt_steps_keep_the_spout_at_the_pour_point():
 def test_missing_poses_give_up():
     skill = PourSkill()
     skill.reset({"objects": {}}, {})
-    out = skill.next_round(Feedback(privileged={"objects": {}}))
-    assert isinstance(out, GiveUp) and "bottle" in out.blocker
+    out = skill.next_round(Feedback(sensed={"objects": {}}))
+    assert isinstance(out, Round) and out.kind == "observe" and "bottle" in out.rationale  # re-observe
 
 
 # ------------------------------------------------ the decision logic, no physics
@@ -244,7 +253,7 @@ def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, m
             "water": {"n": 30}}
     skill = PourSkill()
     skill.reset({"objects": objs}, knowledge or {})
-    tilt, fb, kinds, rejections = 0.0, Feedback(privileged={"objects": objs}), [], 0
+    tilt, fb, kinds, rejections = 0.0, Feedback(sensed={"objects": objs}), [], 0
     for _ in range(max_rounds):
         out = skill.next_round(fb)
         if not isinstance(out, Round):
@@ -267,8 +276,9 @@ def _fake_world(onset_deg, empty_deg, reach_deg=180.0, knowledge=None, mid=10, m
         src = 30 if tilt < onset_deg - 1e-6 else (mid if tilt < empty_deg - 1e-6 else 0)
         verdict = {"grasp": "PASS", "lift": "PASS", "release": "PASS",
                    "poured": "PASS" if 30 - src >= 15 else "NEEDS_WORK"}.get(out.milestone)
-        fb = Feedback(privileged={"objects": objs}, execution=ex if out.kind == "motion" else None, verdict=verdict,
-                      sensed={"held": True, "water_in_source": src, "water_in_target": 30 - src, "water_spilled": 0})
+        fb = Feedback(execution=ex if out.kind == "motion" else None, verdict=verdict,
+                      sensed={"objects": objs, "held": True, "water_in_source": src, "water_in_target": 30 - src,
+                              "water_spilled": 0})
     raise AssertionError("no Done/GiveUp within the round budget")
 
 
@@ -313,7 +323,7 @@ def test_rejected_plans_are_replanned_with_variants():
             "bottle_dst": {"p": [0.5, 0.15, 0.0], "inner": {"p": [0.5, 0.15, 0.048], "half_size": [0.035, 0.035, 0.042]}}}
     skill = PourSkill()
     skill.reset({"objects": objs}, {})
-    fb = Feedback(privileged={"objects": objs}, tip_p_base=(0.31, 0.0, 0.45))
+    fb = Feedback(sensed={"objects": objs}, tip_p_base=(0.31, 0.0, 0.45))
     first = skill.next_round(fb)
     yaw0 = skill.grasp_yaw
     again = skill.next_round(dataclasses.replace(fb, execution="rejected: motion_feasibility: joint_limits"))

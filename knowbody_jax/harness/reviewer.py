@@ -55,6 +55,7 @@ import numpy as np
 from jsonschema import Draft202012Validator
 
 from knowbody_jax import wire
+from knowbody_jax.harness.verifier import REVIEW_STATUSES, Review as _Review
 
 __all__ = [
     "REVIEW_STATUSES",
@@ -71,49 +72,10 @@ __all__ = [
     "charge_role",
 ]
 
-REVIEW_STATUSES = ("PASS", "NEEDS_WORK", "BLOCKED")
-
-
-@dataclasses.dataclass(frozen=True)
-class Review:
-    """v = (s, o, q, I, r, m, I_resolved) and the objections raised.
-
-    ``s``: PASS | NEEDS_WORK | BLOCKED; ``o``: the observation id the review
-    is bound to; ``q``: the opaque scope id; ``I``: cited evidence ids;
-    ``r``: the reason; ``m``: unmet requirements of this scope (PASS
-    requires ``m == []``); ``I_resolved``: objection ids this review
-    resolves; ``objections``: ``{"id", "text", "source_ids"}`` it raises.
-    ``assessment`` is always ``model_assessed`` for a model's review."""
-
-    s: str
-    o: str
-    q: str
-    I: tuple[str, ...] = ()  # noqa: E741 (the paper's name)
-    r: str = ""
-    m: tuple[str, ...] = ()
-    I_resolved: tuple[str, ...] = ()
-    objections: tuple[Mapping[str, Any], ...] = ()
-    assessment: str = "model_assessed"
-
-    def __post_init__(self):
-        if self.s not in REVIEW_STATUSES:
-            raise ValueError(f"s must be one of {REVIEW_STATUSES}, got {self.s!r}")
-        if self.s == "PASS" and self.m:
-            raise ValueError("a PASS review requires m == [] (no unmet requirement)")
-        for f in ("I", "m", "I_resolved", "objections"):
-            object.__setattr__(self, f, tuple(getattr(self, f)))
-
-    @property
-    def verdict(self):
-        """The verdict as ``verifier.Verdict`` (the loop's older reading)."""
-        from knowbody_jax.harness.verifier import Verdict
-
-        return Verdict(self.s)
-
-    def to_json(self) -> dict:
-        return {"s": self.s, "o": self.o, "q": self.q, "I": list(self.I), "r": self.r, "m": list(self.m),
-                "I_resolved": list(self.I_resolved), "objections": [dict(x) for x in self.objections],
-                "assessment": self.assessment}
+def Review(s: str, o: str, q: str, **fields) -> _Review:  # noqa: N802 (builds the shared dataclass)
+    """A ``harness.verifier.Review`` (the one v = (s, o, q, I, r, m,
+    I_resolved) type) marked ``model_assessed``."""
+    return _Review(s, o, q, **({"assessment": "model_assessed"} | fields))
 
 
 #: Our words for the canonical evidence-reviewer instruction (lst:verifier_prompt).

@@ -274,6 +274,7 @@ class MujocoRobot:
             obs["rgb"] = self._rgb("wrist")
         obs["time_s"] = float(self.data.time)
         obs["views"] = {c: (obs["rgb"] if c == "wrist" else self._rgb(c)) for c in cameras}
+        # metric depth Z of every view (perception back-projects the table cameras too)
         obs["depths"] = {c: (obs["depth"] if c == "wrist" else self.renderer.depth(self.data, c)) for c in cameras}
         return obs
 
