@@ -369,13 +369,13 @@ def test_rule_events_from_reviews_carry_the_feature_its_dependencies_and_the_rev
         robot = _FakeRobot([0.5, 0.1, 0.2])
         new = SimpleNamespace(s="PASS", m=[], objections=[])  # a wave-2 Review
         old = SimpleNamespace(verdict=Verdict.NEEDS_WORK)  # a Verification
-        a = learning.record_rule_event(E, robot, task="duck_box", episode_id="ev", milestone="grasp", review=new,
+        a = learning.record_rule_event(E, robot, sensed=robot.privileged(), task="duck_box", episode_id="ev", milestone="grasp", review=new,
                                        group=3, component_versions=pin.component_versions)
-        b = learning.record_rule_event(E, robot, task="marker_write", episode_id="ev", milestone="milestone:contact",
+        b = learning.record_rule_event(E, robot, sensed=robot.privileged(), task="marker_write", episode_id="ev", milestone="milestone:contact",
                                        review=old, group=3, component_versions=pin.component_versions)
-        assert learning.record_rule_event(E, robot, task="push_apple", episode_id="ev", milestone="contact",
+        assert learning.record_rule_event(E, robot, sensed=robot.privileged(), task="push_apple", episode_id="ev", milestone="contact",
                                           review=new, group=3) is None  # not a rule event of this task
-        assert learning.record_rule_event(E, robot, task="duck_box", episode_id="ev", milestone="grasp",
+        assert learning.record_rule_event(E, robot, sensed=robot.privileged(), task="duck_box", episode_id="ev", milestone="grasp",
                                           review=SimpleNamespace(), group=3).content["outcome"] is None
         assert (a.content["rule_event"], a.content["outcome"], a.content["review"]) == ("grasp_hold", True, "PASS")
         assert (b.content["rule_event"], b.content["outcome"]) == ("press_ink", False)

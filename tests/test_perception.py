@@ -107,6 +107,8 @@ def poisoned(monkeypatch):
 
         def wrapped(*a, **k):
             caller = sys._getframe(1).f_globals.get("__name__", "")
+            if caller == "knowbody_jax.harness.robot" and name == "part_offset_ee" and not judging["on"]:
+                return orig(*a, **k)  # inside measure_part_offset: the simulated tip-measurement sensor
             if caller == "knowbody_jax.harness.checkpoint" and not judging["on"]:
                 judging["checkpoint"] += 1
                 judging["on"] = "checkpoint"  # its nested reads (sensed -> held_object ...) too

@@ -153,6 +153,7 @@ from knowbody_jax.harness.context import (  # noqa: E402
     BodyPin, ImageInput, PlannerInputs, compile_context,
 )
 from knowbody_jax.harness.planners import OpenAIPlanner, offered_tools, tool_specs  # noqa: E402
+from knowbody_jax.harness.verifier import Review as VerifierReview  # noqa: E402  (the one v type)
 from knowbody_jax.harness.reviewer import (  # noqa: E402
     REVIEWER_INSTRUCTION, OpenAIReviewer, Review, ReviewerBounds,
 )
@@ -340,7 +341,9 @@ def test_reviewer_and_assistant_in_a_run_get_bounded_inputs_and_no_planner_narra
     roles = [_role(b) for b in bodies]
     assert roles.count("reviewer") == 2 and roles.count("assistant") == 1 and roles.count("planner") == 2
     ep = s["episodes"][0]
-    assert ep["success"] is True and ep["reason"] == "verified complete"
+    assert ep["verifier_success"] is True and ep["reason"] == "verified complete"
+    # the reported success is the judge's (simulator truth): the duck never moved, so the judge disagrees
+    assert ep["success"] is False and ep["judge_disagrees"] is True
     assert [v[1:] for v in ep["verdicts"]] == [["completion", "PASS"]]
     with Store.open(tmp_path / "run" / "store") as st:  # the rationale is in E, where a reviewer could meet it
         assert any(PLANTED in json.dumps(r.content) for r in st.evidence.find(kind="decision"))
@@ -424,7 +427,7 @@ def test_reviewer_bounds_and_malformed_output_are_reviews_not_crashes(tmp_path):
         assert out[5].s == "NEEDS_WORK" and rv.state_dict()["open_objections"] == []  # resolved by c2
         assert c1.s == "NEEDS_WORK" and c1.m == ("open objection obj1",)
         assert c2.s == "PASS" and c2.m == () and c2.verdict.value == "PASS"
-        assert isinstance(c2, Review) and c2.to_json()["I"] == [ev.ids[-1]]
+        assert isinstance(c2, VerifierReview) and c2.assessment == "model_assessed" and c2.to_json()["I"] == [ev.ids[-1]]
         for b in bodies:
             assert PLANTED not in json.dumps(b)
             assert len(_text(b)) <= 48_000 and _images(b) <= 10

@@ -147,10 +147,11 @@ def _record_observation(E, episode_id: str, obs: dict, oid: str, *, label: str):
                     episode_id=episode_id, observation_id=oid, images=images or None, arrays=arrays or None)
 
 
-def _held(robot) -> str | None:
-    """What the fingers hold now (the robot's sensed ``held_object``), None if unknown."""
-    sensed = getattr(robot, "sensed", None)
-    held = sensed().get("held_object") if callable(sensed) else None
+def _held(percept) -> str | None:
+    """What the fingers hold, as the latest perception says (its sensed
+    ``held_object``: the object's estimate moved with the closed fingers),
+    None if unknown."""
+    held = dict(percept.state).get("held_object") if percept is not None else None
     return held if isinstance(held, str) else None
 
 
@@ -320,7 +321,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         else:
             d = out.decision
             if isinstance(d, MotionDecision):
-                held_before = _held(robot)
+                held_before = _held(percept)
                 er = executor.execute(d)
                 if er.status != "rejected":  # dispatched: its achieved prefix is observed (t advances)
                     budget.charge(Resource.INTERACTION)
@@ -335,7 +336,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                                   "reason": er.reason})
                 memory.note_outcome({"execution_id": erec.record_id, "status": er.status, "reason": er.reason})
                 if er.status == "executed":  # claims about what the motion touched go stale
-                    for obj in touched_objects(d, held_before=held_before, held_after=_held(robot),
+                    for obj in touched_objects(d, held_before=held_before, held_after=_held(percept),
                                                known={r for c in M.claims for r in c.subject_refs}):
                         M = M.touch(obj, by=erec.record_id, seq=erec.seq)
                     ctx.set_state(M)
@@ -353,7 +354,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     learning.record_rule_event(E, robot, task=contract.task_id, episode_id=episode_id, milestone=ms,
                                                review=v, group=budget.clocks.e, observation_id=oid,
                                                source_ids=[erec.record_id, vrec.record_id],
-                                               component_versions=pin.component_versions)
+                                               component_versions=pin.component_versions,
+                                               sensed=_sensed_for_skill(contract, percept))
                     if ms == "grasp" and verdict == "PASS":
                         learning.record_fingertip_measurement(E, robot, episode_id=episode_id,
                                                               g_version=pin.component_versions["G"],
@@ -468,8 +470,7 @@ def _update_attachments(M, E, robot, milestone: str, verdict: str, attach_tools:
         tool = held if isinstance(held, str) else next(iter(attach_tools))
         part = attach_tools.get(tool)
         if part is not None:
-            r_true = robot.part_offset_ee(part)
-            r_meas = np.asarray(r_true, float) + rng.normal(0.0, ATTACHMENT_NOISE_M, 3)
+            r_meas = robot.measure_part_offset(part, ATTACHMENT_NOISE_M, rng)  # the robot's tip measurement
             env = (3 * ATTACHMENT_NOISE_M,) * 3
             mrec = E.append("attachment_measurement", {
                 "tool": tool, "functional_part": part, "r_flange_tip_m": r_meas.tolist(), "frame": "flange",

@@ -153,8 +153,8 @@ def rule_event_spec(task: str, milestone: str) -> str | None:
     return None
 
 
-def _target(event: str, privileged: Mapping, telemetry: Mapping, obj: str | None):
-    objs = privileged.get("objects") or {}
+def _target(event: str, sensed: Mapping, telemetry: Mapping, obj: str | None):
+    objs = sensed.get("objects") or {}
     if event == "grasp_hold":
         o = objs.get(obj or "") or {}
         x = o.get("top", o.get("p"))
@@ -170,10 +170,12 @@ def _target(event: str, privileged: Mapping, telemetry: Mapping, obj: str | None
 
 def record_rule_event(E, robot, *, task: str, episode_id: str, milestone: str, review, group: int,
                       observation_id: str | None = None, source_ids: Sequence[str] = (),
-                      component_versions: Mapping[str, str] | None = None):
+                      component_versions: Mapping[str, str] | None = None, sensed: Mapping | None = None):
     """Append one ``rule_event`` record for a reviewed milestone (module
     docstring), or return None when the milestone is no rule event of this
-    task or its target is unknown. ``group``: the physical evidence group
+    task or its target is unknown. ``sensed``: the perceived scene (the
+    skills' ``Feedback.sensed``: object estimates from the RGB-D views); the
+    target is never read from the simulator. ``group``: the physical evidence group
     (the episode clock ``e``); ``component_versions``: the pinned body's
     versions, of which the feature's dependencies (C, G) are recorded."""
     from knowbody_jax.body.revision import approach_event
@@ -182,7 +184,7 @@ def record_rule_event(E, robot, *, task: str, episode_id: str, milestone: str, r
     if event is None:
         return None
     tel = robot.telemetry()
-    x_o = _target(event, robot.privileged(), tel, getattr(robot, "object", None))
+    x_o = _target(event, dict(sensed or {}), tel, getattr(robot, "object", None))
     if x_o is None:
         return None
     spec = EVENTS[event]
@@ -201,7 +203,7 @@ def record_fingertip_measurement(E, robot, *, episode_id: str, g_version: str, r
                                  source_ids: Sequence[str] = ()):
     """Append a fingertip-centre offset measurement (flange frame, m) at the
     current opening, taken under G version ``g_version``."""
-    r = np.asarray(robot.part_offset_ee(PART), float) + rng.normal(0.0, FINGERTIP_NOISE_M, 3)
+    r = robot.measure_part_offset(PART, FINGERTIP_NOISE_M, rng)  # a sensor reading, not simulator truth
     return E.append(FINGERTIP_KIND, {
         "part": PART, "r_ee_m": r.tolist(), "opening_m": float(robot.telemetry()["opening"]), "frame": "flange",
         "sigma_m": FINGERTIP_NOISE_M, "under_G": g_version,

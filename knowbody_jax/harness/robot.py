@@ -474,6 +474,14 @@ class MujocoRobot:
 
         return true_part_offset_ee(self.model, self.data, functional_part)
 
+    def measure_part_offset(self, functional_part: str, sigma_m: float, rng) -> np.ndarray:
+        """A sensor reading (not privileged state): the functional part's
+        offset from the flange (flange frame, m) as a tip-triangulation
+        routine in the two fixed views would measure it, simulated as the
+        truth plus N(0, sigma_m) per axis. The one way the harness measures a
+        grip-to-tip offset; planners, skills and reviewers never call it."""
+        return np.asarray(self.part_offset_ee(functional_part), float) + rng.normal(0.0, float(sigma_m), 3)
+
     def snapshot(self) -> dict:
         """The simulator state as JSON-able lists (privileged): time, qpos,
         qvel, act, ctrl, mocap poses, warm-start accelerations and the ink
