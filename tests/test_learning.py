@@ -373,7 +373,7 @@ def test_rule_events_from_reviews_carry_the_feature_its_dependencies_and_the_rev
                                        group=3, component_versions=pin.component_versions)
         b = learning.record_rule_event(E, robot, task="marker_write", episode_id="ev", milestone="milestone:contact",
                                        review=old, group=3, component_versions=pin.component_versions)
-        assert learning.record_rule_event(E, robot, task="push_apple", episode_id="ev", milestone="contact",
+        assert learning.record_rule_event(E, robot, task="push_apple", episode_id="ev", milestone="placed",
                                           review=new, group=3) is None  # not a rule event of this task
         assert learning.record_rule_event(E, robot, task="duck_box", episode_id="ev", milestone="grasp",
                                           review=SimpleNamespace(), group=3).content["outcome"] is None
@@ -388,3 +388,166 @@ def test_rule_events_from_reviews_carry_the_feature_its_dependencies_and_the_rev
         assert ok[:2].all() and np.allclose(x[:2], [tip_z - 0.06, tip_z - 0.002], atol=1e-6)
         assert [r.record_id for r in learning.rule_events(E, "ev", "press_ink")] == [b.record_id]
         store.registry.end_episode("ev")
+
+
+def _execution(segments, p_before=(0.3, 0.0, 0.4)):
+    """An ``execution`` record's content with ``segments`` = [(phase, flange p, flange R)] commanded."""
+    from knowbody_jax.harness.skills.base import mat_to_quat
+
+    return {"status": "executed", "requested": {"segments": [{"phase": ph} for ph, _, _ in segments]},
+            "planned": {"waypoints_flange_base": [{"position_m": list(map(float, p)),
+                                                   "quaternion_wxyz": list(map(float, mat_to_quat(np.asarray(R))))}
+                                                  for _, p, R in segments]},
+            "telemetry_before": {"p_t": list(p_before)}}
+
+
+def _tilted(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]) @ R_DOWN
+
+
+def test_four_event_types_record_their_feature_and_the_review_outcome(tmp_path):
+    """grasp_hold, press_ink (gap to the target), push_contact (overshoot of
+    the commanded pusher tip beyond the apple's near face before the push,
+    under G) and pour_flow (commanded flange tilt, no body component), each
+    from a constructed execution + review."""
+    from types import SimpleNamespace
+
+    body = declared_body()
+    pas, nw = SimpleNamespace(s="PASS"), SimpleNamespace(s="NEEDS_WORK")
+    with Store.open(tmp_path / "s", create=True) as store:
+        store.registry.publish(body, Knowledge())
+        pin = store.registry.begin_episode("four")
+        E = store.evidence
+        cv = pin.component_versions
+        robot = _FakeRobot([0.5, 0.1, 0.2], opening=0.0)
+        kw = dict(episode_id="four", group=5, component_versions=cv)
+        grasp = learning.record_rule_event(E, robot, task="pour", milestone="grasp", review=pas, **kw)
+        press = learning.record_rule_event(E, robot, task="marker_write", milestone="contact", review=nw, **kw)
+        # push along +x: the flange from x=0.40 to x=0.47; the apple (r 35 mm) centred at x=0.50 before the push
+        z = 0.05
+        push_ex = _execution([("descend", (0.40, 0.0, z), R_DOWN), ("push", (0.47, 0.0, z), R_DOWN),
+                              ("back_off", (0.44, 0.0, z), R_DOWN)])
+        before = {"objects": {"apple": {"p": [0.50, 0.0, 0.035], "radius": 0.035}}}
+        push = learning.record_rule_event(E, robot, task="push_apple", milestone="contact", review=pas,
+                                          execution=push_ex, before=before, **kw)
+        assert learning.record_rule_event(E, robot, task="push_apple", milestone="contact", review=pas,
+                                          execution=push_ex, **kw) is None  # the apple before the push unknown
+        # the pour hold at a commanded 65 deg tilt, found from the execution among source_ids
+        pour_ex = E.append("execution", _execution([("pour_hold", (0.4, 0.1, 0.3), _tilted(np.radians(65.0)))]),
+                           episode_id="four")
+        pour = learning.record_rule_event(E, robot, task="pour", milestone="milestone:poured", review=nw,
+                                          source_ids=[pour_ex.record_id], **kw)
+        no_flow = learning.record_rule_event(E, robot, task="pour", milestone="poured", review=pas, **kw)
+        got = {r.content["rule_event"]: r.content for r in (grasp, press, push, pour)}
+        assert list(got) == ["grasp_hold", "press_ink", "push_contact", "pour_flow"]
+        assert [got[k]["outcome"] for k in got] == [True, False, True, False]
+        assert [got[k]["feature"] for k in got] == ["gap", "gap", "gap", "tilt"]
+        assert len({got[k]["context"] for k in got}) == 4
+        for k in ("grasp_hold", "press_ink", "push_contact"):  # gaps depend on C and G
+            assert got[k]["body_dependencies"] == {"C": body.C.version, "G": body.G.version}
+        assert got["pour_flow"]["body_dependencies"] == {}  # the tilt does not depend on B
+        assert got["pour_flow"]["tilt_rad"] == pytest.approx(np.radians(65.0))
+        assert list(pour.source_ids) == [pour_ex.record_id]
+        assert no_flow.content["tilt_rad"] == pytest.approx(0.0, abs=1e-9)  # no execution: the telemetry's tilt
+        recs, *_ = rev.load_events(E, [grasp.record_id, press.record_id, push.record_id])
+        x, _, ok = rev.feature_values(body, recs, "gap", learning.PART)
+        tip = np.array([0.5, 0.1, 0.2]) + R_DOWN @ _r_tip(body, 0.0)
+        push_tip = np.array([0.47, 0.0, z]) + R_DOWN @ _r_tip(body, 0.0)
+        overshoot = push_tip[0] - (0.50 - 0.035)  # beyond the near face along the push (+x)
+        assert ok[:3].all()
+        assert np.allclose(x[:3], [tip[2] - 0.06, tip[2] - 0.002, overshoot], atol=1e-6), (x[:3], overshoot)
+        # the push feature depends on G: a fingertip 5 mm further along the flange x (= the push here) overshoots 5 mm more
+        longer = learning.corrected_fingertip_body(body, [0.005, 0.0, 0.0])
+        x2, _, _ = rev.feature_values(longer, recs, "gap", learning.PART)
+        assert x2[2] == pytest.approx(overshoot + 0.005, abs=1e-6)
+        rt, *_ = rev.load_events(E, [pour.record_id, no_flow.record_id])
+        xt, _, okt = rev.feature_values(body, rt, "tilt", learning.PART)
+        assert okt[:2].all() and np.allclose(xt[:2], [np.radians(65.0), 0.0], atol=1e-6)
+        store.registry.end_episode("four")
+
+
+def test_task_params_follow_the_effects_branch():
+    def rule(event, lo, hi, thr):
+        return {"rule_id": f"rule.{event}", "branch_probabilities": {"below": lo, "above": hi, "threshold_m": thr}}
+
+    kb = {"applicable": [rule("press_ink", 0.9, 0.1, 0.07), rule("pour_flow", 0.05, 0.95, 1.1),
+                         rule("push_contact", 0.2, 0.9, -0.004), rule("grasp_hold", 0.3, 0.6, 0.01)]}
+    assert learning.task_params_from_knowledge(kb) == {
+        "rule.press_ink.gap_threshold_m": 0.07, "rule.pour_flow.tilt_threshold_rad": 1.1,
+        "rule.push_contact.overshoot_threshold_m": -0.004}  # grasp_hold: held is likelier above, no parameter
+
+
+def test_a_published_press_rule_sets_the_marker_skills_press_depth():
+    from knowbody_jax.harness.skills.base import Feedback
+    from knowbody_jax.harness.skills.marker import PRESS_DEPTH_KEY, PRESS_RULE_KEY, MarkerSkill
+
+    priv = {"digit": "1", "objects": {
+        "marker": {"p": [0.45, -0.2, 0.066], "top": [0.45, -0.2, 0.131], "length": 0.13},
+        "paper": {"p": [0.5, 0.1, 0.001], "top_z": 0.002, "digit_right": [1.0, 0.0, 0.0],
+                  "digit_up": [0.0, 1.0, 0.0], "half_size": [0.1, 0.1, 0.001]}}}
+
+    def first_contact_z(params):
+        sk = MarkerSkill()
+        sk.reset(priv, params)
+        fb = Feedback(privileged=priv, execution="ok", verdict="PASS", sensed={"held": True, "ink_points": 0})
+        for _ in range(4):  # approach, grasp, lift, transfer
+            sk.next_round(fb)
+        rnd = sk.next_round(fb)
+        assert rnd.milestone == "contact"
+        return rnd.steps[-1].position_m[2], sk.stats["used_knowledge"]
+
+    c = MarkerSkill().config
+    z0, used0 = first_contact_z({})
+    assert not used0 and z0 == pytest.approx(0.002 + c.probe_start_m - c.probe_step_m)  # probing
+    # the rule: ink below a fingertip-centre height of 72 mm; the tip is 130 - 55 = 75 mm below it
+    z1, used1 = first_contact_z(learning.task_params_from_knowledge(
+        {"applicable": [{"rule_id": "rule.press_ink",
+                         "branch_probabilities": {"below": 0.9, "above": 0.1, "threshold_m": 0.072}}]}))
+    assert used1 and z1 == pytest.approx(0.002 - (0.13 - c.grasp_below_top_m - 0.072 + c.press_margin_m))
+    z2, _ = first_contact_z({PRESS_RULE_KEY: 0.074})  # a higher threshold: a shallower press
+    assert z2 == pytest.approx(z1 + 0.002)
+    z3, _ = first_contact_z({PRESS_RULE_KEY: 0.072, PRESS_DEPTH_KEY: 0.004})  # a learned press depth wins
+    assert z3 == pytest.approx(0.002 - 0.004)
+
+
+def test_a_pour_flow_rule_over_the_tilt_is_discovered_validated_and_published(tmp_path):
+    """pour_flow events (flow iff the commanded tilt exceeds 60 deg) through
+    the boundary step: discovered on the tilt feature (no body dependency),
+    validated on later episodes and published; its task parameter is the
+    tilt threshold."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(3)
+    robot = _FakeRobot([0.5, 0.1, 0.2])
+    with Store.open(tmp_path / "p", create=True) as store:
+        reg = store.registry
+        reg.publish(declared_body(), Knowledge())
+        reps = []
+        for g in range(24):
+            eid = f"p{g:02d}"
+            pin = reg.begin_episode(eid)
+            tilt = rng.uniform(0.6, 1.0) if g % 2 == 0 else rng.uniform(1.1, 1.6)
+            ex = _execution([("pour_hold", (0.4, 0.1, 0.3), _tilted(tilt))])
+            learning.record_rule_event(store.evidence, robot, task="pour", episode_id=eid, milestone="poured",
+                                       review=SimpleNamespace(s="PASS" if tilt > np.radians(60.0) else "NEEDS_WORK"),
+                                       group=g, execution=ex, component_versions=pin.component_versions)
+            reg.end_episode(eid)
+            reps.append(learning.after_episode(store, eid, config=learning.LearningConfig(learn_body=False)))
+            if reps[-1]["published"]:
+                break
+        reg_at = next(k for k, r in enumerate(reps) if r["registered"])
+        assert reps[reg_at]["registered"][0]["rule_id"] == "rule.pour_flow"
+        regrec = [r for r in store.evidence.find(kind="validation")
+                  if r.content.get("what") == "rule candidate registration"][0]
+        assert regrec.content["feature"] == "tilt"
+        assert reps[-1]["validated"][0]["passed"] and reps[-1]["published"], reps[-1]
+        rule = reg.published_knowledge().get("rule.pour_flow")
+        assert rule.feature == "tilt" and not rule.body_dependencies
+        assert 1.0 <= rule.payload["threshold"] <= 1.1
+        pin = reg.begin_episode("use")
+        kb = learning.knowledge_for_context(store, pin, None)
+        assert [a["rule_id"] for a in kb["applicable"]] == ["rule.pour_flow"] and "deg" in kb["applicable"][0]["statement"]
+        assert learning.task_params_from_knowledge(kb) == {
+            "rule.pour_flow.tilt_threshold_rad": pytest.approx(rule.payload["threshold"])}
+        reg.end_episode("use")

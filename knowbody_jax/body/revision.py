@@ -103,11 +103,13 @@ __all__ = [
 
 #: feature name -> (rules.Feature id, components it depends on)
 FEATURES = {"gap": (int(rl.Feature.GAP), ("C", "G")),
-            "gripper_opening": (int(rl.Feature.GRIPPER_OPENING), ())}
+            "gripper_opening": (int(rl.Feature.GRIPPER_OPENING), ()),
+            "tilt": (int(rl.Feature.TILT), ())}
 COMPONENT_BITS = {"C": int(rl.RuleDependency.CONFIGURATION), "G": int(rl.RuleDependency.GEOMETRY),
                   "R": int(rl.RuleDependency.RESPONSE), "D": int(rl.RuleDependency.SUPPORT),
                   "V": int(rl.RuleDependency.VALIDATION)}
 OPENING_ERR_M = 5e-4  # half-width of a measured gripper opening (tendon length)
+TILT_ERR_RAD = 5e-3  # half-width of a commanded flange tilt (the executor's orientation tracking)
 
 
 class RevisionError(RuntimeError):
@@ -215,7 +217,17 @@ def _opening_feature(records_g, table):
     return g, jnp.full_like(g, OPENING_ERR_M), jnp.isfinite(g)
 
 
-_FEATURE_FNS = {"gap": _gap_at_openings, "gripper_opening": _opening_feature}
+def _tilt_feature(records_g, table):
+    """Flange tilt from tool-down (rad), ``arccos(-R[2, 2])`` of the
+    event's flange orientation: no body component."""
+    del table
+    records, _ = records_g
+    c = -records.R_base_ee[:, 2, 2]
+    ok = jnp.isfinite(c)
+    return jnp.arccos(jnp.clip(jnp.where(ok, c, 1.0), -1.0, 1.0)), jnp.full_like(c, TILT_ERR_RAD), ok
+
+
+_FEATURE_FNS = {"gap": _gap_at_openings, "gripper_opening": _opening_feature, "tilt": _tilt_feature}
 
 
 @functools.partial(jax.jit, static_argnames=("feature",))

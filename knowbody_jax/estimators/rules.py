@@ -108,12 +108,14 @@ class Feature(enum.IntEnum):
     GAP = 0  # axial gap h = n^T (x_o - x_j)        (eq:relations)
     LATERAL_OFFSET = 1  # e_perp = |(I - n n^T)(x_o - x_j)|
     GRIPPER_OPENING = 2  # measured g_t: no body component
+    TILT = 3  # flange tilt from tool-down, arccos(-e_z^T R e_z): no body component
 
 
 FEATURE_DEPENDENCIES = {
     Feature.GAP: int(RuleDependency.CONFIGURATION | RuleDependency.GEOMETRY),
     Feature.LATERAL_OFFSET: int(RuleDependency.CONFIGURATION | RuleDependency.GEOMETRY),
     Feature.GRIPPER_OPENING: 0,
+    Feature.TILT: 0,
 }
 
 

@@ -305,6 +305,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             d = out.decision
             if isinstance(d, MotionDecision):
                 held_before = _held(robot)
+                poses_before = robot.privileged()  # learning: the pushed object's pose before the push
                 er = executor.execute(d)
                 if er.status != "rejected":  # dispatched: its achieved prefix is observed (t advances)
                     budget.charge(Resource.INTERACTION)
@@ -337,7 +338,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                     learning.record_rule_event(E, robot, task=contract.task_id, episode_id=episode_id, milestone=ms,
                                                review=v, group=budget.clocks.e, observation_id=oid,
                                                source_ids=[erec.record_id, vrec.record_id],
-                                               component_versions=pin.component_versions)
+                                               component_versions=pin.component_versions,
+                                               execution=erec.content, before=poses_before)
                     if ms == "grasp" and verdict == "PASS":
                         learning.record_fingertip_measurement(E, robot, episode_id=episode_id,
                                                               g_version=pin.component_versions["G"],

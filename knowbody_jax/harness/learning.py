@@ -14,11 +14,16 @@ In the episode (fast loop, nothing published):
   occurred; NEEDS_WORK / BLOCKED: it did not; anything else: unknown) and
   its physical group (the episode clock ``e``). Events (``EVENTS``):
   ``grasp_hold`` (fingertip-centre gap to the grasped object's top vs the
-  object held after closing) and ``press_ink`` (fingertip-centre height
-  above the paper's top face vs ink appeared after a contact descent). The
-  feature is the gap of eq:relations, ``h = n^T (x_o - p_t - R_t r_j(g))``,
-  computed under the pinned body: it depends on C and G
-  (``revision.FEATURES["gap"]``); the recorded event never changes.
+  object held after closing), ``press_ink`` (fingertip-centre height
+  above the paper's top face vs ink appeared after a contact descent),
+  ``push_contact`` (the overshoot of the commanded pusher tip beyond the
+  pushed object's near face before the push, along the push, vs the object
+  moved: the gap with ``n = -u``) and ``pour_flow`` (the commanded flange
+  tilt from tool-down at the pour hold vs water flowed). The gap features
+  are the gap of eq:relations, ``h = n^T (x_o - p_t - R_t r_j(g))``,
+  computed under the pinned body: they depend on C and G
+  (``revision.FEATURES["gap"]``); the tilt has no body component
+  (``revision.FEATURES["tilt"]``); the recorded event never changes.
 * ``record_fingertip_measurement``: at a verified grasp, a measurement of
   the fingertip-centre offset in the flange frame (simulated triangulation
   of the pads in the fixed views: simulator truth + N(0, 1.5 mm) per axis),
@@ -69,6 +74,7 @@ __all__ = [
     "LearningConfig",
     "verdict_of",
     "rule_event_spec",
+    "flange_tilt",
     "record_rule_event",
     "record_fingertip_measurement",
     "rule_events",
@@ -77,6 +83,7 @@ __all__ = [
     "after_episode",
     "knowledge_for_context",
     "task_params_from_knowledge",
+    "TASK_PARAMS",
 ]
 
 RULE_EVENT_KIND = "rule_event"
@@ -84,14 +91,21 @@ FINGERTIP_KIND = "fingertip_measurement"
 FINGERTIP_NOISE_M = 0.0015  # 1-sigma per axis of the simulated fingertip triangulation
 DOWN = (0.0, 0.0, -1.0)
 
-#: event type -> milestone reviewed, tasks, context id, effect, the target the skill probes
+#: event type -> milestone reviewed, tasks, context id, feature (``body.revision.FEATURES``), effect,
+#: the target the skill probes
 EVENTS: Mapping[str, Mapping[str, Any]] = {
     "grasp_hold": {"milestone": "grasp", "tasks": ("duck_box", "marker_write", "pour"), "context": 1,
-                   "effect": "object held after closing", "action_relation": "grasp descent",
+                   "feature": "gap", "effect": "object held after closing", "action_relation": "grasp descent",
                    "target": "the grasped object's top (or centre) point"},
-    "press_ink": {"milestone": "contact", "tasks": ("marker_write",), "context": 2,
+    "press_ink": {"milestone": "contact", "tasks": ("marker_write",), "context": 2, "feature": "gap",
                   "effect": "ink appeared after the contact descent", "action_relation": "press descent",
                   "target": "the paper's top face under the flange"},
+    "pour_flow": {"milestone": "poured", "tasks": ("pour",), "context": 3, "feature": "tilt",
+                  "effect": "water flowed out of the tilted source", "action_relation": "pour tilt",
+                  "target": "the commanded flange tilt from tool-down at the pour hold"},
+    "push_contact": {"milestone": "contact", "tasks": ("push_apple",), "context": 4, "feature": "gap",
+                     "effect": "the object moved along the push", "action_relation": "push stroke",
+                     "target": "the pushed object's near face (before the push) along the push direction"},
 }
 PART = "fingertip_center"
 
@@ -153,6 +167,63 @@ def rule_event_spec(task: str, milestone: str) -> str | None:
     return None
 
 
+def _commanded_flange(execution: Mapping | None, phase: str | None = None):
+    """``(p, R)`` of the planned (commanded) flange waypoint of the last
+    requested segment (of ``phase``) of an ``execution`` record's content
+    (``harness.executor.ExecutionRecord``), or None when it has none."""
+    from knowbody_jax.harness.robot import quat_wxyz_to_mat
+
+    if not isinstance(execution, Mapping):
+        return None
+    wps = (execution.get("planned") or {}).get("waypoints_flange_base") or []
+    segs = (execution.get("requested") or {}).get("segments") or []
+    idx = [k for k in range(min(len(wps), len(segs))) if phase is None or segs[k].get("phase") == phase]
+    if not idx:
+        return None
+    w = wps[idx[-1]]
+    return np.asarray(w["position_m"], float).reshape(3), np.asarray(quat_wxyz_to_mat(w["quaternion_wxyz"]), float)
+
+
+def _execution_of(E, source_ids: Sequence[str]) -> Mapping | None:
+    for i in source_ids:
+        if i in E:
+            rec = E.get(i)
+            if rec.kind == "execution":
+                return rec.content
+    return None
+
+
+def flange_tilt(R) -> float:
+    """Tilt of the flange's tool axis from straight down (rad): the bottle's
+    tilt when it was grasped upright with the tool axis down."""
+    return float(math.acos(max(-1.0, min(1.0, -float(np.asarray(R, float).reshape(3, 3)[2, 2])))))
+
+
+def _push_geometry(execution: Mapping | None, privileged_before: Mapping | None, obj: str | None):
+    """``(p, R, x_o, n)`` of a push: the commanded flange pose at the end of
+    its ``push`` segment, the pushed object's near face before the push
+    (``x_o = c - u r``: centre ``c``, radius ``r``) and ``n = -u``, ``u``
+    the horizontal direction of the push (from the commanded flange before
+    the push segment to its end), so that the gap of eq:relations,
+    ``n^T (x_o - x_j)``, is the overshoot ``u^T (x_j - x_o)`` of the
+    commanded pusher tip ``x_j`` beyond the near face. None when unknown."""
+    end = _commanded_flange(execution, "push")
+    o = ((privileged_before or {}).get("objects") or {}).get(obj or "") or {}
+    if end is None or "p" not in o or "radius" not in o:
+        return None
+    wps = execution["planned"]["waypoints_flange_base"]
+    segs = execution["requested"]["segments"]
+    k = max(i for i in range(min(len(wps), len(segs))) if segs[i].get("phase") == "push")
+    start = (np.asarray(wps[k - 1]["position_m"], float) if k > 0 else
+             np.asarray(((execution.get("telemetry_before") or {}).get("p_t")) or np.full(3, np.nan), float))
+    d = (end[0] - start)[:2]
+    if not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-6:
+        return None
+    u = np.array([*(d / np.linalg.norm(d)), 0.0])
+    c = np.asarray(o["p"], float).reshape(3)
+    return end[0], end[1], c - u * float(o["radius"]), -u
+
+
 def _target(event: str, privileged: Mapping, telemetry: Mapping, obj: str | None):
     objs = privileged.get("objects") or {}
     if event == "grasp_hold":
@@ -168,31 +239,56 @@ def _target(event: str, privileged: Mapping, telemetry: Mapping, obj: str | None
     return None
 
 
+def _approach(event: str, robot, tel: Mapping, execution: Mapping | None, before: Mapping | None):
+    """``(p_flange, R_flange, x_o, n)`` of the event (module docstring), or
+    None when its target is unknown."""
+    if event == "pour_flow":  # body-independent: the commanded tilt of the hold, else the achieved one
+        pose = _commanded_flange(execution) or (np.asarray(tel["p_t"], float), np.asarray(tel["R_t"], float))
+        return pose[0], pose[1], pose[0], DOWN
+    if event == "push_contact":
+        return _push_geometry(execution, before, "apple" if before and "apple" in (before.get("objects") or {})
+                              else getattr(robot, "object", None))
+    x_o = _target(event, robot.privileged(), tel, getattr(robot, "object", None))
+    return None if x_o is None else (tel["p_t"], tel["R_t"], x_o, DOWN)
+
+
 def record_rule_event(E, robot, *, task: str, episode_id: str, milestone: str, review, group: int,
                       observation_id: str | None = None, source_ids: Sequence[str] = (),
-                      component_versions: Mapping[str, str] | None = None):
+                      component_versions: Mapping[str, str] | None = None,
+                      execution: Mapping | None = None, before: Mapping | None = None):
     """Append one ``rule_event`` record for a reviewed milestone (module
     docstring), or return None when the milestone is no rule event of this
     task or its target is unknown. ``group``: the physical evidence group
     (the episode clock ``e``); ``component_versions``: the pinned body's
-    versions, of which the feature's dependencies (C, G) are recorded."""
-    from knowbody_jax.body.revision import approach_event
+    versions, of which the feature's dependencies (C, G for the gap; none
+    for the tilt) are recorded; ``execution``: the milestone's execution
+    record content (default: the first ``execution`` record among
+    ``source_ids``), whose commanded flange waypoints give the pour tilt and
+    the push end; ``before``: the privileged poses before that motion (the
+    pushed object's pose before the push)."""
+    from knowbody_jax.body.revision import FEATURES, approach_event
 
     event = rule_event_spec(task, milestone)
     if event is None:
         return None
     tel = robot.telemetry()
-    x_o = _target(event, robot.privileged(), tel, getattr(robot, "object", None))
-    if x_o is None:
+    if execution is None:
+        execution = _execution_of(E, source_ids)
+    geo = _approach(event, robot, tel, execution, before)
+    if geo is None:
         return None
+    p, R, x_o, n = geo
     spec = EVENTS[event]
     verdict = verdict_of(review)
-    content = approach_event(tel["p_t"], tel["R_t"], x_o, DOWN, float(tel["opening"]), _outcome(verdict),
+    content = approach_event(p, R, x_o, n, float(tel["opening"]), _outcome(verdict),
                              int(group), context=int(spec["context"]), t=float(tel.get("time_s", 0.0)), part=PART,
                              note=f"{event}: {spec['action_relation']} -> {spec['effect']}")
-    content |= {"rule_event": event, "task": task, "milestone": milestone, "feature": "gap",
-                "body_dependencies": {c: (component_versions or {}).get(c) for c in ("C", "G")}, "review": verdict, "target": spec["target"],
-                "outcome_source": "the verifier's review of the milestone"}
+    feature = spec["feature"]
+    content |= {"rule_event": event, "task": task, "milestone": milestone, "feature": feature,
+                "body_dependencies": {c: (component_versions or {}).get(c) for c in FEATURES[feature][1]},
+                "review": verdict, "target": spec["target"], "outcome_source": "the verifier's review of the milestone"}
+    if event == "pour_flow":
+        content["tilt_rad"] = flange_tilt(R)
     return E.append(RULE_EVENT_KIND, content, episode_id=episode_id, observation_id=observation_id,
                     source_ids=[s for s in source_ids if s in E])
 
@@ -405,7 +501,7 @@ def _register(store, rule, cand, event: str, episode_id: str, plan) -> str:
              "block_id": 0}
     ev = store.evidence
     rec = ev.append("validation", {
-        "what": "rule candidate registration", "event": event, "rule": rule.to_json(), "feature": "gap",
+        "what": "rule candidate registration", "event": event, "rule": rule.to_json(), "feature": rule.feature,
         "part": PART, "frozen_candidate": rev.candidate_to_json(cand), "threshold": float(cand.threshold),
         "block": block, "body_id": store.registry.published_body().body_id,
         "requires": "new independent groups (episodes after this registration, not the discovery groups)"},
@@ -491,7 +587,7 @@ def after_episode(store, episode_id: str, *, config: LearningConfig = LearningCo
             ids = [r.record_id for r in recs]
             if len({int(r.content["group"]) for r in recs}) < config.min_discovery_groups:
                 continue
-            rule, cand = rev.discover_rule(store, ids, body, rule_id=rid, feature="gap", part=PART,
+            rule, cand = rev.discover_rule(store, ids, body, rule_id=rid, feature=spec["feature"], part=PART,
                                            context_id=int(spec["context"]), effect=spec["effect"],
                                            action_relation=spec["action_relation"])
             out["discovered"].append({"rule_id": rid, "events": len(ids), "candidate": rule is not None,
@@ -526,6 +622,10 @@ def _statement(rule) -> str:
     thr, pr = p.get("threshold"), p.get("p") or [None, None]
     if thr is None or None in pr:
         return f"{rule.action_relation}: {rule.effect}"
+    if rule.feature == "tilt":
+        return (f"{rule.action_relation}: P({rule.effect}) = {pr[1]:.2f} when the flange tilt >= "
+                f"{math.degrees(thr):.1f} deg, {pr[0]:.2f} below ({p.get('n_groups')} groups; tilt of the tool "
+                "axis from straight down, no body component)")
     return (f"{rule.action_relation}: P({rule.effect}) = {pr[1]:.2f} when {rule.feature} >= {thr * 1e3:.1f} mm, "
             f"{pr[0]:.2f} below ({p.get('n_groups')} groups; {rule.feature} of the {p.get('part', PART)} "
             "to the target along the approach, eq:relations)")
@@ -574,16 +674,29 @@ def knowledge_for_context(store, pin, M=None, features: Mapping[str, tuple[float
             "not_applicable": [{"rule_id": a.rule_id, "reason": a.reason} for a in sel.not_applicable]}
 
 
+#: event type -> (task parameter suffix, the branch where the effect is expected)
+TASK_PARAMS = {"grasp_hold": ("gap_threshold_m", "below"), "press_ink": ("gap_threshold_m", "below"),
+               "pour_flow": ("tilt_threshold_rad", "above"), "push_contact": ("overshoot_threshold_m", "above")}
+
+
 def task_params_from_knowledge(knowledge: Mapping) -> dict[str, float]:
-    """Task parameters a skill reads from applicable published rules:
-    ``rule.grasp_hold.gap_threshold_m`` / ``rule.press_ink.gap_threshold_m``
-    - the gap below which the effect is the likelier branch (only when the
-    rule says so: p[below] > p[above])."""
+    """Task parameters a skill reads from applicable published rules
+    (``TASK_PARAMS``): ``rule.grasp_hold.gap_threshold_m`` /
+    ``rule.press_ink.gap_threshold_m`` - the gap below which the effect is
+    the likelier branch; ``rule.pour_flow.tilt_threshold_rad`` - the tilt
+    above which water flows; ``rule.push_contact.overshoot_threshold_m`` -
+    the overshoot above which the object moves. Only when the rule says so
+    (the effect's branch has the larger probability); the threshold is in
+    the feature's unit (``threshold_m`` of the context block, rad for the
+    tilt)."""
     out: dict[str, float] = {}
     for r in knowledge.get("applicable", ()):
         bp = r.get("branch_probabilities") or {}
         lo, hi, thr = bp.get("below"), bp.get("above"), bp.get("threshold_m")
-        if None in (lo, hi, thr) or not lo > hi:
+        event = str(r.get("rule_id", "")).removeprefix("rule.")
+        if event not in TASK_PARAMS or None in (lo, hi, thr):
             continue
-        out[f"{r['rule_id']}.gap_threshold_m"] = float(thr)
+        name, side = TASK_PARAMS[event]
+        if (lo > hi) if side == "below" else (hi > lo):
+            out[f"{r['rule_id']}.{name}"] = float(thr)
     return out

@@ -52,7 +52,11 @@ Knowledge (continual protocol)
     ``press = top_z - z_c + press_margin_m``. With it the skill descends
     once; if that leaves no ink it continues probing from there (the value
     is revised, never trusted blindly). ``learned()`` returns the value that
-    produced ink in this episode.
+    produced ink in this episode. Without it, a published ``press_ink`` rule
+    (``rule.press_ink.gap_threshold_m``: ink below this fingertip-centre
+    height above the paper) sets it: ``length - grasp_below_top_m - thr +
+    press_margin_m`` (the tip sits ``length - grasp_below_top_m`` below the
+    fingertip centre).
 """
 
 from __future__ import annotations
@@ -69,9 +73,10 @@ import numpy as np
 from knowbody_jax.body import declared
 from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat
 
-__all__ = ["MarkerSkill", "MarkerConfig", "PRESS_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
+__all__ = ["MarkerSkill", "MarkerConfig", "PRESS_DEPTH_KEY", "PRESS_RULE_KEY", "SENSED_KEYS", "MILESTONES"]
 
 PRESS_DEPTH_KEY = "marker.press_depth_m"
+PRESS_RULE_KEY = "rule.press_ink.gap_threshold_m"  # harness.learning.task_params_from_knowledge
 SENSED_KEYS = ("held", "ink_points")
 MILESTONES = ("grasp", "lift", "contact", "stroke", "write")
 GRIPPER_OPEN = declared.GRIPPER_STROKE_M
@@ -158,6 +163,11 @@ class MarkerSkill(StatefulSkill):
         self._right = np.asarray(paper["digit_right"], float)
         self._up = np.asarray(paper["digit_up"], float)
         known = knowledge.get(PRESS_DEPTH_KEY) if knowledge else None
+        thr = knowledge.get(PRESS_RULE_KEY) if knowledge else None
+        if known is None and thr is not None and "length" in objs["marker"]:
+            # a published press_ink rule: ink below fingertip-centre gap thr; the tip is (length - grasp depth)
+            # below the fingertip centre, so commanding it press_margin_m deeper than that inks
+            known = float(objs["marker"]["length"]) - c.grasp_below_top_m - float(thr) + c.press_margin_m
         self._known = None if known is None or not math.isfinite(float(known)) else float(known)
         self._press: float | None = None  # validated in this episode (ink seen)
         self._strokes: list[np.ndarray] = []
