@@ -322,6 +322,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             d = out.decision
             if isinstance(d, MotionDecision):
                 held_before = _held(percept)
+                poses_before = _sensed_for_skill(contract, percept)  # learning: the perceived scene before
                 er = executor.execute(d)
                 if er.status != "rejected":  # dispatched: its achieved prefix is observed (t advances)
                     budget.charge(Resource.INTERACTION)
@@ -355,7 +356,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                                                review=v, group=budget.clocks.e, observation_id=oid,
                                                source_ids=[erec.record_id, vrec.record_id],
                                                component_versions=pin.component_versions,
-                                               sensed=_sensed_for_skill(contract, percept))
+                                               sensed=_sensed_for_skill(contract, percept),
+                                               execution=erec.content, before=poses_before)
                     if ms == "grasp" and verdict == "PASS":
                         learning.record_fingertip_measurement(E, robot, episode_id=episode_id,
                                                               g_version=pin.component_versions["G"],
