@@ -35,9 +35,8 @@ def _imports(path: pathlib.Path):
                 yield node.module, a.name
 
 
-#: harness modules that still reach the simulator (robot.py by design; the
-#: others are switched to the robot interface separately): no new ones.
-SIM_IMPORTERS_ALLOWED = {"robot.py", "executor.py", "verifier.py", "skills/base.py", "skills/marker.py"}
+#: the one harness module that reaches the simulator: the MuJoCo robot backend.
+SIM_IMPORTERS_ALLOWED = {"robot.py"}
 
 
 def test_no_static_import_of_sim_in_queries_and_harness_and_no_private_cross_imports():
@@ -47,7 +46,8 @@ def test_no_static_import_of_sim_in_queries_and_harness_and_no_private_cross_imp
             full = f"{mod}.{name}" if name else mod
             assert not full.startswith("knowbody_jax.body.init"), (path, full)
             if rel not in SIM_IMPORTERS_ALLOWED:
-                assert not full.startswith("knowbody_jax.sim"), (path, full)
+                assert not full.startswith("knowbody_jax.sim") and not (mod == "knowbody_jax" and name == "sim"), \
+                    (path, full)
     for path in sorted((PKG / "body").glob("*.py")):
         for mod, name in _imports(path):
             if mod.startswith("knowbody_jax") and name:

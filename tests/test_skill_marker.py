@@ -10,7 +10,8 @@ import pytest
 
 from knowbody_jax.harness import perception
 from knowbody_jax.harness.robot import MujocoRobot
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round
+from knowbody_jax.sim.oracle import execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.marker import MILESTONES, PRESS_DEPTH_KEY, SENSED_KEYS, MarkerSkill
 from knowbody_jax.sim import control, tasks
 

@@ -18,7 +18,8 @@ import pytest
 
 from knowbody_jax.harness import perception
 from knowbody_jax.harness.robot import MujocoRobot
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round
+from knowbody_jax.sim.oracle import execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.pour import KNOWLEDGE_KEYS, MILESTONES, SENSED_KEYS, PourConfig, PourSkill
 from knowbody_jax.sim import control
 from knowbody_jax.sim.tasks import TASKS, body_pose, inside_site_box, touching

@@ -15,7 +15,8 @@ import pytest
 
 from knowbody_jax.harness import perception
 from knowbody_jax.harness.robot import MujocoRobot
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, execute_round_oracle, true_part_offset_ee
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round
+from knowbody_jax.sim.oracle import execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.duck import GRASP_DEPTH_KEY, DuckSkill, grasp_yaw
 from knowbody_jax.harness.skills.push import OVERSHOOT_KEY, PushSkill
 from knowbody_jax.sim import control, tasks

@@ -13,7 +13,8 @@ import pytest
 
 from knowbody_jax.harness.judge import judge
 from knowbody_jax.harness.robot import MujocoRobot
-from knowbody_jax.harness.skills.base import down_quat, quat_to_mat, true_part_offset_ee
+from knowbody_jax.harness.skills.base import down_quat, quat_to_mat
+from knowbody_jax.sim.oracle import true_part_offset_ee
 from knowbody_jax.harness.verifier import Review, ScriptedVerifier, Verdict
 from knowbody_jax.sim import control
 from knowbody_jax.sim import tasks as T

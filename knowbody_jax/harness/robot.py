@@ -469,8 +469,8 @@ class MujocoRobot:
     def part_offset_ee(self, functional_part: str = "fingertip_center") -> np.ndarray:
         """Simulator truth (privileged): the functional part's offset from the
         flange in the flange frame (m), at the current opening
-        (``skills.base.true_part_offset_ee``)."""
-        from knowbody_jax.harness.skills.base import true_part_offset_ee
+        (``sim.oracle.true_part_offset_ee``)."""
+        from knowbody_jax.sim.oracle import true_part_offset_ee
 
         return true_part_offset_ee(self.model, self.data, functional_part)
 

@@ -36,6 +36,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from knowbody_jax.digits import DIGIT_TEMPLATES, sample_polyline, template_points  # noqa: F401 (re-exported)
 from knowbody_jax.sim.assets import load_model
 
 KEYFRAME = "ready"
@@ -630,16 +631,6 @@ class InkTracker:
         return n
 
 
-# Template digits: polylines (strokes) in digit units (height 1, centred),
-# x = right, y = up, as a person writes them.
-DIGIT_TEMPLATES: dict[str, tuple[tuple[tuple[float, float], ...], ...]] = {
-    "1": (((-0.12, 0.35), (0.0, 0.5), (0.0, -0.5)),),
-    "7": (((-0.25, 0.5), (0.25, 0.5), (-0.05, -0.5)),),
-    "4": (((0.1, 0.5), (-0.25, -0.15), (0.3, -0.15)), ((0.1, 0.2), (0.1, -0.5))),
-    "0": (tuple((0.3 * math.sin(2 * math.pi * k / 24), 0.5 * math.cos(2 * math.pi * k / 24)) for k in range(25)),),
-    "2": (((-0.25, 0.3), (-0.1, 0.47), (0.12, 0.47), (0.25, 0.3), (0.2, 0.1), (-0.25, -0.5), (0.28, -0.5)),),
-    "3": (((-0.25, 0.45), (0.2, 0.45), (0.0, 0.05), (0.22, -0.1), (0.22, -0.35), (0.05, -0.5), (-0.25, -0.42)),),
-}
 # Pass threshold of ``digit_score`` in digit heights (documented): a trace
 # passes when its score <= 0.06, i.e. its points lie on average within 6 %
 # of the digit height of the template and 90 % of the template lies within
@@ -666,15 +657,6 @@ class DigitScore:
     height_m: float
     digit: str
     threshold: float
-
-
-def _sample_polyline(poly, step: float) -> np.ndarray:
-    pts = [np.asarray(poly[0], float)]
-    for a, b in zip(poly[:-1], poly[1:]):
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
-        pts.extend(a + (b - a) * (k / n) for k in range(1, n + 1))
-    return np.array(pts)
 
 
 def _segments(strokes) -> tuple[np.ndarray, np.ndarray]:
@@ -749,21 +731,10 @@ def digit_score(ink, digit: str, threshold: float = DIGIT_THRESHOLD,
     ta, tb = _segments(tmpl_n)
     ia, ib = _segments(ink_n)
     d_it = _point_segment_distance(np.concatenate(ink_n), ta, tb)
-    samples = np.concatenate([_sample_polyline(s, 0.01) for s in tmpl_n])
+    samples = np.concatenate([sample_polyline(s, 0.01) for s in tmpl_n])
     d_ti = _point_segment_distance(samples, ia, ib)
     a, c = float(np.mean(d_it)), float(np.quantile(d_ti, 0.9))
     return result(max(a, c), "ok", a, c, h_m)
-
-
-def template_points(digit: str, height: float, centre=(0.0, 0.0), step: float = 0.002,
-                    templates=DIGIT_TEMPLATES) -> list[np.ndarray]:
-    """Template strokes scaled to ``height`` (m) about ``centre`` in the
-    paper frame, sampled every ``step`` m: waypoints for a scripted writer."""
-    out = []
-    for s in templates[digit]:
-        s = np.asarray(s, float) * height + np.asarray(centre, float)[None, :]
-        out.append(_sample_polyline(s, step))
-    return out
 
 
 def paper_to_world(model, data, xy, paper_geom: str = "paper") -> np.ndarray:

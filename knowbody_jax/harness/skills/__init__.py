@@ -1,6 +1,7 @@
-"""Task skills of the scripted planners (see ``skills.base``)."""
+"""Task skills of the scripted planners (see ``skills.base``). The
+simulator references the skill tests use (true part offsets, oracle round
+execution) live in ``knowbody_jax.sim.oracle``."""
 
 from knowbody_jax.harness.skills.base import (  # noqa: F401
-    DOWN_QUAT, Done, Feedback, GiveUp, OracleOutcome, Round, Skill, Step, down_quat, execute_round_oracle,
-    mat_to_quat, quat_to_mat, true_part_offset_ee,
+    DOWN_QUAT, Done, Feedback, GiveUp, Round, Skill, Step, down_quat, mat_to_quat, quat_to_mat,
 )

@@ -150,7 +150,7 @@ class MarkerSkill(StatefulSkill):
 
     # ------------------------------------------------------------ protocol
     def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
-        from knowbody_jax.sim.tasks import DIGIT_TEMPLATES, template_points
+        from knowbody_jax.digits import DIGIT_TEMPLATES, template_points
 
         c = self.config
         objs = scene["objects"]
