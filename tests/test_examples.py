@@ -41,3 +41,12 @@ def test_example_02_certifies_the_good_path_and_rejects_the_table(tmp_path):
     good, bad = f["paths"]
     assert good["path_feasible"] and good["stage"] == "none"
     assert not bad["path_feasible"] and bad["stage"] == "scene contact"
+
+
+def test_example_03_runs_one_episode_and_records_it(tmp_path):
+    f = _run("03_run_episode.py", tmp_path)
+    assert f["success"] is True and f["verifier_success"] is True and f["chain_intact"] is True
+    recs = f["records"]
+    # one observation, perception, decision and progress record per round; a judgement apart from the reviews
+    assert recs["observation"] == recs["perception"] == recs["decision"] == recs["progress"] == f["rounds"]
+    assert recs["judgement"] == 1 and recs["verification"] >= 1 and recs["execution"] >= 1
