@@ -154,12 +154,14 @@ class PourSkill(StatefulSkill):
     (``phase`` is the phase)."""
 
     task = "pour"
-    STATE_VERSION = 1
+    STATE_VERSION = 2  # 2: blind_rounds
+    #: consecutive observations without both bottles before the skill gives up
+    MAX_BLIND_ROUNDS = 3
     STATE_FIELDS = ("knowledge", "_learned", "phase", "grasp_tries", "rounds", "tilt", "flow_seen", "n_water",
                     "src_start", "last_R", "last_p", "T_cb", "spout_b", "pour_plan", "known_mode", "history",
                     "reach_rad", "_plan", "_last_kind", "_start_p", "_start_R", "_known_done", "_fallback",
                     "prev_ok", "variant", "_snap", "_rejected_goal", "_goal", "grasp_yaw", "grasp_p", "grasp_R",
-                    "pour_result")
+                    "pour_result", "blind_rounds")
     PHASE_FIELD = "phase"
 
     def __init__(self, config: PourConfig | None = None):
@@ -192,6 +194,7 @@ class PourSkill(StatefulSkill):
         self._known_done = False
         self._fallback = False
         self.prev_ok = True
+        self.blind_rounds = 0
         self.variant = 0  # replan variant after a rejection (see next_round)
         self._snap = None
         self._rejected_goal = self._goal = None  # tilt plans: the rejected one's and the current one's final tilt
@@ -330,8 +333,13 @@ class PourSkill(StatefulSkill):
     def _next(self, fb: Feedback) -> Union[Round, Done, GiveUp]:
         objs = self._objs(fb)
         if "bottle_src" not in objs or "bottle_dst" not in objs:
+            self.blind_rounds += 1
+            if self.blind_rounds > self.MAX_BLIND_ROUNDS:  # unseen after re-observing: say so, don't spin
+                return GiveUp(f"both bottles not sensed in {self.MAX_BLIND_ROUNDS} observations in a row",
+                              "the pour needs a sensed estimate of both bottles (knocked over or out of view?)")
             return Round("observe", rationale="re-observe: no sensed estimate of both bottles",
                          question="where are the bottles?", expected_observation="both bottles in view")
+        self.blind_rounds = 0
         if self.n_water is None and "water" in objs:
             self.n_water = int(objs["water"]["n"])
         self.prev_ok = self._commit(fb, objs) if self._last_kind == "motion" else True
