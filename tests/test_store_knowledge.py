@@ -102,7 +102,8 @@ def test_knowledge_snapshot_ids_are_content_hashes_and_round_trip():
 
 
 ops = st.sampled_from(["<", "<=", ">", ">="])
-reals = st.floats(-10, 10, allow_nan=False)
+#: no subnormals: XLA on the CPU flushes them to zero (documented in evaluate_interval_condition)
+reals = st.floats(-10, 10, allow_nan=False, allow_subnormal=False)
 
 
 def _holds(x, op, t):

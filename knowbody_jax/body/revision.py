@@ -734,7 +734,9 @@ def evaluate_interval_condition(lo: float, hi: float, op: str, threshold) -> boo
     when the whole interval satisfies it, false when the interval excludes
     it, unknown (None) otherwise, and for non-finite bounds or lo > hi.
     ``op`` is one of ``< <= > >=`` (scalar threshold) or ``in`` ([a, b]).
-    Evaluated by ``estimators.intervals``."""
+    Evaluated by ``estimators.intervals`` under XLA, whose CPU backend
+    flushes subnormal numbers (|x| < 2.2e-308) to zero: such bounds compare
+    as 0."""
     if op != "in" and op not in _OPS:
         raise ValueError(f"op must be one of {(*_OPS, 'in')}, got {op!r}")
     lo, hi = float(lo), float(hi)
