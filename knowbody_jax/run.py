@@ -648,7 +648,7 @@ def main(argv: list[str] | None = None) -> int:
                         task_params, kids = ({}, [])
                         if args.protocol == "continual":
                             task_params, kids = experience_for(E, task)
-                        digit = robot.privileged().get("digit") if task == "marker_write" else None
+                        digit = robot.task_request().get("digit")  # the operator's request, not world state
                         contract = contract_for(task, digit=digit)
                         if budget is None:
                             budget = Budget.for_task(contract, task, clocks=run_clocks.new_task())

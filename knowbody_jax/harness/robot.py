@@ -386,6 +386,15 @@ class MujocoRobot:
 
         return feas.scene_from_mjmodel(self.model)
 
+    def task_request(self) -> dict:
+        """What the operator asks for in this trial (not sensed, not
+        privileged world state): the task text and, for marker_write, the
+        digit to write. The task contract is built from it."""
+        out = {"description": self.info.get("description", self.task.description)}
+        if "digit" in self.info:
+            out["digit"] = self.info["digit"]
+        return out
+
     # -- privileged task state ----------------------------------------------
     def privileged(self) -> dict:
         """``Task.privileged_poses`` (ground-truth object poses, privileged)

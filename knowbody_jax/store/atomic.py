@@ -19,7 +19,7 @@ import sqlite3
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["fsync_dir", "write_text_atomic", "create_sqlite_exclusive", "connect", "check_database_file", "SQLITE_MAGIC"]
+__all__ = ["fsync_dir", "schema_facts", "write_text_atomic", "create_sqlite_exclusive", "connect", "check_database_file", "SQLITE_MAGIC"]
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -123,3 +123,17 @@ def check_database_file(path: str | os.PathLike, what: str, error: type[Exceptio
                     "(remove it, or point to the right file)")
     if head != SQLITE_MAGIC:
         raise error(f"{path} is not an SQLite database, so not a {what}; it was left as it is")
+
+
+def schema_facts(conn: sqlite3.Connection, required) -> tuple[set, list, str, str | None]:
+    """What a database holds, for a store's refusal messages: (its tables,
+    the ``required`` tables it lacks, a phrase naming what it is, and the
+    ``meta`` table's ``format`` value or None)."""
+    tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    missing = [t for t in required if t not in tables]
+    what = "an empty SQLite database" if not tables else f"a database with tables {sorted(tables)[:6]}"
+    fmt = None
+    if not missing:
+        row = conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
+        fmt = None if row is None else row[0]
+    return tables, missing, what, fmt

@@ -69,7 +69,7 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax.store.atomic import check_database_file, connect, create_sqlite_exclusive
+from knowbody_jax.store.atomic import check_database_file, connect, create_sqlite_exclusive, schema_facts
 from knowbody_jax.store.blobs import BlobRef, BlobStore
 from knowbody_jax.store.canonical import canonical_json, sha256_hex
 
@@ -652,14 +652,10 @@ def _init_schema(conn: sqlite3.Connection) -> None:
 def _check_schema(conn: sqlite3.Connection, path: Path) -> None:
     """Refuse a database that is not a knowbody evidence log of this format."""
     try:
-        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        missing = [t for t in _TABLES if t not in tables]
+        _, missing, what, fmt = schema_facts(conn, _TABLES)
         if missing:
-            what = "an empty SQLite database" if not tables else f"a database with tables {sorted(tables)[:6]}"
             raise NotAnEvidenceStore(f"{path} is {what}, not a knowbody evidence store (no table "
                                      f"{missing[0]!r}); it was left as it is")
-        row = conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
-        fmt = None if row is None else row[0]
         if fmt != str(FORMAT_VERSION):
             raise NotAnEvidenceStore(f"{path}: evidence format {fmt!r}, this code reads format {FORMAT_VERSION}; "
                                      "open it with the knowbody version that wrote it, or start a new store")

@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from knowbody_jax.store.atomic import check_database_file, connect, create_sqlite_exclusive
+from knowbody_jax.store.atomic import check_database_file, connect, create_sqlite_exclusive, schema_facts
 from knowbody_jax.store.blobs import BlobRef, BlobStore
 from knowbody_jax.store.canonical import (
     canonical_json,
@@ -887,16 +887,12 @@ def _init_schema(conn: sqlite3.Connection) -> None:
 def _check_schema(conn: sqlite3.Connection, path: Path) -> None:
     """Refuse a database that is not a knowbody registry of this format."""
     try:
-        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        missing = [t for t in _TABLES if t not in tables]
+        tables, missing, what, fmt = schema_facts(conn, _TABLES)
         if missing:
-            what = "an empty SQLite database" if not tables else f"a database with tables {sorted(tables)[:6]}"
             if tables >= set(_TABLES) - {"journal"}:
                 what = "a registry of an older format (no write journal)"
             raise NotARegistry(f"{path} is {what}, not a knowbody body registry of format {FORMAT_VERSION} "
                                f"(no table {missing[0]!r}); it was left as it is (start a new store)")
-        row = conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
-        fmt = None if row is None else row[0]
         if fmt != FORMAT_VERSION:
             raise NotARegistry(f"{path}: registry format {fmt!r}, this code reads format {FORMAT_VERSION}; "
                                "open it with the knowbody version that wrote it, or start a new store")
