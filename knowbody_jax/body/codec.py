@@ -50,6 +50,8 @@ __all__ = [
     "response_config_of",
     "response_config_for",
     "decode_body",
+    "body_cameras",
+    "body_tcp_rotation",
     "observation_content",
     "record_observation",
     "OBSERVATION_KEYS",
@@ -163,13 +165,56 @@ def response_config_of(R: Mapping) -> rsp.ResponseConfig:
 
 
 # ---------------------------------------------------------------- body
+def body_tcp_rotation(C: Mapping, G: Mapping) -> np.ndarray:
+    """The body's tool frame rotation ``R_ee_tcp`` (flange frame): C's
+    declared tcp turned about its approach axis (z) so that its closing
+    axis (``R_ee_tcp @ declared.FINGER_CLOSING_AXIS_TCP``) points along G's
+    estimated ``closing_axis`` when G has one (the hand's yaw on the
+    flange), else C's as declared. The approach axis is C's."""
+    R = np.asarray(decode_value(C["tcp"]["R_ee_tcp"]), float).reshape(3, 3)
+    ca = (G or {}).get("closing_axis")
+    if not ca or "closing_axis_flange" not in ca:
+        return R
+    a = np.asarray(decode_value(ca["closing_axis_flange"]), float).reshape(3)
+    n = R[:, 2]
+    a0 = R @ np.asarray(declared.FINGER_CLOSING_AXIS_TCP, float)
+    ap = a - (a @ n) * n
+    if not (np.all(np.isfinite(ap)) and np.linalg.norm(ap) > 1e-9):
+        return R
+    th = math.atan2(float(ap @ np.cross(n, a0)), float(ap @ a0))
+    K = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
+    return (np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)) @ R
+
+
+def body_cameras(C: Mapping, G: Mapping) -> dict:
+    """The body's camera models: C's, with the wrist camera's mount
+    (``R_ee_cam``, ``p_ee_cam``, OpenCV axes, flange frame) replaced by G's
+    estimate when G has one (``G["cameras"]["wrist"]``; its error estimates
+    and record ids come along, ``"mount_source": "G"``); else C's declared
+    mount (``"mount_source": "C"``). Intrinsics and mode are C's."""
+    cams = dict(C["cameras"])
+    gw = ((G or {}).get("cameras") or {}).get("wrist")
+    w = dict(cams["wrist"])
+    if gw and "R_ee_cam" in gw and "p_ee_cam" in gw:
+        w.update({k: v for k, v in gw.items() if k not in ("mode", "intrinsics", "description")})
+        w["mount_source"] = "G"
+    else:
+        w["mount_source"] = "C"
+    cams["wrist"] = w
+    return cams
+
+
 def decode_body(body, dtype=None) -> BodySnapshot:
-    """Decode a ``store.Body`` into the snapshot the query cores take."""
+    """Decode a ``store.Body`` into the snapshot the query cores take: C's
+    chain; G's part tables; the wrist mount and the tool frame's yaw from G
+    when G estimates them (``body_cameras``, ``body_tcp_rotation``), else
+    C's declared ones; R's response; D's support."""
     dt = float_dtype() if dtype is None else dtype
     C, G, R, D = body.C.data, body.G.data, body.R.data, body.D.data
     model = decode_response(R, dt) if "a" in R else None
     rcfg = response_config_of(R)
-    wrist = C["cameras"]["wrist"]
+    cameras = body_cameras(C, G)
+    wrist = cameras["wrist"]
     parts, ranges = {}, {}
     for name, p in G.get("parts", {}).items():
         o = np.asarray(decode_value(p["openings"]), float)
@@ -179,7 +224,7 @@ def decode_body(body, dtype=None) -> BodySnapshot:
         ranges[name] = (float(o[valid].min()), float(o[valid].max())) if valid.any() else (math.nan, math.nan)
     meta = SnapshotMeta(
         body=body, body_id=body.body_id, config_id=body.config_id, versions=body.component_versions,
-        response_config=rcfg, image_size=tuple(rcfg.image_size), part_range=ranges, cameras=C["cameras"],
+        response_config=rcfg, image_size=tuple(rcfg.image_size), part_range=ranges, cameras=cameras,
         support=D, response_source_ids=tuple(body.R.provenance.source_ids[:1]),
         geometry_source_ids=tuple(body.G.provenance.source_ids[:1]),
         excitation_rank=int(model.rank) if model is not None else 0, dtype=dt)
@@ -187,7 +232,7 @@ def decode_body(body, dtype=None) -> BodySnapshot:
         chain=chain_from_component(body.C, dt), response=model, parts=parts,
         R_ee_cam=np.asarray(decode_value(wrist["R_ee_cam"]), float),
         p_ee_cam=np.asarray(decode_value(wrist["p_ee_cam"]), float),
-        R_ee_tcp=np.asarray(decode_value(C["tcp"]["R_ee_tcp"]), float),
+        R_ee_tcp=body_tcp_rotation(C, G),
         support_box=np.asarray(model.support_box, float) if model is not None else np.full(4, np.nan),
         motion_range=np.asarray(model.motion_range, float) if model is not None else np.full(2, np.nan),
         meta=meta)

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -66,6 +67,12 @@ __all__ = [
     "declared_fingertip",
     "declared_body",
     "build_transitions",
+    "declared_closing_axis",
+    "estimate_closing_axis",
+    "estimate_wrist_mount",
+    "oracle_body",
+    "WRIST_OFFSET_TOLERANCE_M",
+    "CLOSING_AXIS_MIN_BASELINE_M",
     "main",
 ]
 
@@ -114,7 +121,9 @@ class Fitted:
     response: the ResponseModel (numpy leaves); response_config; stats (JSON);
     used: per correspondence record, used by the fit; geometry: G's
     fingertip table (openings, r_ee, envelope, valid, n_sources);
-    per_opening: the pooled sources per opening (JSON)."""
+    per_opening: the pooled sources per opening (JSON); closing_axis /
+    wrist_mount: G's closing axis and wrist-camera mount estimates (JSON-
+    able, with their diagnostics), or None when the evidence has none."""
 
     response: Any
     response_config: Any
@@ -122,6 +131,8 @@ class Fitted:
     used: tuple[bool, ...]
     geometry: Mapping[str, np.ndarray]
     per_opening: tuple[Mapping[str, Any], ...]
+    closing_axis: Mapping[str, Any] | None = None  # G["closing_axis"] (estimate_closing_axis), None: no source
+    wrist_mount: Mapping[str, Any] | None = None  # G["cameras"]["wrist"] (estimate_wrist_mount), None: no fit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,6 +199,221 @@ def build_transitions(corrs: Sequence, d_ee: Sequence, rotvec_ee: Sequence, grou
     f = lambda a: jnp.asarray(a, dt)  # noqa: E731
     return Transitions(xi=f(xi), xi_next=f(xin), depth_next=f(Z), corr_valid=jnp.asarray(cv), d_ee=f(d),
                        rotvec_ee=f(rv), group=jnp.asarray(g), valid=jnp.asarray(valid))
+
+
+# ---------------------------------------------- closing axis, wrist mount
+#: Stated error (m) of a wrist-camera offset that tau_0 cannot estimate: the
+#: installation tolerance of a re-mounted camera (issue #15 names about 1.5
+#: cm), rounded up.
+WRIST_OFFSET_TOLERANCE_M = 0.02
+#: Pad-centre baselines (m) shorter than this carry no closing-axis evidence
+#: (the closed pads touch: 8 mm apart, a mm of noise is 7 degrees).
+CLOSING_AXIS_MIN_BASELINE_M = 0.03
+
+
+def _rot_about(n, theta: float) -> np.ndarray:
+    """Rotation by ``theta`` (rad) about the unit axis ``n`` (Rodrigues)."""
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    K = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
+
+
+def declared_closing_axis(C_data: Mapping) -> tuple[np.ndarray, np.ndarray]:
+    """(closing axis, approach axis) in the flange frame under C's declared
+    tcp: ``R_ee_tcp @ FINGER_CLOSING_AXIS_TCP`` and ``R_ee_tcp[:, 2]``."""
+    R = np.asarray(decode_value(C_data["tcp"]["R_ee_tcp"]), float)
+    return R @ np.asarray(declared.FINGER_CLOSING_AXIS_TCP, float), R[:, 2]
+
+
+def estimate_closing_axis(reconstructions: Sequence[tuple[str, Mapping]], C_data: Mapping,
+                          config: "InitConfig | None" = None) -> dict | None:
+    """The fingers' closing axis in the flange frame (G["closing_axis"]) from
+    the survey's separate pad reconstructions, or None without evidence.
+
+    Per visible view: d(g) = left pad centre - right pad centre (flange
+    frame) at opening g. A single view's d is biased by what that camera
+    sees of each pad (a few degrees, opposite for the two table cameras),
+    but the bias barely changes with the opening, so the estimate uses the
+    change of d between two openings g_i < g_j of the same camera and
+    survey pose (views whose pads are closer than the baseline below are
+    not used: closed pads touch and the finger capsules hide most of them):
+    Delta = d(g_j) - d(g_i), projected onto the plane normal to
+    the declared approach axis n (the 2F-85's finger slides move both pads
+    back by the same amount, so the true Delta is lateral; asymmetric pad
+    extensions cancel in it). Pairs with a baseline |Delta| below
+    ``CLOSING_AXIS_MIN_BASELINE_M`` are not used. Each pair gives the angle
+    theta_k of Delta about n from the declared closing axis, with a stated
+    half-width e_k = atan((pixel footprint + depth noise) / |Delta|) +
+    extrinsic angle noise (the calibration's position error cancels within
+    one camera). Pooled as ``estimators.offsets`` pools points: theta =
+    median theta_k, envelope = max |theta_k - theta| + e_k (deg). Returns
+    the axis (cos theta a0 + sin theta (n x a0)), the yaw theta about n, the
+    envelope, the record ids used and per-pair details; also the median
+    out-of-plane tilt of the open views' d (a diagnostic of asymmetric
+    pads)."""
+    a0, n = declared_closing_axis(C_data)
+    b0 = np.cross(n, a0)
+    dn = 0.0 if config is None else float(config.depth_noise_m)
+    er = 0.0 if config is None else float(config.extrinsic_noise_rad)
+    groups: dict[tuple, list] = {}
+    tilts: list[float] = []
+    excluded: list[dict] = []
+    for rid, c in reconstructions:
+        if not c.get("visible") or "pad_left_center_ee" not in c:
+            continue
+        d = np.asarray(c["pad_left_center_ee"], float) - np.asarray(c["pad_right_center_ee"], float)
+        base = float(np.linalg.norm(d - (d @ n) * n))
+        if not base >= CLOSING_AXIS_MIN_BASELINE_M:  # closed pads: touching, mostly hidden by the fingers
+            excluded.append({"record_ids": [rid], "source": c.get("source", ""),
+                             "openings_m": [float(c["opening_m"])], "baseline_m": base,
+                             "reason": f"pads {base:.4f} m apart < {CLOSING_AXIS_MIN_BASELINE_M} m: closed pads "
+                                       "are mostly hidden by the finger capsules"})
+            continue
+        tilts.append(float(np.degrees(np.arctan2(d @ n, base))))
+        groups.setdefault((c.get("camera"), c.get("survey_pose")), []).append(
+            (float(c["opening_m"]), d, rid, c.get("source", ""), float(c.get("pixel_footprint_m", 0.0))))
+    used: list[dict] = []
+    for key in sorted(groups, key=str):
+        views = sorted(groups[key], key=lambda v: v[0])
+        for i in range(len(views)):
+            for j in range(i + 1, len(views)):
+                (gi, di, ri, src, fi), (gj, dj, rj, _, fj) = views[i], views[j]
+                D = dj - di
+                Dp = D - (D @ n) * n
+                base = float(np.linalg.norm(Dp))
+                item = {"record_ids": [ri, rj], "source": src, "openings_m": [gi, gj], "baseline_m": base}
+                if not base >= CLOSING_AXIS_MIN_BASELINE_M:
+                    excluded.append(item | {"reason": f"baseline {base:.4f} m < {CLOSING_AXIS_MIN_BASELINE_M} m"})
+                    continue
+                item.update(angle_deg=float(np.degrees(np.arctan2(Dp @ b0, Dp @ a0))),
+                            err_deg=float(np.degrees(np.arctan2(max(fi, fj) + dn, base) + er)))
+                used.append(item)
+    if not used:
+        return None
+    ang = np.array([u["angle_deg"] for u in used])
+    theta = float(np.median(ang))
+    env = float(np.max(np.abs(ang - theta) + np.array([u["err_deg"] for u in used])))
+    axis = _rot_about(n, np.radians(theta)) @ a0
+    ids = sorted({r for u in used for r in u["record_ids"]})
+    return {"closing_axis_flange": axis.tolist(), "envelope_deg": env, "yaw_from_declared_deg": theta,
+            "approach_axis_flange": n.tolist(), "declared_closing_axis_flange": a0.tolist(),
+            "n_sources": len(used), "source_ids": ids,
+            "tilt_deg_median": float(np.median(tilts)) if tilts else None,
+            "estimator": "median angle about the approach axis of the pad-centre difference's change between "
+                         "two openings (same camera and pose), envelope max(|theta_k - theta| + e_k)",
+            "sources": used, "excluded": excluded}
+
+
+def _polar_rotation(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def _angle_deg(R_a, R_b) -> float:
+    M = np.asarray(R_a).T @ np.asarray(R_b)
+    c = 0.5 * (np.trace(M) - 1.0)
+    s = 0.5 * np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    return float(np.degrees(np.arctan2(s, c)))
+
+
+def estimate_wrist_mount(response, C_data: Mapping, closing_axis: Mapping | None, rotvecs_flange: Sequence,
+                         config: "InitConfig | None" = None) -> dict:
+    """The wrist camera's mount on the flange (G["cameras"]["wrist"]) from
+    the fitted response R (hand-eye from translations: eq:response_
+    parameterization, [a; b; c] = K_n R_cam_ee).
+
+    Rotation: ``estimators.calibration.rotation_from_response`` (rows of
+    [a; b; c] about the declared principal point, normalized, nearest
+    rotation; needs no focal length and no prior: a camera installed rolled
+    by 90 or 180 degrees comes out as such). R_ee_cam = R_cam_ee^T (OpenCV
+    axes). Its error: the 97.5th percentile angle over 400 draws of
+    (a, b, c) from R's covariance ``cov_abc`` (seeded by ``config.seed``),
+    plus half the worst non-orthogonality of the normalized rows (model
+    error the covariance does not see). The implied normalized focal
+    lengths are reported next to the declared ones.
+
+    Offset: tau_0 is (by design) near-pure translation; its wrist rotations
+    span one axis at most (``calibration.rotation_excitation`` of the chained
+    move rotations, reported), so the lever arm is not identifiable from it
+    (the hand-eye condition). The datasheet offset is kept, turned about the
+    approach axis by the hand yaw estimated from the closing axis (the camera
+    is mounted on the gripper), with a stated error of
+    ``WRIST_OFFSET_TOLERANCE_M`` plus the yaw envelope times the lever arm.
+
+    Returns a dict with "status" ("supported" or "unknown" with "reason");
+    when supported, "R_ee_cam", "p_ee_cam", "rotation_error_deg",
+    "offset_error_m" and diagnostics (JSON-able)."""
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    from knowbody_jax.estimators import calibration as cal
+
+    cam = C_data["cameras"]["wrist"]
+    R_decl = np.asarray(decode_value(cam["R_ee_cam"]), float)
+    p_decl = np.asarray(decode_value(cam["p_ee_cam"]), float)
+    intr = cam["intrinsics"]
+    seed = 0 if config is None else int(config.seed)
+    out: dict[str, Any] = {"mount": declared.EE_FRAME, "axes": "opencv", "camera": "wrist"}
+    status, rank = int(np.asarray(response.status)), int(np.asarray(response.rank))
+    if status != 0 or rank != 3:
+        return out | {"status": "unknown", "reason": f"the response fit is not a rank-3 supported fit "
+                                                    f"(status {_status_word(status)}, rank {rank}): the "
+                                                    "rotation is not identifiable"}
+    pn = (float(intr["cx"]) / float(intr["width"]), float(intr["cy"]) / float(intr["height"]))
+    abc = np.stack([np.asarray(response.a, float), np.asarray(response.b, float), np.asarray(response.c, float)])
+    R_ce, fn_ = cal.rotation_from_response(*(jnp.asarray(v) for v in abc), pn)
+    R_ce = np.asarray(R_ce, float)
+    R_ec = R_ce.T
+    cov = np.asarray(response.cov_abc, float)
+    cov = 0.5 * (cov + cov.T)
+    w, V = np.linalg.eigh(cov)
+    L = V * np.sqrt(np.clip(w, 0.0, None))[None, :]
+    z = np.random.default_rng(seed).standard_normal((400, 9))
+    P = np.asarray(pn)
+    angs = []
+    for k in range(z.shape[0]):
+        a, b, c = (abc.reshape(-1) + L @ z[k]).reshape(3, 3)
+        rows = np.stack([a - P[0] * c, b - P[1] * c, c])
+        rows = rows / np.linalg.norm(rows, axis=1, keepdims=True)
+        angs.append(_angle_deg(_polar_rotation(rows), R_ce))
+    rot_err = float(np.percentile(angs, 97.5))
+    # orthogonality of the normalized rows: a non-rotation residual is model error, counted in the error
+    rows = np.stack([abc[0] - pn[0] * abc[2], abc[1] - pn[1] * abc[2], abc[2]])
+    rows = rows / np.linalg.norm(rows, axis=1, keepdims=True)
+    ortho_deg = float(np.degrees(np.max(np.abs(np.arcsin(np.clip(
+        [rows[0] @ rows[1], rows[0] @ rows[2], rows[1] @ rows[2]], -1.0, 1.0))))))
+    rot_err = rot_err + 0.5 * ortho_deg
+    # rotation excitation of tau_0 (chained move rotations): the hand-eye condition for the offset
+    Rs = [np.eye(3)]
+    for rv in rotvecs_flange:
+        Rs.append(Rs[-1] @ Rotation.from_rotvec(np.asarray(rv, float)).as_matrix())
+    exc = np.asarray(cal.rotation_excitation(jnp.asarray(np.stack(Rs))), float)
+    exc_deg = np.degrees(exc).tolist()
+    n_axes = int(np.sum(np.degrees(exc) >= cal.MountConfig().min_rotation_deg))
+    yaw_deg, yaw_env = 0.0, 0.0
+    n = declared_closing_axis(C_data)[1]
+    if closing_axis is not None:
+        yaw_deg, yaw_env = float(closing_axis["yaw_from_declared_deg"]), float(closing_axis["envelope_deg"])
+    p_est = _rot_about(n, np.radians(yaw_deg)) @ p_decl
+    lever = float(np.linalg.norm(p_decl - (p_decl @ n) * n))
+    off_err = WRIST_OFFSET_TOLERANCE_M + lever * float(np.radians(yaw_env))
+    f_decl = (float(intr["fx"]) / float(intr["width"]), float(intr["fy"]) / float(intr["height"]))
+    return out | {
+        "status": "supported", "R_ee_cam": R_ec.tolist(), "p_ee_cam": p_est.tolist(),
+        "rotation_error_deg": rot_err, "offset_error_m": off_err,
+        "rotation_method": "calibration.rotation_from_response on R's [a; b; c] (hand-eye from translations)",
+        "rotation_from_declared_deg": _angle_deg(R_decl, R_ec),
+        "rows_orthogonality_deg": ortho_deg,
+        "implied_focal_normalized": np.asarray(fn_, float).tolist(), "declared_focal_normalized": list(f_decl),
+        "offset_estimated": False,
+        "offset_reason": (f"tau_0's wrist rotations span {n_axes} axis(es) above "
+                          f"{cal.MountConfig().min_rotation_deg} deg (rotation excitation {np.round(exc_deg, 2).tolist()}"
+                          " deg): the lever arm needs two (calibration.calibrate_mount's hand-eye condition); the "
+                          "datasheet offset turned by the estimated hand yaw is kept with a wide error"),
+        "offset_source": "datasheet offset, turned about the approach axis by the closing axis' hand yaw",
+        "hand_yaw_from_declared_deg": yaw_deg, "rotation_excitation_deg": exc_deg,
+    }
 
 
 # ------------------------------------------------------------------ record
@@ -320,7 +546,13 @@ def fit(evidence, recorded: Recorded, config: InitConfig = InitConfig()) -> Fitt
                                          "err": np.asarray(s["err"]).tolist()} for s in allsrc]})
     geometry = {"openings": np.asarray(openings), "r_ee": np.stack(r_tab), "envelope": np.stack(env_tab),
                 "valid": np.asarray(valid_tab), "n_sources": np.asarray(n_src, np.int64)}
-    return Fitted(model_R, rcfg, stats, used, geometry, tuple(per_opening))
+    C_data = evidence.get(recorded.declared_record_id).content
+    recon = [(rid, evidence.get(rid).content) for rid in recorded.reconstruction_record_ids]
+    axis = estimate_closing_axis(recon, C_data, config)
+    rot_flange = [np.asarray(evidence.get(rid).content["rotvec_ee"], float)
+                  for rid in recorded.correspondence_record_ids]
+    mount = estimate_wrist_mount(model_R, C_data, axis, rot_flange, config)
+    return Fitted(model_R, rcfg, stats, used, geometry, tuple(per_opening), axis, mount)
 
 
 # ----------------------------------------------------------------- publish
@@ -350,6 +582,39 @@ def publish(store, recorded: Recorded, fitted: Fitted, config: InitConfig = Init
                                    "frame": declared.EE_FRAME, "unit": "m",
                                    "estimator": "componentwise median, envelope max(|p - m| + e)",
                                    "per_opening": list(per_opening)}, source_ids=meas_ids)
+    G_extra: dict[str, Any] = {}
+    extra_ids: list[str] = []
+    details: dict[str, Any] = {}
+    ax_id = None
+    if fitted.closing_axis is not None:
+        ca = fitted.closing_axis
+        ax_rec = put("measurement", {"what": "closing_axis_pooling", "part": "fingers", "frame": declared.EE_FRAME,
+                                     **ca}, source_ids=list(ca["source_ids"]))
+        ax_id = ax_rec.record_id
+        G_extra["closing_axis"] = {
+            "closing_axis_flange": np.asarray(ca["closing_axis_flange"], float),
+            "envelope_deg": float(ca["envelope_deg"]), "yaw_from_declared_deg": float(ca["yaw_from_declared_deg"]),
+            "n_sources": int(ca["n_sources"]), "record_id": ax_id, "source_ids": [ax_id, *ca["source_ids"]],
+            "description": "left pad minus right pad direction (flange frame), from the survey's pad "
+                           "reconstructions"}
+        extra_ids.append(ax_id)
+        details["closing_axis"] = {"n_sources": int(ca["n_sources"]), "envelope_deg": float(ca["envelope_deg"])}
+    wm = fitted.wrist_mount
+    if wm is not None:
+        mount_rec = put("measurement", {"what": "wrist_mount_estimate", **wm},
+                        source_ids=[fit_rec.record_id] + ([ax_id] if ax_id else []))
+        extra_ids.append(mount_rec.record_id)
+        details["wrist_mount"] = {"status": wm["status"]}
+        if wm["status"] == "supported":
+            G_extra["cameras"] = {"wrist": {
+                "R_ee_cam": np.asarray(wm["R_ee_cam"], float), "p_ee_cam": np.asarray(wm["p_ee_cam"], float),
+                "rotation_error_deg": float(wm["rotation_error_deg"]), "offset_error_m": float(wm["offset_error_m"]),
+                "offset_estimated": bool(wm["offset_estimated"]), "mount": declared.EE_FRAME, "axes": "opencv",
+                "record_id": mount_rec.record_id, "source_ids": [mount_rec.record_id, fit_rec.record_id],
+                "description": "wrist camera mount on the flange: rotation from the fitted response (seed "
+                               "trajectory), offset from the datasheet turned by the estimated hand yaw"}}
+            details["wrist_mount"] |= {"rotation_error_deg": float(wm["rotation_error_deg"]),
+                                       "offset_error_m": float(wm["offset_error_m"])}
     C_data = dict(recorded.C_data)
     C = BodyComponent("C", C_data, Provenance("declared_hardware", (recorded.declared_record_id,),
                                               "declared chain, tcp, gripper and camera models (MJCF, datasheets)",
@@ -363,10 +628,13 @@ def publish(store, recorded: Recorded, fitted: Fitted, config: InitConfig = Init
         "parts": {declared.FINGERTIP_PART: dict(geo) | {
             "description": "midpoint of the two finger pads' fingertip points"}},
         "pooling_record_id": pool_rec.record_id,
-    }, Provenance("independent_measurement", (pool_rec.record_id, *meas_ids),
-                  "pooled from declared hardware and third-person RGB-D reconstructions",
+        **G_extra,
+    }, Provenance("independent_measurement", (pool_rec.record_id, *meas_ids, *extra_ids),
+                  "pooled from declared hardware and third-person RGB-D reconstructions; closing axis from the "
+                  "pad reconstructions; wrist mount from the seed fit",
                   {"per_opening": [{"opening_m": p["opening_m"], "n_sources": n, "sources":
-                                    [s["source"] for s in p["sources"]]} for p, n in zip(per_opening, n_src)]}))
+                                    [s["source"] for s in p["sources"]]} for p, n in zip(per_opening, n_src)],
+                   **details}))
     R = BodyComponent("R", encode_response(model_R, rcfg), Provenance(
         "seed_trajectory", (fit_rec.record_id,), "robust motion-balanced fit on tau_0 wrist correspondences",
         {"n_transitions": len(corr_ids), "n_used": int(sum(fitted.used))}), bound_config=cfg)
@@ -404,18 +672,80 @@ def publish(store, recorded: Recorded, fitted: Fitted, config: InitConfig = Init
 
 
 def initialize_body(store, config: InitConfig = InitConfig(), *, progress=None, model=None,
-                    recorder=None) -> InitResult:
+                    recorder=None, joint_offsets=None) -> InitResult:
     """record -> fit -> publish (module docstring). ``store``: an open
     ``knowbody_jax.store.Store``; ``model``: the simulator model of the
-    default ``SimRecorder``; ``progress(stage, k, n)`` is called along the way."""
-    if recorder is None and model is not None:
+    default ``SimRecorder`` (a sampled robot's model, ``sim.hardware``: tau_0
+    and the survey are recorded on it, C still comes from the datasheet);
+    ``joint_offsets``: that robot's encoder offsets (7,) (telemetry q = true
+    q + offsets), None for none; ``progress(stage, k, n)`` is called along
+    the way."""
+    if recorder is None and (model is not None or joint_offsets is not None):
         from knowbody_jax.sim.survey import SimRecorder
 
-        recorder = SimRecorder(model)
+        recorder = SimRecorder(model, joint_offsets=joint_offsets)
     rec = record(store, config, recorder, progress=progress)
     fitted = fit(store.evidence, rec, config)
     (progress or (lambda *a: None))("fit", 1, 1)
     return publish(store, rec, fitted, config)
+
+
+# ------------------------------------------------------------ oracle body
+ORACLE_ENVELOPE_M = 1e-4  # the stated half-width of a ground-truth fingertip entry (m)
+
+
+def oracle_body(body, facts: Mapping):
+    """``body`` with G's fingertip table, closing axis and wrist mount
+    replaced by ground truth (the oracle planner's body, an upper bound).
+
+    ``facts``: ``sim.hardware.true_body_facts`` format ("fingertip":
+    {"openings_m", "r_flange_tip_m"}, "closing_axis_flange", "R_flange_tcp",
+    "wrist_camera": {"R_flange_cam" (OpenCV), "p_flange_cam_m"}, ...; frames:
+    flange). G's provenance is "oracle_ground_truth" with the facts' sha256
+    digest; C, R, D and V are kept (so the configuration and R's binding
+    are B0's). Raises ``ValueError`` on facts that lack a field or carry
+    non-finite values / a non-rotation."""
+    from knowbody_jax.store import BodyComponent, Provenance
+    from knowbody_jax.store.canonical import content_hash
+
+    try:
+        tip = facts["fingertip"]
+        o = np.asarray(tip["openings_m"], float).reshape(-1)
+        r = np.asarray(tip["r_flange_tip_m"], float).reshape(len(o), 3)
+        axis = np.asarray(facts["closing_axis_flange"], float).reshape(3)
+        R_ft = np.asarray(facts["R_flange_tcp"], float).reshape(3, 3)
+        R_fc = np.asarray(facts["wrist_camera"]["R_flange_cam"], float).reshape(3, 3)
+        p_fc = np.asarray(facts["wrist_camera"]["p_flange_cam_m"], float).reshape(3)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"oracle facts lack or misshape a field ({e!r}); expected the "
+                         "sim.hardware.true_body_facts format") from e
+    if not all(np.all(np.isfinite(a)) for a in (o, r, axis, R_ft, R_fc, p_fc)) or o.size == 0:
+        raise ValueError("oracle facts carry non-finite values or no fingertip entry")
+    for name, R in (("R_flange_tcp", R_ft), ("R_flange_cam", R_fc)):
+        if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0):
+            raise ValueError(f"oracle facts' {name} is not a rotation")
+    axis = axis / np.linalg.norm(axis)
+    digest = content_hash(json.loads(json.dumps(facts, default=lambda v: np.asarray(v).tolist())))
+    a0, n = declared_closing_axis(body.C.data)
+    yaw = float(np.degrees(np.arctan2(axis @ np.cross(n, a0), axis @ a0)))
+    G = dict(body.G.data)
+    order = np.argsort(o)
+    G["parts"] = dict(G.get("parts", {})) | {declared.FINGERTIP_PART: {
+        "openings": o[order], "r_ee": r[order], "envelope": np.full((len(o), 3), ORACLE_ENVELOPE_M),
+        "valid": np.ones(len(o), bool), "n_sources": np.ones(len(o), np.int64),
+        "description": "midpoint of the two finger pads' fingertip points (ground truth)"}}
+    G["closing_axis"] = {"closing_axis_flange": axis, "envelope_deg": 0.0, "yaw_from_declared_deg": yaw,
+                         "n_sources": 1, "source_ids": [], "description": "left pad minus right pad (ground truth)"}
+    G["cameras"] = dict(G.get("cameras", {})) | {"wrist": {
+        "R_ee_cam": R_fc, "p_ee_cam": p_fc, "rotation_error_deg": 0.0, "offset_error_m": 0.0,
+        "offset_estimated": True, "mount": declared.EE_FRAME, "axes": "opencv", "source_ids": [],
+        "description": "wrist camera mount (ground truth)"}}
+    G["hand_mount"] = {"R_ee_tcp": R_ft}
+    G["oracle_facts_digest"] = digest
+    G.pop("pooling_record_id", None)
+    newG = BodyComponent("G", G, Provenance("oracle_ground_truth", (), "ground truth of the sampled robot "
+                                            "(simulator facts); not a measurement", {"facts_digest": digest}))
+    return body.replace(newG)
 
 
 # ------------------------------------------------------ declared-only body

@@ -104,8 +104,9 @@ class BodySnapshot:
     """B = (C, G, R, D, V) decoded for the query cores.
 
     C: ``chain`` (kinematics.Chain), ``R_ee_cam`` / ``p_ee_cam`` (wrist
-    mounting, OpenCV axes, flange frame), ``R_ee_tcp`` (declared tool axis
-    frame); G: ``parts`` (name -> PartOffsetTable padded to
+    mounting, OpenCV axes, flange frame: G's estimate when present, else
+    C's), ``R_ee_tcp`` (tool axis frame: C's declared tcp, yawed about its
+    approach axis to G's closing axis when G has one); G: ``parts`` (name -> PartOffsetTable padded to
     PART_TABLE_SIZE); R: ``response`` (ResponseModel or None); D:
     ``support_box`` (normalized image box) and ``motion_range`` (m). The
     rest (V's versions, ids, camera models, D's mapping) is ``meta``; its

@@ -87,7 +87,8 @@ __all__ = [
 ]
 
 COMPONENTS = ("C", "G", "R", "D", "V")
-PROVENANCE_KINDS = ("seed_trajectory", "declared_hardware", "independent_measurement", "later_interaction")
+PROVENANCE_KINDS = ("seed_trajectory", "declared_hardware", "independent_measurement", "later_interaction",
+                    "oracle_ground_truth")
 BLOB_TAG = "__blob__"
 _ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
 
