@@ -30,8 +30,10 @@ Evaluation" (the four tasks). The harness only sees a ``Robot``:
 ``name``
     A short label of the backend.
 
-``MujocoRobot(task_name, seed)`` runs one task scene in C MuJoCo: the model
-is loaded and reset with the seed (``Task.reset``; same seed, same scene),
+``MujocoRobot(task_name, seed, hardware=None)`` runs one task scene in C
+MuJoCo: the model is loaded, the hardware sample applied
+(``sim.hardware.apply_hardware``; None = the datasheet robot) and reset with
+the seed (``Task.reset``; same seed, same scene),
 renderers are made on the first ``observe``, and for ``marker_write`` the
 task's ``InkTracker`` is updated after every physics step (and drawn into
 rendered images). ``privileged()``, ``sensed()``, ``part_offset_ee()`` and
@@ -39,6 +41,19 @@ rendered images). ``privileged()``, ``sensed()``, ``part_offset_ee()`` and
 planner, the verifier and the runner's checkpoints, labelled
 ``"privileged": True`` (a real robot has none of them). Plain numpy + mujoco
 (no jax traced here).
+
+A robot that differs from its datasheet (``hardware``, issue #15) reports
+what its driver believes: telemetry ``q`` is the encoder reading (true q +
+``hardware.joint_offsets_rad``), joint paths are commanded in those measured
+coordinates (the actuators drive true q = commanded - offset), the flange
+pose ``R_t``/``p_t`` is the declared chain's forward kinematics of the
+measured q (the nominal MJCF, ``body.declared``), and ``observe``'s tcp pose
+(``R_ee``/``p_ee``) and wrist camera pose (``R_cam``/``p_cam``, MuJoCo axes)
+are that flange pose times the DATASHEET mounts, never the sampled ones. The
+images come from the true (sampled) camera. ``privileged()``, ``sensed()``,
+``success()``, ``part_offset_ee()`` and ``measure_part_offset()`` (a sensor)
+stay on simulator truth. With ``hardware`` None or nominal every reading is
+what the datasheet robot gives (bit-identical).
 """
 
 from __future__ import annotations
@@ -187,6 +202,46 @@ def _finite(x, shape) -> np.ndarray | None:
     return a
 
 
+class _DeclaredDriver:
+    """What a robot driver knows: the datasheet model (the nominal MJCF of
+    the task, ``body.declared``): forward kinematics of the flange for
+    measured joints, and the datasheet tcp / wrist-camera mounts on it."""
+
+    def __init__(self, model):
+        import mujoco
+
+        self.model = model
+        self.data = mujoco.MjData(model)
+        key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, T.KEYFRAME)
+        if key >= 0:
+            mujoco.mj_resetDataKeyframe(model, self.data, key)
+        from knowbody_jax import kinematics as kin
+
+        self._qadr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)]
+                               for n in kin.FR3_JOINTS])
+        mujoco.mj_kinematics(model, self.data)
+        mujoco.mj_camlight(model, self.data)
+        from knowbody_jax.sim.render import camera_pose
+
+        Rf, pf = control.site_pose(model, self.data, "flange")
+        Rt, pt = control.site_pose(model, self.data, "tcp")
+        Rc, pc = camera_pose(model, self.data, "wrist")
+        self.mounts = {"tcp": (Rf.T @ Rt, Rf.T @ (pt - pf)), "wrist": (Rf.T @ Rc, Rf.T @ (pc - pf))}
+
+    def flange(self, q) -> tuple[np.ndarray, np.ndarray]:
+        import mujoco
+
+        self.data.qpos[self._qadr] = np.asarray(q, float)
+        mujoco.mj_kinematics(self.model, self.data)
+        return control.site_pose(self.model, self.data, "flange")
+
+    def mounted(self, Rf, pf, what: str) -> tuple[np.ndarray, np.ndarray]:
+        """The datasheet pose of ``what`` ("tcp" or "wrist", MuJoCo camera
+        axes) on a flange at (Rf, pf)."""
+        R, p = self.mounts[what]
+        return Rf @ R, pf + Rf @ p
+
+
 # --------------------------------------------------------------- MuJoCo robot
 class MujocoRobot:
     """One simulated task episode in C MuJoCo behind the ``Robot`` protocol.
@@ -200,17 +255,28 @@ class MujocoRobot:
     (arm indices), ``v_max`` (7,) rad/s.
     """
 
-    def __init__(self, task_name: str, seed: int, *, width: int = 320, height: int = 180):
+    def __init__(self, task_name: str, seed: int, *, width: int = 320, height: int = 180, hardware=None):
         import mujoco
+
+        from knowbody_jax.sim import hardware as hw_mod
 
         self.task = T.get_task(task_name)
         self.name = f"mujoco:{task_name}"
         self.seed = int(seed)
         self.width, self.height = int(width), int(height)
+        if hardware is not None and not isinstance(hardware, hw_mod.HardwareSample):
+            raise TypeError(f"hardware must be a sim.hardware.HardwareSample or None, got {type(hardware).__name__}")
+        #: the hardware sample this robot instance runs with (None: the datasheet robot)
+        self.hardware = hardware
         self.model = self.task.load_model()
+        self._declared = None if hardware is None or hardware.is_nominal else _DeclaredDriver(self.task.load_model())
+        if hardware is not None:
+            hw_mod.apply_hardware(self.model, hardware)
+        self._q_offset = (np.zeros(7) if hardware is None else np.asarray(hardware.joint_offsets_rad, float))
         self.data = mujoco.MjData(self.model)
         self.info = self.task.reset(self.model, self.data, np.random.default_rng(self.seed))
-        self.chain = control.chain_for(self.model)
+        # the declared chain (joint order, limits, v_max) comes from the datasheet model
+        self.chain = control.chain_for(self.model if self._declared is None else self._declared.model)
         self.io = control.ArmIO.from_model(self.model, self.chain)
         self.v_max = np.asarray(self.chain.v_max, float)  # the MJCF's fr3_velocity_limits, through C
         self._jnt_ids = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)
@@ -245,9 +311,19 @@ class MujocoRobot:
         self._speed_ratio = max(self._speed_ratio, float(np.max(v)))
 
     # -- Robot protocol ----------------------------------------------------
+    def _q_measured(self) -> np.ndarray:
+        """The encoder reading: true joints + the sample's offsets."""
+        q = self.data.qpos[self.io.qpos_adr].copy()
+        return q if self._declared is None else q + self._q_offset
+
     def telemetry(self) -> dict:
-        Rf, pf = control.site_pose(self.model, self.data, "flange")
-        return {"q": self.data.qpos[self.io.qpos_adr].copy(), "opening": control.opening(self.model, self.data),
+        if self._declared is None:
+            Rf, pf = control.site_pose(self.model, self.data, "flange")
+            q = self.data.qpos[self.io.qpos_adr].copy()
+        else:  # what the driver reports: declared FK of the encoder reading
+            q = self._q_measured()
+            Rf, pf = self._declared.flange(q)
+        return {"q": q, "opening": control.opening(self.model, self.data),
                 "R_t": Rf, "p_t": pf, "time_s": float(self.data.time)}
 
     @property
@@ -270,6 +346,12 @@ class MujocoRobot:
 
     def observe(self, cameras: Sequence[str] = DEFAULT_CAMERAS) -> dict:
         obs = control.observe(self.model, self.data, self.renderer, "wrist")
+        if self._declared is not None:  # the driver's belief: measured flange x datasheet mounts
+            q = self._q_measured()
+            Rf, pf = self._declared.flange(q)
+            obs.update(q=q, R_t=Rf, p_t=pf)
+            obs["R_ee"], obs["p_ee"] = self._declared.mounted(Rf, pf, "tcp")
+            obs["R_cam"], obs["p_cam"] = self._declared.mounted(Rf, pf, "wrist")
         if self.ink is not None:
             obs["rgb"] = self._rgb("wrist")
         obs["time_s"] = float(self.data.time)
@@ -292,7 +374,7 @@ class MujocoRobot:
             return WaitResult(False, f"invalid_input: wait of {seconds!r} s is not within [0, {MAX_WAIT_S:g}] s",
                               None if not math.isfinite(s) else s, time_s=float(self.data.time))
         m, d, io = self.model, self.data, self.io
-        q_hold = d.qpos[io.qpos_adr].copy()
+        q_hold = d.qpos[io.qpos_adr].copy()  # true joints (the actuators' coordinates)
         n = int(math.ceil(s / float(m.opt.timestep) - 1e-9))
         t0 = float(d.time)
         drift = 0.0
@@ -302,7 +384,8 @@ class MujocoRobot:
             self._on_step(m, d)
             drift = max(drift, float(np.max(np.abs(d.qpos[io.qpos_adr] - q_hold))))
         return WaitResult(True, "ok", s, duration_s=float(d.time) - t0, steps=n, time_s=float(d.time),
-                          q_hold=q_hold, max_joint_drift_rad=drift, moved=n > 0)
+                          q_hold=q_hold if self._declared is None else q_hold + self._q_offset,
+                          max_joint_drift_rad=drift, moved=n > 0)
 
     def follow_joint_path(self, q_path, t, *, settle_steps: int = 80, max_settle_steps: int = 500,
                           start_tol_rad: float = 1e-3,
@@ -322,7 +405,7 @@ class MujocoRobot:
         m, d, io = self.model, self.data, self.io
         qp = _finite(q_path, (np.shape(q_path)[0] if np.ndim(q_path) == 2 else -1, 7))
         tt = _finite(t, (np.shape(t)[0] if np.ndim(t) == 1 else -1,))
-        q_now = d.qpos[io.qpos_adr].copy()
+        q_now = self._q_measured()  # the path is in measured (encoder) coordinates
         bad = qp is None or tt is None or qp.shape[0] != tt.shape[0] or qp.shape[0] < 2
         if not bad:
             lo, hi = m.jnt_range[self._jnt_ids, 0], m.jnt_range[self._jnt_ids, 1]
@@ -337,6 +420,8 @@ class MujocoRobot:
         t0 = float(d.time)
         worst = 0.0
         ts, qs = ([], []) if record else (None, None)
+        if self._declared is not None:  # the actuators drive true joints: commanded - encoder offset
+            qp = qp - self._q_offset[None, :]
         for i in range(1, n + 1):
             tau = min(i * dt, float(tt[-1]))
             sp = np.array([np.interp(tau, tt, qp[:, j]) for j in range(7)])
@@ -347,7 +432,7 @@ class MujocoRobot:
             worst = max(worst, float(np.max(np.abs(q - sp))))
             if record:
                 ts.append(float(d.time) - t0)
-                qs.append(q.copy())
+                qs.append(self._q_measured())
         d.ctrl[io.act] = qp[-1]
         # hold the last knot: at least settle_steps, then until the joints are
         # within half the end tolerance (at most max_settle_steps in all)
@@ -358,9 +443,9 @@ class MujocoRobot:
             self._on_step(m, d)
             if record:
                 ts.append(float(d.time) - t0)
-                qs.append(d.qpos[io.qpos_adr].copy())
+                qs.append(self._q_measured())
         tel = self.telemetry()
-        end_err = float(np.max(np.abs(tel["q"] - qp[-1])))
+        end_err = float(np.max(np.abs(d.qpos[io.qpos_adr] - qp[-1])))  # = measured - commanded
         ok = end_err <= end_tol_rad
         return MoveResult(ok, "ok" if ok else "tracking_error", True, tel["q"], tel["p_t"],
                           mat_to_quat_wxyz(tel["R_t"]), duration_s=float(d.time) - t0,

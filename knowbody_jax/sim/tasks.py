@@ -38,6 +38,7 @@ import numpy as np
 
 from knowbody_jax.digits import DIGIT_TEMPLATES, sample_polyline, template_points  # noqa: F401 (re-exported)
 from knowbody_jax.sim.assets import load_model
+from knowbody_jax.sim.hardware import marker_lift_m
 
 KEYFRAME = "ready"
 PAD_GEOMS = ("pad_left", "pad_right")
@@ -433,7 +434,9 @@ class MarkerWrite(Task):
         py = float(-0.5 * math.pi + rng.uniform(-0.25, 0.25))
         set_mocap_pose(model, data, "marker_holder", [c[0, 0], c[0, 1], 0.0], yaw_quat(hy))
         spin = float(rng.uniform(-math.pi, math.pi))  # the marker's roll about its own axis
-        set_free_pose(model, data, "marker", [c[0, 0], c[0, 1], 0.0652], yaw_quat(spin))
+        # a sampled marker grasp depth (sim.hardware) makes it stand that much higher (0 nominal)
+        lift = marker_lift_m(model)
+        set_free_pose(model, data, "marker", [c[0, 0], c[0, 1], 0.0652 + lift], yaw_quat(spin))
         set_mocap_pose(model, data, "paper", [c[1, 0], c[1, 1], 0.0], yaw_quat(py))
         digit = str(self.digits[int(rng.integers(len(self.digits)))])
         return {"digit": digit, "ink": InkTracker(model), "paper_yaw": py,
