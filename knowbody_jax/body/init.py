@@ -202,10 +202,11 @@ def build_transitions(corrs: Sequence, d_ee: Sequence, rotvec_ee: Sequence, grou
 
 
 # ---------------------------------------------- closing axis, wrist mount
-#: Stated error (m) of a wrist-camera offset that tau_0 cannot estimate: the
-#: installation tolerance of a re-mounted camera (issue #15 names about 1.5
-#: cm), rounded up.
-WRIST_OFFSET_TOLERANCE_M = 0.02
+#: Stated error (m, half-width per flange axis) of a wrist-camera offset that
+#: tau_0 cannot estimate: the installation tolerance of a re-mounted camera
+#: (issue #15 names about 1.5 cm per axis in the gripper frame; the hand's
+#: -45 deg mount spreads that over two flange axes), rounded up.
+WRIST_OFFSET_TOLERANCE_M = 0.025
 #: Pad-centre baselines (m) shorter than this carry no closing-axis evidence
 #: (the closed pads touch: 8 mm apart, a mm of noise is 7 degrees).
 CLOSING_AXIS_MIN_BASELINE_M = 0.03
@@ -330,16 +331,18 @@ def estimate_wrist_mount(response, C_data: Mapping, closing_axis: Mapping | None
     axes). Its error: the 97.5th percentile angle over 400 draws of
     (a, b, c) from R's covariance ``cov_abc`` (seeded by ``config.seed``),
     plus half the worst non-orthogonality of the normalized rows (model
-    error the covariance does not see). The implied normalized focal
-    lengths are reported next to the declared ones.
+    error the covariance does not see), and never less than R's holdout
+    direction error. The implied normalized focal lengths are reported
+    next to the declared ones.
 
     Offset: tau_0 is (by design) near-pure translation; its wrist rotations
     span one axis at most (``calibration.rotation_excitation`` of the chained
     move rotations, reported), so the lever arm is not identifiable from it
     (the hand-eye condition). The datasheet offset is kept, turned about the
     approach axis by the hand yaw estimated from the closing axis (the camera
-    is mounted on the gripper), with a stated error of
-    ``WRIST_OFFSET_TOLERANCE_M`` plus the yaw envelope times the lever arm.
+    is mounted on the gripper), with a stated error (half-width per flange
+    axis) of ``WRIST_OFFSET_TOLERANCE_M`` plus the yaw envelope times the
+    lever arm.
 
     Returns a dict with "status" ("supported" or "unknown" with "reason");
     when supported, "R_ee_cam", "p_ee_cam", "rotation_error_deg",
@@ -384,6 +387,9 @@ def estimate_wrist_mount(response, C_data: Mapping, closing_axis: Mapping | None
     ortho_deg = float(np.degrees(np.max(np.abs(np.arcsin(np.clip(
         [rows[0] @ rows[1], rows[0] @ rows[2], rows[1] @ rows[2]], -1.0, 1.0))))))
     rot_err = rot_err + 0.5 * ortho_deg
+    # never below what R's own whole-transition holdouts measured (image-direction error, deg)
+    hold = float(np.asarray(response.stats.holdout_direction_error_deg))
+    rot_err = max(rot_err, hold) if np.isfinite(hold) else rot_err
     # rotation excitation of tau_0 (chained move rotations): the hand-eye condition for the offset
     Rs = [np.eye(3)]
     for rv in rotvecs_flange:
