@@ -130,7 +130,8 @@ def test_nominal_b0_estimates_agree_with_the_datasheet(nominal):
     R_c = np.asarray(codec.decode_value(body.C.data["cameras"]["wrist"]["R_ee_cam"]), float)
     p_c = np.asarray(codec.decode_value(body.C.data["cameras"]["wrist"]["p_ee_cam"]), float)
     assert _ang_deg(R, R_c) < 1.0 and _ang_deg(R, R_c) <= w["rotation_error_deg"]
-    assert np.all(np.abs(p - p_c) <= w["offset_error_m"]) and np.linalg.norm(p - p_c) < 0.006
+    e_axes = np.asarray(codec.decode_value(w["offset_error_axes_m"]), float)
+    assert np.all(np.abs(p - p_c) <= e_axes) and np.linalg.norm(p - p_c) < 0.008
     snap = codec.decode_body(body)
     R_tcp = np.asarray(codec.decode_value(body.C.data["tcp"]["R_ee_tcp"]), float)
     assert _ang_deg(snap.R_ee_tcp, R_tcp) < 3.0
@@ -176,12 +177,19 @@ def test_sampled_b0_wrist_mount_rotation_with_a_roll(sampled):
     assert _ang_deg(R, R_true) < 2.0 and _ang_deg(R, R_true) <= w["rotation_error_deg"]
     R_c = np.asarray(codec.decode_value(body.C.data["cameras"]["wrist"]["R_ee_cam"]), float)
     assert _ang_deg(R_c, R_true) > 60.0  # the 270 deg roll: the datasheet mount is far off
-    assert np.all(np.abs(p - p_true) <= w["offset_error_m"])  # the offset is not estimated: a wide, honest error
-    assert w["offset_estimated"] is False
+    # offset: tau_0 turns the wrist about one axis (~ the approach axis): the lever arm's in-plane components
+    # are estimated from the orient move's tracked depth, the one along the axis keeps the datasheet's (wide error)
+    assert w["offset_estimated"] is False and w["offset_status"] == "in_plane"
+    e_axes = np.asarray(codec.decode_value(w["offset_error_axes_m"]), float)
+    assert np.all(np.abs(p - p_true) <= e_axes) and np.max(e_axes) == pytest.approx(w["offset_error_m"])
+    p_c = np.asarray(codec.decode_value(body.C.data["cameras"]["wrist"]["p_ee_cam"]), float)
     with Store.open(sampled["root"]) as store:
         m = store.evidence.get(w["source_ids"][0]).content
         assert m["what"] == "wrist_mount_estimate" and m["status"] == "supported" and "offset_reason" in m
+        ax = np.asarray(m["lever_arm"]["axis"], float)
         assert store.evidence.get(w["source_ids"][1]).content["what"] == "response_fit"
+    inplane = lambda v: v - (v @ ax) * ax  # noqa: E731
+    assert np.linalg.norm(inplane(p - p_true)) < 0.005 < np.linalg.norm(inplane(p_c - p_true))
     snap = codec.decode_body(body)  # the snapshot and its readers use G's mount
     np.testing.assert_allclose(snap.R_ee_cam, R)
     np.testing.assert_allclose(snap.p_ee_cam, p)

@@ -8,7 +8,10 @@ Paper: section "Body Representation and Initialization" and appendix
   ``R_ee_cam`` / ``p_ee_cam``, ``R_ee_tcp``, ``cameras``).
 - G, geometry: functional-part offsets r_j(g) with envelopes over the
   gripper opening (eq:functional_point, eq:functional_inverse;
-  ``BodySnapshot.parts``, padded ``PartOffsetTable``).
+  ``BodySnapshot.parts``, padded ``PartOffsetTable``); the fingers' closing
+  axis and the wrist camera's mount as estimated by B0 (when present they
+  override C's declared ones in ``BodySnapshot.R_ee_tcp`` / ``R_ee_cam`` /
+  ``p_ee_cam`` / ``cameras``).
 - R, response: the local image response J_B(u, v) of the wrist camera
   (eq:method_projection, eq:response_parameterization, eq:motion_query;
   ``BodySnapshot.response``).

@@ -23,7 +23,19 @@ The workflow is three steps; only ``record`` touches the robot.
    translation pair). G: per surveyed opening, the declared 2F-85 datasheet
    fingertip (``body.declared``, half-width ``declared_error_m``) and every
    visible reconstruction, pooled by ``estimators.offsets.pool_offsets``
-   (componentwise median and envelope).
+   (componentwise median and envelope); the fingers' closing axis from the
+   separate pad reconstructions (``estimate_closing_axis``); the wrist
+   camera mount: rotation from R (hand-eye from translations), lever arm in
+   the plane of tau_0's wrist rotation from the rotating moves' tracked
+   depth, the rest from the datasheet with a wide error
+   (``estimate_wrist_mount``).
+
+   On a robot that deviates from its datasheet (``sim.hardware``) the
+   recorder runs tau_0 and the survey on the sampled robot and reports
+   what its driver would (encoder joints, declared-FK flange poses,
+   datasheet mounts; ``sim.survey``), while C is the datasheet's: B0's
+   estimates are what tells the two apart. ``oracle_body`` swaps G's
+   estimates for ground truth (the oracle planner's body).
 3. ``publish(store, recorded, fitted, config)`` -> ``InitResult``: the fit
    and pooling ``measurement`` records, C (declared hardware), G, R, D
    (image box, motion range, excitation rank, measured openings), V
@@ -73,6 +85,8 @@ __all__ = [
     "oracle_body",
     "WRIST_OFFSET_TOLERANCE_M",
     "CLOSING_AXIS_MIN_BASELINE_M",
+    "MOUNT_MIN_ROTATION_DEG",
+    "lever_arm_from_rotations",
     "main",
 ]
 
@@ -210,6 +224,9 @@ WRIST_OFFSET_TOLERANCE_M = 0.025
 #: Pad-centre baselines (m) shorter than this carry no closing-axis evidence
 #: (the closed pads touch: 8 mm apart, a mm of noise is 7 degrees).
 CLOSING_AXIS_MIN_BASELINE_M = 0.03
+#: tau_0 moves that turn the wrist at least this much (deg) carry lever-arm
+#: evidence for the wrist-camera offset (estimate_wrist_mount).
+MOUNT_MIN_ROTATION_DEG = 5.0
 
 
 def _rot_about(n, theta: float) -> np.ndarray:
@@ -318,8 +335,70 @@ def _angle_deg(R_a, R_b) -> float:
     return float(np.degrees(np.arctan2(s, c)))
 
 
+def lever_arm_from_rotations(moves: Sequence[Mapping], R_flange_cam, intrinsics: Mapping, image_size) -> dict | None:
+    """The wrist camera's lever arm p (flange frame) in the plane of tau_0's
+    wrist rotations, from tracked static points with depth (hand-eye,
+    AX = XB with X's rotation known).
+
+    A static point seen at P_b (camera, before) and P_a (after) satisfies
+    P_b = R_fc^T R_rel R_fc P_a + R_fc^T ((R_rel - I) p + d), so each
+    tracked point gives y = R_fc P_b - R_rel R_fc P_a - d = (R_rel - I) p
+    (R_rel, d: the flange motion from telemetry, flange frame). Per move
+    the componentwise median of y is solved by the pseudo-inverse of
+    (R_rel - I) (rank 2: the component along the rotation axis stays
+    unknown); moves are pooled by least squares. P from the declared
+    intrinsics, normalized coordinates ``xi`` (px / W) and the tracked
+    depths. Returns p_perp (3,), the rotation axis (unit, of the largest
+    move), the per-move estimates, the spread (MAD-based sigma of y / the
+    smallest in-plane gain 2 sin(theta/2)), the median point range and the
+    number of points; None without a move with >= 8 valid points."""
+    from scipy.spatial.transform import Rotation
+
+    R_fc = np.asarray(R_flange_cam, float)
+    W, H = float(image_size[0]), float(image_size[1])
+    fx, fy, cx, cy = (float(intrinsics[k]) for k in ("fx", "fy", "cx", "cy"))
+    A_rows, b_rows, per, ranges, n_pts, sig = [], [], [], [], 0, []
+    axis, best = None, 0.0
+    for m in moves:
+        v = (np.asarray(m["valid"], bool) & np.all(np.isfinite(m["xi"]), -1) & np.all(np.isfinite(m["xi_next"]), -1)
+             & (np.asarray(m["depth_before"], float) > 0) & (np.asarray(m["depth_next"], float) > 0))
+        if int(v.sum()) < 8:
+            continue
+
+        def P(xi, Z):
+            u, w = xi[:, 0] * W, xi[:, 1] * H
+            return np.stack([(u - cx) / fx * Z, (w - cy) / fy * Z, Z], 1)
+
+        Pb = P(np.asarray(m["xi"], float)[v], np.asarray(m["depth_before"], float)[v])
+        Pa = P(np.asarray(m["xi_next"], float)[v], np.asarray(m["depth_next"], float)[v])
+        R_rel = Rotation.from_rotvec(np.asarray(m["rotvec_ee"], float)).as_matrix()
+        y = Pb @ R_fc.T - (Pa @ R_fc.T) @ R_rel.T - np.asarray(m["d_ee"], float)[None, :]
+        ym = np.median(y, axis=0)
+        s = 1.4826 * np.median(np.abs(y - ym[None, :]), axis=0) / np.sqrt(len(y))
+        M = R_rel - np.eye(3)
+        th = float(np.linalg.norm(m["rotvec_ee"]))
+        gain = 2.0 * np.sin(0.5 * th)
+        A_rows.append(M)
+        b_rows.append(ym)
+        sig.append(float(np.max(s)) / max(gain, 1e-9))
+        ranges.append(float(np.median(np.linalg.norm(Pb, axis=1))))
+        n_pts += int(len(y))
+        per.append({"record_id": m["record_id"], "rotation_deg": float(np.degrees(th)), "n_points": int(len(y)),
+                    "p_perp": (np.linalg.pinv(M, rcond=1e-6) @ ym).tolist()})
+        if th > best:
+            best, axis = th, np.asarray(m["rotvec_ee"], float) / th
+    if not A_rows:
+        return None
+    A, b = np.concatenate(A_rows, 0), np.concatenate(b_rows, 0)
+    p_perp = np.linalg.pinv(A, rcond=1e-3) @ b
+    p_perp = p_perp - (p_perp @ axis) * axis
+    return {"p_perp": p_perp, "axis": axis, "moves": per, "sigma_m": float(max(sig)),
+            "median_range_m": float(np.median(ranges)), "n_points": n_pts,
+            "min_rotation_deg": float(min(u["rotation_deg"] for u in per))}
+
+
 def estimate_wrist_mount(response, C_data: Mapping, closing_axis: Mapping | None, rotvecs_flange: Sequence,
-                         config: "InitConfig | None" = None) -> dict:
+                         config: "InitConfig | None" = None, *, rotating_moves: Sequence[Mapping] = ()) -> dict:
     """The wrist camera's mount on the flange (G["cameras"]["wrist"]) from
     the fitted response R (hand-eye from translations: eq:response_
     parameterization, [a; b; c] = K_n R_cam_ee).
@@ -337,12 +416,19 @@ def estimate_wrist_mount(response, C_data: Mapping, closing_axis: Mapping | None
 
     Offset: tau_0 is (by design) near-pure translation; its wrist rotations
     span one axis at most (``calibration.rotation_excitation`` of the chained
-    move rotations, reported), so the lever arm is not identifiable from it
-    (the hand-eye condition). The datasheet offset is kept, turned about the
-    approach axis by the hand yaw estimated from the closing axis (the camera
-    is mounted on the gripper), with a stated error (half-width per flange
-    axis) of ``WRIST_OFFSET_TOLERANCE_M`` plus the yaw envelope times the
-    lever arm.
+    move rotations, reported), so the full lever arm is not identifiable
+    from it (the hand-eye condition: the component along the rotation axis
+    is unobservable). The start: the datasheet offset turned about the
+    approach axis by the hand yaw estimated from the closing axis (the
+    camera is mounted on the gripper), with a stated error (half-width per
+    flange axis) of ``WRIST_OFFSET_TOLERANCE_M`` plus the yaw envelope
+    times the lever arm. Where tau_0 has moves that turn the wrist by at
+    least ``MOUNT_MIN_ROTATION_DEG`` with tracked points and depth
+    (``rotating_moves``), the components perpendicular to that rotation axis
+    are estimated (``lever_arm_from_rotations``) with a stated half-width
+    3 sigma + rotation error x median point range + 2 mm (telemetry); the
+    component along the axis stays the datasheet's. ``offset_error_axes_m``
+    gives the half-width per flange axis, ``offset_error_m`` their maximum.
 
     Returns a dict with "status" ("supported" or "unknown" with "reason");
     when supported, "R_ee_cam", "p_ee_cam", "rotation_error_deg",
@@ -404,10 +490,23 @@ def estimate_wrist_mount(response, C_data: Mapping, closing_axis: Mapping | None
     p_est = _rot_about(n, np.radians(yaw_deg)) @ p_decl
     lever = float(np.linalg.norm(p_decl - (p_decl @ n) * n))
     off_err = WRIST_OFFSET_TOLERANCE_M + lever * float(np.radians(yaw_env))
+    err_axes = np.full(3, off_err)
+    lev = lever_arm_from_rotations(rotating_moves, R_ec, intr, (intr["width"], intr["height"])) \
+        if rotating_moves else None
+    offset_status = "datasheet"
+    if lev is not None:
+        ax = lev["axis"]
+        p_est = lev["p_perp"] + (p_est @ ax) * ax
+        e_plane = 3.0 * lev["sigma_m"] + np.radians(rot_err) * lev["median_range_m"] + 0.002
+        err_axes = np.sqrt(e_plane ** 2 * (1.0 - ax ** 2) + off_err ** 2 * ax ** 2)
+        offset_status = "in_plane"
     f_decl = (float(intr["fx"]) / float(intr["width"]), float(intr["fy"]) / float(intr["height"]))
     return out | {
         "status": "supported", "R_ee_cam": R_ec.tolist(), "p_ee_cam": p_est.tolist(),
-        "rotation_error_deg": rot_err, "offset_error_m": off_err,
+        "rotation_error_deg": rot_err, "offset_error_m": float(np.max(err_axes)),
+        "offset_error_axes_m": err_axes.tolist(), "offset_status": offset_status,
+        "lever_arm": None if lev is None else {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                                               for k, v in lev.items()},
         "rotation_method": "calibration.rotation_from_response on R's [a; b; c] (hand-eye from translations)",
         "rotation_from_declared_deg": _angle_deg(R_decl, R_ec),
         "rows_orthogonality_deg": ortho_deg,
@@ -415,9 +514,15 @@ def estimate_wrist_mount(response, C_data: Mapping, closing_axis: Mapping | None
         "offset_estimated": False,
         "offset_reason": (f"tau_0's wrist rotations span {n_axes} axis(es) above "
                           f"{cal.MountConfig().min_rotation_deg} deg (rotation excitation {np.round(exc_deg, 2).tolist()}"
-                          " deg): the lever arm needs two (calibration.calibrate_mount's hand-eye condition); the "
-                          "datasheet offset turned by the estimated hand yaw is kept with a wide error"),
-        "offset_source": "datasheet offset, turned about the approach axis by the closing axis' hand yaw",
+                          " deg): the whole lever arm needs two (calibration.calibrate_mount's hand-eye condition); "
+                          + ("the components perpendicular to the rotation axis are estimated from the rotating "
+                             "moves' tracked points with depth, the one along it is the datasheet's (turned by the "
+                             "estimated hand yaw) with a wide error" if lev is not None else
+                             "no rotating move with tracked depth: the datasheet offset turned by the estimated hand "
+                             "yaw is kept with a wide error")),
+        "offset_source": ("rotating tau_0 moves (in-plane) + datasheet offset turned by the hand yaw (along the axis)"
+                          if lev is not None else
+                          "datasheet offset, turned about the approach axis by the closing axis' hand yaw"),
         "hand_yaw_from_declared_deg": yaw_deg, "rotation_excitation_deg": exc_deg,
     }
 
@@ -555,9 +660,16 @@ def fit(evidence, recorded: Recorded, config: InitConfig = InitConfig()) -> Fitt
     C_data = evidence.get(recorded.declared_record_id).content
     recon = [(rid, evidence.get(rid).content) for rid in recorded.reconstruction_record_ids]
     axis = estimate_closing_axis(recon, C_data, config)
-    rot_flange = [np.asarray(evidence.get(rid).content["rotvec_ee"], float)
-                  for rid in recorded.correspondence_record_ids]
-    mount = estimate_wrist_mount(model_R, C_data, axis, rot_flange, config)
+    rot_flange, rotating = [], []
+    for rid in recorded.correspondence_record_ids:
+        rec = evidence.get(rid)
+        rv_ = np.asarray(rec.content["rotvec_ee"], float)
+        rot_flange.append(rv_)
+        if np.degrees(np.linalg.norm(rv_)) >= MOUNT_MIN_ROTATION_DEG and "depth_before" in rec.blobs:
+            rotating.append({"record_id": rid, "rotvec_ee": rv_, "d_ee": np.asarray(rec.content["d_ee"], float),
+                             **{k: np.asarray(evidence.load_array(rec, k))
+                                for k in ("xi", "xi_next", "depth_before", "depth_next", "valid")}})
+    mount = estimate_wrist_mount(model_R, C_data, axis, rot_flange, config, rotating_moves=rotating)
     return Fitted(model_R, rcfg, stats, used, geometry, tuple(per_opening), axis, mount)
 
 
@@ -615,7 +727,9 @@ def publish(store, recorded: Recorded, fitted: Fitted, config: InitConfig = Init
             G_extra["cameras"] = {"wrist": {
                 "R_ee_cam": np.asarray(wm["R_ee_cam"], float), "p_ee_cam": np.asarray(wm["p_ee_cam"], float),
                 "rotation_error_deg": float(wm["rotation_error_deg"]), "offset_error_m": float(wm["offset_error_m"]),
-                "offset_estimated": bool(wm["offset_estimated"]), "mount": declared.EE_FRAME, "axes": "opencv",
+                "offset_estimated": bool(wm["offset_estimated"]), "offset_status": wm["offset_status"],
+                "offset_error_axes_m": np.asarray(wm["offset_error_axes_m"], float),
+                "mount": declared.EE_FRAME, "axes": "opencv",
                 "record_id": mount_rec.record_id, "source_ids": [mount_rec.record_id, fit_rec.record_id],
                 "description": "wrist camera mount on the flange: rotation from the fitted response (seed "
                                "trajectory), offset from the datasheet turned by the estimated hand yaw"}}
@@ -744,7 +858,8 @@ def oracle_body(body, facts: Mapping):
                          "n_sources": 1, "source_ids": [], "description": "left pad minus right pad (ground truth)"}
     G["cameras"] = dict(G.get("cameras", {})) | {"wrist": {
         "R_ee_cam": R_fc, "p_ee_cam": p_fc, "rotation_error_deg": 0.0, "offset_error_m": 0.0,
-        "offset_estimated": True, "mount": declared.EE_FRAME, "axes": "opencv", "source_ids": [],
+        "offset_estimated": True, "offset_status": "oracle", "offset_error_axes_m": np.zeros(3),
+        "mount": declared.EE_FRAME, "axes": "opencv", "source_ids": [],
         "description": "wrist camera mount (ground truth)"}}
     G["hand_mount"] = {"R_ee_tcp": R_ft}
     G["oracle_facts_digest"] = digest

@@ -329,7 +329,8 @@ class SimRecorder:
                                     "rotvec_ee": _rotvec(tr.ach["R_rel"]).tolist(), "group": 0,
                                     "phase": tr.req["phase"]},
                     observation_id=oid, source_ids=[prev.record_id, after.record_id, ach.record_id],
-                    arrays={"xi": c.xi, "xi_next": c.xi_next, "depth_next": c.depth_next, "valid": c.valid}))
+                    arrays={"xi": c.xi, "xi_next": c.xi_next, "depth_next": c.depth_next, "valid": c.valid,
+                            "depth_before": c.depth}))
             prev = after
             say("evidence", m + 1, len(traj))
         return corr_recs
