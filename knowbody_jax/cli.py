@@ -24,6 +24,8 @@ STUDIES = {
     ("bench", "feasibility"): ("knowbody_jax.studies.bench_feasibility", "path-feasibility throughput"),
     ("bench", "queries"): ("knowbody_jax.studies.bench_queries", "warm body-query latency"),
     ("body", "init"): ("knowbody_jax.body.init", "record the off-task trajectory and publish B0 into --store DIR"),
+    ("body", "show"): ("knowbody_jax.report.body_report", "write the body B of a store as a page and PNGs"),
+    ("report", None): ("knowbody_jax.report.run_report", "write a static HTML report of a run (RUN_DIR/report)"),
 }
 
 
