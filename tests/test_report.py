@@ -27,6 +27,7 @@ import shutil
 import sqlite3
 import subprocess
 import sys
+from collections import Counter
 from html.parser import HTMLParser
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
@@ -141,6 +142,44 @@ def test_summary_table_matches_summary_json(run_dir, report):
     want = {(pl, task): (d["successes"], d["attempts"]) for pl, per in summary.items() for task, d in per.items()}
     assert want and {k: v for k, v in cells.items() if k[1] != "all"} == want
     assert set(summary) == {"knowbody", "naive"}
+
+
+def test_episode_page_shows_each_round(run_dir, report):
+    """Decisions with their segments and tool calls, every execution with
+    its verdict (a rejected one names its first failed gate), every review,
+    each under its evidence id."""
+    from knowbody_jax.store import EvidenceStore
+
+    meta = json.loads((report.parent / "REPORT.json").read_text())
+    with EvidenceStore.open(run_dir / "store" / "evidence.sqlite", readonly=True, verify=False) as ev:
+        recs = ev.find()
+    seen = Counter()
+    for r in recs:
+        if r.episode_id is None or r.kind not in ("decision", "execution", "verification", "observation"):
+            continue
+        page = (report.parent / meta["episodes"][r.episode_id]).read_text()
+        start = page.index(f'id="{r.record_id}"')
+        item = page[start: page.find('<div class="item', start + 1)]
+        if r.kind == "execution":
+            assert f"<td>{r.content['status']}</td>" in item
+            if r.content["status"] == "rejected":
+                assert re.search(rf"first failed gate</td><td>{r.content['stage']}<", item), item[:2000]
+                seen["rejected"] += 1
+        elif r.kind == "decision" and r.content.get("status") == "valid":
+            d = r.content["decision"]
+            assert H.esc(d["rationale"]) in item
+            for tc in r.content.get("tool_calls") or []:
+                assert f"<td>{tc['name']}</td>" in item
+            for seg in (d.get("plan") or {}).get("segments") or []:
+                assert H.esc(seg["expected_effect"]) in item
+        elif r.kind == "verification":
+            assert r.content["verdict"] in item and H.esc(r.content["reason"]) in item
+            for o in r.content.get("objections") or []:
+                assert H.esc(o["text"]) in item
+        elif r.kind == "observation":
+            assert item.count("<img ") == sum(k.endswith("_rgb") for k in r.blobs)
+        seen[r.kind] += 1
+    assert seen["rejected"] >= 1 and seen["verification"] >= 2 and seen["decision"] >= 4, seen
 
 
 def test_every_link_resolves(report):

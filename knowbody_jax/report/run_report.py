@@ -222,12 +222,20 @@ class _Report:
         self.pages: dict[str, str] = OrderedDict()  # episode id -> page path
         self.images_written: dict[str, str | None] = {}
         self.video_info: dict[str, Any] = {}
+        self.by_episode: dict[str, list] = OrderedDict()
+        used: set[str] = set()
         for r in self.records:
-            if r.episode_id is not None and r.episode_id not in self.pages:
-                self.pages[r.episode_id] = f"episodes/{H.safe_name(r.episode_id, 'ep-')}.html"
-        for r in self.records:
-            if r.episode_id is not None:
-                self.episode_of[r.record_id] = self.pages[r.episode_id]
+            if r.episode_id is None:
+                continue
+            if r.episode_id not in self.pages:
+                name = H.safe_name(r.episode_id, "ep-")
+                while name in used:  # two ids that differ only in characters a file name cannot hold
+                    name += "_"
+                used.add(name)
+                self.pages[r.episode_id] = f"episodes/{name}.html"
+                self.by_episode[r.episode_id] = []
+            self.by_episode[r.episode_id].append(r)
+            self.episode_of[r.record_id] = self.pages[r.episode_id]
 
     # -- links --------------------------------------------------------
     def ev_link(self, rid: Any, here: str | None = None) -> str:
@@ -303,7 +311,7 @@ class _Report:
         for eid in self.pages:
             s = summaries.get(eid)
             rows.append({"episode_id": eid, "summary": s, "judgement": judgements.get(eid),
-                         "n": sum(1 for r in self.records if r.episode_id == eid)})
+                         "n": len(self.by_episode[eid])})
         return rows
 
     def summary_table(self) -> str:
@@ -463,7 +471,7 @@ class _Report:
 
     # -- episode pages --------------------------------------------------
     def write_episode(self, eid: str, page: str, banner: str | None) -> None:
-        recs = [r for r in self.records if r.episode_id == eid]
+        recs = self.by_episode[eid]
         rounds: "OrderedDict[str, list]" = OrderedDict()
         round_of: dict[str, str] = {}
         head, tail = [], []
@@ -651,11 +659,14 @@ def _content(r) -> dict:
 
 def _generic(rep: _Report, r, page: str, decision=None) -> tuple[str, str]:
     c = _content(r)
-    flat = [[H.esc(k), H.esc(H.fmt_vec(v))] for k, v in c.items()
-            if k != "clocks" and not isinstance(v, (dict, list)) or (isinstance(v, list) and len(v) <= 8
-                                                                      and all(not isinstance(x, (dict, list)) for x in v))]
+
+    def scalar_or_short(v) -> bool:
+        return not isinstance(v, (dict, list)) or (
+            isinstance(v, list) and len(v) <= 8 and not any(isinstance(x, (dict, list)) for x in v))
+
+    flat = [[H.esc(k), H.esc(H.fmt_vec(v))] for k, v in c.items() if k != "clocks" and scalar_or_short(v)]
     return (rep.item_head(r, page) + (H.table(["field", "value"], flat[:24]) if flat else "")
-            + H.json_details(c), "")
+            + H.json_details(c, max_chars=6000), "")
 
 
 def _observation(rep: _Report, r, page: str, decision=None) -> tuple[str, str]:
@@ -764,7 +775,11 @@ def _maybe_json(x):
 def _execution(rep: _Report, r, page: str, decision=None) -> tuple[str, str]:
     c = _content(r)
     status = c.get("status")
+    from knowbody_jax.harness.executor import STAGES  # the executor's gate order (stored JSON sorts keys)
+
     gates = ((c.get("planned") or {}).get("gates") or {}) if isinstance(c.get("planned"), dict) else {}
+    gates = dict(sorted(gates.items(), key=lambda kv: (STAGES.index(kv[0]) if kv[0] in STAGES else len(STAGES),
+                                                       kv[0])))
     first_failed = None
     rows = []
     for name, g in gates.items():
@@ -783,8 +798,8 @@ def _execution(rep: _Report, r, page: str, decision=None) -> tuple[str, str]:
         rows.append([H.esc(name), H.badge("pass", "ok") if passed else (H.badge("FAIL", "bad") if passed is False
                                                                         else H.badge("-", "")),
                      H.esc(json.dumps(detail, default=str)[:400])])
-    if first_failed is None and c.get("stage"):
-        first_failed = c.get("stage")
+    if status != "executed" and c.get("stage"):
+        first_failed = c.get("stage")  # the executor stops at its first failed gate: the stage it stopped in
     tone = {"executed": "ok", "rejected": "bad", "failed": "bad"}.get(status, "warn")
     out = [rep.item_head(r, page, "execution (executor verdict)", H.badge(status, tone))]
     kv = [("status", status), ("stage", c.get("stage")), ("reason", c.get("reason")),
@@ -792,7 +807,7 @@ def _execution(rep: _Report, r, page: str, decision=None) -> tuple[str, str]:
           ("moved", c.get("moved")), ("stopped after segment", c.get("stopped_after")), ("wall s", c.get("wall_s"))]
     out.append(H.table(["", ""], [[H.esc(k), H.esc(H.fmt(v))] for k, v in kv if v is not None], tid=""))
     if rows:
-        out.append("<h3>Gates (in order)</h3>" + H.table(["gate", "result", "details"], rows))
+        out.append("<h3>Gates (in the executor's order)</h3>" + H.table(["gate", "result", "details"], rows))
     segs = c.get("segments") or []
     if segs:
         out.append(H.table(["segment", "phase", "status", "reason"],
