@@ -319,9 +319,10 @@ def render_body(view: StoreView, body_id: str, out: Path, *, link_base: str | No
         c = getattr(body, name)
         prov = c.provenance
         comp_rows.append([f"<b>{name}</b>", f"<code>{H.esc(c.version)}</code>", H.badge(prov.kind, "info"),
-                          H.esc(prov.note), " ".join(ev(s) for s in prov.source_ids) or "-",
+                          H.esc(prov.note), (" ".join(ev(s) for s in prov.source_ids) or "-", {"class": "wrap"}),
                           H.esc(c.bound_config or "configuration-independent"),
-                          H.esc(json.dumps(prov.details, default=str)[:300]) if prov.details else ""])
+                          (H.esc(json.dumps(prov.details, default=str)[:300]) if prov.details else "",
+                           {"class": "wrap"})])
     pubs = []
     try:
         pubs = [p for p in view.registry.publications() if p["body_id"] == body_id]

@@ -32,7 +32,8 @@ h1{font-size:20px;margin:4px 0}
 h2{font-size:17px;margin:22px 0 8px;border-bottom:1px solid #d5d9e0;padding-bottom:3px}
 h3{font-size:15px;margin:14px 0 6px}
 table{border-collapse:collapse;margin:6px 0 12px;background:#fff}
-th,td{border:1px solid #d5d9e0;padding:3px 7px;text-align:left;vertical-align:top;overflow-wrap:anywhere;max-width:640px}
+th,td{border:1px solid #d5d9e0;padding:3px 7px;text-align:left;vertical-align:top;overflow-wrap:break-word}
+td.wrap{overflow-wrap:anywhere;max-width:520px}
 th{background:#eef1f5;font-weight:600}
 td.num{text-align:right;font-variant-numeric:tabular-nums}
 code,pre{font-family:'DejaVu Sans Mono',monospace;font-size:12px}

@@ -797,7 +797,7 @@ def _execution(rep: _Report, r, page: str, decision=None) -> tuple[str, str]:
             detail["first_failed_stage"] = res.get("first_failed_stage")
         rows.append([H.esc(name), H.badge("pass", "ok") if passed else (H.badge("FAIL", "bad") if passed is False
                                                                         else H.badge("-", "")),
-                     H.esc(json.dumps(detail, default=str)[:400])])
+                     (H.esc(json.dumps(detail, default=str)[:400]), {"class": "wrap"})])
     if status != "executed" and c.get("stage"):
         first_failed = c.get("stage")  # the executor stops at its first failed gate: the stage it stopped in
     tone = {"executed": "ok", "rejected": "bad", "failed": "bad"}.get(status, "warn")
