@@ -214,6 +214,15 @@ def test_report_renders_in_chromium(run_dir, report):
     summary = json.loads((run_dir / "summary.json").read_text())["summary"]
     assert cells[("knowbody", "duck_box")] == (summary["knowbody"]["duck_box"]["successes"], 1)
     assert cells[("naive", "duck_box")] == (summary["naive"]["duck_box"]["successes"], 1)
+    shot = report.parent / "screenshot.png"
+    proc = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                           "--window-size=1200,1400", f"--screenshot={shot}", report.as_uri()],
+                          capture_output=True, text=True, timeout=180)
+    import cv2
+
+    img = cv2.imread(str(shot))
+    assert proc.returncode == 0 and img is not None and img.shape[:2] == (1400, 1200) and img.std() > 10
+    shot.unlink()
     ep = next((report.parent / "episodes").glob("ep-duck_box.knowbody*.html"))
     dom, console = _chromium(ep.as_uri())
     assert not console, console  # the page logs when its video cannot load

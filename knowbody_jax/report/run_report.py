@@ -442,11 +442,20 @@ class _Report:
         out = ["<h2>Run-level records</h2>"]
         for r in recs:
             c = r.content if isinstance(r.content, dict) else {"value": r.content}
-            args = c.get("args") if isinstance(c.get("args"), dict) else None
-            flat = args if args is not None else {k: v for k, v in c.items() if not isinstance(v, (dict, list))}
+            args = c.get("args") if isinstance(c.get("args"), dict) else {}
+            flat = [(f"args.{k}", v) for k, v in args.items()] + [(k, v) for k, v in c.items() if k != "args"]
+
+            def show(v) -> str:
+                if isinstance(v, (dict, list)):
+                    text = json.dumps(v, default=str)
+                    return text if len(text) <= 300 else text[:300] + " ..."
+                return H.fmt_vec(v)
+
             out.append(f'<div class="item" id="{H.attr(r.record_id)}"><b>{H.esc(r.kind)}</b> '
-                       f'{self.ev_link(r.record_id, "index.html")} <span class="note">seq {r.seq} · {H.esc(r.created_at)}</span>'
-                       + H.table(["field", "value"], [[H.esc(k), H.esc(H.fmt_vec(val))] for k, val in flat.items()])
+                       f'{self.ev_link(r.record_id, "index.html")} <span class="note">seq {r.seq} · '
+                       f'{H.esc(r.created_at)}</span>'
+                       + H.table(["field", "value"], [[H.esc(k), (H.esc(show(val)), {"class": "wrap"})]
+                                                      for k, val in flat])
                        + H.json_details(c) + "</div>")
         return "\n".join(out)
 
@@ -472,41 +481,46 @@ class _Report:
     # -- episode pages --------------------------------------------------
     def write_episode(self, eid: str, page: str, banner: str | None) -> None:
         recs = self.by_episode[eid]
-        rounds: "OrderedDict[str, list]" = OrderedDict()
+        # blocks in append order: a round (records of one observation id, or citing one of them) or a
+        # record of its own (task contract, a resume, the judgement, the summary ...), where it was appended
+        blocks: list = []
+        rounds: dict[str, list] = {}
         round_of: dict[str, str] = {}
-        head, tail = [], []
         for r in recs:
             key = r.observation_id
             if key is None:
                 key = next((round_of[s] for s in r.source_ids if s in round_of), None)
             if key is None:
-                (tail if rounds else head).append(r)
+                blocks.append(r)
                 continue
-            rounds.setdefault(key, []).append(r)
+            if key not in rounds:
+                rounds[key] = []
+                blocks.append((key, rounds[key]))
+            rounds[key].append(r)
             round_of[r.record_id] = key
         if self.videos:
             from knowbody_jax.report.video import write_episode_video
 
-            stem = self.out / "video" / H.safe_name(eid, "ep-")
+            stem = self.out / "video" / Path(page).stem
             info = write_episode_video(self.v.evidence, eid, stem)
             self.video_info[eid] = {"mp4": None if info.mp4 is None else f"video/{info.mp4.name}",
                                     "webm": None if info.webm is None else f"video/{info.webm.name}",
                                     "n_frames": info.n_frames, "size": info.size, "fps": info.fps,
                                     "reason": info.reason}
         parts = [self.episode_header(eid, recs, page)]
-        for r in head:
-            parts.append(self.item(r, page))
-        for n, (oid, rs) in enumerate(rounds.items()):
-            parts.append(f'<section class="round" id="{H.attr("round-" + oid)}"><h2>Round {n + 1}: '
+        n = 0
+        for b in blocks:
+            if not isinstance(b, tuple):
+                parts.append(self.item(b, page))
+                continue
+            oid, rs = b
+            n += 1
+            parts.append(f'<section class="round" id="{H.attr("round-" + oid)}"><h2>Round {n}: '
                          f"<code>{H.esc(oid)}</code></h2>")
             dec = next((x for x in rs if x.kind == "decision"), None)
             for r in rs:
                 parts.append(self.item(r, page, decision=dec))
             parts.append("</section>")
-        if tail:
-            parts.append("<h2>End of episode</h2>")
-            for r in tail:
-                parts.append(self.item(r, page))
         (self.out / page).write_text(H.page(f"episode {eid}", "\n".join(parts),
                                             nav={"index": "../index.html", "evidence": "../evidence.html"},
                                             banner=banner, video_js=True))
@@ -878,7 +892,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "the summary table, plots, one page per episode (round by round: the images the planner "
                     "saw, decisions, tool calls, executor gates, reviews, B/K versions, clocks; every item "
                     "linked to its evidence id), a video per episode and the published body. A store that "
-                    "fails verification is reported under a warning banner.")
+                    "fails verification is reported under a warning banner.",
+        epilog="Exit status: 0 written; 1 written, but the store failed verification (the banner says why); "
+               "2 nothing written (no store, or --out is not ours to write).")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR",
                    help="the --out directory of `knowbody run` (holds store/ and summary.json), or a store directory")
     p.add_argument("--out", type=Path, default=None,
