@@ -506,7 +506,7 @@ class _Report:
             self.video_info[eid] = {"mp4": None if info.mp4 is None else f"video/{info.mp4.name}",
                                     "webm": None if info.webm is None else f"video/{info.webm.name}",
                                     "n_frames": info.n_frames, "size": info.size, "fps": info.fps,
-                                    "reason": info.reason}
+                                    "reason": info.reason, "views": list(info.views)}
         parts = [self.episode_header(eid, recs, page)]
         n = 0
         for b in blocks:
@@ -564,7 +564,7 @@ class _Report:
             dl = " · ".join(f'<a href="{H.href("../" + vid[k])}">{k}</a>' for k in ("webm", "mp4") if vid.get(k))
             out.append(f'<h2>Video</h2><video controls preload="metadata" width="{w}" height="{h}" '
                        f'data-name="{H.attr(eid)}">{srcs}</video><p class="note">{vid["n_frames"]} frames '
-                       f"({w}x{h}, {vid['fps']:g} fps; one per observation: wrist, left, right). Files: {dl} "
+                       f"({w}x{h}, {vid['fps']:g} fps; one per observation: {H.esc(', '.join(vid.get('views') or []))}). Files: {dl} "
                        "(the mp4 is MPEG-4 Part 2 / mp4v: VLC and ffmpeg play it, browsers may not).</p>")
         elif vid:
             out.append(f'<p class="note">No video: {H.esc(vid.get("reason"))}</p>')
@@ -701,7 +701,7 @@ def _observation(rep: _Report, r, page: str, decision=None) -> tuple[str, str]:
     facts = [("label", c.get("label")), ("time_s", c.get("time_s")), ("opening_m", c.get("opening")),
              ("p_base_flange", c.get("p_base_flange")), ("q", c.get("q")),
              ("blobs", ", ".join(sorted(r.blobs)))]
-    return (rep.item_head(r, page, "observation (what the planner saw)")
+    return (rep.item_head(r, page, "observation (what the planner saw)" if decision is not None else "observation")
             + (f'<div class="views">{"".join(figs)}</div>' if figs else '<p class="note">no RGB view stored</p>') + note
             + H.table(["telemetry", "value"], [[H.esc(k), H.esc(H.fmt_vec(v))] for k, v in facts if v is not None])
             + H.json_details(c, "observation JSON"), "")

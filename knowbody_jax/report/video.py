@@ -47,11 +47,13 @@ class VideoInfo:
     size: tuple[int, int] | None
     fps: float
     reason: str = ""
+    views: tuple[str, ...] = ()
 
     def to_json(self) -> dict:
         return {"mp4": None if self.mp4 is None else str(self.mp4),
                 "webm": None if self.webm is None else str(self.webm), "n_frames": self.n_frames,
-                "size": None if self.size is None else list(self.size), "fps": self.fps, "reason": self.reason}
+                "size": None if self.size is None else list(self.size), "fps": self.fps, "reason": self.reason,
+                "views": list(self.views)}
 
 
 @contextlib.contextmanager
@@ -173,4 +175,5 @@ def write_episode_video(evidence, episode_id: str, out_stem: Path, *, fps: float
         for w in writers.values():
             w.release()
     mp4, wb = targets[0][0], (targets[1][0] if webm else None)
-    return VideoInfo(mp4 if mp4 in writers else None, wb if wb in writers else None, len(frames), size, fps)
+    return VideoInfo(mp4 if mp4 in writers else None, wb if wb in writers else None, len(frames), size, fps,
+                     views=tuple(order))
