@@ -1210,6 +1210,9 @@ def _feasibility_path(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_b
     return f, i, r.q_path, r.path_mask
 
 
+feasibility_path = _feasibility_path  # public name of the executor's gate program (harness.warmup)
+
+
 def _pack(r):
     ints = jnp.stack([jnp.asarray(getattr(r, k), jnp.int32) for k in _FEAS_INTS])
     dt = r.end_pos_err.dtype
