@@ -223,8 +223,8 @@ def feasibility_request(oid: str, body_id: str, pieces: int, frame: str = "base"
 def tool_requests(oid: str, body_id: str, v: BodySnapshot) -> dict[str, list[dict]]:
     """Representative arguments of every tool (the forms a planner sends:
     both image-direction senses, a relation with and without a target, the
-    three segment frames, a gripper change, a visibility check at a proposed
-    pose, a depth pixel), as ``QueryContext.call`` arguments (without the
+    three segment frames, a gripper change; one piece each: bucket 1), a
+    visibility check at a proposed pose, a depth pixel), as ``QueryContext.call`` arguments (without the
     binding ids, which ``call`` adds)."""
     W, H = v.image_size if getattr(v, "image_size", None) else declared.WRIST_MODE
     tgt = {"frame": "base", "point_m": [0.45, 0.0, 0.12], "error_m": [0.002, 0.002, 0.002]}
@@ -235,8 +235,8 @@ def tool_requests(oid: str, body_id: str, v: BodySnapshot) -> dict[str, list[dic
                             {"sense": "toward", "point_image": [0.6 * W, 0.5 * H]}],
         "active_part_relation": [{"functional_part": "fingertip_center"},
                                  {"functional_part": "fingertip_center", "target": tgt, "gripper_opening_m": 0.02}],
-        "motion_feasibility": [{"segments": [seg("base")]}, {"segments": [seg("flange"), seg("tip")]},
-                               {"segments": [seg("base", gripper={"opening_m": 0.0}), seg("tip")]}],
+        "motion_feasibility": [{"segments": [seg("base")]}, {"segments": [seg("flange")]}, {"segments": [seg("tip")]},
+                               {"segments": [seg("base", gripper={"opening_m": 0.0})]}],
         "visibility": [{"point_base_m": [0.45, 0.0, 0.05]},
                        {"point_base_m": [0.5, 0.05, 0.05], "p_base_flange": [0.45, 0.0, 0.35],
                         "quat_base_flange_wxyz": [0.0, 1.0, 0.0, 0.0], "gripper_opening_m": 0.06}],

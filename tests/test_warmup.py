@@ -1,0 +1,63 @@
+"""Start-up warm-up (``harness.warmup``, issue #18 "No compile after
+start"): after ``warm_start`` the first call of every tool and gate traces,
+lowers and compiles nothing (counted with jax.monitoring events by
+``CompileCounter``, not timed); a shape left out of the warm-up does compile
+(the counter sees it). Two feasibility buckets keep the test short; the run
+warms all of ``FEASIBILITY_BUCKETS``."""
+
+import pytest
+
+from knowbody_jax import feasibility as feas
+from knowbody_jax import queries as Q
+from knowbody_jax.body.init import declared_body
+from knowbody_jax.harness import warmup as WU
+
+
+@pytest.fixture(scope="module")
+def warmed():
+    body = declared_body()
+    rep = WU.warm_start(body, ("duck_box", "marker_write"), buckets=(1,), workers=2)
+    return body, rep
+
+
+def test_buckets_cover_every_request_size():
+    assert WU.FEASIBILITY_BUCKETS == (1, 2, 4, 8, 16, 32, 64)
+    for w in range(1, Q.MAX_PATH_PIECES + 1):
+        assert feas.bucket_shape(1, w)[1] in WU.FEASIBILITY_BUCKETS
+
+
+def test_report(warmed):
+    _, rep = warmed
+    assert rep["startup_s"] > 0 and rep["buckets"] == [1] and rep["tasks"] == ["duck_box", "marker_write"]
+    for name in ("motion_feasibility[W=1]", "certify_motion[W=1]", "image_direction_core", "active_part_core"):
+        assert name in rep["compiled"] and rep["seconds"][name] > 0
+    assert {k.split("#")[0] for k in rep["tools_first_call_ms"]} == set(WU.TOOLS)
+    assert rep["compile_events"]["lowerings"] >= len(rep["compiled"])
+
+
+def test_first_calls_after_warm_up_do_not_compile(warmed):
+    body, _ = warmed
+    with WU.scratch_context(body, episode_id="after-warmup") as (ctx, oid):
+        for name, reqs in WU.tool_requests(oid, ctx.body_id, ctx.view).items():
+            for r in reqs:
+                with WU.CompileCounter() as c:
+                    out = WU.call_tool(ctx, oid, name, r)
+                assert out["status"] == "supported", (name, out["limitations"])
+                assert c.total() == 0, (name, c.to_json())
+        for tool in ("motion_feasibility", "certify_motion"):
+            with WU.CompileCounter() as c:
+                out = WU.call_tool(ctx, oid, tool, WU.feasibility_request(oid, ctx.body_id, 1))
+            assert out["status"] == "supported" and out["result"]["n_pieces"] == 1
+            assert c.total() == 0, (tool, c.to_json())
+        # the baseline: a bucket the warm-up left out (2 pieces) compiles on its first call
+        with WU.CompileCounter() as c:
+            out = WU.call_tool(ctx, oid, "motion_feasibility", WU.feasibility_request(oid, ctx.body_id, 2))
+        assert out["status"] == "supported" and out["result"]["n_pieces"] == 2
+        assert c.lowerings["jit(feasibility_packed)"] == 1 and c.traces["feasibility_packed"] == 1
+
+
+def test_bad_input(warmed):
+    with pytest.raises(ValueError, match="not feasibility buckets"):
+        WU.warm_start(warmed[0], buckets=(3,))
+    with pytest.raises(TypeError, match="Store, a store.Body or a BodySnapshot"):
+        WU.warm_start({"not": "a body"})
