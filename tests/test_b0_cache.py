@@ -121,8 +121,14 @@ def test_foreign_and_malformed_entries_are_refused(tmp_path, init):
 
 
 def test_store_dir_must_be_new(tmp_path, init):
+    cache = tmp_path / "cache"
     (tmp_path / "used").mkdir()
     (tmp_path / "used" / "file.txt").write_text("someone's file")
-    with pytest.raises(ValueError, match="not an empty directory"):
-        BC.get_or_init(tmp_path / "used", "robot-1", InitConfig(), init, cache_dir=tmp_path / "cache")
-    assert init.calls == 0 and (tmp_path / "used" / "file.txt").read_text() == "someone's file"
+    r, hit = BC.get_or_init(tmp_path / "used", "robot-1", InitConfig(), init, cache_dir=cache)
+    assert not hit and (tmp_path / "used" / "file.txt").read_text() == "someone's file"  # left alone
+    with pytest.raises(ValueError, match="already holds store files"):  # an existing store is never overwritten
+        BC.get_or_init(tmp_path / "used", "robot-1", InitConfig(), init, cache_dir=cache)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ValueError, match="is a file"):
+        BC.get_or_init(tmp_path / "afile", "robot-1", InitConfig(), init, cache_dir=cache)
+    assert init.calls == 1 and verify_store(tmp_path / "used").ok

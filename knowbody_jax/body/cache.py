@@ -221,7 +221,7 @@ def _result_of(store, meta: dict):
 
 
 def _copy_store(src: Path, dst: Path) -> None:
-    """The store files of ``src`` into ``dst`` (created, or an empty directory)."""
+    """The store files of ``src`` into ``dst`` (created, or one without store files)."""
     from knowbody_jax.store.facade import STORE_FILES, STORE_MARKER
 
     dst.mkdir(parents=True, exist_ok=True)
@@ -237,8 +237,15 @@ def _copy_store(src: Path, dst: Path) -> None:
 
 
 def _fresh_dir_problem(store_dir: Path) -> str | None:
-    if store_dir.exists() and (not store_dir.is_dir() or any(store_dir.iterdir())):
-        return f"{store_dir} exists and is not an empty directory: B0 goes into a new store"
+    """Why B0 cannot go into ``store_dir`` (a new store: no store files there;
+    other files are left alone, as ``Store.open(create=True)`` does)."""
+    from knowbody_jax.store.facade import STORE_FILES
+
+    if store_dir.exists() and not store_dir.is_dir():
+        return f"{store_dir} is a file: B0 goes into a new store directory"
+    held = [n for n in STORE_FILES if (store_dir / n).exists()]
+    if held:
+        return f"{store_dir} already holds store files ({', '.join(held)}): B0 goes into a new store"
     return None
 
 
@@ -301,7 +308,7 @@ def _put(root: Path, key: str, store_dir: Path, res, ev_head, ev_seq, reg_head, 
 def get_or_init(store_dir: str | os.PathLike, hardware_key: Any, config=None, init_fn: Callable | None = None, *,
                 cache_dir: str | os.PathLike | None = None,
                 on_refuse: Callable[[str], None] | None = None) -> tuple[Any, bool]:
-    """B0 in the new store ``store_dir`` (absent or an empty directory):
+    """B0 in the new store ``store_dir`` (absent, or a directory without store files):
     a verified copy of the cached store for the key of (``hardware_key``,
     ``config``, the assets, the code) when there is one (hit), else
     ``init_fn(store, config)`` (default ``body.init.initialize_body``) on a
