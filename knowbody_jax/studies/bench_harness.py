@@ -22,7 +22,7 @@ The figures: start-up time, per-tool first-call latency cold vs after
 warm-up (and their ratio), warm medians, the largest first call after
 warm-up against ``LIMIT_MS``, per-round overhead, compile events. The body
 is ``body.init.declared_body`` (declared hardware), or the published body
-of ``--store DIR`` (only read). ``--quick`` warms the buckets 1, 2, 4 only
+of ``--store DIR`` (only read). ``--quick`` warms the buckets 1, 2, 4, 8 only
 (the full benchmark all of ``warmup.FEASIBILITY_BUCKETS``), fewer reps and
 two tasks.
 
@@ -46,7 +46,7 @@ from knowbody_jax.studies import common as C
 
 NAME = "bench_harness"
 LIMIT_MS = 50.0  # no first call above this after start-up (#18)
-QUICK_BUCKETS = (1, 2, 4)
+QUICK_BUCKETS = (1, 2, 4, 8)  # the scripted tasks reach 1-5 pieces per request
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,7 +56,7 @@ class Config:
     quick: bool = False
     store: str | None = None  # the published body of this store (only read); default the declared body
     tasks: tuple[str, ...] | None = None  # episodes for the per-round overhead (default: quick 2, else 4 tasks)
-    buckets: tuple[int, ...] | None = None  # feasibility buckets warmed (default: quick 1, 2, 4; else all)
+    buckets: tuple[int, ...] | None = None  # feasibility buckets warmed (default: quick 1, 2, 4, 8; else all)
     reps: int | None = None  # warm calls per tool (default: quick 20, else 100)
     workers: int | None = None  # compile threads of the warm-up (default min(4, CPUs))
     cache_dir: str = ""  # the persistent compilation cache ('' = off)
@@ -297,7 +297,7 @@ def print_report(summary: dict, con=None) -> None:
     for name, r in fig["tools"].items():
         t.add_row(name, C.fmt(r["cold_first_call_ms"], ".1f"), str(r["cold_first_call_lowerings"]),
                   C.fmt(r["first_call_after_warmup_ms"], ".2f"), str(r["first_call_after_warmup_lowerings"]),
-                  C.fmt(r["warm_median_ms"], ".2f"), C.fmt(r["cold_over_warmed_first_call"], ".0f"))
+                  C.fmt(r["warm_median_ms"], ".2f"), C.fmt(r["cold_over_warmed_first_call"], ".1f"))
     con.print(t)
     ok = "[green]yes[/]" if fig["first_calls_within_limit"] else "[red]no[/]"
     con.print(f"largest first call after warm-up: {fig['max_first_call_after_warmup_ms']:.2f} ms "
@@ -317,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=NAME, description=(
         "Harness start-up time (AOT warm-up of every query and gate shape), first-call latency of every tool "
         "cold vs after warm-up, warm latency, and per-round harness overhead excluding physics and rendering."))
-    C.add_quick(p, "buckets 1, 2, 4 only, 20 reps, two episodes (a few minutes on 2 CPU cores)")
+    C.add_quick(p, "buckets 1, 2, 4, 8 only, 20 reps, two episodes (a few minutes on 2 CPU cores)")
     p.add_argument("--store", metavar="DIR", help="the published body of this store (only read); default the "
                                                   "declared-hardware body")
     p.add_argument("--tasks", nargs="+", default=None, help="episode tasks for the per-round overhead")
