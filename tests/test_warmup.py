@@ -61,3 +61,19 @@ def test_bad_input(warmed):
         WU.warm_start(warmed[0], buckets=(3,))
     with pytest.raises(TypeError, match="Store, a store.Body or a BodySnapshot"):
         WU.warm_start({"not": "a body"})
+
+
+def test_second_warm_start_and_a_new_body_compile_nothing(warmed):
+    body, rep = warmed
+    again = WU.warm_start(body, buckets=(1,), tools=False)
+    assert again["already_compiled"] == again["compiled"] == rep["compiled"]
+    assert again["compile_events"]["lowerings"] == 0
+    # a refit body (another G envelope: another body id, the same chain) needs its caches, not new programs
+    body2 = declared_body(envelope_m=0.003)
+    assert body2.body_id != body.body_id
+    assert WU.warm_body(body2)["body_id"] == body2.body_id
+    with WU.scratch_context(body2, episode_id="refit") as (ctx, oid):
+        for name, reqs in WU.tool_requests(oid, ctx.body_id, ctx.view).items():
+            with WU.CompileCounter() as c:
+                out = WU.call_tool(ctx, oid, name, reqs[0])
+            assert out["status"] == "supported" and c.total() == 0, (name, c.to_json())

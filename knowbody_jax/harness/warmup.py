@@ -68,8 +68,8 @@ from knowbody_jax.body.codec import decode_body, observation_content
 from knowbody_jax.body.snapshot import BodySnapshot
 from knowbody_jax.estimators import functional as fn
 
-__all__ = ["FEASIBILITY_BUCKETS", "TOOLS", "CompileCounter", "warm_start", "scratch_context", "tool_requests",
-           "call_tool", "feasibility_request"]
+__all__ = ["FEASIBILITY_BUCKETS", "TOOLS", "CompileCounter", "warm_start", "warm_body", "scratch_context",
+           "tool_requests", "call_tool", "feasibility_request"]
 
 #: Waypoint buckets of the feasibility gate: every padded piece count a
 #: request within ``queries.MAX_PATH_PIECES`` can produce.
@@ -289,8 +289,32 @@ def _programs(v: BodySnapshot, fcfg: feas.FeasibilityConfig, ncfg: fn.Functional
     return out
 
 
-def _lower(fun, args, kwargs):
-    return fun.lower(*args, **kwargs)
+_DONE: set = set()  # signatures compiled by warm_start in this process (a later call skips them)
+_DONE_LOCK = threading.Lock()
+
+
+def _signature(name: str, args, kwargs) -> tuple:
+    """What the jit cache keys a call on: the pytree structure (static fields
+    included), every leaf's shape and dtype (Python scalars by type), the
+    static keyword arguments."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    return (name, tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves),
+            tuple(sorted(kwargs.items())))
+
+
+def warm_body(body_or_store, *, feasibility_config: feas.FeasibilityConfig | None = None) -> dict:
+    """The per-body caches a new body's first query would fill - the decoded
+    snapshot (``queries.QueryContext``'s, by body id) and the solver arm
+    (``queries.query_arm``) - filled now, e.g. right after a boundary step
+    published a refit body (the compiled programs serve every body of the
+    same chain: shapes do not change). Returns {"seconds", "body_id"}."""
+    t0 = time.perf_counter()
+    body, v = _body_of(body_or_store)
+    Q.query_arm(v, feasibility_config or feas.FeasibilityConfig())
+    if body is not None:
+        with scratch_context(body, episode_id="warm-body"):
+            pass
+    return {"seconds": time.perf_counter() - t0, "body_id": v.body_id}
 
 
 def warm_start(body_or_store, tasks: Sequence[str] = (), *, workers: int | None = None,
@@ -310,8 +334,12 @@ def warm_start(body_or_store, tasks: Sequence[str] = (), *, workers: int | None 
     (defaults: ``QueryContext``'s). ``tools``: afterwards call every tool
     once on a scratch store (``TOOLS``).
 
-    Returns ``{"startup_s", "compiled": [program names], "seconds": {name:
-    lowering + compile s}, "tools_first_call_ms": {tool: ms} (the calls after
+    A program this process already compiled through ``warm_start`` (the
+    same signature: pytree structure, shapes, dtypes, static arguments) is
+    not lowered again (``already_compiled``).
+
+    Returns ``{"startup_s", "compiled": [program names], "already_compiled",
+    "seconds": {name: lowering + compile s}, "tools_first_call_ms": {tool: ms} (the calls after
     the compiles), "compile_events": CompileCounter.to_json(), "buckets",
     "tasks", "workers", "body_id"}``. Compile errors propagate (a program
     that cannot compile would fail inside the episode too).
@@ -329,13 +357,19 @@ def warm_start(body_or_store, tasks: Sequence[str] = (), *, workers: int | None 
     with CompileCounter() as counter:
         with Precompiler(workers) as pc:
             progs = _programs(v, fcfg, ncfg, sc, tuple(int(b) for b in buckets))
-            for name, fun, args, kwargs in progs:
+            sigs = {name: _signature(name, args, kwargs) for name, _, args, kwargs in progs}
+            with _DONE_LOCK:
+                todo = [p for p in progs if sigs[p[0]] not in _DONE]
+            for name, fun, args, kwargs in todo:
                 pc.add(name, _BoundLower(fun, kwargs), *args)
-            for name, *_ in progs:
+            for name, *_ in todo:
                 pc[name]  # wait; re-raises a compile error
+            with _DONE_LOCK:
+                _DONE.update(sigs[name] for name, *_ in todo)
             seconds = dict(pc.seconds)
             n_workers = pc.workers
         compiled = [name for name, *_ in progs]
+        skipped = [name for name, *_ in progs if name not in seconds]
         t_aot = time.perf_counter() - t0
         tools_ms: dict[str, float] = {}
         if tools and body is not None:
@@ -351,7 +385,7 @@ def warm_start(body_or_store, tasks: Sequence[str] = (), *, workers: int | None 
                             raise RuntimeError(f"warm-up request {key} is invalid: {out.get('limitations')}")
                 for W in buckets:  # the full Python path of every bucket (request sizes 1..64 pieces)
                     call_tool(ctx, oid, "motion_feasibility", feasibility_request(oid, ctx.body_id, int(W)))
-    return {"startup_s": time.perf_counter() - t0, "aot_s": t_aot, "compiled": compiled,
+    return {"startup_s": time.perf_counter() - t0, "aot_s": t_aot, "compiled": compiled, "already_compiled": skipped,
             "seconds": {k: round(s, 3) for k, s in seconds.items()}, "tools_first_call_ms": tools_ms,
             "compile_events": counter.to_json(), "buckets": [int(b) for b in buckets], "tasks": list(tasks),
             "workers": n_workers, "body_id": v.body_id, "backend": jax.default_backend(),
