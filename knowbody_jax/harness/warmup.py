@@ -47,13 +47,11 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import math
 import os
 import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import numpy as np
 

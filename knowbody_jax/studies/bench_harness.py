@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 import time
@@ -121,8 +120,13 @@ def _first_and_warm(ctx, oid, calls, reps: int) -> dict:
     return rows
 
 
-class _RobotClock:
-    """Time spent inside a robot's methods (outermost calls only)."""
+class RobotClock:
+    """Time spent inside a robot's methods (outermost calls only): physics,
+    rendering and simulator reads. ``wrap(robot)`` times every public
+    method of that robot object (its class is swapped for a timed
+    subclass); ``seconds``, ``calls``. Episode wall time minus ``seconds``
+    is the harness's own time (planner, queries, gates, perception,
+    verifier, context, evidence writes)."""
 
     def __init__(self):
         self.seconds, self.calls, self._depth = 0.0, 0, 0
@@ -167,7 +171,7 @@ def _episodes(store, tasks, seed: int) -> dict:
 
     rows = []
     for k, task in enumerate(tasks):
-        clock = _RobotClock()
+        clock = RobotClock()
         robot = clock.wrap(MujocoRobot(task, seed + k))
         contract = contract_for(task, digit=robot.task_request().get("digit"))
         budget = Budget.for_task(contract, task, clocks=Clocks().new_task())
