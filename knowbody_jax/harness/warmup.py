@@ -209,12 +209,29 @@ def scratch_context(body, *, episode_id: str = "warmup", depth_m: float = 0.45):
             store.close()
 
 
-def feasibility_request(oid: str, body_id: str, pieces: int, frame: str = "base") -> dict:
-    """A ``motion_feasibility`` request of ``pieces`` short segments (each
-    one piece) in ``frame``: its waypoints pad to the bucket of ``pieces``."""
-    segs = [{"frame": frame, "target": {"kind": "displacement",
-                                        "translation_m": [0.0, 0.0, 0.004 if k % 2 == 0 else -0.004],
-                                        "rotation": None}} for k in range(pieces)]
+def feasibility_request(oid: str, body_id: str, bucket: int,
+                        config: feas.FeasibilityConfig | None = None) -> dict:
+    """A well-formed ``motion_feasibility`` request whose pieces pad to
+    ``bucket``: up to ``wire.MAX_SEGMENTS`` (16) short base-frame
+    displacements of one piece each; above that 16 segments between two
+    pose targets on a diagonal of the workspace, each long enough to split
+    into ``bucket // 16`` pieces (a request reaches the buckets 32 and 64 only
+    by splitting long segments)."""
+    from knowbody_jax import wire
+
+    cfg = config or feas.FeasibilityConfig()
+    if bucket <= wire.MAX_SEGMENTS:
+        segs = [{"frame": "base", "target": {"kind": "displacement",
+                                             "translation_m": [0.0, 0.0, 0.004 if k % 2 == 0 else -0.004],
+                                             "rotation": None}} for k in range(bucket)]
+    else:
+        k = bucket // wire.MAX_SEGMENTS  # pieces per segment: 15 k + (1 or 2) lands in (bucket / 2, bucket]
+        d = (k - 0.5) * 0.95 * cfg.max_samples * cfg.max_translation  # splits into exactly k pieces
+        u = np.array([1.0, -1.0, 0.0]) / np.sqrt(2.0)
+        c = np.array([0.0, 0.0, 0.5])
+        ends = [(c + 0.5 * d * u).tolist(), (c - 0.5 * d * u).tolist()]
+        segs = [{"frame": "base", "target": {"kind": "pose", "position_m": ends[j % 2], "orientation": None}}
+                for j in range(wire.MAX_SEGMENTS)]
     return {"observation_id": oid, "body_id": body_id, "segments": segs}
 
 
@@ -382,7 +399,9 @@ def warm_start(body_or_store, tasks: Sequence[str] = (), *, workers: int | None 
                         if out.get("status") == "invalid":  # a warm-up request must be well formed
                             raise RuntimeError(f"warm-up request {key} is invalid: {out.get('limitations')}")
                 for W in buckets:  # the full Python path of every bucket (request sizes 1..64 pieces)
-                    call_tool(ctx, oid, "motion_feasibility", feasibility_request(oid, ctx.body_id, int(W)))
+                    out = call_tool(ctx, oid, "motion_feasibility", feasibility_request(oid, ctx.body_id, int(W), fcfg))
+                    if out.get("status") == "invalid":
+                        raise RuntimeError(f"warm-up request of bucket {W} is invalid: {out.get('limitations')}")
     return {"startup_s": time.perf_counter() - t0, "aot_s": t_aot, "compiled": compiled, "already_compiled": skipped,
             "seconds": {k: round(s, 3) for k, s in seconds.items()}, "tools_first_call_ms": tools_ms,
             "compile_events": counter.to_json(), "buckets": [int(b) for b in buckets], "tasks": list(tasks),

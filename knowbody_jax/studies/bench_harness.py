@@ -95,8 +95,8 @@ def _tool_calls(ctx, oid, buckets):
     for W in buckets:
         if W > 1:
             args = WU.feasibility_request(oid, ctx.body_id, W)
-            out.append((f"motion_feasibility[{W} pieces]", "motion_feasibility", args))
-            out.append((f"certify_motion[{W} pieces]", "certify_motion", args))
+            out.append((f"motion_feasibility[bucket {W}]", "motion_feasibility", args))
+            out.append((f"certify_motion[bucket {W}]", "certify_motion", args))
     return out
 
 
@@ -114,7 +114,10 @@ def _first_and_warm(ctx, oid, calls, reps: int) -> dict:
             t0 = time.perf_counter()
             WU.call_tool(ctx, oid, tool, args)
             ts.append((time.perf_counter() - t0) * 1e3)
-        rows[label] = {"tool": tool, "status": out.get("status"), "first_call_ms": first,
+        if out.get("status") == "invalid":  # a benchmark request must reach the code it measures
+            raise RuntimeError(f"benchmark request {label} is invalid: {out.get('limitations')}")
+        rows[label] = {"tool": tool, "status": out.get("status"), "n_pieces": (out.get("result") or {}).get("n_pieces"),
+                       "first_call_ms": first,
                        "warm_median_ms": float(np.median(ts)), "warm_p90_ms": float(np.percentile(ts, 90)),
                        "compile_events": c.to_json()}
     return rows
@@ -254,7 +257,8 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     tools = {}
     for label, w in warm["tools"].items():
         c = cold["tools"].get(label, {})
-        tools[label] = {"tool": w["tool"], "status": w["status"], "cold_first_call_ms": c.get("first_call_ms"),
+        tools[label] = {"tool": w["tool"], "status": w["status"], "n_pieces": w.get("n_pieces"),
+                        "cold_first_call_ms": c.get("first_call_ms"),
                         "cold_first_call_lowerings": (c.get("compile_events") or {}).get("lowerings"),
                         "first_call_after_warmup_ms": w["first_call_ms"],
                         "first_call_after_warmup_lowerings": w["compile_events"]["lowerings"],
