@@ -301,7 +301,7 @@ def print_report(summary: dict, con=None) -> None:
               f"persistent-cache hits); ready {fig['ready_after_s']:.1f} s after process start")
     t = Table(title=f"first call: cold (no warm-up) vs after warm-up (ms) - {fig['device']}")
     for col in ("tool", "cold first", "cold lowerings", "after warm-up", "lowerings", "warm median", "cold/after"):
-        t.add_column(col, justify="left" if col == "tool" else "right")
+        t.add_column(col, justify="left" if col == "tool" else "right", no_wrap=col == "tool")
     for name, r in fig["tools"].items():
         t.add_row(name, C.fmt(r["cold_first_call_ms"], ".1f"), str(r["cold_first_call_lowerings"]),
                   C.fmt(r["first_call_after_warmup_ms"], ".2f"), str(r["first_call_after_warmup_lowerings"]),
