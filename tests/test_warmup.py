@@ -77,3 +77,25 @@ def test_second_warm_start_and_a_new_body_compile_nothing(warmed):
             with WU.CompileCounter() as c:
                 out = WU.call_tool(ctx, oid, name, reqs[0])
             assert out["status"] == "supported" and c.total() == 0, (name, c.to_json())
+
+
+def test_bench_harness_shape_and_report():
+    """``studies.bench_harness`` has the study shape, and its report reads the
+    recorded figures (experiments/results; the benchmark itself is not a test)."""
+    import io
+    import json
+    from pathlib import Path
+
+    from rich.console import Console
+
+    from knowbody_jax.studies import bench_harness as BH
+
+    assert BH.config_from_args(BH.build_parser().parse_args([])) == BH.Config()
+    fig = json.loads((Path(__file__).parents[1] / "experiments/results/bench_harness_cpu_quick.json").read_text())
+    assert fig["first_calls_within_limit"] and fig["first_call_compiles_after_warmup"] == 0
+    assert all(t["first_call_after_warmup_ms"] <= BH.LIMIT_MS for t in fig["tools"].values())
+    buf = io.StringIO()
+    BH.print_report(fig, Console(file=buf, width=200))
+    text = buf.getvalue()
+    assert "start-up (warm_start)" in text and "per-round harness overhead" in text
+    assert "motion_feasibility[bucket 8]" in text

@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import time
@@ -58,7 +59,8 @@ class Config:
     buckets: tuple[int, ...] | None = None  # feasibility buckets warmed (default: quick 1, 2, 4, 8; else all)
     reps: int | None = None  # warm calls per tool (default: quick 20, else 100)
     workers: int | None = None  # compile threads of the warm-up (default min(4, CPUs))
-    cache_dir: str = ""  # the persistent compilation cache ('' = off)
+    # the persistent compilation cache, as ``knowbody run`` uses it ('' = off)
+    cache_dir: str = dataclasses.field(default_factory=lambda: os.environ.get(C.CACHE_ENV, C.DEFAULT_CACHE))
     float64: bool = False
     seed: int = 0
 
@@ -290,6 +292,7 @@ def summarize(result: C.StudyResult) -> dict:
 
 def print_report(summary: dict, con=None) -> None:
     """Start-up, the per-tool first-call table, the per-round overhead."""
+    from rich.markup import escape
     from rich.table import Table
 
     fig = summary
@@ -303,13 +306,13 @@ def print_report(summary: dict, con=None) -> None:
     for col in ("tool", "cold first", "cold lowerings", "after warm-up", "lowerings", "warm median", "cold/after"):
         t.add_column(col, justify="left" if col == "tool" else "right", no_wrap=col == "tool")
     for name, r in fig["tools"].items():
-        t.add_row(name, C.fmt(r["cold_first_call_ms"], ".1f"), str(r["cold_first_call_lowerings"]),
+        t.add_row(escape(name), C.fmt(r["cold_first_call_ms"], ".1f"), str(r["cold_first_call_lowerings"]),
                   C.fmt(r["first_call_after_warmup_ms"], ".2f"), str(r["first_call_after_warmup_lowerings"]),
                   C.fmt(r["warm_median_ms"], ".2f"), C.fmt(r["cold_over_warmed_first_call"], ".1f"))
     con.print(t)
     ok = "[green]yes[/]" if fig["first_calls_within_limit"] else "[red]no[/]"
     con.print(f"largest first call after warm-up: {fig['max_first_call_after_warmup_ms']:.2f} ms "
-              f"({fig['max_first_call_after_warmup_tool']}); all <= {fig['limit_ms']:.0f} ms: {ok}; compile events "
+              f"({escape(fig['max_first_call_after_warmup_tool'])}); all <= {fig['limit_ms']:.0f} ms: {ok}; compile events "
               f"on first calls after warm-up: {fig['first_call_compiles_after_warmup']}; cold first calls total "
               f"{fig['cold_first_calls_total_s']:.1f} s")
     h = fig["harness"]
