@@ -1,13 +1,39 @@
 """``knowbody run``: the main job (paper section "Real-Robot Evaluation",
-figure ``fig:task_results``).
+figure ``fig:task_results``), on ONE simulated robot instance that differs
+from its datasheet.
+
+The robot instance: ``--deviation none|typical|large`` (default typical) and
+``--hardware-seed S`` pick ``sim.hardware.sample_hardware(level, S)`` (wrist
+camera mount rotation / roll / offset, fingertip extensions, hand-mount yaw,
+marker grasp depth, joint-offset calibration errors; the ranges are in that
+module's docstring); every episode's ``MujocoRobot`` carries the sample, and
+B0 is recorded on that robot (``body.init.initialize_body(store, config,
+model=the sampled model)``; C stays the datasheet's). The sample's JSON and
+digest go into the run manifest and the summary (``hardware``): simulator
+side, in no planner context.
 
 Default (fixed-budget protocol): the four simulated tasks x ``--trials``
-trials, the scripted KnowBody planner (initialized B0, cross-episode updates
-off) against the naive planner (same task scripts, no body queries, flange
-commanded as the acting part), paired seeds (the same object layouts for
-both planners). Prints the paper's table (successes / attempts per task,
-mean reasoning rounds on successes), writes the evidence store, a JSON
-summary and one image strip (the three views at the end) per trial.
+(default 2) paired trials, ``--planners`` (default ``knowbody native``):
+``knowbody`` holds the pinned B0 and asks the body queries, ``native`` the
+datasheet body without body queries, ``oracle`` the true sampled body
+(``body.init.oracle_body(B0, sim.hardware.true_body_facts(...))``, published
+after the other planners' episodes and before its own, so that they pin B0
+and it pins the oracle body; the layouts stay paired). All use the same
+sensing, skills and budgets; the run prints what each planner knows and,
+per episode, the object poses it sensed (perception from the RGB-D views);
+the simulator's state is read only by the judge, for the reported success.
+Prints the paper's table (successes / attempts per task, mean reasoning
+rounds on successes), writes the evidence store, a JSON summary and one
+image strip (the three views at the end) per trial.
+
+``--quick``: one trial per task and planner (continual: two attempts) with
+the declared-hardware body, on the datasheet robot (``--deviation none``)
+unless ``--deviation`` is given: on that robot the declared body is the true
+body, so the smoke test checks the loop (about a minute), not the body model.
+
+``run_instance(out_dir, hardware, *, tasks, planners, trials, seed, ...)``:
+the same run as a library call (one robot instance = one store; used by
+``studies.ablation``), returning the summary.
 
 ``--protocol continual``: persistent updates on; each task is attempted
 until five successes are recorded (at most ``--max-attempts``); after every
@@ -79,11 +105,18 @@ from knowbody_jax.wire import jsonable
 
 __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summarize", "TrialPlan", "args_problem",
            "store_dir_problem", "MAX_TRIALS", "MAX_SEED", "endpoint_args_problem", "resume_endpoint_problem",
-           "ENDPOINT_ARGS", "MAX_EPISODES_PER_TASK"]
+           "ENDPOINT_ARGS", "MAX_EPISODES_PER_TASK", "run_instance", "apply_quick", "instance_model",
+           "hardware_record", "sensed_at_start", "DEFAULT_PLANNERS", "PLANNER_CHOICES", "DEVIATION_LEVELS",
+           "DEFAULT_DEVIATION", "judge_verifier_agreement", "plot_summary"]
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
-DEFAULT_PLANNERS = ("knowbody", "naive")  # --planners (scripted planner only)
+DEFAULT_PLANNERS = ("knowbody", "native")  # --planners (scripted planner only)
+PLANNER_CHOICES = ("knowbody", "native", "oracle")  # harness.scripted.MODES
+#: ``sim.hardware.LEVELS`` (spelled here so that parsing the command line imports no simulator code).
+DEVIATION_LEVELS = ("none", "typical", "large")
+DEFAULT_DEVIATION = "typical"
+DEFAULT_TRIALS = 2  # the default run: typical deviation, native vs knowbody, 2 paired trials per task
 VARIANT_CHOICES = ("knowbody", "native")  # --variant (openai / replay planner)
 #: Trial-plan label of each variant (the knowbody label keeps the earlier episode ids).
 VARIANT_LABELS = {"knowbody": "openai", "native": "openai-native"}
@@ -121,18 +154,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(
         prog="knowbody run",
-        description="Run the harness loop on the simulated tasks: scripted KnowBody vs naive planner "
+        description="Run the harness loop on the simulated tasks on one sampled robot instance: scripted "
+                    "KnowBody vs native (datasheet) planner "
                     "(fixed-budget protocol), the continual protocol, or an OpenAI-compatible VLM.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(EVAL_TASKS), choices=list(EVAL_TASKS),
                    help="tasks to run")
-    p.add_argument("--trials", type=int, default=4, help="trials per task and planner (fixed protocol)")
+    p.add_argument("--trials", type=int, default=DEFAULT_TRIALS, help="trials per task and planner (fixed protocol)")
     p.add_argument("--quick", action="store_true",
                    help="smoke test: one trial per task and planner (continual: two attempts per task) with the "
-                        "declared-hardware body")
-    p.add_argument("--planners", nargs="+", choices=("knowbody", "naive"), default=None,
-                   help="scripted planners to compare (fixed protocol; continual runs KnowBody only; default "
-                        "knowbody naive; an error with --planner openai)")
+                        "declared-hardware body, on the datasheet robot (--deviation none) unless --deviation is "
+                        "given")
+    p.add_argument("--planners", nargs="+", choices=PLANNER_CHOICES, default=None,
+                   help="scripted planners to compare (fixed protocol; continual runs the first only; default "
+                        "knowbody native; oracle: the true sampled body, published before its episodes; an error "
+                        "with --planner openai)")
+    p.add_argument("--deviation", choices=DEVIATION_LEVELS, default=None,
+                   help="how far the simulated robot instance differs from its datasheet (sim.hardware; ranges in "
+                        f"its docstring); default {DEFAULT_DEVIATION} (--quick: none)")
+    p.add_argument("--hardware-seed", type=int, default=0,
+                   help="seed of the robot instance's hardware sample (sample_hardware(deviation, seed))")
     p.add_argument("--protocol", choices=("fixed", "continual"), default="fixed",
                    help="fixed: cross-episode updates off; continual: persistent updates, five successes per task")
     p.add_argument("--max-attempts", type=int, default=8, help="continual protocol: attempts per task at most")
@@ -140,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes (evidence groups) per task contract, sharing its budget; a further one starts "
                         "only after an unsuccessful episode that left budget")
     p.add_argument("--planner", choices=("scripted", "openai", "replay"), default="scripted",
-                   help="scripted: KnowBody vs naive scripted planners (offline); openai: a VLM endpoint; "
+                   help="scripted: the scripted planners of --planners (offline); openai: a VLM endpoint; "
                         "replay: answers from --replay-from DIR (knowbody replay)")
     p.add_argument("--base-url", default=os.environ.get("KNOWBODY_BASE_URL"),
                    help="OpenAI-compatible endpoint (e.g. http://localhost:8000/v1); default the OpenAI API")
@@ -213,18 +254,27 @@ class TrialPlan:
         per_task = self.trials * len(self.planners) if self.protocol == "fixed" else self.max_attempts
         return len(self.tasks) * per_task
 
+    def groups(self) -> list[list[str]]:
+        """The planners in the order their episodes run: those that pin B0
+        (or the declared body) first, then ``oracle`` (the run publishes the
+        oracle body between the two groups)."""
+        first = [pl for pl in self.planners if pl != "oracle"]
+        return [g for g in (first, [pl for pl in self.planners if pl == "oracle"]) if g]
+
     def __iter__(self):
+        if self.protocol == "fixed":  # paired: the same layout seed for every planner of a (task, trial)
+            for group in self.groups():
+                for task, ti in self.tasks:
+                    for k in range(self.trials):
+                        for pl in group:
+                            yield {"task": task, "planner": pl, "trial": k, "seed": self.seed + 1000 * ti + k,
+                                   "episode_id": f"{task}.{pl}.t{k:02d}"}
+            return
+        pl = self.planners[0]  # continual: one planner, attempts until five successes
         for task, ti in self.tasks:
-            if self.protocol == "fixed":
-                for k in range(self.trials):
-                    for pl in self.planners:
-                        yield {"task": task, "planner": pl, "trial": k, "seed": self.seed + 1000 * ti + k,
-                               "episode_id": f"{task}.{pl}.t{k:02d}"}
-            else:
-                pl = self.planners[0]
-                for k in range(self.max_attempts):
-                    yield {"task": task, "planner": pl, "trial": k, "seed": self.seed + 1000 * ti + 500 + k,
-                           "episode_id": f"{task}.{pl}.c{k:02d}"}
+            for k in range(self.max_attempts):
+                yield {"task": task, "planner": pl, "trial": k, "seed": self.seed + 1000 * ti + 500 + k,
+                       "episode_id": f"{task}.{pl}.c{k:02d}"}
 
 
 def _trial_plan(args) -> TrialPlan:
@@ -242,6 +292,8 @@ def args_problem(args) -> str | None:
         return f"--episodes-per-task must be in [1, {MAX_EPISODES_PER_TASK}], got {args.episodes_per_task}"
     if not 0 <= args.seed <= MAX_SEED:
         return f"--seed must be in [0, {MAX_SEED}], got {args.seed}"
+    if not 0 <= args.hardware_seed <= MAX_SEED:
+        return f"--hardware-seed must be in [0, {MAX_SEED}], got {args.hardware_seed}"
     if args.resume and args.overwrite:
         return "--resume continues the store and --overwrite replaces it: pass one of them"
     why = endpoint_args_problem(args)
@@ -342,10 +394,12 @@ def store_dir_problem(store_dir: Path, args) -> str | None:
 
 
 def _planner(kind: str, task: str, args, *, transcript=None, replay=None):
-    from knowbody_jax.harness.scripted import ScriptedPlanner
+    from knowbody_jax.harness.scripted import MODES, ScriptedPlanner
 
-    if kind in ("knowbody", "naive"):
-        return ScriptedPlanner(make_skill(task), mode=kind)
+    if kind in PLANNER_CHOICES:
+        # until the scripted modes of interface 3 land: native was "naive", oracle is knowbody on the oracle body
+        mode = kind if kind in MODES else {"native": "naive", "oracle": "knowbody"}[kind]
+        return ScriptedPlanner(make_skill(task), mode=mode)
     from knowbody_jax.harness.planners import OpenAIPlanner, RetryPolicy
 
     variant = {label: v for v, label in VARIANT_LABELS.items()}[kind]
@@ -517,15 +571,160 @@ def plot_summary(summary: dict, protocol: str, path: Path) -> Path | None:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def apply_quick(args) -> None:
+    """``--quick``: one trial per task and planner (continual: two attempts)
+    with the declared-hardware body; the robot is the datasheet one
+    (``--deviation none``) unless ``--deviation`` is given, so that the
+    declared body the planners hold is the robot's true body and the smoke
+    test checks the loop, not the body model. Fills the default deviation
+    (``typical``) otherwise."""
     if args.quick:
         args.trials, args.max_attempts, args.body = 1, 2, "declared"
+        if args.deviation is None:
+            args.deviation = "none"
+    if args.deviation is None:
+        args.deviation = DEFAULT_DEVIATION
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    apply_quick(args)
     store_dir = args.store or (args.out / "store")
     why = args_problem(args) or store_dir_problem(store_dir, args)
     if why:
         print(f"knowbody run: error: {why}", file=sys.stderr)
         return 2
+    rc, _ = _execute(args, store_dir)
+    return rc
+
+
+def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_PLANNERS, trials: int = 2,
+                 seed: int = 0, protocol: str = "fixed", quiet: bool = True, body: str = "b0",
+                 max_attempts: int = 8, episodes_per_task: int = 1, images: bool = True, strips: bool = False,
+                 overwrite: bool = False, resume: bool = False, cache_dir: str | None = None) -> dict:
+    """One robot instance = one evidence store under ``out_dir`` (``store/``,
+    ``summary.json``, optional ``strips/``): the scripted comparison of
+    ``planners`` on ``tasks`` x ``trials`` paired trials (layout seeds
+    ``seed + 1000 * task_index + trial``, the same for every planner) on the
+    robot ``hardware`` (a ``sim.hardware.HardwareSample``), B0 recorded on
+    that robot (``body="b0"``) or the declared-hardware body
+    (``body="declared"``). The library form of ``knowbody run`` (same
+    checks, same store, same summary); returns the summary dict (``episodes``
+    holds the per-episode results). ``quiet``: no progress, no table.
+    Raises ``ValueError`` for arguments ``knowbody run`` would refuse
+    (exit 2) and ``RuntimeError`` when the run stops early."""
+    from knowbody_jax.harness.task_contracts import EVAL_TASKS
+
+    out_dir = Path(out_dir)
+    argv = ["--out", str(out_dir), "--tasks", *(tasks or EVAL_TASKS), "--planners", *planners,
+            "--trials", str(trials), "--seed", str(seed), "--protocol", protocol, "--max-attempts", str(max_attempts),
+            "--episodes-per-task", str(episodes_per_task), "--body", body, "--deviation", str(hardware.level),
+            "--hardware-seed", str(hardware.seed)]
+    argv += [flag for flag, on in (("--quiet", quiet), ("--no-strips", not strips), ("--no-images", not images),
+                                   ("--overwrite", overwrite), ("--resume", resume)) if on]
+    if cache_dir is not None:
+        argv += ["--cache-dir", str(cache_dir)]
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit:  # argparse already said why on stderr
+        raise ValueError(f"run_instance: invalid arguments {argv}") from None
+    apply_quick(args)
+    store_dir = out_dir / "store"
+    why = args_problem(args) or store_dir_problem(store_dir, args)
+    if why:
+        raise ValueError(why)
+    rc, out = _execute(args, store_dir, hardware=hardware, show=not quiet)
+    if rc != 0 or out is None:
+        raise RuntimeError(f"run_instance {out_dir}: the run stopped with status {rc}"
+                           + ("" if out is None else f" ({out.get('stopped')})"))
+    return out
+
+
+def instance_model(hardware):
+    """The B0 scene's simulator model with ``hardware`` applied (the robot
+    instance that records tau_0 and the survey; ``sim.hardware``)."""
+    from knowbody_jax.sim.hardware import apply_hardware
+    from knowbody_jax.sim.survey import SCENE_TASK
+    from knowbody_jax.sim.tasks import TASKS
+
+    model = TASKS[SCENE_TASK].load_model()
+    apply_hardware(model, hardware)
+    return model
+
+
+def hardware_record(hardware) -> dict:
+    """The run manifest's / summary's record of the robot instance (the
+    sample's JSON and digest). Simulator side: no planner context shows it."""
+    return {"level": hardware.level, "seed": int(hardware.seed), "digest": hardware.digest(),
+            "sample": hardware.to_json()}
+
+
+def hardware_line(hardware) -> str:
+    """One line describing a hardware sample (for the console)."""
+    rot = np.rad2deg(np.linalg.norm(np.asarray(hardware.wrist_cam_rotvec_rad, float)))
+    off = 1000 * np.linalg.norm(np.asarray(hardware.wrist_cam_offset_m, float))
+    tips = " / ".join(f"{1000 * x:.1f}" for x in hardware.fingertip_extension_m)
+    joints = np.rad2deg(np.max(np.abs(np.asarray(hardware.joint_offsets_rad, float)), initial=0.0))
+    return (f"robot instance: deviation {hardware.level}, hardware seed {hardware.seed} "
+            f"(digest {hardware.digest()[:12]}): wrist camera +{rot:.1f} deg, roll {hardware.wrist_cam_roll_deg:g} deg, "
+            f"offset {off:.1f} mm; fingertip extensions {tips} mm; hand yaw "
+            f"{np.rad2deg(hardware.hand_yaw_offset_rad):+.1f} deg; marker depth "
+            f"{1000 * hardware.marker_grasp_depth_m:+.1f} mm; joint offsets <= {joints:.2f} deg")
+
+
+PLANNERS_KNOW = {
+    "knowbody": "B0: estimated from the off-task trajectory on this robot (G: fingertip vs opening, closing axis, "
+                "wrist mount; R; D), every body relation through the body queries",
+    "native": "the datasheet body (declared TCP and fingertip, datasheet closing axis, nominal wrist mount), no body "
+              "queries",
+    "oracle": "the true sampled body (fingertips, closing axis, wrist mount from the simulator's sample; upper "
+              "bound), queries on it",
+    "openai": "B0 and the body queries, through the model",
+    "openai-native": "the datasheet facts, through the model, no body queries",
+}
+KNOW_OBJECTS = ("object poses: sensed from the RGB-D views (perception, with error estimates); the simulator's "
+                "state is read only by the judge, for the reported success")
+
+
+def sensed_at_start(evidence, episode_id: str) -> list[dict]:
+    """What the planner was shown of the scene at the episode's start: the
+    first ``perception`` record's object estimates (pose, error, camera)."""
+    recs = evidence.find(kind="perception", episode=episode_id)
+    if not recs:
+        return []
+    return [{k: it.get(k) for k in ("object", "p_base", "error_m", "status", "camera")}
+            for it in recs[0].content.get("items") or ()]
+
+
+def _sensed_line(items: list[dict]) -> str:
+    parts = []
+    for it in items:
+        p = it.get("p_base")
+        if p is None:
+            parts.append(f"{it.get('object')} unknown")
+            continue
+        err = it.get("error_m")
+        parts.append(f"{it.get('object')} ({p[0]:+.3f}, {p[1]:+.3f}, {p[2]:+.3f})"
+                     + ("" if err is None else f" +-{1000 * err:.0f} mm") + f" [{it.get('camera')}]")
+    return "; ".join(parts) or "nothing sensed"
+
+
+def _oracle_body(store, hardware, model_cache: dict):
+    """``body.init.oracle_body(B0, true_body_facts)``: B0 (the run's first
+    publication) with G's fingertip table, closing axis and wrist mount
+    replaced by the sampled robot's truth."""
+    from knowbody_jax.body.init import oracle_body
+    from knowbody_jax.sim.hardware import true_body_facts
+
+    if "model" not in model_cache:
+        model_cache["model"] = instance_model(hardware)
+    b0 = store.registry.get_body(store.registry.publications()[0]["body_id"])
+    return oracle_body(b0, true_body_facts(model_cache["model"], hardware))
+
+
+def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tuple[int, dict | None]:
+    """The run itself (``main`` after the argument checks; ``run_instance``).
+    Returns (exit status, summary or None)."""
     import knowbody_jax  # noqa: F401  (XLA flags, GL backend)
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -536,12 +735,14 @@ def main(argv: list[str] | None = None) -> int:
     from knowbody_jax.harness.robot import MujocoRobot
     from knowbody_jax.harness.task_contracts import contract_for
     from knowbody_jax.body.init import InitConfig, initialize_body
+    from knowbody_jax.sim.hardware import sample_hardware
     from knowbody_jax.store import Store
 
     from knowbody_jax.studies.common import setup_cache
 
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
-    console = Console(stderr=True, quiet=args.quiet)
+    console = Console(stderr=True, quiet=args.quiet or not show)
+    table_console = Console(quiet=not show)
     if args.planner == "openai":  # the reviewer and the assistant use the same endpoint
         from knowbody_jax.harness.planners import endpoint_warnings, resolve_api_key
 
@@ -549,7 +750,7 @@ def main(argv: list[str] | None = None) -> int:
             key = resolve_api_key(None, args.base_url)
         except Exception as e:  # missing key for a hosted endpoint
             print(f"knowbody run: {e}", file=sys.stderr)
-            return 2
+            return 2, None
         for w in endpoint_warnings(args.base_url, key):
             print(f"knowbody run: warning: {w}", file=sys.stderr)
     replay = None
@@ -560,7 +761,7 @@ def main(argv: list[str] | None = None) -> int:
             replay = TranscriptReader(args.replay_from)
         except ValueError as e:
             print(f"knowbody run: --replay-from: {e}", file=sys.stderr)
-            return 2
+            return 2, None
     t_start = time.perf_counter()
     from knowbody_jax.store import is_store, remove_store
     from knowbody_jax.store.cli_support import STORE_ERRORS
@@ -571,19 +772,19 @@ def main(argv: list[str] | None = None) -> int:
         store = Store.open(store_dir, create=True)
     except STORE_ERRORS as e:  # a foreign, damaged or other-version store: one line, no trace
         print(f"knowbody run: {e}", file=sys.stderr)
-        return 2
+        return 2, None
     try:
         E = store.evidence
         if args.resume:
             manifests = E.find(kind="run_manifest")
             if not manifests:
                 print(f"knowbody run: --resume: {store_dir} holds no run manifest", file=sys.stderr)
-                return 2
+                return 2, None
             saved = manifests[-1].content["args"]
             why = resume_endpoint_problem(saved, args)
             if why:
                 print(f"knowbody run: {why}", file=sys.stderr)
-                return 2
+                return 2, None
             if any(saved.get(k) != v for k, v in _manifest_args(args).items() if k in ENDPOINT_ARGS):
                 E.append("endpoint_override", {"stored": {k: saved.get(k) for k in ENDPOINT_ARGS},
                                                "used": {k: _manifest_args(args)[k] for k in ENDPOINT_ARGS},
@@ -591,9 +792,23 @@ def main(argv: list[str] | None = None) -> int:
             for k in ("tasks", "trials", "protocol", "max_attempts", "planners", "seed", "body", "episodes_per_task"):
                 if k in saved:
                     setattr(args, k, saved[k])
+            # the stored run's robot instance (a run before the hardware samples ran on the datasheet robot)
+            args.deviation, args.hardware_seed = saved.get("deviation", "none"), saved.get("hardware_seed", 0)
             args.variant = saved.get("variant", args.variant)  # the stored run's variants (its trial plan)
+            hardware = sample_hardware(args.deviation, args.hardware_seed)
+            stored_hw = manifests[-1].content.get("hardware") or {}
+            if stored_hw.get("digest") not in (None, hardware.digest()):
+                print(f"knowbody run: --resume: the stored run's robot instance (digest {stored_hw['digest'][:12]}) "
+                      f"is not sample_hardware({args.deviation!r}, {args.hardware_seed}) of this code "
+                      f"({hardware.digest()[:12]}): resume it with the code that made it", file=sys.stderr)
+                return 2, None
         else:
-            E.append("run_manifest", {"args": _manifest_args(args), "note": "knowbody run configuration"})
+            hardware = hardware if hardware is not None else sample_hardware(args.deviation, args.hardware_seed)
+            E.append("run_manifest", {"args": _manifest_args(args), "hardware": hardware_record(hardware),
+                                      "note": "knowbody run configuration; 'hardware' is the simulated robot "
+                                              "instance (simulator side, in no planner context)"})
+        console.print(hardware_line(hardware))
+        model_cache: dict = {}
         if store.registry.head() is None:
             if args.body == "declared":
                 from knowbody_jax.body.init import declared_body
@@ -602,9 +817,15 @@ def main(argv: list[str] | None = None) -> int:
                 bid = store.registry.publish(declared_body(), Knowledge(), note="declared hardware body")
                 console.print(f"published the declared-hardware body {bid}")
             else:
-                console.print("[bold]B0[/]: recording the off-task trajectory (bread into basket) and fitting ...")
-                r0 = initialize_body(store, InitConfig())
+                console.print("[bold]B0[/]: recording the off-task trajectory (bread into basket) on this robot "
+                              "and fitting ...")
+                model_cache["model"] = instance_model(hardware)
+                r0 = initialize_body(store, InitConfig(), model=model_cache["model"])
                 console.print(f"published B0 {r0.body_id}")
+        plan = _trial_plan(args)
+        for pl in dict.fromkeys(p["planner"] for p in plan):
+            console.print(f"[bold]{pl}[/] knows: {PLANNERS_KNOW.get(pl, '-')}")
+        console.print(KNOW_OBJECTS)
         transcript = None
         if args.transcript is not None:
             from knowbody_jax.harness.transcript import TranscriptWriter
@@ -612,7 +833,6 @@ def main(argv: list[str] | None = None) -> int:
             transcript = TranscriptWriter(args.transcript)
             transcript.write_run(_manifest_args(args))
         unavailable = None
-        plan = _trial_plan(args)
         done = {rec.content["episode_id"]: rec.content for rec in E.find(kind="episode_summary")}
         learned_after = {rec.episode_id for rec in E.find(kind="learning")}
         open_pin = store.registry.open_episode()
@@ -621,7 +841,7 @@ def main(argv: list[str] | None = None) -> int:
         successes: dict[str, int] = {}
         run_clocks = Clocks()  # the run's clocks: tau per task contract, e per evidence group
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=console, disable=args.quiet) as prog:
+                      console=console, disable=args.quiet or not show) as prog:
             bar = prog.add_task("trials", total=len(plan), completed=0)
             from knowbody_jax.harness.checkpoint import ResumeError, last_checkpoint
 
@@ -630,6 +850,12 @@ def main(argv: list[str] | None = None) -> int:
                 if p["episode_id"] not in done and args.protocol == "continual" and successes.get(task, 0) >= 5:
                     prog.advance(bar)
                     continue
+                if p["planner"] == "oracle" and open_pin is None and p["episode_id"] not in done:
+                    ob = _oracle_body(store, hardware, model_cache)  # published before the oracle's episodes
+                    if store.registry.head()[0] != ob.body_id:
+                        store.registry.publish(ob, note=f"oracle body: the true sampled body (hardware digest "
+                                                        f"{hardware.digest()}), for the oracle planner")
+                        console.print(f"published the oracle body {ob.body_id}")
                 budget = None
                 rows: list[dict] = []
                 for j in range(args.episodes_per_task):
@@ -639,9 +865,9 @@ def main(argv: list[str] | None = None) -> int:
                         last = E.find(kind="progress", episode=eid)
                         if last:
                             budget = Budget.from_json(last[-1].content["budget"])
-                        rows.append(dict(done[eid]))
+                        rows.append(dict(done[eid]) | {"sensed_at_start": sensed_at_start(E, eid)})
                     else:
-                        robot = MujocoRobot(task, seed)
+                        robot = MujocoRobot(task, seed, hardware=hardware)
                         resume = None
                         if open_pin is not None and open_pin.episode_id == eid:
                             resume = last_checkpoint(E, eid)  # None: killed in its first round
@@ -664,14 +890,18 @@ def main(argv: list[str] | None = None) -> int:
                                               with_images=not args.no_images, record_experience=True)
                         except ResumeError as e:  # the checkpoint cannot be continued exactly: say so, change nothing
                             print(f"knowbody run: --resume: episode {eid}: {e}", file=sys.stderr)
-                            return 2
+                            return 2, None
                         finally:
                             robot.close()
                         budget = Budget.from_json(res.budget)
                         open_pin = None
                         if not args.no_strips:
                             _strip(args.out / "strips" / f"{eid}.png", res.final_views)
-                        rows.append(res.to_json())
+                        sensed = sensed_at_start(E, eid)
+                        prog.console.print(f"{eid}: planner sensed {_sensed_line(sensed)} | judge: "
+                                           f"{'success' if res.success else 'failure'} ({res.rounds} rounds; "
+                                           f"{res.reason[:70]})")
+                        rows.append(res.to_json() | {"sensed_at_start": sensed})
                         if res.reason.startswith("planner unavailable"):  # the endpoint cannot serve the run
                             unavailable = f"{eid}: {res.reason}"
                             break
@@ -697,16 +927,19 @@ def main(argv: list[str] | None = None) -> int:
                 if unavailable is not None:  # stop the run
                     break
         summary = summarize(results, args.protocol)
-        _print_table(summary, Console(), args.protocol)
+        _print_table(summary, table_console, args.protocol)
         agreement = judge_verifier_agreement(results)
-        Console().print(f"judge / reviewer disagreements: {agreement['disagreements']} of "
-                        f"{agreement['episodes_judged']} episodes"
-                        + (f" ({', '.join(agreement['disagreement_episode_ids'])})"
-                           if agreement["disagreements"] else ""))
+        table_console.print(f"judge / reviewer disagreements: {agreement['disagreements']} of "
+                            f"{agreement['episodes_judged']} episodes"
+                            + (f" ({', '.join(agreement['disagreement_episode_ids'])})"
+                               if agreement["disagreements"] else ""))
         from knowbody_jax.studies.common import device_line
 
-        out = {"device": device_line(), "protocol": args.protocol, "planner": args.planner, "trials": args.trials, "tasks": args.tasks,
-               "seed": args.seed, "summary": summary, "judge_verifier": agreement, "episodes": results,
+        out = {"device": device_line(), "protocol": args.protocol, "planner": args.planner, "trials": args.trials,
+               "tasks": args.tasks, "seed": args.seed, "deviation": args.deviation,
+               "hardware_seed": args.hardware_seed, "hardware": hardware_record(hardware), "body": args.body,
+               "planners_know": {pl: PLANNERS_KNOW.get(pl) for pl in summary} | {"objects": KNOW_OBJECTS},
+               "summary": summary, "judge_verifier": agreement, "episodes": results,
                "store": str(store_dir),
                "evidence_head": E.head()[1], "evidence_seq": E.head()[0],
                "registry_head": store.registry.journal_head()[1],
@@ -715,14 +948,15 @@ def main(argv: list[str] | None = None) -> int:
                "learning": learning_log,
                "published": store.registry.publications(),
                "wall_s": time.perf_counter() - t_start,
-               "note": ("simulated FR3 tasks; scripted planners and the reviewer read only sensed object estimates "
-                        "(perception from the RGB-D views); success is the judge's verdict from the simulator's "
-                        "ground truth; body relations only through the body queries (KnowBody) or not at all "
-                        "(naive)")}
+               "stopped": unavailable,
+               "note": ("simulated FR3 tasks on one robot instance (the hardware sample); scripted planners and the "
+                        "reviewer read only sensed object estimates (perception from the RGB-D views); success is "
+                        "the judge's verdict from the simulator's ground truth; knowbody: B0 and the body queries, "
+                        "native: the datasheet body, oracle: the true sampled body")}
         args.out.mkdir(parents=True, exist_ok=True)
         text = json.dumps(jsonable(out, nan="null", unknown="str"), indent=1, allow_nan=False)
         (args.out / "summary.json").write_text(text)
-        png = plot_summary(summary, args.protocol, args.out / "summary.png")
+        png = plot_summary(summary, args.protocol, args.out / "summary.png") if show else None
         if args.json is not None:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(text)
@@ -734,14 +968,14 @@ def main(argv: list[str] | None = None) -> int:
             console.print(f"transcript: {args.transcript} ({transcript.seq} HTTP tries)")
         if unavailable is not None:
             print(f"knowbody run: planner unavailable, run stopped: {unavailable}", file=sys.stderr)
-            return 1
+            return 1, out
         if replay is not None and replay.remaining:
             print(f"knowbody run: replay: {replay.remaining} recorded tries were never asked for (the replay "
                   "diverged from the recorded run)", file=sys.stderr)
-            return 1
+            return 1, out
     finally:
         store.close()
-    return 0
+    return 0, out
 
 
 if __name__ == "__main__":
