@@ -219,8 +219,8 @@ def ReplayPlanner(reader: TranscriptReader, model: str, **kwargs) -> OpenAIPlann
 # ------------------------------------------------------------------ CLI
 #: ``knowbody run`` options a replay takes from the recorded arguments.
 _VALUE_OPTS = ("protocol", "max_attempts", "seed", "deviation", "hardware_seed", "body", "model", "timeout",
-               "max_retries", "max_tool_calls", "max_tool_rounds", "max_decision_attempts", "temperature", "response_format",
-               "max_consecutive_failures")
+               "max_retries", "max_tool_calls", "max_tool_rounds", "max_decision_attempts", "temperature",
+               "response_format", "max_consecutive_failures")
 _FLAG_OPTS = ("no_images", "no_strips")
 
 
