@@ -15,10 +15,13 @@ import knowbody_jax  # noqa: F401  (XLA/GL setup before jax/mujoco)
 
 # name -> (module, one-line help); forwarded verbatim.
 STUDIES = {
-    ("run", None): ("knowbody_jax.run", "the main job: harness loop on the four simulated tasks, KnowBody vs naive"),
+    ("run", None): ("knowbody_jax.run", "the main job: harness loop on the four simulated tasks on one sampled robot, "
+                    "KnowBody vs native"),
     ("replay", None): ("knowbody_jax.harness.transcript", "re-drive a run from its planner transcript (no endpoint)"),
     ("study", "response"): ("knowbody_jax.studies.response_study", "MJX randomized response-fit study"),
     ("study", "revision"): ("knowbody_jax.studies.revision_study", "dependency-aware revision study"),
+    ("study", "ablation"): ("knowbody_jax.studies.ablation", "tasks x deviation levels x planners, paired trials, "
+                            "Wilson intervals, continual protocol"),
     ("sweep", None): ("knowbody_jax.studies.calibration_sweep", "rule-validation calibration/power sweep"),
     ("bench", "response"): ("knowbody_jax.studies.bench_response", "response-fit throughput"),
     ("bench", "feasibility"): ("knowbody_jax.studies.bench_feasibility", "path-feasibility throughput"),
