@@ -682,6 +682,19 @@ PLANNERS_KNOW = {
     "openai": "B0 and the body queries, through the model",
     "openai-native": "the datasheet facts, through the model, no body queries",
 }
+
+
+def planners_know(planners, body: str) -> dict:
+    """What each planner of the run holds (printed and in the summary);
+    ``body``: the run's ``--body`` (b0 or declared)."""
+    out = {pl: PLANNERS_KNOW.get(pl, "-") for pl in planners}
+    if body == "declared":  # the pinned body is the datasheet one, not B0
+        for pl in ("knowbody", "openai"):
+            if pl in out:
+                out[pl] = "the declared-hardware body (--body declared), every body relation through the body queries"
+    return out
+
+
 KNOW_OBJECTS = ("object poses: sensed from the RGB-D views (perception, with error estimates); the simulator's "
                 "state is read only by the judge, for the reported success")
 
@@ -823,8 +836,9 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                 r0 = initialize_body(store, InitConfig(), model=model_cache["model"])
                 console.print(f"published B0 {r0.body_id}")
         plan = _trial_plan(args)
-        for pl in dict.fromkeys(p["planner"] for p in plan):
-            console.print(f"[bold]{pl}[/] knows: {PLANNERS_KNOW.get(pl, '-')}")
+        know = planners_know(plan.planners, args.body)
+        for pl, what in know.items():
+            console.print(f"[bold]{pl}[/] knows: {what}")
         console.print(KNOW_OBJECTS)
         transcript = None
         if args.transcript is not None:
@@ -938,7 +952,7 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
         out = {"device": device_line(), "protocol": args.protocol, "planner": args.planner, "trials": args.trials,
                "tasks": args.tasks, "seed": args.seed, "deviation": args.deviation,
                "hardware_seed": args.hardware_seed, "hardware": hardware_record(hardware), "body": args.body,
-               "planners_know": {pl: PLANNERS_KNOW.get(pl) for pl in summary} | {"objects": KNOW_OBJECTS},
+               "planners_know": know | {"objects": KNOW_OBJECTS},
                "summary": summary, "judge_verifier": agreement, "episodes": results,
                "store": str(store_dir),
                "evidence_head": E.head()[1], "evidence_seq": E.head()[0],

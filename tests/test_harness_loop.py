@@ -215,18 +215,18 @@ def test_run_plan_pairs_seeds_and_summary_counts():
     assert len(plan) == 2 * 3 * 2 and len({p["episode_id"] for p in plan}) == len(plan)
     for task in ("duck_box", "pour"):
         kb = [p["seed"] for p in plan if p["task"] == task and p["planner"] == "knowbody"]
-        nv = [p["seed"] for p in plan if p["task"] == task and p["planner"] == "naive"]
+        nv = [p["seed"] for p in plan if p["task"] == task and p["planner"] == "native"]
         assert kb == nv and len(set(kb)) == 3  # paired layouts, distinct per trial
     cont = _trial_plan(build_parser().parse_args(["--protocol", "continual", "--max-attempts", "5"]))
     assert {p["planner"] for p in cont} == {"knowbody"} and len(cont) == 4 * 5
     rows = [{"planner": "knowbody", "task": "duck_box", "success": True, "rounds": 4},
             {"planner": "knowbody", "task": "duck_box", "success": False, "rounds": 30},
             {"planner": "knowbody", "task": "duck_box", "success": True, "rounds": 6},
-            {"planner": "naive", "task": "duck_box", "success": False, "rounds": 5}]
+            {"planner": "native", "task": "duck_box", "success": False, "rounds": 5}]
     s = summarize(rows, "continual")
     assert s["knowbody"]["duck_box"] == {"successes": 2, "attempts": 3, "mean_rounds_on_successes": 5.0,
                                          "rounds_per_success": [4, 6]}
-    assert s["naive"]["duck_box"]["mean_rounds_on_successes"] is None
+    assert s["native"]["duck_box"]["mean_rounds_on_successes"] is None
 
 
 def test_run_refuses_an_existing_store_without_resume(tmp_path):
