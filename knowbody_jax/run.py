@@ -546,7 +546,8 @@ def plot_summary(summary: dict, protocol: str, path: Path) -> Path | None:
         ax.set_xlabel("successful-trial index")
         ax.set_ylabel("reasoning rounds")
         ax.set_title("continual protocol: rounds per recorded success")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # no success recorded: nothing to name
+            ax.legend(fontsize=8)
     else:
         width = 0.8 / max(len(summary), 1)
         for j, (pl, per) in enumerate(summary.items()):

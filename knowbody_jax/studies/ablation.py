@@ -81,7 +81,8 @@ def wilson_interval(k: int, n: int, conf: float = 0.95) -> tuple[float, float] |
     """The Wilson score interval of k successes in n trials:
     ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``,
     ``p = k/n``, ``z`` the two-sided normal quantile of ``conf``; None for
-    n = 0 (no attempts, no interval). Clipped to [0, 1] against rounding."""
+    n = 0 (no attempts, no interval). The ends are exact at k = 0 and k = n
+    (0 and 1, where the closed form is) and clipped to [0, 1] otherwise."""
     from scipy import stats
 
     if n <= 0:
@@ -93,7 +94,8 @@ def wilson_interval(k: int, n: int, conf: float = 0.95) -> tuple[float, float] |
     den = 1 + z * z / n
     c = (p + z * z / (2 * n)) / den
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, c - h), min(1.0, c + h))
+    # at k = 0 (k = n) the closed form's lower (upper) end is exactly 0 (1); say so rather than round
+    return (0.0 if k == 0 else max(0.0, c - h), 1.0 if k == n else min(1.0, c + h))
 
 
 def bootstrap_mean_interval(values, *, seed: int, n_resamples: int = 2000,
@@ -316,6 +318,20 @@ def jobs_for(cfg: Config) -> list[InstanceJob]:
     return jobs
 
 
+def shards_problem(jobs: list[InstanceJob]) -> str | None:
+    """Why the shards' stores cannot be written (an earlier study's store
+    without ``--overwrite`` / ``--resume``, or a folder that is no store),
+    checked before any work (``run.store_dir_problem``)."""
+    from knowbody_jax.run import store_dir_problem
+
+    for job in jobs:
+        why = store_dir_problem(Path(job.out_dir) / "store",
+                                argparse.Namespace(resume=False, overwrite=job.overwrite or job.resume))
+        if why:
+            return f"shard {job.shard}: {why}"
+    return None
+
+
 def _run_jobs(jobs: list[InstanceJob], workers: int, progress) -> list[dict]:
     prog = progress or C.NullProgress()
     bar = prog.add_task(f"robot instances ({workers} worker{'s' if workers > 1 else ''})", total=len(jobs))
@@ -370,6 +386,9 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
         raise ValueError(why)
     t0 = time.perf_counter()
     jobs = jobs_for(cfg)
+    why = shards_problem(jobs)
+    if why:
+        raise ValueError(why)
     shards = _run_jobs(jobs, cfg.workers, progress)
     fixed = [s for s in shards if s["protocol"] == "fixed"]
     episodes = [r for s in fixed for r in s["episodes"]]
