@@ -454,12 +454,12 @@ def print_report(summary: dict, con=None) -> None:
     cont = summary.get("continual")
     if cont:
         for task, d in cont["tasks"].items():
+            pubs = [f"after {a['episode_id']}: {len(a['published_after']['rules'])} rule(s)"
+                    + (" + body" if (a["published_after"]["body"] or {}).get("published") else "")
+                    for a in d["attempts"]
+                    if a["published_after"]["rules"] or (a["published_after"]["body"] or {}).get("published")]
             con.print(f"continual ({cont['shard']}) {task}: rounds per success {d['rounds_per_success'] or '-'} "
-                      f"over {len(d['attempts'])} attempts; published: " + ", ".join(
-                          f"{a['episode_id']}: {len(a['published_after']['rules'])} rule(s)"
-                          + (" + body" if (a["published_after"]["body"] or {}).get("published") else "")
-                          for a in d["attempts"] if a["published_after"]["rules"]
-                          or (a["published_after"]["body"] or {}).get("published")) or "-")
+                      f"over {len(d['attempts'])} attempts; published: {', '.join(pubs) or 'nothing'}")
     con.print(f"{len(summary['instances'])} robot instances, index {summary['index']}; "
               f"wall {summary['wall_s']:.0f} s on {summary['device']}")
 
@@ -510,10 +510,12 @@ def plot(result: C.StudyResult, out: str) -> str | None:
                                 fontsize=7, ha="center")
         from matplotlib.ticker import MaxNLocator
 
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+        n_max = max([len(d["rounds_per_success"]) for d in cont["tasks"].values()] + [1])
+        ax.set_xlim(0.5, n_max + 0.5)
         ax.set_xlabel("successful-trial index")
         ax.set_ylabel("reasoning rounds")
-        ax.set_title(f"continual ({cont['shard']}); B/K: new version", fontsize=9)
+        ax.set_title("continual, knowbody (B / K: new version)", fontsize=9)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     fig.tight_layout()
