@@ -187,3 +187,34 @@ def test_bad_config_is_refused_before_any_work(tmp_path, capsys):
     assert "--workers" in capsys.readouterr().err
     assert A.main(["--quick", "--trials", "5000", "--out", str(tmp_path / "o")]) == 2
     assert not (tmp_path / "o").exists()
+
+
+def test_the_oracle_pins_its_own_body_and_the_others_pin_b0(quick):
+    """In each instance the knowbody / native episodes pin the run's first
+    publication; the oracle's episodes (when the oracle planner is part of
+    this build) pin the oracle body published after them."""
+    from knowbody_jax.store import Store
+
+    s, _ = quick
+    for i in s["instances"]:
+        if i["protocol"] != "fixed":
+            continue
+        with Store.open(i["store"]) as st:
+            pubs = st.registry.publications()
+            pins = {p.episode_id.split(".")[1]: p.body_id for p in st.registry.episodes()}
+        assert pins["knowbody"] == pins["native"] == pubs[0]["body_id"]
+        if "oracle" in pins:
+            assert pins["oracle"] == pubs[-1]["body_id"] != pubs[0]["body_id"] and len(pubs) == 2
+            assert pubs[-1]["note"].startswith("oracle body") and i["hardware_digest"] in pubs[-1]["note"]
+
+
+def test_run_quick_runs_on_the_datasheet_robot_unless_told_and_checks_the_hardware_seed(tmp_path, capsys):
+    from knowbody_jax.run import apply_quick, build_parser, main
+
+    for argv, want in (([], "typical"), (["--quick"], "none"), (["--quick", "--deviation", "large"], "large"),
+                       (["--deviation", "none"], "none")):
+        args = build_parser().parse_args(argv)
+        apply_quick(args)
+        assert args.deviation == want, argv
+    assert main(["--hardware-seed", "-1", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "--hardware-seed" in capsys.readouterr().err and not (tmp_path / "o").exists()
