@@ -252,7 +252,10 @@ class MujocoRobot:
     chain: joint order and actuator indices; the backend solves no IK),
     ``info`` (what ``Task.reset``
     returned; ``info["ink"]`` is the marker task's ``InkTracker``), ``io``
-    (arm indices), ``v_max`` (7,) rad/s.
+    (arm indices), ``v_max`` (7,) rad/s, ``hardware`` (the
+    ``sim.hardware.HardwareSample`` applied, or None). ``hardware``: a
+    sample applied to the model before the reset (module docstring); the
+    chain and the driver's mounts then come from the datasheet model.
     """
 
     def __init__(self, task_name: str, seed: int, *, width: int = 320, height: int = 180, hardware=None):

@@ -291,7 +291,7 @@ def apply_hardware(model, hw: HardwareSample) -> None:
     by the depth (``sim.tasks.MarkerWrite`` then stands the marker that
     much higher). Joint offsets live in the robot's encoders
     (``harness.robot.MujocoRobot``), not in the model. Zero fields change
-    nothing. Call before ``Task.reset``."""
+    nothing. Call once per freshly loaded model, before ``Task.reset``."""
     if not isinstance(hw, HardwareSample):
         raise TypeError(f"apply_hardware needs a HardwareSample, got {type(hw).__name__}")
     if any(hw.wrist_cam_rotvec_rad) or hw.wrist_cam_roll_deg != 0.0:
