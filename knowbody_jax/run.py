@@ -8,7 +8,8 @@ camera mount rotation / roll / offset, fingertip extensions, hand-mount yaw,
 marker grasp depth, joint-offset calibration errors; the ranges are in that
 module's docstring); every episode's ``MujocoRobot`` carries the sample, and
 B0 is recorded on that robot (``body.init.initialize_body(store, config,
-model=the sampled model)``; C stays the datasheet's). The sample's JSON and
+model=the sampled model, joint_offsets=its encoder offsets)``; C stays the
+datasheet's). The sample's JSON and
 digest go into the run manifest and the summary (``hardware``): simulator
 side, in no planner context.
 
@@ -834,7 +835,8 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                 console.print("[bold]B0[/]: recording the off-task trajectory (bread into basket) on this robot "
                               "and fitting ...")
                 model_cache["model"] = instance_model(hardware)
-                r0 = initialize_body(store, InitConfig(), model=model_cache["model"])
+                r0 = initialize_body(store, InitConfig(), model=model_cache["model"],
+                                     joint_offsets=hardware.joint_offsets_rad)  # the driver reports encoder q
                 console.print(f"published B0 {r0.body_id}")
         plan = _trial_plan(args)
         know = planners_know(plan.planners, args.body)
