@@ -401,7 +401,14 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     C.write_json(str(index), {"study": NAME, "config": _config_json(cfg), "shards": instances,
                               "note": "one evidence store per robot instance; check a shard with `knowbody evidence "
                                       "verify <store> --summary <summary>`"})
-    figures = {"device": C.device_line(), "wall_s": time.perf_counter() - t0, "config": _config_json(cfg),
+    wall = time.perf_counter() - t0
+    n_eps = len(episodes) + sum(len(s["episodes"]) for s in shards if s["protocol"] != "fixed")
+    figures = {"device": C.device_line(), "wall_s": wall, "config": _config_json(cfg),
+               "throughput": {"workers": cfg.workers, "episodes": n_eps, "robot_instances": len(shards),
+                              "episodes_per_hour": 3600.0 * n_eps / wall if wall > 0 else None,
+                              "instance_wall_s": C.stats([s["wall_s"] for s in shards]),
+                              "note": "wall time includes each instance's B0 (body b0) and, with workers > 1, "
+                                      "each process's start and compiles (persistent cache)"},
                "machine": C.machine(), **agg,
                "continual": _continual(next((s for s in shards if s["protocol"] == "continual"), None)),
                "instances": instances, "index": str(index),
@@ -460,8 +467,10 @@ def print_report(summary: dict, con=None) -> None:
                     if a["published_after"]["rules"] or (a["published_after"]["body"] or {}).get("published")]
             con.print(f"continual ({cont['shard']}) {task}: rounds per success {d['rounds_per_success'] or '-'} "
                       f"over {len(d['attempts'])} attempts; published: {', '.join(pubs) or 'nothing'}")
-    con.print(f"{len(summary['instances'])} robot instances, index {summary['index']}; "
-              f"wall {summary['wall_s']:.0f} s on {summary['device']}")
+    tp = summary["throughput"]
+    con.print(f"{len(summary['instances'])} robot instances, {tp['episodes']} episodes, index {summary['index']}; "
+              f"wall {summary['wall_s']:.0f} s with {tp['workers']} worker(s) "
+              f"({C.fmt(tp['episodes_per_hour'], '.0f')} episodes/h) on {summary['device']}")
 
 
 def plot(result: C.StudyResult, out: str) -> str | None:
