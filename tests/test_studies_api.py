@@ -18,7 +18,7 @@ from knowbody_jax.studies import common as C
 
 STUDIES_DIR = Path(__file__).resolve().parents[1] / "knowbody_jax" / "studies"
 STUDY_MODULES = ("response_study", "revision_study", "calibration_sweep", "bench_response", "bench_feasibility",
-                 "bench_queries")
+                 "bench_queries", "ablation")
 
 
 def _imported_modules(path: Path) -> set[str]:

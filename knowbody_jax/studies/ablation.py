@@ -49,6 +49,7 @@ import dataclasses
 import json
 import math
 import multiprocessing
+import os
 import time
 from pathlib import Path
 
@@ -256,7 +257,8 @@ class Config:
     continual_attempts: int | None = None  # continual part on one typical instance (default 8, quick 2; 0 = off)
     resamples: int = 2000
     images: bool = True
-    cache_dir: str | None = None
+    cache_dir: str | None = dataclasses.field(  # the JAX persistent cache of every worker (None: off)
+        default_factory=lambda: os.environ.get(C.CACHE_ENV, C.DEFAULT_CACHE) or None)
     overwrite: bool = False
     resume: bool = False
 
