@@ -218,3 +218,14 @@ def test_run_quick_runs_on_the_datasheet_robot_unless_told_and_checks_the_hardwa
         assert args.deviation == want, argv
     assert main(["--hardware-seed", "-1", "--out", str(tmp_path / "o"), "--quiet"]) == 2
     assert "--hardware-seed" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_resume_reuses_finished_shards_and_refuses_without_it(quick):
+    s, d = quick
+    cfg = A.Config(quick=True, planners=TEST_PLANNERS, out=str(d / "out"))
+    with pytest.raises(ValueError, match="holds a previous run"):
+        A.run(cfg)  # an earlier study's stores are neither reused nor replaced unasked
+    again = A.summarize(A.run(A.Config(quick=True, planners=TEST_PLANNERS, out=str(d / "out"), resume=True)))
+    assert again["throughput"]["reused_instances"] == len(s["instances"]) and again["throughput"]["episodes"] == 0
+    assert again["results"] == s["results"]
+    assert [i["evidence_head"] for i in again["instances"]] == [i["evidence_head"] for i in s["instances"]]

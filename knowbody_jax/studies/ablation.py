@@ -209,11 +209,11 @@ def run_job(job: InstanceJob) -> dict:
     out_dir = Path(job.out_dir)
     summary_path = out_dir / "summary.json"
     hw = sample_hardware(job.level, job.hardware_seed)
-    out = None
+    out, reused = None, False
     if job.resume and summary_path.is_file():
         old = json.loads(summary_path.read_text())
         if old.get("study_job") == job.key() and (old.get("hardware") or {}).get("digest") == hw.digest():
-            out = old  # this shard finished before: reuse it
+            out, reused = old, True  # this shard finished before: reuse it
     if out is None:
         resume = job.resume and (out_dir / "store").exists()
         out = run_instance(out_dir, hw, tasks=job.tasks, planners=job.planners, trials=1, seed=job.seed,
@@ -230,7 +230,7 @@ def run_job(job: InstanceJob) -> dict:
             "hardware_digest": hw.digest(), "hardware": hw.to_json(), "protocol": job.protocol,
             "dir": str(out_dir), "store": str(out_dir / "store"), "summary": str(summary_path),
             "evidence_head": out["evidence_head"], "evidence_seq": out["evidence_seq"],
-            "registry_head": out["registry_head"], "wall_s": out["wall_s"], "episodes": episodes,
+            "registry_head": out["registry_head"], "wall_s": out["wall_s"], "reused": reused, "episodes": episodes,
             "learning": out.get("learning") or [], "published": out.get("published") or [],
             "run_summary": out.get("summary") or {}}
 
@@ -397,18 +397,21 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     agg = aggregate(episodes, tasks=cfg.tasks, levels=cfg.levels, planners=cfg.planners, seed=cfg.seed,
                     n_resamples=cfg.resamples)
     instances = [{k: s[k] for k in ("shard", "level", "k", "hardware_seed", "hardware_digest", "protocol", "dir",
-                                    "store", "summary", "evidence_head", "evidence_seq", "registry_head", "wall_s")}
+                                    "store", "summary", "evidence_head", "evidence_seq", "registry_head", "wall_s",
+                                    "reused")}
                  for s in shards]
     index = Path(cfg.out) / "index.json"
     C.write_json(str(index), {"study": NAME, "config": _config_json(cfg), "shards": instances,
                               "note": "one evidence store per robot instance; check a shard with `knowbody evidence "
                                       "verify <store> --summary <summary>`"})
     wall = time.perf_counter() - t0
-    n_eps = len(episodes) + sum(len(s["episodes"]) for s in shards if s["protocol"] != "fixed")
+    ran = [s for s in shards if not s["reused"]]
+    n_eps = sum(len(s["episodes"]) for s in ran)  # run by this invocation (a resume reuses finished shards)
     figures = {"device": C.device_line(), "wall_s": wall, "config": _config_json(cfg),
-               "throughput": {"workers": cfg.workers, "episodes": n_eps, "robot_instances": len(shards),
+               "throughput": {"workers": cfg.workers, "episodes": n_eps, "robot_instances": len(ran),
+                              "reused_instances": len(shards) - len(ran),
                               "episodes_per_hour": 3600.0 * n_eps / wall if wall > 0 else None,
-                              "instance_wall_s": C.stats([s["wall_s"] for s in shards]),
+                              "instance_wall_s": C.stats([s["wall_s"] for s in ran]),
                               "note": "wall time includes each instance's B0 (body b0) and, with workers > 1, "
                                       "each process's start and compiles (persistent cache)"},
                "machine": C.machine(), **agg,
