@@ -9,9 +9,9 @@ marker grasp depth, joint-offset calibration errors; the ranges are in that
 module's docstring); every episode's ``MujocoRobot`` carries the sample, and
 B0 is recorded on that robot (``body.init.initialize_body(store, config,
 model=the sampled model, joint_offsets=its encoder offsets)``; C stays the
-datasheet's). The sample's JSON and
-digest go into the run manifest and the summary (``hardware``): simulator
-side, in no planner context.
+datasheet's). The sample's JSON and digest go into the run manifest and the
+summary (``hardware``): simulator side, in no planner context. ``--resume``
+re-samples the stored run's instance and refuses a digest that differs.
 
 Default (fixed-budget protocol): the four simulated tasks x ``--trials``
 (default 2) paired trials, ``--planners`` (default ``knowbody native``):
