@@ -61,7 +61,7 @@ from knowbody_jax.harness.visibility import observation_visibility, task_points
 from knowbody_jax.harness import perception as _perception  # sensed scene (perc)
 from knowbody_jax.harness.judge import judge as _judge, record_judgement  # the reported success metric (perc)
 
-__all__ = ["EpisodeResult", "run_episode", "experience_for", "SIM_STATE_FIELDS"]
+__all__ = ["EpisodeResult", "run_episode", "experience_for", "planner_body", "SIM_STATE_FIELDS"]
 
 SIM_STATE_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time")
 ATTACHMENT_NOISE_M = 0.0015  # 1-sigma of the simulated grip-to-tip measurement
@@ -229,11 +229,19 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         if last:
             percept = _perception.Percept.from_record(last[-1].content, last[-1].content.get("observation_id", ""))
     knowledge = learning.knowledge_for_context(store, pin, M)  # K pinned at the start; applicability per round
-    if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
-        percept = _perception.perceive(robot.observe(cameras=cameras), contract.task_id, f"{episode_id}.init")
-        skill.reset(_sensed_for_skill(contract, percept),
-                    dict(task_params or {}) | learning.task_params_from_knowledge(knowledge))
     ctx = QueryContext(store, episode_id, state=M)
+    # the body constants the planner holds (native: the datasheet; knowbody / oracle: the pinned body):
+    # the skill's constants and perception's wrist mount come from it, never from the simulator
+    sbody = planner_body(planner, ctx.view, M)
+    mount = None if sbody is None else sbody.wrist_mount()
+    if resume is None and skill is not None and hasattr(skill, "reset"):  # resumed: its state was loaded
+        percept = _perception.perceive(robot.observe(cameras=cameras), contract.task_id, f"{episode_id}.init",
+                                       wrist_mount=mount)
+        params = dict(task_params or {}) | learning.task_params_from_knowledge(knowledge)
+        if sbody is not None:
+            skill.reset(_sensed_for_skill(contract, percept), params, body=sbody)
+        else:
+            skill.reset(_sensed_for_skill(contract, percept), params)
     bind = getattr(verifier, "bind", None)  # roles: a model reviewer reads this episode's evidence (harness.reviewer)
     if callable(bind):
         bind(E, episode_id, criteria=contract.success_criteria, budget=budget)
@@ -261,7 +269,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         budget.charge(Resource.INTERACTION)  # a new observation: t advances (its record carries the new t)
         rec = _record_observation(E, episode_id, obs, oid, label=f"round {res.rounds}")
         t += 1
-        percept = _perception.perceive(obs, contract.task_id, oid, prev=percept)
+        percept = _perception.perceive(obs, contract.task_id, oid, prev=percept, wrist_mount=mount)
         E.append("perception", {"items": percept.items(), "telemetry": _jsonable(percept.telemetry),
                                 "state": _jsonable({k: v for k, v in percept.state.items() if k != "ink_points_base"})},
             episode_id=episode_id, observation_id=oid, source_ids=[rec.record_id])
@@ -286,6 +294,8 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
             inputs = dataclasses.replace(inputs, mode="recovery", mode_reason=f"stagnation review: {stagnation}")
         context = compile_context(inputs)
         # 3. decide
+        if hasattr(planner, "set_body"):  # this round's body: M's attachments (a held tool's measured tip)
+            planner.set_body(planner_body(planner, ctx.view, M))
         if hasattr(planner, "set_feedback"):
             planner.set_feedback(dataclasses.replace(fb, sensed=_sensed_for_skill(contract, percept),
                                                      round_index=res.rounds))
@@ -451,6 +461,27 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                  episode_id=episode_id, source_ids=[summary.record_id])
     store.registry.end_episode(episode_id)
     return res
+
+
+def planner_body(planner, view, M=None):
+    """The ``skills.base.SkillBody`` of the body ``planner`` holds: its own
+    ``skill_body(view, attachments)`` (``ScriptedPlanner``: native the
+    datasheet, knowbody / oracle the pinned body with M's attachments); a
+    model planner: the datasheet for the native variant, else the pinned
+    body. None when the pinned body cannot give one (perception then uses
+    the observation's driver-reported wrist pose)."""
+    from knowbody_jax.harness.skills.base import SkillBody
+
+    atts = tuple(getattr(M, "attachments", ()) or ())
+    own = getattr(planner, "skill_body", None)
+    try:
+        if callable(own):
+            return own(view, atts)
+        if getattr(planner, "variant", "knowbody") == "native":
+            return SkillBody.datasheet()
+        return SkillBody.from_snapshot(view, attachments=atts)
+    except (ValueError, KeyError, TypeError, AttributeError):
+        return None
 
 
 def _sensed_for_skill(contract: TaskContract, percept) -> dict:

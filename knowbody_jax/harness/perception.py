@@ -59,6 +59,7 @@ from knowbody_jax.body import declared
 from knowbody_jax.harness.task_contracts import OBJECT_APPEARANCE, TASK_STATE_APPEARANCE
 
 __all__ = ["CameraView", "ObjectEstimate", "Percept", "views_from_observation", "segment", "estimate_object",
+           "wrist_pixel", "WRIST_TARGETS",
            "perceive", "skill_scene", "sense_task_state", "grasp_evidence", "DEPTH_NOISE_M", "MIN_ERROR_M",
            "SensingRobot"]
 
@@ -158,9 +159,17 @@ class Percept:
 
 
 # ----------------------------------------------------------------- views
-def views_from_observation(obs: Mapping[str, Any]) -> dict[str, CameraView]:
-    """The observation's RGB-D views with their declared / telemetry camera
-    models; a view without depth is left out."""
+def views_from_observation(obs: Mapping[str, Any], wrist_mount=None) -> dict[str, CameraView]:
+    """The observation's RGB-D views with their camera models; a view
+    without depth is left out.
+
+    ``wrist_mount``: ``(R_flange_cam, p_flange_cam)`` (OpenCV axes, flange
+    frame) of the body the planner holds (knowbody / oracle: B's estimate or
+    the truth; native: the datasheet mount): the wrist camera's pose is the
+    measured flange pose (telemetry ``R_t`` / ``p_t``) composed with it.
+    None: the observation's own ``R_cam`` / ``p_cam`` (what the robot's
+    driver reports: its datasheet belief). Table cameras: the declared
+    calibration."""
     views, depths = obs.get("views") or {}, dict(obs.get("depths") or {})
     if "wrist" not in depths and obs.get("depth") is not None:
         depths["wrist"] = obs["depth"]
@@ -171,15 +180,23 @@ def views_from_observation(obs: Mapping[str, Any]) -> dict[str, CameraView]:
             continue
         h, w = np.shape(d)[:2]
         if cam == "wrist":
-            if obs.get("R_cam") is None or obs.get("p_cam") is None:
-                continue
             K = np.asarray(obs["K"], float) if obs.get("K") is not None else None
             if K is None:
                 k = declared.pinhole_intrinsics("wrist", w, h)
                 f, c = (k["fx"], k["fy"]), (k["cx"], k["cy"])
             else:
                 f, c = (K[0, 0], K[1, 1]), (K[0, 2], K[1, 2])
-            R, p = np.asarray(obs["R_cam"], float), np.asarray(obs["p_cam"], float)
+            if wrist_mount is not None:
+                if obs.get("R_t") is None or obs.get("p_t") is None:
+                    continue
+                R_t, p_t = np.asarray(obs["R_t"], float), np.asarray(obs["p_t"], float)
+                R_fc, p_fc = (np.asarray(x, float) for x in wrist_mount)
+                R = R_t @ R_fc @ np.diag(_MJ_TO_CV)  # MuJoCo camera axes (x right, y up, z backward)
+                p = p_t + R_t @ p_fc.reshape(3)
+            else:
+                if obs.get("R_cam") is None or obs.get("p_cam") is None:
+                    continue
+                R, p = np.asarray(obs["R_cam"], float), np.asarray(obs["p_cam"], float)
         elif cam in declared.TABLE_CAMERAS:
             R_cv, p = declared.table_camera_extrinsics(cam)
             R = R_cv @ np.diag([1.0, -1.0, -1.0])  # MuJoCo camera axes (x right, y up, z backward), as for the wrist
@@ -189,6 +206,49 @@ def views_from_observation(obs: Mapping[str, Any]) -> dict[str, CameraView]:
             continue
         out[cam] = CameraView(cam, np.asarray(rgb), np.asarray(d, float), f, c, R, p)
     return out
+
+
+def wrist_pixel(view: CameraView, app: Mapping, far_split_m: float | None = None) -> dict | None:
+    """Where an object is in the wrist IMAGE (pixels and depth): the largest
+    connected region of the object's colour that stands above the declared
+    ``min_top_z_m`` (heights with the view's mount: flat landmarks of the
+    same colour are dropped), and
+    of it (``far_split_m``) the pixels at least that much deeper than its
+    nearest 2 % (e.g. the duck's body under its head); ``px`` the region's
+    pixel centroid [u, v] (centres at index + 0.5), ``depth_m`` its median
+    depth, ``n_px``; None when fewer than ``MIN_PIXELS`` pixels are seen."""
+    import cv2
+
+    mask = segment(view.rgb, app["hsv"])
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    best = None
+    for k in np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:4] + 1:  # the largest regions that stand up
+        rows, cols = np.nonzero(lab == k)
+        z = view.depth[rows, cols].astype(float)
+        ok = np.isfinite(z) & (z > 0.02) & (z < 5.0)
+        rows, cols, z = rows[ok], cols[ok], z[ok]
+        if len(z) < MIN_PIXELS:
+            break
+        P, _ = view.points(rows, cols)  # heights only, to drop flat landmarks of the same colour
+        if len(P) and float(np.percentile(P[:, 2], 98)) >= app["min_top_z_m"]:
+            best = rows, cols, z
+            break
+    if best is None:
+        return None
+    rows, cols, z = best
+    if far_split_m is not None:
+        far = z >= float(np.percentile(z, 2)) + float(far_split_m)
+        if int(far.sum()) >= MIN_PIXELS:
+            rows, cols, z = rows[far], cols[far], z[far]
+    return {"px": [float(np.mean(cols)) + 0.5, float(np.mean(rows)) + 0.5], "depth_m": float(np.median(z)),
+            "n_px": int(len(z)), "camera": "wrist", "image_size": [int(view.depth.shape[1]), int(view.depth.shape[0])]}
+
+
+#: Objects whose wrist-image pixel the skills read (``skill_scene``'s
+#: ``objects.<name>.wrist``), with the depth split that selects the part the
+#: skill aims at (the duck's body below its head; None: the whole region).
+WRIST_TARGETS = {"duck_box": {"duck": lambda g: 0.5 * (g["top_to_body_centre"] - g["body_radius"])},
+                 "push_apple": {"apple": lambda g: None}}
 
 
 def segment(rgb: np.ndarray, hsv_ranges: Sequence) -> np.ndarray:
@@ -467,13 +527,24 @@ def _water(views, dst: ObjectEstimate | None, src: ObjectEstimate | None) -> dic
 
 
 # ------------------------------------------------------------- pipeline
-def perceive(obs: Mapping[str, Any], task: str, observation_id: str, prev: Percept | None = None) -> Percept:
+def perceive(obs: Mapping[str, Any], task: str, observation_id: str, prev: Percept | None = None, *,
+             wrist_mount=None) -> Percept:
     """Estimates of every declared object of ``task`` and the sensed task
-    state, from one observation (module docstring)."""
+    state, from one observation (module docstring); ``wrist_mount``: the
+    planner's body's wrist mount (``views_from_observation``)."""
     apps = OBJECT_APPEARANCE.get(task, {})
-    views = views_from_observation(obs)
+    views = views_from_observation(obs, wrist_mount=wrist_mount)
     est = {name: estimate_object(views, name, app, observation_id) for name, app in apps.items()}
+    wrist = views.get("wrist")
+    for name, split in WRIST_TARGETS.get(task, {}).items():
+        e = est.get(name)
+        if wrist is not None and e is not None and e.known:
+            w = wrist_pixel(wrist, apps[name], split(apps[name]["geometry"]))
+            if w is not None:
+                est[name] = dataclasses.replace(e, extras=dict(e.extras) | {"wrist": w})
+    R_t = obs.get("R_t", obs.get("R_base_flange"))
     tel = {"p_base_flange": None if _flange(obs) is None else _flange(obs).tolist(),
+           "R_base_flange": None if R_t is None else np.asarray(R_t, float).tolist(),
            "opening_m": float(obs.get("opening", math.nan)), "time_s": obs.get("time_s")}
     state = sense_task_state(task, views, est, obs, prev)
     return Percept(observation_id, est, state, tel)
@@ -497,6 +568,8 @@ def skill_scene(task: str, percept: Percept) -> dict:
             continue
         g, p = geo[name], np.asarray(e.p_base, float)
         rec: dict[str, Any] = {"p": p.tolist(), "error_m": e.error_m, "source_ids": list(e.source_ids)}
+        if e.extras.get("wrist") is not None:  # the object's wrist-image pixel and depth (no extrinsics)
+            rec["wrist"] = dict(e.extras["wrist"])
         if name == "duck":
             top = float(e.top_z)
             pts = e.extras.get("points")
@@ -542,6 +615,7 @@ def skill_scene(task: str, percept: Percept) -> dict:
         w = TASK_STATE_APPEARANCE["pour"]["water"]
         objs["water"] = {"n": int(w["n"]), "radius": float(w["radius_m"])}
     return {"task": task, "objects": objs, "unknown": unknown, "observation_id": percept.observation_id,
+            "flange": dict(percept.telemetry),
             "source": "perception (RGB-D views, declared appearance and sizes)"}
 
 

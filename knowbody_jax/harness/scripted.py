@@ -1,29 +1,49 @@
 """Scripted planners: the offline stand-ins for the frozen VLM.
 
-Both implement the ``Planner`` protocol (``decide(context, tools, *,
+All modes implement the ``Planner`` protocol (``decide(context, tools, *,
 budget)``) and answer through exactly the same machinery a VLM answer goes
 through: read-only tool calls go through ``planners.run_tool`` (schema
 checks, binding to the call's observation and body pin, analysis-call
 accounting), the decision is built as contract JSON and accepted only if
 ``parse_decision`` passes it with the call's binding, and each decision
-charges one reasoning round.
+charges one reasoning round. The modes are on equal footing (issue 15):
+the same sensing (``harness.perception``), the same task skills
+(``harness.skills``), the same budgets and gates; they differ only in the
+body they hold and whether they ask the body queries. Every body constant a
+skill uses comes from that body (``skills.base.SkillBody``, handed over by
+the episode runner: ``planner.skill_body(view, attachments)``).
 
 ``ScriptedPlanner(skill, mode="knowbody")``
-    Task knowledge comes from the task's skill (``harness.skills``), which
-    reads only sensed state: the object estimates ``harness.perception``
-    makes from the RGB-D views (plus declared sizes) and sensed task state;
-    every decision says so in its rationale. Body relations come only from the body queries: the
-    skill's acting-part targets are sent in the ``tip`` frame (the harness
-    maps the functional part to the flange with the pinned body,
+    The pinned B (B0 from the off-task trajectory: estimated G, R, wrist
+    mount). Body relations come only from the body queries: the skill's
+    acting-part targets are sent in the ``tip`` frame (the harness maps the
+    functional part to the flange with the pinned body,
     eq:functional_inverse), ``active_part_relation`` supplies the cited
-    acting-part estimate, and ``motion_feasibility`` is asked before a
-    motion is proposed; an infeasible plan goes back to the skill (up to
-    ``max_replans`` times within the same round).
+    acting-part estimate, ``motion_feasibility`` is asked before a motion is
+    proposed (an infeasible plan goes back to the skill, up to
+    ``max_replans`` times within the same round), and a wrist-image-guided
+    step (``Round.image_goal``) takes its flange direction from
+    ``image_direction`` (eq:motion_query, sense ``move_content``: the
+    object's content at its wrist pixel moves toward the pixel below the
+    fingertips) with the length from the depth and the camera model.
 
-``ScriptedPlanner(skill, mode="naive")``
-    The ablation: the same skill and numbers, but it ignores the body
-    queries and commands the flange as if it were the acting part (targets
-    in the ``base`` frame, no feasibility check).
+``ScriptedPlanner(skill, mode="oracle")``
+    Exactly the knowbody code path on the true sampled body (the run pins
+    ``body.init.oracle_body(B0, facts)`` before the oracle's episodes): the
+    upper bound.
+
+``ScriptedPlanner(skill, mode="native")``
+    The datasheet body (``SkillBody.datasheet()``: declared TCP and
+    fingertip vs opening, declared hand mount, nominal wrist mount), no body
+    queries (its calls offer none: ``planners.offered_tools("native")``). It
+    computes the flange targets itself from that body (eq:functional_inverse
+    on the datasheet: flange = part - R r(g), with the opening in effect at
+    each segment and the orientation carried along) and sends them in the
+    ``base`` frame; a wrist-guided step converts the pixel error with the
+    datasheet mount (``SkillBody.image_correction``). Retries are
+    feedback-driven (the skill re-observes and replans after a failed or
+    ineffective step, within the budget); an infeasible plan is found by the
+    gates, not by a query.
 
 The episode runner hands the planner its feedback (the perceived scene,
 previous execution and verdict, sensed task state) through
@@ -41,21 +61,29 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from knowbody_jax.harness.clocks import Budget, Resource
 from knowbody_jax.harness.context import CompiledContext
 from knowbody_jax.harness.contracts import parse_decision
-from knowbody_jax.harness.planners import PlannerResult, Rejection, ToolBox, ToolCallRecord, CallState, run_tool
+from knowbody_jax.harness.planners import (
+    CallState, PlannerResult, Rejection, ToolBox, ToolCallRecord, offered_tools, run_tool,
+)
 from knowbody_jax.harness.skills.base import (
-    Done, Feedback, GiveUp, Round, Skill, SkillStateError, Step, check_state_header, decode_state, encode_state,
+    Done, Feedback, GiveUp, Round, Skill, SkillBody, SkillStateError, Step, check_state_header, decode_state,
+    encode_state, quat_to_mat,
 )
 
-__all__ = ["ScriptedPlanner", "SENSED_NOTE", "PRIVILEGED_NOTE", "milestone_phase", "MODES"]
+__all__ = ["ScriptedPlanner", "SENSED_NOTE", "PRIVILEGED_NOTE", "milestone_phase", "MODES", "QUERY_MODES"]
 
-MODES = ("knowbody", "naive")
+MODES = ("knowbody", "native", "oracle")
+#: The modes that ask the body queries (the same code path; oracle on the true body).
+QUERY_MODES = ("knowbody", "oracle")
 SENSED_NOTE = ("scripted planner: object positions estimated from the RGB-D views (perception), "
                "no privileged simulator state")
 PRIVILEGED_NOTE = SENSED_NOTE  # the wave-1 name
@@ -73,7 +101,7 @@ def milestone_phase(milestone: str | None) -> str | None:
 class ScriptedPlanner:
     """A scripted planner over a task skill (see the module docstring)."""
 
-    STATE_VERSION = 1
+    STATE_VERSION = 2
 
     def __init__(self, skill: Skill, *, mode: str = "knowbody", max_replans: int = 3):
         if mode not in MODES:
@@ -82,10 +110,30 @@ class ScriptedPlanner:
         self.mode = mode
         self.max_replans = int(max_replans)
         self.model = f"scripted-{mode}"
+        #: the context variant (``PlannerInputs.variant``): native gets the declared facts, no B-derived blocks
+        self.variant = "native" if mode == "native" else "knowbody"
+        self.body: SkillBody | None = None
         self._feedback = Feedback()
         self.last_round: Round | Done | GiveUp | None = None
 
+    @property
+    def queries(self) -> bool:
+        """Whether this planner asks the body queries (knowbody, oracle)."""
+        return self.mode in QUERY_MODES
+
     # -- runner interface ---------------------------------------------------
+    def skill_body(self, view=None, attachments=()) -> SkillBody:
+        """The body constants this planner holds: native the datasheet's;
+        knowbody / oracle the pinned body's (``view``: its ``BodySnapshot``)
+        with M's attached tools (``attachments``)."""
+        if not self.queries or view is None:
+            return SkillBody.datasheet()
+        return SkillBody.from_snapshot(view, attachments=attachments)
+
+    def set_body(self, body: SkillBody) -> None:
+        """The body the runner built for this planner (``skill_body``)."""
+        self.body = body
+
     def set_feedback(self, feedback: Feedback) -> None:
         self._feedback = feedback
 
@@ -124,7 +172,7 @@ class ScriptedPlanner:
             spent, why = budget.exhausted
             if spent:
                 return PlannerResult("exhausted", None, why, (), (), 0, content=None, **base)
-        state = CallState(context, tools, budget)
+        state = CallState(context, tools, budget, allowed=offered_tools(self.variant))
         fb = self._feedback
         cited: list[str] = []
         obj: dict | None = None
@@ -167,8 +215,16 @@ class ScriptedPlanner:
                 "cited_evidence_ids": sorted(set(cited))[:64], "previous_outcome": prev, "state_updates": [],
                 "release_assessment": None, "expected_observation": None}
 
-    def _segments(self, rnd: Round, fc_sources: list[str]) -> list[dict]:
-        frame = "tip" if self.mode == "knowbody" else "base"
+    def _segments(self, rnd: Round, fc_sources: list[str]) -> tuple[list[dict] | None, str]:
+        """The round's segments in the mode's frame: ``tip`` (the harness maps
+        the part with the pinned body) for the query modes, ``base`` flange
+        targets computed with the datasheet body for native."""
+        frame = "tip" if self.queries else "base"
+        flange = None
+        if not self.queries:
+            flange, why = self.flange_targets(rnd)
+            if flange is None:
+                return None, why
         segs = []
         ms = milestone_phase(rnd.milestone)
         for k, st in enumerate(rnd.steps):
@@ -176,20 +232,89 @@ class ScriptedPlanner:
             phase = ms if (last and ms is not None) else st.phase
             orient = None if st.quaternion_wxyz is None else {"quaternion_wxyz": list(st.quaternion_wxyz)}
             fc = None
-            if self.mode == "knowbody" and st.phase in _GRASP_PHASES + ("descend", "contact", "write", "push"):
+            if self.queries and st.phase in _GRASP_PHASES + ("descend", "contact", "write", "push"):
                 fc = {"relation": "grasp" if st.phase in _GRASP_PHASES else "descent",
                       "functional_part": st.functional_part, "target_ref": st.phase,
                       "clearance_m": None, "source_ids": sorted(set(fc_sources))[:64]}
+            pos = list(st.position_m) if flange is None else [float(x) for x in flange[k]]
             segs.append({
                 "frame": frame,
-                "target": {"kind": "pose", "position_m": list(st.position_m), "orientation": orient},
+                "target": {"kind": "pose", "position_m": pos, "orientation": orient},
                 "gripper": None if st.gripper_opening_m is None else {"opening_m": float(st.gripper_opening_m)},
                 "phase": phase[:64],
                 "expected_effect": (st.expected_effect or f"{st.phase} of the {st.functional_part}")[:2000],
                 "observe_after": bool(st.observe_after or last),
                 "functional_contract": fc,
             })
-        return segs
+        return segs, ""
+
+    def _telemetry(self) -> tuple[np.ndarray | None, float | None]:
+        """The measured flange orientation and opening of this observation
+        (``Feedback.sensed["flange"]``, telemetry)."""
+        fl = (self._feedback.sensed or {}).get("flange") or {}
+        R = fl.get("R_base_flange")
+        g = fl.get("opening_m")
+        R = None if R is None else np.asarray(R, float).reshape(3, 3)
+        g = None if g is None or not math.isfinite(float(g)) else float(g)
+        return R, g
+
+    def flange_targets(self, rnd: Round) -> tuple[list[np.ndarray] | None, str]:
+        """Native: flange positions that put each step's part at its target
+        with the planner's (datasheet) body: p = x - R r(g), the opening g in
+        effect at the segment (the measured one, then each segment's gripper
+        command: it acts at the segment's end) and R the step's orientation
+        or the one carried from before (eq:functional_inverse on the
+        datasheet body, as the harness does with B for the tip frame)."""
+        body = self.body or SkillBody.datasheet()
+        R, g = self._telemetry()
+        if R is None or g is None:
+            return None, "no measured flange pose / opening in the sensed telemetry"
+        tools = dict(getattr(self.skill, "tool_offsets", dict)() or {})
+        out = []
+        for st in rnd.steps:
+            if st.quaternion_wxyz is not None:
+                R = quat_to_mat(st.quaternion_wxyz)
+            r = body.part_offset(st.functional_part, g)
+            if r is None and st.functional_part in tools:
+                r = np.asarray(tools[st.functional_part], float)
+            if r is None:
+                return None, f"the datasheet body does not know the {st.functional_part!r} offset"
+            out.append(np.asarray(st.position_m, float) - R @ r)
+            if st.gripper_opening_m is not None:
+                g = float(st.gripper_opening_m)
+        return out, ""
+
+    def _image_guided(self, rnd: Round, state: CallState) -> tuple[Round | None, str, list[str]]:
+        """Knowbody / oracle: the wrist-guided step's flange direction from
+        ``image_direction`` (sense move_content: the content at the object's
+        wrist pixel moves toward the pixel below the fingertips), its
+        horizontal part, times the step length from the depth and camera
+        model; the step's other coordinates are kept. Returns (round,
+        reason, source ids); None when the query does not support it."""
+        goal = rnd.image_goal
+        if goal is None:
+            return rnd, "", []
+        s = np.asarray(goal.target_px, float) - np.asarray(goal.point_px, float)
+        if float(np.hypot(*s)) < 0.5 or goal.length_m <= 0.0:
+            return rnd, "", []
+        res = _tool(state, "image_direction", {"sense": "move_content", "camera_role": goal.camera,
+                                               "point_image": [float(x) for x in goal.point_px],
+                                               "direction_image": [float(x) for x in s]})
+        if res.get("status") != "supported":
+            return None, f"image_direction {res.get('status')}: {_first(res)}", []
+        d = np.asarray((res.get("result") or {}).get("direction_base") or [0.0, 0.0, 0.0], float)
+        h = float(np.hypot(d[0], d[1]))
+        if h < 0.3:
+            return None, f"image_direction: the direction {np.round(d, 3).tolist()} is mostly vertical", []
+        step = rnd.steps[0]
+        o = np.asarray(goal.origin_m, float)
+        x = o + goal.length_m * np.array([d[0] / h, d[1] / h, 0.0])
+        shift = np.array([x[0] - step.position_m[0], x[1] - step.position_m[1], 0.0])
+        steps = tuple(dataclasses.replace(st, position_m=tuple(float(v) for v in np.asarray(st.position_m) + shift))
+                      for st in rnd.steps)  # the later steps start from where the guided one ends
+        new = steps[0]
+        srcs = [i for i in res.get("source_ids") or () if state.knows(i)]
+        return dataclasses.replace(rnd, steps=(new,) + steps[1:]), "", srcs
 
     def _decision(self, out, state: CallState, obs: str, body: str, cited: list[str]) -> tuple[dict | None, str]:
         if isinstance(out, Done):
@@ -212,14 +337,21 @@ class ScriptedPlanner:
                 "stopping_condition": "one stationary observation"})
             return d, ""
         fc_sources: list[str] = []
-        if self.mode == "knowbody":
+        if self.queries and out.image_goal is not None:
+            out, why_img, img_src = self._image_guided(out, state)
+            if out is None:
+                return None, why_img
+            fc_sources += img_src
+        if self.queries:
             part = out.steps[0].functional_part
             rel = _tool(state, "active_part_relation", {"functional_part": part, "target": None})
             if rel.get("status") != "supported":
                 return None, f"active_part_relation({part}) {rel.get('status')}: {_first(rel)}"
             fc_sources += [s for s in rel.get("source_ids") or () if state.knows(s)]
-        segs = self._segments(out, fc_sources)
-        if self.mode == "knowbody":
+        segs, why_seg = self._segments(out, fc_sources)
+        if segs is None:
+            return None, why_seg
+        if self.queries:
             feas = _tool(state, "motion_feasibility", {"segments": segs})
             if feas.get("status") != "supported":
                 return None, f"motion_feasibility {feas.get('status')}: {_first(feas)}"
@@ -230,10 +362,13 @@ class ScriptedPlanner:
             fc_sources += [s for s in feas.get("source_ids") or () if state.knows(s)]
         cited.extend(fc_sources)
         rationale = f"{SENSED_NOTE}; {out.rationale or 'next phase'}"
-        if self.mode == "knowbody":
+        if self.queries:
             rationale += "; acting-part targets in the tip frame (body queries), feasibility checked"
+            if out.image_goal is not None:
+                rationale += "; wrist-guided step: direction from image_direction"
         else:
-            rationale += "; naive: the flange is commanded as if it were the acting part (no body queries)"
+            rationale += ("; native: flange targets from the datasheet body in the base frame (no body queries)"
+                          + ("; wrist-guided step converted with the datasheet mount" if out.image_goal else ""))
         d = self._shared(obs, body, cited, rationale)
         d.update(kind="motion", expected_observation=(out.expected_observation or "the motion's expected effect")[:2000],
                  evidence_request=None, reobserve_condition="after the last segment",

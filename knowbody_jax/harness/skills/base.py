@@ -56,6 +56,7 @@ against, independent of the harness. Plain numpy + mujoco, no jax traced.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Protocol, Union
@@ -68,7 +69,7 @@ __all__ = [
     "Step", "Round", "Done", "GiveUp", "Feedback", "Skill",
     "DOWN_QUAT", "down_quat", "quat_to_mat", "mat_to_quat",
     "StatefulSkill", "SkillStateError", "encode_state", "decode_state", "check_state_header", "STATE_TAG",
-    "reobserve_if_unknown",
+    "reobserve_if_unknown", "SkillBody", "ImageGoal", "R_DOWN", "rz",
 ]
 
 
@@ -98,8 +99,44 @@ class Step:
 
 
 @dataclasses.dataclass(frozen=True)
+class ImageGoal:
+    """A wrist-image-guided step (the FIRST step of its round; the steps
+    after it are planned from where it ends, at the same horizontal
+    offset): move the flange
+    so that the content at ``point_px`` (the object's wrist pixel) comes to
+    ``target_px`` (the pixel below the acting part, predicted with the
+    planner's body's wrist mount), by a horizontal translation of
+    ``length_m`` (from the depth ``depth_m`` and the body's camera model)
+    starting from the acting part at ``origin_m`` (base frame). The step's
+    ``position_m`` is the skill's own conversion with its body's mount
+    (``SkillBody.image_correction``); a planner that asks the body queries
+    replaces its direction by ``image_direction``'s answer (and moves the
+    later steps by the same horizontal change)."""
+
+    point_px: tuple[float, float]
+    target_px: tuple[float, float]
+    depth_m: float
+    length_m: float
+    origin_m: tuple[float, float, float]
+    camera: str = "wrist"
+
+    def __post_init__(self):
+        for f in ("point_px", "target_px", "origin_m"):
+            v = tuple(float(x) for x in getattr(self, f))
+            if not all(math.isfinite(x) for x in v):
+                raise ValueError(f"ImageGoal.{f} must be finite, got {v!r}")
+            object.__setattr__(self, f, v)
+        for f in ("depth_m", "length_m"):
+            v = float(getattr(self, f))
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"ImageGoal.{f} must be finite and >= 0, got {v!r}")
+            object.__setattr__(self, f, v)
+
+
+@dataclasses.dataclass(frozen=True)
 class Round:
-    """One planner decision: a motion (steps) or an observation."""
+    """One planner decision: a motion (steps) or an observation.
+    ``image_goal``: the last step is guided in the wrist image (``ImageGoal``)."""
 
     kind: str  # "motion" | "observe"
     steps: tuple[Step, ...] = ()
@@ -107,6 +144,7 @@ class Round:
     rationale: str = ""
     expected_observation: str = ""
     question: str = ""  # for observe rounds (the evidence request's question)
+    image_goal: ImageGoal | None = None  # the first step is wrist-image guided
 
     def __post_init__(self):
         if self.kind not in ("motion", "observe"):
@@ -155,7 +193,8 @@ class Feedback:
 class Skill(Protocol):
     task: str
 
-    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None: ...
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float], *,
+              body: "SkillBody | None" = None) -> None: ...
 
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]: ...
 
@@ -179,7 +218,7 @@ class SkillStateError(ValueError):
 
 
 def _state_classes() -> dict[str, type]:
-    return {c.__name__: c for c in (Feedback, Step, Round, Done, GiveUp)}
+    return {c.__name__: c for c in (Feedback, Step, Round, Done, GiveUp, ImageGoal, SkillBody)}
 
 
 def encode_state(x: Any, path: str = "$") -> Any:
@@ -188,7 +227,7 @@ def encode_state(x: Any, path: str = "$") -> Any:
 
     Plain JSON values pass through; tuples, arrays (dtype, shape), non-finite
     floats, ints beyond 2**53 and the skill dataclasses (``Feedback``,
-    ``Step``, ``Round``, ``Done``, ``GiveUp``) become ``{"__t__": kind, ...}``.
+    ``Step``, ``Round``, ``Done``, ``GiveUp``, ``ImageGoal``) become ``{"__t__": kind, ...}``.
     NumPy scalars become Python scalars. Anything else raises
     ``SkillStateError`` naming the path."""
     if x is None or isinstance(x, (bool, str)):
@@ -329,16 +368,292 @@ def reobserve_if_unknown(feedback: Feedback, names: Sequence[str]) -> Round | No
 
 # ---------------------------------------------------------------- geometry
 
+R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # tool axis (flange z) down, yaw 0
 
+
+def rz(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def down_quat(yaw: float = 0.0) -> tuple[float, float, float, float]:
     """Flange orientation with the tool axis (flange z) pointing straight down
-    (base -z) and the fingers' closing axis rotated by ``yaw`` about base z."""
-    R_down = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-    c, s = math.cos(yaw), math.sin(yaw)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return tuple(float(x) for x in mat_to_quat(Rz @ R_down))
+    (base -z), rotated by ``yaw`` about base z (``Rz(yaw) R_DOWN``). Which way
+    the fingers then close is body knowledge: ``SkillBody.grasp_yaw``."""
+    return tuple(float(x) for x in mat_to_quat(rz(yaw) @ R_DOWN))
 
 
 DOWN_QUAT = down_quat(0.0)
+
+_MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+
+def _dh_flange(dh, flange_d: float, q) -> tuple[np.ndarray, np.ndarray]:
+    """Flange pose (R, p) at joints ``q`` from the Craig DH table (numpy)."""
+    T = np.eye(4)
+    for (a, d, alpha), th in zip(tuple(dh) + ((0.0, flange_d, 0.0),), tuple(q) + (0.0,)):
+        ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(th), math.sin(th)
+        T = T @ np.array([[ct, -st, 0.0, a], [st * ca, ct * ca, -sa, -d * sa], [st * sa, ct * sa, ca, d * ca],
+                          [0.0, 0.0, 0.0, 1.0]])
+    return T[:3, :3], T[:3, 3]
+
+
+def _ready_flange(dh, flange_d: float, q) -> tuple[float, tuple[float, float, float]]:
+    """(``down_quat`` yaw, position) of the flange at the ready joints ``q``."""
+    R, p = _dh_flange(dh, flange_d, q)
+    M = R @ R_DOWN.T  # = Rz(yaw) when the tool axis points down
+    return math.atan2(M[1, 0], M[0, 0]), _t3(p)
+
+
+def _t3(v) -> tuple[float, float, float]:
+    a = np.asarray(v, float).reshape(3)
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def _t33(m) -> tuple[tuple[float, ...], ...]:
+    a = np.asarray(m, float).reshape(3, 3)
+    return tuple(tuple(float(x) for x in row) for row in a)
+
+
+@dataclasses.dataclass(frozen=True)
+class SkillBody:
+    """The body constants a skill uses, taken from the body its planner holds
+    (paper: B's C and G; the declared, estimated or true body).
+
+    ``fingertip_openings_m`` / ``fingertip_r_flange_m``: the fingertip centre
+    in the flange frame vs the gripper opening (G's ``fingertip_center``
+    table, linear in between, clipped at the ends; eq:functional_point's
+    r_j(g)); ``closing_axis_flange``: the fingers' closing axis in the flange
+    frame (unit); ``R_flange_cam`` / ``p_flange_cam``: the wrist camera mount
+    (OpenCV axes: x right, y down, z forward); ``wrist_intrinsics``: (fx, fy,
+    cx, cy, width, height) px; ``stroke_m``: (closed, fully open) opening;
+    ``ready_flange_yaw`` / ``ready_flange_p``: the flange's ``down_quat`` yaw
+    and position at the chain's ready pose (least wrist rotation is measured
+    from it); ``tools``: attached
+    tool tips (functional part -> flange-frame offset, e.g. M's measured
+    marker tip), empty when none is known; ``provenance``: where the numbers
+    come from ("datasheet", "B <body_id>", ...).
+
+    Builders: ``SkillBody.datasheet()`` (declared hardware: datasheet
+    fingertip, declared tcp / hand mount, nominal wrist mount) and
+    ``SkillBody.from_snapshot(view)`` (a pinned ``BodySnapshot``: G's table,
+    C's tcp and wrist mount as the snapshot carries them - B's estimates when
+    B has them, the oracle's truth for an oracle body). No skill keeps a
+    literal mount, offset or stroke: every such number is read from here."""
+
+    fingertip_openings_m: tuple[float, ...]
+    fingertip_r_flange_m: tuple[tuple[float, float, float], ...]
+    closing_axis_flange: tuple[float, float, float]
+    R_flange_cam: tuple[tuple[float, ...], ...]
+    p_flange_cam: tuple[float, float, float]
+    wrist_intrinsics: tuple[float, float, float, float, int, int]
+    stroke_m: tuple[float, float]
+    ready_flange_yaw: float
+    ready_flange_p: tuple[float, float, float]
+    tools: tuple[tuple[str, tuple[float, float, float]], ...] = ()
+    provenance: str = ""
+
+    def __post_init__(self):
+        o = tuple(float(x) for x in self.fingertip_openings_m)
+        r = tuple(_t3(x) for x in self.fingertip_r_flange_m)
+        if not o or len(o) != len(r):
+            raise ValueError(f"SkillBody: {len(o)} openings vs {len(r)} fingertip offsets")
+        order = np.argsort(o)
+        object.__setattr__(self, "fingertip_openings_m", tuple(o[i] for i in order))
+        object.__setattr__(self, "fingertip_r_flange_m", tuple(r[i] for i in order))
+        c = np.asarray(self.closing_axis_flange, float).reshape(3)
+        if not (np.all(np.isfinite(c)) and np.linalg.norm(c[:2]) > 0.5 * np.linalg.norm(c) > 0):
+            raise ValueError(f"SkillBody: closing axis {c.tolist()} must be finite and mostly in the flange xy plane")
+        object.__setattr__(self, "closing_axis_flange", _t3(c / np.linalg.norm(c)))
+        object.__setattr__(self, "R_flange_cam", _t33(self.R_flange_cam))
+        object.__setattr__(self, "p_flange_cam", _t3(self.p_flange_cam))
+        fx, fy, cx, cy, w, h = self.wrist_intrinsics
+        object.__setattr__(self, "wrist_intrinsics", (float(fx), float(fy), float(cx), float(cy), int(w), int(h)))
+        object.__setattr__(self, "stroke_m", (float(self.stroke_m[0]), float(self.stroke_m[1])))
+        object.__setattr__(self, "ready_flange_p", _t3(self.ready_flange_p))
+        object.__setattr__(self, "tools", tuple((str(k), _t3(v)) for k, v in dict(self.tools).items()))
+        vals = [x for row in self.fingertip_r_flange_m for x in row] + list(self.p_flange_cam) + \
+            [x for row in self.R_flange_cam for x in row] + [float(self.ready_flange_yaw)]
+        if not all(math.isfinite(x) for x in vals):
+            raise ValueError("SkillBody: non-finite body constants")
+
+    # ------------------------------------------------------------ builders
+    @classmethod
+    def from_snapshot(cls, view, *, attachments=(), provenance: str | None = None) -> "SkillBody":
+        """From a pinned ``BodySnapshot``: G's fingertip table (valid
+        entries), the closing axis (G's ``closing_axis`` estimate when B has
+        one, else C's tcp y axis), C's wrist mount and intrinsics as the
+        snapshot carries them, C's stroke and chain; ``attachments``: M's
+        (``WorkingState.attachments``) attached tools with a measured tip."""
+        from knowbody_jax.body import declared
+        from knowbody_jax.body.codec import decode_value
+
+        t = view.part(declared.FINGERTIP_PART)
+        if t is None:
+            raise ValueError("SkillBody.from_snapshot: the body has no fingertip_center table (G)")
+        valid = np.asarray(t.valid, bool)
+        o = np.asarray(t.openings, float)[valid]
+        r = np.asarray(t.r_ee, float)[valid]
+        body = getattr(view, "body", None)
+        G = dict(getattr(getattr(body, "G", None), "data", None) or {})
+        C = dict(getattr(getattr(body, "C", None), "data", None) or {})
+        ca = (G.get("closing_axis") or {}).get("closing_axis_flange")
+        if ca is not None:
+            axis = np.asarray(decode_value(ca), float)
+        else:
+            axis = np.asarray(view.R_ee_tcp, float) @ np.asarray(declared.FINGER_CLOSING_AXIS_TCP, float)
+        W, H = (int(x) for x in getattr(view, "image_size", declared.WRIST_MODE))
+        intr = ((getattr(view, "cameras", None) or {}).get("wrist") or {}).get("intrinsics")
+        intr = dict(intr) if intr else declared.pinhole_intrinsics("wrist", W, H)
+        sx, sy = W / float(intr["width"]), H / float(intr["height"])
+        stroke = (C.get("gripper") or {}).get("stroke_m") or (declared.GRIPPER_CLOSED_M, declared.GRIPPER_STROKE_M)
+        tools = {}
+        for a in attachments or ():
+            status = getattr(getattr(a, "status", None), "value", getattr(a, "status", None))
+            if status == "attached" and getattr(a, "r_tip_ee", None) is not None:
+                tools[a.functional_part] = tuple(a.r_tip_ee)
+        bid = getattr(view, "body_id", "") or ""
+        ready_yaw, ready_p = _ready_flange(declared.DH_CRAIG, declared.FLANGE_D_M, declared.READY_POSE)
+        return cls(tuple(o), tuple(map(tuple, r)), _t3(axis), np.asarray(view.R_ee_cam, float),
+                   np.asarray(view.p_ee_cam, float),
+                   (float(intr["fx"]) * sx, float(intr["fy"]) * sy, float(intr["cx"]) * sx, float(intr["cy"]) * sy,
+                    W, H), tuple(float(x) for x in decode_value(stroke)),
+                   ready_yaw, ready_p, tuple(tools.items()), provenance if provenance is not None else f"body {bid}")
+
+    @classmethod
+    def datasheet(cls) -> "SkillBody":
+        """The declared hardware's body (``body.init.declared_body()``: the
+        datasheet fingertip vs opening, the declared tcp and hand mount, the
+        nominal wrist mount of the declared configuration), provenance
+        ``"datasheet"``. Cached: built once per process."""
+        return _datasheet_body()
+
+    def ready_tip(self) -> np.ndarray:
+        """Roughly where the fingertip centre is at the ready pose (open
+        fingers, tool axis down): the ready flange plus the body's fingertip."""
+        return self.tip_base(rz(self.ready_flange_yaw) @ R_DOWN, self.ready_flange_p, self.stroke_open_m)
+
+    def with_tools(self, tools: Mapping[str, Sequence[float]]) -> "SkillBody":
+        """The same body with ``tools`` (part -> flange-frame tip) added."""
+        return dataclasses.replace(self, tools=tuple((dict(self.tools) | {k: _t3(v) for k, v in tools.items()})
+                                                     .items()))
+
+    # ------------------------------------------------------------- queries
+    def fingertip(self, opening: float) -> np.ndarray:
+        """Fingertip centre in the flange frame at ``opening`` (m)."""
+        o = np.asarray(self.fingertip_openings_m, float)
+        r = np.asarray(self.fingertip_r_flange_m, float)
+        g = float(np.clip(opening, o[0], o[-1]))
+        return np.array([np.interp(g, o, r[:, k]) for k in range(3)])
+
+    def part_offset(self, part: str, opening: float) -> np.ndarray | None:
+        """Flange-frame offset of functional ``part`` (the fingertip centre,
+        or an attached tool's tip); None when this body does not know it."""
+        from knowbody_jax.body import declared
+
+        if part == declared.FINGERTIP_PART:
+            return self.fingertip(opening)
+        t = dict(self.tools).get(part)
+        return None if t is None else np.asarray(t, float)
+
+    @property
+    def stroke_open_m(self) -> float:
+        return self.stroke_m[1]
+
+    @property
+    def stroke_closed_m(self) -> float:
+        return self.stroke_m[0]
+
+    @property
+    def hand_yaw(self) -> float:
+        """The hand mount's yaw about the flange z: the closing axis is
+        ``Rz(hand_yaw)`` of the flange y axis (the datasheet: -45 deg)."""
+        c = self.closing_axis_flange
+        return math.atan2(-c[0], c[1])
+
+    def closing_angle_at(self, yaw: float) -> float:
+        """Base-frame angle of the closing axis with the flange at
+        ``down_quat(yaw)`` (mod pi)."""
+        a = rz(yaw) @ R_DOWN @ np.asarray(self.closing_axis_flange, float)
+        return math.atan2(a[1], a[0])
+
+    def grasp_yaw(self, closing_axis_angle: float, reference_yaw: float | None = None) -> float:
+        """``down_quat`` yaw that closes the fingers along the base-frame
+        direction at angle ``closing_axis_angle`` (rad, mod pi), chosen within
+        pi/2 of ``reference_yaw`` (default the ready pose's yaw: least wrist
+        rotation)."""
+        y = closing_axis_angle - self.closing_angle_at(0.0)
+        r = self.ready_flange_yaw if reference_yaw is None else float(reference_yaw)
+        return r + ((y - r + 0.5 * math.pi) % math.pi) - 0.5 * math.pi
+
+    def grip_R(self, yaw: float) -> np.ndarray:
+        """Flange orientation with the tool axis down and the fingers closing
+        along ``Rz(yaw)`` of the base y axis."""
+        return rz(yaw + self.hand_yaw) @ R_DOWN
+
+    def tip_base(self, R_base_flange, p_base_flange, opening: float, part: str = "fingertip_center"):
+        """Base-frame position of ``part`` at the flange pose (None if unknown)."""
+        r = self.part_offset(part, opening)
+        if r is None:
+            return None
+        return np.asarray(p_base_flange, float) + np.asarray(R_base_flange, float) @ r
+
+    def flange_for(self, x_part, R_base_flange, opening: float, part: str = "fingertip_center"):
+        """Flange position that puts ``part`` at ``x_part`` with the flange at
+        ``R_base_flange`` (eq:functional_inverse on this body; None if the
+        part is unknown)."""
+        r = self.part_offset(part, opening)
+        if r is None:
+            return None
+        return np.asarray(x_part, float) - np.asarray(R_base_flange, float) @ r
+
+    # ------------------------------------------------------------- camera
+    def wrist_pose(self, R_base_flange, p_base_flange) -> tuple[np.ndarray, np.ndarray]:
+        """Wrist camera pose in the base frame (OpenCV axes) at a flange pose."""
+        Rf = np.asarray(R_base_flange, float)
+        return Rf @ np.asarray(self.R_flange_cam, float), \
+            np.asarray(p_base_flange, float) + Rf @ np.asarray(self.p_flange_cam, float)
+
+    def wrist_mount(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R_flange_cam (OpenCV axes), p_flange_cam) for perception."""
+        return np.asarray(self.R_flange_cam, float), np.asarray(self.p_flange_cam, float)
+
+    def project_wrist(self, p_base, R_base_flange, p_base_flange) -> tuple[np.ndarray, float]:
+        """Pixel [u, v] and depth Z of a base point in the wrist image."""
+        R, c = self.wrist_pose(R_base_flange, p_base_flange)
+        x = R.T @ (np.asarray(p_base, float) - c)
+        fx, fy, cx, cy, _, _ = self.wrist_intrinsics
+        Z = float(x[2])
+        if Z <= 1e-6:
+            return np.full(2, np.nan), Z
+        return np.array([fx * x[0] / Z + cx, fy * x[1] / Z + cy]), Z
+
+    def back_project_wrist(self, uv, Z: float) -> np.ndarray:
+        """Camera-frame point (OpenCV) of pixel ``uv`` at depth ``Z``."""
+        fx, fy, cx, cy, _, _ = self.wrist_intrinsics
+        return np.array([(float(uv[0]) - cx) / fx * Z, (float(uv[1]) - cy) / fy * Z, float(Z)])
+
+    def image_correction(self, point_px, target_px, depth_m: float, R_base_flange) -> np.ndarray:
+        """Horizontal base-frame flange translation that brings the content
+        at ``point_px`` (depth ``depth_m``) to ``target_px`` in the wrist
+        image, converted with THIS body's mount and intrinsics: the camera
+        moves by R_base_cam (X(point) - X(target)) with both pixels
+        back-projected at the same depth (the vertical part dropped)."""
+        R, _ = self.wrist_pose(R_base_flange, np.zeros(3))
+        d = R @ (self.back_project_wrist(point_px, depth_m) - self.back_project_wrist(target_px, depth_m))
+        d[2] = 0.0
+        return d
+
+    def image_step_length(self, point_px, target_px, depth_m: float) -> float:
+        """Metric length of that correction from the depth and the camera
+        model alone (mount-free: the intrinsics and the depth)."""
+        return float(np.linalg.norm(self.back_project_wrist(point_px, depth_m)[:2]
+                                    - self.back_project_wrist(target_px, depth_m)[:2]))
+
+
+@functools.lru_cache(maxsize=1)
+def _datasheet_body() -> SkillBody:
+    from knowbody_jax.body.codec import decode_body
+    from knowbody_jax.body.init import declared_body
+
+    return SkillBody.from_snapshot(decode_body(declared_body()), provenance="datasheet")

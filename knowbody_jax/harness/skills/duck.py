@@ -65,31 +65,76 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.body import declared
 from knowbody_jax.harness.skills.base import (
-    Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat, reobserve_if_unknown,
+    Done, Feedback, GiveUp, ImageGoal, Round, SkillBody, StatefulSkill, Step, down_quat, reobserve_if_unknown,
 )
 
-__all__ = ["DuckSkill", "DuckConfig", "GRASP_DEPTH_KEY", "SENSED_KEYS", "MILESTONES"]
+__all__ = ["DuckSkill", "DuckConfig", "GRASP_DEPTH_KEY", "SENSED_KEYS", "MILESTONES", "grasp_yaw",
+           "wrist_centring"]
 
 GRASP_DEPTH_KEY = "duck.grasp_depth_m"
 SENSED_KEYS = ("held",)
 MILESTONES = ("grasp", "release")
-GRIPPER_OPEN = declared.GRIPPER_STROKE_M
-GRIPPER_CLOSED = declared.GRIPPER_CLOSED_M
-# At down_quat(0) the fingers close along base (1, -1, 0)/sqrt(2) (the
-# gripper sits at -45 deg about the flange axis); the FR3 ready pose closes
-# them along base y, i.e. down_quat(-pi/4).
-_CLOSING_AXIS_AT_YAW0 = -0.25 * math.pi
-_READY_YAW = -0.25 * math.pi
 
 
-def grasp_yaw(closing_axis_angle: float) -> float:
-    """``down_quat`` yaw that closes the fingers along the base-frame
-    direction at angle ``closing_axis_angle`` (rad, mod pi), chosen within
-    pi/2 of the ready pose's yaw (least wrist rotation)."""
-    y = closing_axis_angle - _CLOSING_AXIS_AT_YAW0
-    return _READY_YAW + ((y - _READY_YAW + 0.5 * math.pi) % math.pi) - 0.5 * math.pi
+def grasp_yaw(closing_axis_angle: float, body: SkillBody, reference_yaw: float | None = None) -> float:
+    """``down_quat`` yaw that closes ``body``'s fingers along the base-frame
+    direction at angle ``closing_axis_angle`` (rad, mod pi), within pi/2 of
+    ``reference_yaw`` (default the ready pose's; ``SkillBody.grasp_yaw``: the
+    hand mount and the closing axis are the body's, never a literal)."""
+    return body.grasp_yaw(closing_axis_angle, reference_yaw)
+
+
+def flange_yaw(sensed: Mapping[str, Any]) -> float | None:
+    """``down_quat`` yaw of the measured flange (``sensed["flange"]``), None
+    when not measured or the tool axis is not pointing down."""
+    R = ((sensed or {}).get("flange") or {}).get("R_base_flange")
+    if R is None:
+        return None
+    R = np.asarray(R, float)
+    if R[2, 2] > -0.7:
+        return None
+    M = R @ np.diag([1.0, -1.0, -1.0])
+    return math.atan2(M[1, 0], M[0, 0])
+
+
+def wrist_centring(sensed: Mapping[str, Any], name: str, body: SkillBody, *, target_z: float | None = None,
+                   max_step_m: float = 0.03) -> tuple[ImageGoal, np.ndarray] | str:
+    """The wrist-image-guided correction over object ``name``: (the image
+    goal, the horizontal tip correction converted with ``body``'s mount), or
+    the reason there is none.
+
+    The object's wrist pixel and depth come from perception
+    (``objects.<name>.wrist``: image and depth only); the pixel below the
+    fingertip centre is predicted with ``body``'s wrist mount and fingertip
+    offset at the measured flange pose (``sensed["flange"]``): the point
+    straight below the fingertips at the height the object is seen at (the
+    camera's depth along its axis, back-projected with the body's mount).
+    The correction length is capped at ``max_step_m``."""
+    w = (((sensed or {}).get("objects") or {}).get(name) or {}).get("wrist")
+    fl = (sensed or {}).get("flange") or {}
+    if not w:
+        return f"the {name} is not seen in the wrist image"
+    if fl.get("R_base_flange") is None or fl.get("p_base_flange") is None:
+        return "no measured flange pose in this observation"
+    R_f, p_f = np.asarray(fl["R_base_flange"], float), np.asarray(fl["p_base_flange"], float)
+    g = float(fl.get("opening_m", body.stroke_open_m))
+    g = body.stroke_open_m if not math.isfinite(g) else g
+    tip = body.tip_base(R_f, p_f, g)
+    px, Z = np.asarray(w["px"], float), float(w["depth_m"])
+    if target_z is None:  # the height the object is seen at, with this body's mount
+        R_c, c = body.wrist_pose(R_f, p_f)
+        target_z = float((c + R_c @ body.back_project_wrist(px, Z))[2])
+    t_px, Z_t = body.project_wrist(np.array([tip[0], tip[1], target_z]), R_f, p_f)
+    if not (np.all(np.isfinite(t_px)) and Z_t > 0):
+        return "the point below the fingertips is behind the wrist camera (body's mount)"
+    d = body.image_correction(px, t_px, Z, R_f)
+    L = float(np.linalg.norm(d))
+    if L > max_step_m:
+        d *= max_step_m / L
+    goal = ImageGoal(tuple(px), tuple(float(x) for x in t_px), Z, min(body.image_step_length(px, t_px, Z), max_step_m),
+                     tuple(float(x) for x in tip))
+    return goal, d
 
 
 def execution_ok(execution: str | None) -> bool:
@@ -126,6 +171,13 @@ class DuckConfig:
     drop_m: float = 0.012
     table_clearance_m: float = 0.004
     reach_m: float = 0.82  # horizontal distance from the base the arm reaches with the tool down
+    wrist_view_clearance_m: float = 0.15  # fingertip height above the duck's top at the hover, fingers
+    # closed (the wrist camera sits ~10 cm above and 8.5 cm beside the fingertips: open fingers hide what
+    # lies below them; closed ones are out of its view)
+    centre_tol_m: float = 0.003  # wrist-image correction below this: the fingertips are over the duck
+    merge_m: float = 0.012  # a correction up to this is made in the grasp round itself (no re-check)
+    max_centre_rounds: int = 3  # wrist-guided corrections per grasp attempt
+    max_centre_step_m: float = 0.03  # one correction at most (the table views' estimate is ~1 cm good)
     max_failures: int = 3
     max_grasps: int = 8
     carry_speed_m_s: float = 0.12
@@ -137,17 +189,24 @@ class DuckSkill(StatefulSkill):
     milestone of the round in flight)."""
 
     task = "duck_box"
-    STATE_VERSION = 1
+    STATE_VERSION = 2
     STATE_FIELDS = ("_known", "_depth", "_probe", "_found", "_pending", "_last_depth", "_hang", "_rest_z",
-                    "_failures", "_grasps", "history")
+                    "_failures", "_grasps", "history", "_body", "_hover", "_centres")
     PHASE_FIELD = "_pending"
 
     def __init__(self, config: DuckConfig = DuckConfig()):
         self.config = config
+        self._body: SkillBody | None = None
         self.reset({}, {})
 
     # ----------------------------------------------------------- protocol
-    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float], *,
+              body: SkillBody | None = None) -> None:
+        """Start an episode. ``body``: the body constants of the planner's
+        body (``SkillBody``; default the datasheet's)."""
+        self._body = body if body is not None else (self._body or SkillBody.datasheet())
+        self._hover: dict | None = None  # the grasp attempt in flight: yaw, heights (table views)
+        self._centres = 0  # wrist-guided corrections in this attempt
         k = (knowledge or {}).get(GRASP_DEPTH_KEY)
         self._known = None if k is None or not math.isfinite(float(k)) else float(k)
         self._depth = self._known  # depth to use next; None: probe (set below)
@@ -192,6 +251,8 @@ class DuckSkill(StatefulSkill):
         if self._failures >= cfg.max_failures:
             return GiveUp(f"{self._failures} motions in a row failed (last: {feedback.execution})",
                           "replanning from the current poses did not produce an executable motion")
+        if pending in ("hover", "centre") and ok and self._hover is not None:
+            return self._centre_or_grasp(feedback, duck, box)
         if pending == "grasp" and ok:
             if feedback.verdict is not None:
                 holds = feedback.verdict == "PASS"
@@ -220,7 +281,7 @@ class DuckSkill(StatefulSkill):
         if self._grasps >= cfg.max_grasps:
             return GiveUp(f"{self._grasps} grasp attempts without placing the duck",
                           "the grasp keeps failing from the current poses")
-        return self._grasp_round(duck, box, self._depth)
+        return self._hover_round(duck, box, self._depth, flange_yaw(feedback.sensed))
 
     # ------------------------------------------------------------- logic
     def _next_depth_after(self, failed: float | None) -> None:
@@ -257,7 +318,9 @@ class DuckSkill(StatefulSkill):
         c, _, half = self._box_frame(box)
         return c[2] + half[2] + self.config.wall_clearance_m + hang
 
-    def _grasp_round(self, duck, box, depth: float) -> Round:
+    def _hover_round(self, duck, box, depth: float, ref_yaw: float | None = None) -> Round:
+        """Fingers open over the duck as the table views place it, closing
+        across its body: the wrist view then places the grasp."""
         cfg = self.config
         body = np.asarray(duck["body_centre"], float)
         head = np.asarray(duck["head_centre"], float)
@@ -266,29 +329,85 @@ class DuckSkill(StatefulSkill):
             phi = math.atan2(v[1], v[0]) + 0.5 * math.pi
         else:
             phi = float(duck.get("yaw", 0.0)) + 0.5 * math.pi
-        q = down_quat(grasp_yaw(phi))
+        yaw = grasp_yaw(phi, self._body, ref_yaw)  # least wrist rotation from now
+        z_above = self._top(duck) + cfg.wrist_view_clearance_m
+        x, y = float(body[0]), float(body[1])
+        self._hover = {"yaw": yaw, "depth": depth, "xy": [x, y], "z_above": z_above}
+        self._centres = 0
+        self._pending = "hover"
+        self.history.append({"round": "hover", "depth_m": depth})
+        return Round("motion", (Step("approach", (x, y, z_above), down_quat(yaw), self._body.stroke_closed_m,
+                                     "closed fingers above the duck, to close across its body",
+                                     observe_after=True),),
+                     rationale="hover over the duck where the table views place it; the wrist view places the grasp",
+                     expected_observation="the duck below the open fingers in the wrist image")
+
+    def _centre_or_grasp(self, feedback: Feedback, duck, box) -> Round:
+        """After the hover (or a correction): centre the fingertips over the
+        duck in the WRIST image (``wrist_centring``), up to
+        ``max_centre_rounds`` corrections; then the grasp. The duck not seen
+        in the wrist image: grasp where the table views place it."""
+        cfg, h = self.config, self._hover
+        got = wrist_centring(feedback.sensed, "duck", self._body, max_step_m=cfg.max_centre_step_m)
+        fl = (feedback.sensed or {}).get("flange") or {}
+        if isinstance(got, str):
+            self.history.append({"round": "centre", "skipped": got})
+            return self._grasp_round(duck, box, h["depth"], h["xy"], why=f"{got}: table-view placement")
+        goal, d = got
+        tip = np.asarray(goal.origin_m, float)
+        err = float(np.linalg.norm(d))
+        if err <= cfg.centre_tol_m or self._centres >= cfg.max_centre_rounds:
+            why = (f"wrist image: fingertips over the duck ({goal.length_m * 1e3:.1f} mm)" if err <= cfg.centre_tol_m
+                   else f"{self._centres} wrist corrections made ({goal.length_m * 1e3:.1f} mm left)")
+            return self._grasp_round(duck, box, h["depth"], [float(tip[0]), float(tip[1])], why=why)
+        x = tip + d
+        if err <= cfg.merge_m:  # a small correction: made as the grasp round's first step
+            rnd = self._grasp_round(duck, box, h["depth"], [float(x[0]), float(x[1])],
+                                    why=f"wrist image: {goal.length_m * 1e3:.1f} mm correction, then the grasp")
+            centre = Step("centre", (float(x[0]), float(x[1]), float(tip[2])), None, None,
+                          "fingertips over the duck as the wrist image shows it")
+            return dataclasses.replace(rnd, steps=(centre,) + rnd.steps, image_goal=goal)
+        self._centres += 1
+        self._pending = "centre"
+        q = down_quat(h["yaw"]) if fl.get("R_base_flange") is None else None
+        self.history.append({"round": "centre", "correction_m": err, "point_px": list(goal.point_px),
+                             "target_px": list(goal.target_px)})
+        return Round("motion", (Step("centre", (float(x[0]), float(x[1]), float(tip[2])), q, None,
+                                     f"fingertips {goal.length_m * 1e3:.0f} mm toward the duck as the wrist image "
+                                     "shows it", observe_after=True),),
+                     rationale=(f"centre the fingertips over the duck in the wrist image (correction "
+                                f"{self._centres}/{cfg.max_centre_rounds}: pixel {np.round(goal.point_px, 1).tolist()}"
+                                f" -> {np.round(goal.target_px, 1).tolist()})"),
+                     expected_observation="the duck under the fingertips in the wrist image", image_goal=goal)
+
+    def _grasp_round(self, duck, box, depth: float, xy, why: str = "") -> Round:
+        cfg = self.config
+        body = np.asarray(duck["body_centre"], float)
+        q = down_quat(self._hover["yaw"]) if self._hover is not None else None
         top = self._top(duck)
         z_grasp = max(top - depth, cfg.table_clearance_m)
         z_above = top + cfg.approach_clearance_m
         self._hang = z_grasp - self._bottom(duck)
         self._rest_z = float(body[2])
         z_lift = max(z_above, self._travel_z(box, self._hang))
-        x, y = float(body[0]), float(body[1])
+        x, y = float(xy[0]), float(xy[1])
         self._last_depth = depth
         self._grasps += 1
         self._pending = "grasp"
+        self._hover = None
+        z_open = z_above if self._hover is None else self._hover["z_above"]
         steps = (
-            Step("approach", (x, y, z_above), q, GRIPPER_OPEN, "fingers open above the duck, closing across its body"),
+            Step("open", (x, y, z_open), q, self._body.stroke_open_m, "fingers open over the duck"),
             Step("descend", (x, y, z_grasp), q, None, f"fingertip centre {depth:.3f} m below the duck's top"),
-            Step("grasp", (x, y, z_grasp), q, GRIPPER_CLOSED, "pads close on the duck"),
+            Step("grasp", (x, y, z_grasp), q, self._body.stroke_closed_m, "pads close on the duck"),
             Step("lift", (x, y, z_lift), q, None, "duck lifted clear of the table and the box walls",
                  observe_after=True),
         )
         probing = self._known is None or depth != self._known
-        why = (f"probe grasp depth {depth:.3f} m below the duck's top (no validated {GRASP_DEPTH_KEY})"
-               if probing else f"grasp at the known depth {depth:.3f} m ({GRASP_DEPTH_KEY})")
-        self.history.append({"round": "grasp", "depth_m": depth, "probing": probing})
-        return Round("motion", steps, milestone="grasp", rationale=why,
+        what = (f"probe grasp depth {depth:.3f} m below the duck's top (no validated {GRASP_DEPTH_KEY})"
+                if probing else f"grasp at the known depth {depth:.3f} m ({GRASP_DEPTH_KEY})")
+        self.history.append({"round": "grasp", "depth_m": depth, "probing": probing, "xy": [x, y]})
+        return Round("motion", steps, milestone="grasp", rationale=f"{what}; {why}" if why else what,
                      expected_observation="the duck between both pads, lifted off the table")
 
     def _release_round(self, duck, box, reopen_only: bool = False) -> Round:
@@ -302,7 +421,7 @@ class DuckSkill(StatefulSkill):
         if reopen_only:
             tip = self._tip_guess(duck, hang)
             steps = (
-                Step("release", tuple(tip), q, GRIPPER_OPEN, "pads open"),
+                Step("release", tuple(tip), q, self._body.stroke_open_m, "pads open"),
                 Step("retreat", (tip[0], tip[1], z_travel), q, None, "fingers clear of the duck", observe_after=True),
             )
         else:
@@ -311,7 +430,8 @@ class DuckSkill(StatefulSkill):
                 Step("transport", (x, y, z_travel), q, None, "duck carried over the box centre",
                      speed_m_s=cfg.carry_speed_m_s),
                 Step("lower", (x, y, z_release), q, None, "duck just above the box floor"),
-                Step("release", (x, y, z_release), q, GRIPPER_OPEN, "pads open, the duck settles on the floor"),
+                Step("release", (x, y, z_release), q, self._body.stroke_open_m,
+                     "pads open, the duck settles on the floor"),
                 Step("retreat", (x, y, z_travel), q, None, "fingers clear of the box", observe_after=True),
             )
         self.history.append({"round": "release", "reopen_only": reopen_only})

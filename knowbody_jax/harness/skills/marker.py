@@ -69,8 +69,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from knowbody_jax.body import declared
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, SkillBody, StatefulSkill, Step, down_quat
 
 __all__ = ["MarkerSkill", "MarkerConfig", "PRESS_DEPTH_KEY", "PRESS_RULE_KEY", "SENSED_KEYS", "MILESTONES"]
 
@@ -78,8 +77,6 @@ PRESS_DEPTH_KEY = "marker.press_depth_m"
 PRESS_RULE_KEY = "rule.press_ink.gap_threshold_m"  # harness.learning.task_params_from_knowledge
 SENSED_KEYS = ("held", "ink_points")
 MILESTONES = ("grasp", "lift", "contact", "stroke", "write")
-GRIPPER_OPEN = declared.GRIPPER_STROKE_M
-GRIPPER_CLOSED = declared.GRIPPER_CLOSED_M
 # wrist yaws tried in turn when a plan is rejected as infeasible (the marker
 # is round, so the fingers' closing axis is free)
 YAWS = (0.0, 0.5 * math.pi, -0.5 * math.pi)
@@ -137,8 +134,8 @@ class MarkerSkill(StatefulSkill):
     ``_state`` is the phase)."""
 
     task = "marker_write"
-    STATE_VERSION = 1
-    STATE_FIELDS = ("digit", "_marker_xy", "_marker_top_z", "_paper_p", "_top_z", "_right", "_up", "_known",
+    STATE_VERSION = 2
+    STATE_FIELDS = ("_body", "_marker_len", "digit", "_marker_xy", "_marker_top_z", "_paper_p", "_top_z", "_right", "_up", "_known",
                     "_press", "_strokes", "_chunks", "_chunk", "_restrokes", "_failures", "_probe_z",
                     "_ink_before", "_expected_ink", "_yaw_index", "_grasp_tries", "_rejections", "_snapshot",
                     "_state", "stats")
@@ -149,14 +146,21 @@ class MarkerSkill(StatefulSkill):
         self._state = "idle"
 
     # ------------------------------------------------------------ protocol
-    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float], *,
+              body: SkillBody | None = None) -> None:
+        """Start an episode. ``body``: the planner's body constants
+        (``SkillBody``; default the datasheet's): the gripper stroke, and the
+        fingertip offset a planner without the body queries uses for the
+        held marker's tip (``tool_offsets``)."""
         from knowbody_jax.digits import DIGIT_TEMPLATES, template_points
 
+        self._body = body if body is not None else (getattr(self, "_body", None) or SkillBody.datasheet())
         c = self.config
         objs = scene["objects"]
         self.digit = _digit_from(scene)
         self._marker_xy = np.asarray(objs["marker"]["p"], float)[:2]
         self._marker_top_z = float(np.asarray(objs["marker"]["top"], float)[2])
+        self._marker_len = float(self._marker_top_z - np.asarray(objs["marker"]["tip"], float)[2])
         paper = objs["paper"]
         self._paper_p = np.asarray(paper["p"], float)
         self._top_z = float(paper["top_z"])
@@ -189,6 +193,16 @@ class MarkerSkill(StatefulSkill):
 
     def learned(self) -> dict[str, float]:
         return {} if self._press is None else {PRESS_DEPTH_KEY: float(self._press)}
+
+    def tool_offsets(self) -> dict[str, tuple[float, float, float]]:
+        """The held marker's tip in the flange frame as this skill's grasp
+        puts it, from the body's closed fingertip and the declared marker
+        (its tip ``length - grasp_below_top_m`` beyond the fingertip centre
+        along the tool axis): what a planner without the body queries (and
+        without M's measured attachment) uses for ``marker_tip`` steps."""
+        r = self._body.fingertip(self._body.stroke_closed_m) + np.array(
+            [0.0, 0.0, self._marker_len - self.config.grasp_below_top_m])
+        return {"marker_tip": (float(r[0]), float(r[1]), float(r[2]))}
 
     def next_round(self, feedback: Feedback) -> Union[Round, Done, GiveUp]:
         """The next decision. ``feedback.execution`` "rejected: ..." means
@@ -253,7 +267,7 @@ class MarkerSkill(StatefulSkill):
             self._state = "grasp"
             self._grasp_tries += 1
             p = (*self._marker_xy, self._marker_top_z + c.approach_clearance_m)
-            return Round("motion", (Step("approach", p, self._quat, GRIPPER_OPEN, "fingers open above the marker",
+            return Round("motion", (Step("approach", p, self._quat, self._body.stroke_open_m, "fingers open above the marker",
                                          functional_part="fingertip_center"),),
                          rationale="approach above the marker in its holder (sensed marker estimate)",
                          expected_observation="gripper open, centred above the marker")
@@ -266,7 +280,7 @@ class MarkerSkill(StatefulSkill):
             return Round("motion", (
                 Step("descend", p, self._quat, None, "fingers around the marker's upper half",
                      functional_part="fingertip_center"),
-                Step("grasp", p, self._quat, GRIPPER_CLOSED, "pads closed on the marker",
+                Step("grasp", p, self._quat, self._body.stroke_closed_m, "pads closed on the marker",
                      functional_part="fingertip_center"),
             ), milestone="grasp", rationale="descend around the marker and close the gripper",
                 expected_observation="fingers stopped on the marker (blocked short of closed)")

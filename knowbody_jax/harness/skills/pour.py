@@ -63,8 +63,7 @@ from typing import Any, Union
 import numpy as np
 
 from knowbody_jax._host import quat_to_mat, slerp
-from knowbody_jax.body import declared
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, StatefulSkill, Step, mat_to_quat
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, SkillBody, StatefulSkill, Step, mat_to_quat
 
 __all__ = ["PourSkill", "PourConfig", "SENSED_KEYS", "MILESTONES", "KNOWLEDGE_KEYS"]
 
@@ -77,19 +76,9 @@ MILESTONES = ("grasp", "lift", "poured", "release")
 #: named task parameters the skill learns (``learned()``) and accepts (``knowledge``).
 KNOWLEDGE_KEYS = ("pour.tilt_rad", "pour.empty_tilt_rad")
 
-_OPEN = declared.GRIPPER_STROKE_M
-_R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-# The hand is mounted on the flange turned -45 deg about the flange z (like
-# Franka's own hand; sim_assets/fr3.xml body ``gripper``): the fingers close
-# along Rz(-pi/4) y of the flange frame. At the ready pose they close along
-# base y.
-_HAND_YAW = -0.25 * math.pi
-# Where the first move starts when the feedback does not say
-# (``Feedback.tip_p_base`` None): roughly the fingertip centre at the FR3
-# ready pose (flange at (0.307, 0, 0.590), tool axis down). Only used to split
-# the first move into segments within the contract's 0.35 m; a few
-# centimetres off changes nothing.
-_READY_TIP_GUESS = (0.307, 0.0, 0.45)
+# The hand's mount yaw about the flange z (the datasheet's -45 deg, like
+# Franka's own hand) and the stroke are the planner's body's
+# (``SkillBody.hand_yaw``, ``SkillBody.grip_R``, ``SkillBody.stroke_m``).
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,12 +118,6 @@ def _rz(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _grip_R(yaw: float) -> np.ndarray:
-    """Flange orientation with the tool axis straight down and the fingers
-    closing along ``Rz(yaw) y`` (base frame)."""
-    return _rz(yaw + _HAND_YAW) @ _R_DOWN
-
-
 def _slerp(R0: np.ndarray, R1: np.ndarray, u: float) -> np.ndarray:
     """Rotation a fraction ``u`` of the way from R0 to R1 (geodesic; ``_host.slerp``)."""
     return quat_to_mat(slerp(mat_to_quat(R0), mat_to_quat(R1), u))
@@ -154,22 +137,28 @@ class PourSkill(StatefulSkill):
     (``phase`` is the phase)."""
 
     task = "pour"
-    STATE_VERSION = 2  # 2: blind_rounds
+    STATE_VERSION = 3  # 2: blind_rounds; 3: the planner's body (_body)
     #: consecutive observations without both bottles before the skill gives up
     MAX_BLIND_ROUNDS = 3
     STATE_FIELDS = ("knowledge", "_learned", "phase", "grasp_tries", "rounds", "tilt", "flow_seen", "n_water",
                     "src_start", "last_R", "last_p", "T_cb", "spout_b", "pour_plan", "known_mode", "history",
                     "reach_rad", "_plan", "_last_kind", "_start_p", "_start_R", "_known_done", "_fallback",
                     "prev_ok", "variant", "_snap", "_rejected_goal", "_goal", "grasp_yaw", "grasp_p", "grasp_R",
-                    "pour_result", "blind_rounds")
+                    "pour_result", "blind_rounds", "_body")
     PHASE_FIELD = "phase"
 
     def __init__(self, config: PourConfig | None = None):
         self.config = config or PourConfig()
+        self._body: SkillBody | None = None
         self.reset({"objects": {}}, {})
 
     # ------------------------------------------------------------ protocol
-    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float], *,
+              body: SkillBody | None = None) -> None:
+        """Start an episode. ``body``: the planner's body constants
+        (``SkillBody``; default the datasheet's): the hand mount yaw and the
+        stroke."""
+        self._body = body if body is not None else (self._body or SkillBody.datasheet())
         self.knowledge = {k: float(v) for k, v in dict(knowledge or {}).items() if k in KNOWLEDGE_KEYS
                           or k == "pour.spout_offset_m"}
         self._learned: dict[str, float] = {}
@@ -201,6 +190,18 @@ class PourSkill(StatefulSkill):
         self.grasp_yaw = None  # hand yaw of the grasp (set by the approach)
         self.grasp_p = self.grasp_R = None  # commanded grasp pose
         self.pour_result = None  # water counts when the tilting ended
+
+    def _tip_now(self, fb: Feedback) -> np.ndarray:
+        """Where the fingertip centre is now: the measured flange pose
+        (``sensed["flange"]``) with the body's fingertip, else the body's
+        ready-pose guess (only used to split the first move into segments
+        within the contract's 0.35 m; a few centimetres off changes nothing)."""
+        fl = (fb.sensed or {}).get("flange") or {}
+        if fl.get("R_base_flange") is not None and fl.get("p_base_flange") is not None:
+            g = fl.get("opening_m")
+            g = self._body.stroke_open_m if g is None or not math.isfinite(float(g)) else float(g)
+            return self._body.tip_base(fl["R_base_flange"], fl["p_base_flange"], g)
+        return self._body.ready_tip()
 
     def learned(self) -> dict[str, float]:
         """Parameters found by probing in this episode (flow-onset tilt
@@ -356,15 +357,15 @@ class PourSkill(StatefulSkill):
         # i.e. nearest the ready pose's hand yaw
         yaws = sorted((_wrap(yaw_b + k * 0.5 * math.pi) for k in range(4)), key=abs)
         self.grasp_yaw = yaws[self.variant % 4]
-        R = _grip_R(self.grasp_yaw)
+        R = self._body.grip_R(self.grasp_yaw)
         rim = pb[2] + self._rim_height(objs)
         above = np.array([pb[0], pb[1], rim + c.approach_clearance_m])
         grasp = np.array([pb[0], pb[1], rim - c.grasp_below_rim_m])
         start = self.last_p if self.last_p is not None else (
-            np.asarray(fb.tip_p_base, float) if fb.tip_p_base is not None else np.asarray(_READY_TIP_GUESS))
+            np.asarray(fb.tip_p_base, float) if fb.tip_p_base is not None else self._tip_now(fb))
         steps = self._segments("approach", start, above, R, speed=c.fast_speed_m_s,
                                effect="gripper open above the source bottle")
-        steps[0] = dataclasses.replace(steps[0], gripper_opening_m=_OPEN)
+        steps[0] = dataclasses.replace(steps[0], gripper_opening_m=self._body.stroke_open_m)
         steps.append(self._step("descend", grasp, R, speed=c.lift_speed_m_s,
                                 effect="pads straddle two opposite walls below the rim"))
         self.grasp_p, self.grasp_R = grasp, R
@@ -389,7 +390,7 @@ class PourSkill(StatefulSkill):
                           "the bottle is not held after repeated approaches")
         up = self.last_p + np.array([0.0, 0.0, c.approach_clearance_m + c.grasp_below_rim_m])
         self.phase = "approach"
-        st = self._step("retreat", up, self.last_R, grip=_OPEN, speed=c.fast_speed_m_s, effect="open and back off")
+        st = self._step("retreat", up, self.last_R, grip=self._body.stroke_open_m, speed=c.fast_speed_m_s, effect="open and back off")
         return Round("motion", (st,), rationale=f"grasp not confirmed ({why}): open, back off and approach again",
                      expected_observation="gripper open above the bottle")
 
@@ -432,7 +433,7 @@ class PourSkill(StatefulSkill):
         d = self._pour_direction(c_t) * (-1.0 if self.variant % 2 else 1.0)
         # tilt about the horizontal axis z x d (in the pads' plane): Rot(z x d, theta) turns z toward d
         yaw = self.grasp_yaw
-        R0 = _grip_R(yaw)
+        R0 = self._body.grip_R(yaw)
         a = np.cross(np.array([0.0, 0.0, 1.0]), d)
         # spout: the rim edge of the wall that faces d, in the bottle frame (snapped to a wall normal)
         e_b = (R0 @ R_cb).T @ d
@@ -583,7 +584,7 @@ class PourSkill(StatefulSkill):
         if not self.prev_ok and "track" not in (fb.execution or ""):  # touching the table early is fine
             return GiveUp(f"place failed: {fb.execution}", "the bottle could not be lowered to the table")
         self.phase = "retreat"
-        st = self._step("release", self.last_p, self.last_R, grip=_OPEN, effect="fingers open, bottle stands")
+        st = self._step("release", self.last_p, self.last_R, grip=self._body.stroke_open_m, effect="fingers open, bottle stands")
         return Round("motion", (st,), milestone="release", rationale="open the gripper",
                      expected_observation="the bottle stands on the table, not held")
 

@@ -56,7 +56,7 @@ from typing import Any, Union
 import numpy as np
 
 from knowbody_jax.harness.skills.base import (
-    Done, Feedback, GiveUp, Round, StatefulSkill, Step, down_quat, reobserve_if_unknown,
+    Done, Feedback, GiveUp, Round, SkillBody, StatefulSkill, Step, down_quat, reobserve_if_unknown,
 )
 from knowbody_jax.harness.skills.duck import execution_ok, grasp_yaw
 
@@ -65,7 +65,6 @@ __all__ = ["PushSkill", "PushConfig", "OVERSHOOT_KEY", "SENSED_KEYS", "MILESTONE
 OVERSHOOT_KEY = "push.overshoot_m"
 SENSED_KEYS: tuple[str, ...] = ()
 MILESTONES = ("contact", "placed")
-GRIPPER_CLOSED = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,16 +98,21 @@ class PushSkill(StatefulSkill):
     milestone of the push in flight)."""
 
     task = "push_apple"
-    STATE_VERSION = 1
-    STATE_FIELDS = ("_known", "_pending", "_push", "_measured", "_failures", "_pushes", "history")
+    STATE_VERSION = 2
+    STATE_FIELDS = ("_known", "_pending", "_push", "_measured", "_failures", "_pushes", "history", "_body")
     PHASE_FIELD = "_pending"
 
     def __init__(self, config: PushConfig = PushConfig()):
         self.config = config
+        self._body: SkillBody | None = None
         self.reset({}, {})
 
     # ----------------------------------------------------------- protocol
-    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float]) -> None:
+    def reset(self, scene: Mapping[str, Any], knowledge: Mapping[str, float], *,
+              body: SkillBody | None = None) -> None:
+        """Start an episode. ``body``: the planner's body constants (``SkillBody``;
+        default the datasheet's): the closing axis sets the pusher's yaw."""
+        self._body = body if body is not None else (self._body or SkillBody.datasheet())
         k = (knowledge or {}).get(OVERSHOOT_KEY)
         self._known = None if k is None or not math.isfinite(float(k)) else float(k)
         self._pending: str | None = None
@@ -189,7 +193,7 @@ class PushSkill(StatefulSkill):
         d = (goal - a)[:2]
         dist = float(np.linalg.norm(d))
         u = d / max(dist, 1e-9)
-        q = down_quat(grasp_yaw(math.atan2(u[1], u[0])))  # closing axis along u: a pad's face leads
+        q = down_quat(grasp_yaw(math.atan2(u[1], u[0]), self._body))  # closing axis along u: a pad's face leads
         z_push = max(float(a[2]) - cfg.push_below_centre_m, cfg.table_clearance_m)
         z_safe = float(a[2]) + r + cfg.clearance_m
         start = a[:2] - u * (r + cfg.standoff_m)
@@ -201,7 +205,7 @@ class PushSkill(StatefulSkill):
         self._pending = milestone
         self._pushes += 1
         steps = (
-            Step("approach", (start[0], start[1], z_safe), q, GRIPPER_CLOSED,
+            Step("approach", (start[0], start[1], z_safe), q, self._body.stroke_closed_m,
                  "closed fingers above a point behind the apple"),
             Step("descend", (start[0], start[1], z_push), q, None, "pads level with the apple's equator, behind it"),
             Step("push", (end[0], end[1], z_push), q, None,
