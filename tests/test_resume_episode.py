@@ -221,8 +221,8 @@ def test_a_state_of_another_skill_version_or_config_is_refused(privileged):
     kb = ScriptedPlanner(MarkerSkill(), mode="knowbody")
     kb.skill.reset(privileged["marker_write"], {})
     sd = kb.state_dict()
-    with pytest.raises(SkillStateError, match="mode 'knowbody'.*'naive'"):
-        ScriptedPlanner(MarkerSkill(), mode="naive").load_state_dict(sd)
+    with pytest.raises(SkillStateError, match="mode 'knowbody'.*'native'"):
+        ScriptedPlanner(MarkerSkill(), mode="native").load_state_dict(sd)
     with pytest.raises(SkillStateError, match="PourSkill"):
         ScriptedPlanner(PourSkill()).load_state_dict(sd)
 

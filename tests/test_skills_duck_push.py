@@ -15,7 +15,7 @@ import pytest
 
 from knowbody_jax.harness import perception
 from knowbody_jax.harness.robot import MujocoRobot
-from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round
+from knowbody_jax.harness.skills.base import Done, Feedback, GiveUp, Round, SkillBody
 from knowbody_jax.sim.oracle import execute_round_oracle, true_part_offset_ee
 from knowbody_jax.harness.skills.duck import GRASP_DEPTH_KEY, DuckSkill, grasp_yaw
 from knowbody_jax.harness.skills.push import OVERSHOOT_KEY, PushSkill
@@ -137,7 +137,7 @@ def test_grasp_yaw_closes_the_fingers_along_the_requested_axis():
     from knowbody_jax.harness.skills.base import quat_to_mat, down_quat
 
     for phi in (0.3, -1.2, 2.5):
-        yaw = grasp_yaw(phi)
+        yaw = grasp_yaw(phi, SkillBody.datasheet())
         assert abs(yaw + 0.25 * math.pi) <= 0.5 * math.pi + 1e-9  # within pi/2 of the ready pose
         # pads' closing axis of the flange orientation, from the model's finger slide axes
         R = quat_to_mat(down_quat(yaw))
