@@ -395,12 +395,10 @@ def store_dir_problem(store_dir: Path, args) -> str | None:
 
 
 def _planner(kind: str, task: str, args, *, transcript=None, replay=None):
-    from knowbody_jax.harness.scripted import MODES, ScriptedPlanner
+    from knowbody_jax.harness.scripted import ScriptedPlanner
 
     if kind in PLANNER_CHOICES:
-        # until the scripted modes of interface 3 land: native was "naive", oracle is knowbody on the oracle body
-        mode = kind if kind in MODES else {"native": "naive", "oracle": "knowbody"}[kind]
-        return ScriptedPlanner(make_skill(task), mode=mode)
+        return ScriptedPlanner(make_skill(task), mode=kind)
     from knowbody_jax.harness.planners import OpenAIPlanner, RetryPolicy
 
     variant = {label: v for v, label in VARIANT_LABELS.items()}[kind]
