@@ -5,9 +5,9 @@ bootstrap), paired trials share layouts and hardware samples (read back
 from the shards' stores), and 1 vs 2 worker processes give the same
 per-episode results.
 
-One module-scoped quick study (duck_box, levels none and typical, the
-declared body, one trial, a two-attempt continual part) serves every test
-that needs a run."""
+One module-scoped quick study (on push_apple, the quickest task; levels
+none and typical, the declared body, one trial, a two-attempt continual
+part) serves every test that needs a run."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ import pytest
 from knowbody_jax.studies import ablation as A
 
 PLANNERS = ("knowbody", "native", "oracle")
+TASKS = ("push_apple",)  # the quickest task (a few rounds); the quick study's default is duck_box
 Z95 = 1.959963984540054  # the two-sided 95 % normal quantile
 
 
@@ -39,8 +40,8 @@ def quick(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("ablation")
     path = d / "quick.json"
-    rc = cli.main(["study", "ablation", "--quick", "--planners", *TEST_PLANNERS, "--out", str(d / "out"),
-                   "--json", str(path)])
+    rc = cli.main(["study", "ablation", "--quick", "--tasks", *TASKS, "--planners", *TEST_PLANNERS,
+                   "--out", str(d / "out"), "--json", str(path)])
     assert rc == 0
     return json.loads(path.read_text()), d
 
@@ -106,7 +107,7 @@ def test_quick_study_writes_the_issue_keys(quick):
     s, _ = quick
     assert isinstance(s["device"], str) and s["device"] and s["wall_s"] > 0
     cfg = s["config"]
-    assert cfg["tasks"] == ["duck_box"] and cfg["levels"] == ["none", "typical"] and cfg["trials"] == 1
+    assert cfg["tasks"] == list(TASKS) and cfg["levels"] == ["none", "typical"] and cfg["trials"] == 1
     for task in cfg["tasks"]:
         for level in cfg["levels"]:
             for pl in TEST_PLANNERS:
@@ -123,7 +124,7 @@ def test_quick_study_writes_the_issue_keys(quick):
         assert len(i["hardware_digest"]) == 64 and len(i["evidence_head"]) == 64 and len(i["registry_head"]) == 64
     idx = json.loads(open(s["index"]).read())
     assert {x["shard"]: x["evidence_head"] for x in idx["shards"]} == {k: v["evidence_head"] for k, v in shards.items()}
-    cont = s["continual"]["tasks"]["duck_box"]
+    cont = s["continual"]["tasks"][TASKS[0]]
     assert len(cont["attempts"]) >= 1 and len(cont["rounds_per_success"]) == sum(a["success"] for a in cont["attempts"])
     assert all("body_id" in a and "knowledge_id" in a and "published_after" in a for a in cont["attempts"])
 
@@ -139,15 +140,17 @@ def test_shards_verify_against_their_summaries(quick):
 
 def test_paired_trials_share_layouts_and_hardware_samples(quick):
     """Read back from the stores: every planner of an instance ran on the
-    sampled robot named in the manifest, on the same layout seed, and saw
-    the same scene at its start (same hardware, same layout: the first
-    perception is identical); the levels of trial k share the layout seed
-    but not the robot."""
+    sampled robot named in the manifest, on the same layout seed, and was
+    shown the same scene at its start (same hardware, same layout: the first
+    observation's images and joint telemetry are identical; what each
+    planner perceives from them may differ, since perception uses its own
+    body's wrist mount); the levels of trial k share the layout seed but not
+    the robot (the first wrist image differs)."""
     from knowbody_jax.sim.hardware import sample_hardware
     from knowbody_jax.store import Store
 
     s, _ = quick
-    seeds, first_seen = {}, {}
+    seeds, first_wrist = {}, {}
     for i in s["instances"]:
         if i["protocol"] != "fixed":
             continue
@@ -157,23 +160,27 @@ def test_paired_trials_share_layouts_and_hardware_samples(quick):
             assert man["hardware"]["digest"] == i["hardware_digest"] == sample_hardware(i["level"], i["hardware_seed"]).digest()
             summaries = {r.content["episode_id"]: r.content for r in E.find(kind="episode_summary")}
             assert {e.split(".")[1] for e in summaries} == set(TEST_PLANNERS)
-            per_pl = {}
+            shown = {}
             for eid in summaries:
-                items = E.find(kind="perception", episode=eid)[0].content["items"]
-                per_pl[eid.split(".")[1]] = json.dumps([{k: it[k] for k in ("object", "p_base", "status")} for it in items])
-            assert len(set(per_pl.values())) == 1, per_pl  # the planners met the same scene on the same robot
-            first_seen[i["level"]] = next(iter(per_pl.values()))
+                obs = E.find(kind="observation", episode=eid)[0].to_json()
+                shown[eid.split(".")[1]] = json.dumps({"images": {k: b["sha256"] for k, b in obs["blobs"].items()},
+                                                       "q": obs["value"]["q"]},
+                                                      sort_keys=True)
+                assert len(obs["blobs"]) >= 3  # the views were recorded
+            assert len(set(shown.values())) == 1, shown  # the planners met the same scene on the same robot
+            first_wrist[i["level"]] = json.loads(next(iter(shown.values())))["images"]["wrist_rgb"]
         eps = [e for e in s["episodes"] if e["shard"] == i["shard"]]
         assert len({e["seed"] for e in eps}) == 1 and len(eps) == len(TEST_PLANNERS)
         seeds[i["level"]] = eps[0]["seed"]
     assert seeds["none"] == seeds["typical"]  # trial k: the same layout at every level ...
     digests = {i["level"]: i["hardware_digest"] for i in s["instances"] if i["protocol"] == "fixed"}
-    assert digests["none"] != digests["typical"]  # ... on another robot
+    assert digests["none"] != digests["typical"] and first_wrist["none"] != first_wrist["typical"]  # ... another robot
 
 
 def test_one_and_two_workers_give_the_same_episodes(quick, tmp_path):
     s, _ = quick
-    cfg = A.Config(quick=True, planners=TEST_PLANNERS, workers=2, continual_attempts=0, out=str(tmp_path / "w2"))
+    cfg = A.Config(quick=True, tasks=TASKS, planners=TEST_PLANNERS, workers=2, continual_attempts=0,
+                   out=str(tmp_path / "w2"))
     two = A.summarize(A.run(cfg))
     keys = ("shard", "episode_id", "level", "k", "seed", "success", "rounds", "reason", "body_id", "knowledge_id")
     one_rows = sorted(tuple(e[k] for k in keys) for e in s["episodes"])
@@ -222,10 +229,11 @@ def test_run_quick_runs_on_the_datasheet_robot_unless_told_and_checks_the_hardwa
 
 def test_resume_reuses_finished_shards_and_refuses_without_it(quick):
     s, d = quick
-    cfg = A.Config(quick=True, planners=TEST_PLANNERS, out=str(d / "out"))
+    cfg = A.Config(quick=True, tasks=TASKS, planners=TEST_PLANNERS, out=str(d / "out"))
     with pytest.raises(ValueError, match="holds a previous run"):
         A.run(cfg)  # an earlier study's stores are neither reused nor replaced unasked
-    again = A.summarize(A.run(A.Config(quick=True, planners=TEST_PLANNERS, out=str(d / "out"), resume=True)))
+    again = A.summarize(A.run(A.Config(quick=True, tasks=TASKS, planners=TEST_PLANNERS, out=str(d / "out"),
+                                       resume=True)))
     assert again["throughput"]["reused_instances"] == len(s["instances"]) and again["throughput"]["episodes"] == 0
     assert again["results"] == s["results"]
     assert [i["evidence_head"] for i in again["instances"]] == [i["evidence_head"] for i in s["instances"]]
