@@ -666,7 +666,8 @@ def hardware_line(hardware) -> str:
     tips = " / ".join(f"{1000 * x:.1f}" for x in hardware.fingertip_extension_m)
     joints = np.rad2deg(np.max(np.abs(np.asarray(hardware.joint_offsets_rad, float)), initial=0.0))
     return (f"robot instance: deviation {hardware.level}, hardware seed {hardware.seed} "
-            f"(digest {hardware.digest()[:12]}): wrist camera +{rot:.1f} deg, roll {hardware.wrist_cam_roll_deg:g} deg, "
+            f"(digest {hardware.digest()[:12]}): wrist camera +{rot:.1f} deg, "
+            f"roll {hardware.wrist_cam_roll_deg:g} deg, "
             f"offset {off:.1f} mm; fingertip extensions {tips} mm; hand yaw "
             f"{np.rad2deg(hardware.hand_yaw_offset_rad):+.1f} deg; marker depth "
             f"{1000 * hardware.marker_grasp_depth_m:+.1f} mm; joint offsets <= {joints:.2f} deg")

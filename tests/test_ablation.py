@@ -157,7 +157,8 @@ def test_paired_trials_share_layouts_and_hardware_samples(quick):
         with Store.open(i["store"]) as st:
             E = st.evidence
             man = E.find(kind="run_manifest")[-1].content
-            assert man["hardware"]["digest"] == i["hardware_digest"] == sample_hardware(i["level"], i["hardware_seed"]).digest()
+            want = sample_hardware(i["level"], i["hardware_seed"]).digest()
+            assert man["hardware"]["digest"] == i["hardware_digest"] == want
             summaries = {r.content["episode_id"]: r.content for r in E.find(kind="episode_summary")}
             assert {e.split(".")[1] for e in summaries} == set(TEST_PLANNERS)
             shown = {}

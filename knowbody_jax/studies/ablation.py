@@ -153,7 +153,8 @@ def aggregate(episodes: list[dict], *, tasks, levels, planners, seed: int = 0, n
                     kb = {r["k"]: r["success"] for r in by_pl[b]}
                     ks = sorted(set(ka) & set(kb))
                     paired.setdefault(task, {}).setdefault(level, {})[f"{a}-{b}"] = _paired_difference(
-                        [ka[k] for k in ks], [kb[k] for k in ks], seed=seed + 31 * (ti * 7 + li), n_resamples=n_resamples)
+                        [ka[k] for k in ks], [kb[k] for k in ks], seed=seed + 31 * (ti * 7 + li),
+                        n_resamples=n_resamples)
     return {"results": out, "paired": paired}
 
 
@@ -518,7 +519,8 @@ def plot(result: C.StudyResult, out: str) -> str | None:
             ax.plot(idx, r, marker="o", label=task)
             vers = d["versions_per_success"]
             for i in range(1, len(vers)):
-                changed = [n for n, key in (("B", "body_id"), ("K", "knowledge_id")) if vers[i][key] != vers[i - 1][key]]
+                changed = [n for n, key in (("B", "body_id"), ("K", "knowledge_id"))
+                           if vers[i][key] != vers[i - 1][key]]
                 if changed:
                     ax.annotate("+".join(changed), (idx[i], r[i]), textcoords="offset points", xytext=(0, 6),
                                 fontsize=7, ha="center")
