@@ -264,8 +264,9 @@ def test_give_up_with_a_concrete_blocker(task_name, obj, key):
             for k in range(4)]
     assert all(isinstance(o, Round) for o in outs[:3]) and isinstance(outs[3], GiveUp), outs
     assert "failed" in outs[3].blocker
-    # the first round of a fresh episode is a motion round of the acting part
+    # the first round of a fresh episode is a motion round of the acting part (the duck: the hover from
+    # which the wrist view places the grasp)
     skill.reset(priv, {})
     rnd = skill.next_round(Feedback(sensed=priv))
-    assert rnd.kind == "motion" and rnd.milestone in ("grasp", "contact")
+    assert rnd.kind == "motion" and (rnd.milestone in ("grasp", "contact") or rnd.steps[0].phase == "approach")
     assert all(st.functional_part == "fingertip_center" for st in rnd.steps)

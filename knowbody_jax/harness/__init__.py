@@ -20,7 +20,7 @@ The loop itself lives in modules that touch the simulator and the queries
 - ``robot``: the ``Robot`` protocol and ``MujocoRobot``;
 - ``executor``: ``Executor`` (gates S on fresh telemetry, retiming, records);
 - ``verifier``: ``ScriptedVerifier`` (separate context, scoped verdicts);
-- ``scripted``: ``ScriptedPlanner`` (KnowBody and naive modes) over ``skills``;
+- ``scripted``: ``ScriptedPlanner`` (knowbody, native and oracle modes) over ``skills``;
 - ``memory``: ``EpisodeMemory`` (the episode's decisions, outcomes, tool
   digests, reviews, direction answers; checkpointed) and
   ``build_planner_inputs`` (every context block from its source);

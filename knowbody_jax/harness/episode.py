@@ -238,7 +238,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         percept = _perception.perceive(robot.observe(cameras=cameras), contract.task_id, f"{episode_id}.init",
                                        wrist_mount=mount)
         params = dict(task_params or {}) | learning.task_params_from_knowledge(knowledge)
-        if sbody is not None:
+        if sbody is not None and _takes_body(skill.reset):
             skill.reset(_sensed_for_skill(contract, percept), params, body=sbody)
         else:
             skill.reset(_sensed_for_skill(contract, percept), params)
@@ -461,6 +461,16 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                  episode_id=episode_id, source_ids=[summary.record_id])
     store.registry.end_episode(episode_id)
     return res
+
+
+def _takes_body(reset) -> bool:
+    """Whether a skill's ``reset`` takes the planner's body (``body=``)."""
+    import inspect
+
+    try:
+        return "body" in inspect.signature(reset).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def planner_body(planner, view, M=None):

@@ -3,5 +3,5 @@ simulator references the skill tests use (true part offsets, oracle round
 execution) live in ``knowbody_jax.sim.oracle``."""
 
 from knowbody_jax.harness.skills.base import (  # noqa: F401
-    DOWN_QUAT, Done, Feedback, GiveUp, Round, Skill, Step, down_quat, mat_to_quat, quat_to_mat,
+    DOWN_QUAT, Done, Feedback, GiveUp, ImageGoal, Round, Skill, SkillBody, Step, down_quat, mat_to_quat, quat_to_mat,
 )

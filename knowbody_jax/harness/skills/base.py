@@ -15,10 +15,18 @@ the functional part (``functional_part``: ``fingertip_center`` for the
 gripper, or an attached tool's part such as ``marker_tip``) must be, in the
 base frame (m); ``quaternion_wxyz`` the flange orientation in the base frame
 (None keeps the current one); ``gripper_opening_m`` is commanded when the
-motion ends. The KnowBody planner sends steps in the ``tip`` frame (the
-harness maps the part to the flange with the pinned body, eq:functional_inverse);
-the naive planner sends the same numbers in the ``base`` frame, i.e. it
-commands the flange as if the flange were the acting part.
+motion ends. The KnowBody (and oracle) planner sends steps in the ``tip``
+frame (the harness maps the part to the flange with the pinned body,
+eq:functional_inverse); the native planner maps them to flange targets
+itself with the datasheet body and sends those in the ``base`` frame.
+
+``SkillBody``: the body constants a skill uses (fingertip vs opening,
+closing axis / hand yaw, wrist mount and camera model, stroke, attached
+tool tips), built from the body the skill's planner holds
+(``SkillBody.datasheet()``, ``SkillBody.from_snapshot(view)``) and handed
+over by ``reset(scene, knowledge, body=...)``: no skill keeps a literal
+mount, offset or stroke. ``ImageGoal``: a step guided in the wrist image
+(``Round.image_goal``).
 
 ``Round``: one planner decision (paper: "a round is a model decision in the
 interaction loop, rather than a robot motion segment"): ``kind`` "motion"
@@ -29,7 +37,7 @@ interaction loop, rather than a robot motion segment"): ``kind`` "motion"
 current sensed scene (object estimates), the previous round's execution
 outcome and verifier verdict, and task-specific sensed state.
 
-A skill is a small state machine: ``reset(scene, knowledge)`` at the
+A skill is a small state machine: ``reset(scene, knowledge, body=)`` at the
 start of an episode, then ``next_round(feedback)`` until it returns ``Done``
 or ``GiveUp``. ``knowledge`` maps named task parameters (e.g. a learnt
 press depth) to values validated in earlier episodes; a skill with a

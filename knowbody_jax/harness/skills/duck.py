@@ -16,7 +16,9 @@ Sensed scene (``Feedback.sensed["objects"]``, ``perception.skill_scene``)
     depth at which a grasp holds is found by trial (below).
 
 Sensed input (``Feedback.sensed``)
-    ``held``: the duck is between both pads (bool, or the held object's
+    ``objects.duck.wrist``: the duck body's pixel and depth in the wrist
+    image (``perception.wrist_pixel``); ``flange``: the measured flange pose
+    and opening (telemetry). ``held``: the duck is between both pads (bool, or the held object's
     name as the harness's robot reports it). Optional: without it the skill
     uses the verdict, and failing that the duck's sensed height.
 
@@ -25,12 +27,28 @@ Milestones (the verifier's "PASS" / "NEEDS_WORK" / "BLOCKED")
     both pads and is lifted; ``release``: after transport, lowering into
     the box, opening and retreat, the pads no longer touch the duck.
 
-Rounds: grasp (approach over the duck, descend, close, lift above the box
+Rounds: hover (closed fingers ``wrist_view_clearance_m`` above the duck
+where the table views place it, closing across its body) -> wrist-guided
+centring (``wrist_centring``: the duck's pixel in the WRIST image is brought
+to the pixel below the fingertips, predicted with the planner's body's wrist
+mount and fingertip; a correction up to ``merge_m`` is the first step of
+the grasp round, a larger one a round of its own followed by a fresh look,
+at most ``max_centre_rounds``; the duck not seen in the wrist image: the
+table-view placement) -> grasp (open, descend, close, lift above the box
 walls) -> release (transport over the box, lower, open, retreat) -> Done
-when the duck's body centre lies inside the box's inner volume. A typical
-episode takes 3 decisions (grasp, release, Done) with the grasp depth known
-and 4 without it (one failed shallow probe); each regrasp adds a grasp and
-a release round.
+when the duck's body centre lies inside the box's inner volume. The table
+views place the hover, the wrist view places the grasp: a planner that asks
+``image_direction`` gets the correction's direction from the response model
+R (``harness.scripted``), the native planner converts the pixel error with
+the datasheet mount, so a wrongly mounted camera misleads only the latter.
+A typical episode takes 4-5 decisions (hover, centre + grasp, release,
+Done) with the grasp depth known and 2 more without it (one failed shallow
+probe); each regrasp adds a hover, a grasp and a release round.
+
+Body constants (the hand's closing axis and mount yaw, the stroke, the
+fingertip offset, the wrist mount and camera model) come from the
+planner's body (``skills.base.SkillBody``, ``reset(..., body=)``), never
+from literals.
 
 Knowledge (continual protocol)
     ``duck.grasp_depth_m``: how far below the duck's highest point the
@@ -340,7 +358,7 @@ class DuckSkill(StatefulSkill):
                                      "closed fingers above the duck, to close across its body",
                                      observe_after=True),),
                      rationale="hover over the duck where the table views place it; the wrist view places the grasp",
-                     expected_observation="the duck below the open fingers in the wrist image")
+                     expected_observation="the duck below the closed fingers in the wrist image")
 
     def _centre_or_grasp(self, feedback: Feedback, duck, box) -> Round:
         """After the hover (or a correction): centre the fingertips over the
