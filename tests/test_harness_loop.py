@@ -147,7 +147,9 @@ def test_scripted_knowbody_episode_goes_through_gates_and_verifier(store):
     for rec in store.evidence.find(kind="decision", episode="scripted1"):
         c = rec.content
         if c["decision"] and c["decision"]["kind"] == "motion":
-            assert [t["name"] for t in c["tool_calls"]] == ["active_part_relation", "motion_feasibility"]
+            names = [t["name"] for t in c["tool_calls"]]  # a wrist-guided step first asks image_direction
+            assert names in (["active_part_relation", "motion_feasibility"],
+                             ["image_direction", "active_part_relation", "motion_feasibility"]), names
             assert all(s["frame"] == "tip" for s in c["decision"]["plan"]["segments"])
         for tc in c["tool_calls"]:
             assert tc["result"]["observation_id"] == c["observation_id"]
