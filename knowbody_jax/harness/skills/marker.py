@@ -160,7 +160,8 @@ class MarkerSkill(StatefulSkill):
         self.digit = _digit_from(scene)
         self._marker_xy = np.asarray(objs["marker"]["p"], float)[:2]
         self._marker_top_z = float(np.asarray(objs["marker"]["top"], float)[2])
-        self._marker_len = float(self._marker_top_z - np.asarray(objs["marker"]["tip"], float)[2])
+        tip = objs["marker"].get("tip")  # the declared marker's writing end (None: not sensed)
+        self._marker_len = None if tip is None else float(self._marker_top_z - np.asarray(tip, float)[2])
         paper = objs["paper"]
         self._paper_p = np.asarray(paper["p"], float)
         self._top_z = float(paper["top_z"])
@@ -196,11 +197,16 @@ class MarkerSkill(StatefulSkill):
 
     def tool_offsets(self) -> dict[str, tuple[float, float, float]]:
         """The held marker's tip in the flange frame as this skill's grasp
-        puts it, from the body's closed fingertip and the declared marker
+        puts it, from the body's open fingertip (the opening in effect when
+        the grasp is commanded) and the declared marker
         (its tip ``length - grasp_below_top_m`` beyond the fingertip centre
         along the tool axis): what a planner without the body queries (and
         without M's measured attachment) uses for ``marker_tip`` steps."""
-        r = self._body.fingertip(self._body.stroke_closed_m) + np.array(
+        if self._marker_len is None:
+            return {}
+        # the grasp is commanded with the fingertip centre (at the opening in effect: open) grasp_below_top_m
+        # below the marker's top; the flange stays while the pads close, so the tip hangs this far beyond it
+        r = self._body.fingertip(self._body.stroke_open_m) + np.array(
             [0.0, 0.0, self._marker_len - self.config.grasp_below_top_m])
         return {"marker_tip": (float(r[0]), float(r[1]), float(r[2]))}
 
