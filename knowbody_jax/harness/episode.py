@@ -32,6 +32,13 @@ Per round (one planner decision):
    holding the same tool; a checkpoint this code cannot continue from is
    refused (``ResumeError``), never silently restarted.
 
+The planner's body (issue 15): ``planner_body`` builds the
+``skills.base.SkillBody`` of the body the planner holds (native: the
+datasheet; knowbody / oracle: the pinned body, with M's attachments); the
+skill gets it at ``reset(..., body=)`` and perception back-projects the
+wrist view with its wrist mount (``perception.perceive(...,
+wrist_mount=)``), never with the simulator's camera pose.
+
 Experience (continual protocol): at the end the skill's learned task
 parameters go to E as an ``experience`` record citing the episode; the next
 episode of that task retrieves them (``retrieved_evidence`` block) and hands
