@@ -32,6 +32,13 @@ Per round (one planner decision):
    holding the same tool; a checkpoint this code cannot continue from is
    refused (``ResumeError``), never silently restarted.
 
+The planner's body (issue 15): ``planner_body`` builds the
+``skills.base.SkillBody`` of the body the planner holds (native: the
+datasheet; knowbody / oracle: the pinned body, with M's attachments); the
+skill gets it at ``reset(..., body=)`` and perception back-projects the
+wrist view with its wrist mount (``perception.perceive(...,
+wrist_mount=)``), never with the simulator's camera pose.
+
 Experience (continual protocol): at the end the skill's learned task
 parameters go to E as an ``experience`` record citing the episode; the next
 episode of that task retrieves them (``retrieved_evidence`` block) and hands
@@ -238,7 +245,7 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
         percept = _perception.perceive(robot.observe(cameras=cameras), contract.task_id, f"{episode_id}.init",
                                        wrist_mount=mount)
         params = dict(task_params or {}) | learning.task_params_from_knowledge(knowledge)
-        if sbody is not None:
+        if sbody is not None and _takes_body(skill.reset):
             skill.reset(_sensed_for_skill(contract, percept), params, body=sbody)
         else:
             skill.reset(_sensed_for_skill(contract, percept), params)
@@ -461,6 +468,16 @@ def run_episode(store, robot, planner, verifier, contract: TaskContract, *, epis
                  episode_id=episode_id, source_ids=[summary.record_id])
     store.registry.end_episode(episode_id)
     return res
+
+
+def _takes_body(reset) -> bool:
+    """Whether a skill's ``reset`` takes the planner's body (``body=``)."""
+    import inspect
+
+    try:
+        return "body" in inspect.signature(reset).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def planner_body(planner, view, M=None):
