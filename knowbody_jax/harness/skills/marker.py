@@ -135,7 +135,8 @@ class MarkerSkill(StatefulSkill):
 
     task = "marker_write"
     STATE_VERSION = 2
-    STATE_FIELDS = ("_body", "_marker_len", "digit", "_marker_xy", "_marker_top_z", "_paper_p", "_top_z", "_right", "_up", "_known",
+    STATE_FIELDS = ("_body", "_marker_len",
+                    "digit", "_marker_xy", "_marker_top_z", "_paper_p", "_top_z", "_right", "_up", "_known",
                     "_press", "_strokes", "_chunks", "_chunk", "_restrokes", "_failures", "_probe_z",
                     "_ink_before", "_expected_ink", "_yaw_index", "_grasp_tries", "_rejections", "_snapshot",
                     "_state", "stats")
@@ -273,7 +274,8 @@ class MarkerSkill(StatefulSkill):
             self._state = "grasp"
             self._grasp_tries += 1
             p = (*self._marker_xy, self._marker_top_z + c.approach_clearance_m)
-            return Round("motion", (Step("approach", p, self._quat, self._body.stroke_open_m, "fingers open above the marker",
+            return Round("motion", (Step("approach", p, self._quat, self._body.stroke_open_m,
+                                         "fingers open above the marker",
                                          functional_part="fingertip_center"),),
                          rationale="approach above the marker in its holder (sensed marker estimate)",
                          expected_observation="gripper open, centred above the marker")

@@ -390,7 +390,8 @@ class PourSkill(StatefulSkill):
                           "the bottle is not held after repeated approaches")
         up = self.last_p + np.array([0.0, 0.0, c.approach_clearance_m + c.grasp_below_rim_m])
         self.phase = "approach"
-        st = self._step("retreat", up, self.last_R, grip=self._body.stroke_open_m, speed=c.fast_speed_m_s, effect="open and back off")
+        st = self._step("retreat", up, self.last_R, grip=self._body.stroke_open_m, speed=c.fast_speed_m_s,
+                        effect="open and back off")
         return Round("motion", (st,), rationale=f"grasp not confirmed ({why}): open, back off and approach again",
                      expected_observation="gripper open above the bottle")
 
@@ -584,7 +585,8 @@ class PourSkill(StatefulSkill):
         if not self.prev_ok and "track" not in (fb.execution or ""):  # touching the table early is fine
             return GiveUp(f"place failed: {fb.execution}", "the bottle could not be lowered to the table")
         self.phase = "retreat"
-        st = self._step("release", self.last_p, self.last_R, grip=self._body.stroke_open_m, effect="fingers open, bottle stands")
+        st = self._step("release", self.last_p, self.last_R, grip=self._body.stroke_open_m,
+                        effect="fingers open, bottle stands")
         return Round("motion", (st,), milestone="release", rationale="open the gripper",
                      expected_observation="the bottle stands on the table, not held")
 
