@@ -95,11 +95,13 @@ halton = kin.halton
 
 
 def _mm(A, B):
-    return jnp.matmul(A, B, precision=HIGHEST)
+    """A @ B as a broadcast product and sum (fused by XLA; see
+    ``kinematics.arm``)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
 
 
 def _mv(A, x):
-    return jnp.matmul(A, x, precision=HIGHEST)
+    return jnp.sum(A * x[..., None, :], axis=-1)
 
 
 class Stage(enum.IntEnum):
@@ -378,8 +380,13 @@ def scene_slack(arm: kin.Arm, Rs, ps, scene: DeclaredScene, cfg: FeasibilityConf
             left = at(x1) <= at(x2)
             return jnp.where(left, a, x1), jnp.where(left, x2, b)
 
-        a, b = jax.lax.fori_loop(0, 24, gs, (jnp.zeros_like(best), jnp.ones_like(best)))
-        dk = jnp.minimum(jnp.minimum(at(0.5 * (a + b)), at(jnp.zeros_like(best))), at(jnp.ones_like(best)))
+        def box_distance():
+            a, b = jax.lax.fori_loop(0, 24, gs, (jnp.zeros_like(best), jnp.ones_like(best)))
+            return jnp.minimum(jnp.minimum(at(0.5 * (a + b)), at(jnp.zeros_like(best))), at(jnp.ones_like(best)))
+
+        # an undeclared (masked) box costs nothing where the program is
+        # sequential (a real branch); under vmap both sides run, as before
+        dk = jax.lax.cond(scene.box_mask[k], box_distance, lambda: jnp.full_like(best, jnp.inf))
         best = jnp.minimum(best, jnp.where(scene.box_mask[k], dk, inf))
     return jnp.min(best - rad)
 

@@ -1143,11 +1143,28 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
     with the waypoint count padded to ``feasibility.bucket_shape``'s
     power-of-two bucket, so each bucket compiles once; ``scene`` the
     declared scene (``feasibility.DeclaredScene``, padded: no recompile per
-    scene). ``with_path``: also the certified joint samples (q_path (N, nq)
-    in path order, N = the checked samples), else None."""
-    W = P.shape[0]
+    scene; device arrays are used as they are). ``with_path``: also the
+    certified joint samples (q_path (N, nq) in path order, N = the checked
+    samples), else None. The per-call inputs (q0, waypoints, mask, the
+    attachment flag) travel to the device as one packed array."""
+    W = len(P)
     Wb = feas.bucket_shape(1, W)[1]
     dt = np.dtype(v.dtype)
+    arm, att_fin, att_ok = query_arm(v, config)
+    scene = feas.declared_scene(dtype=dt) if scene is None else scene
+    nq = v.chain.nq
+    if not with_path:
+        x = np.zeros(nq + 8 * Wb + 1, dt)
+        x[:nq] = q0
+        x[nq:nq + 3 * W] = np.ravel(P)
+        o = nq + 3 * Wb
+        qq = x[o:o + 4 * Wb].reshape(Wb, 4)
+        qq[:, 0] = 1.0
+        qq[:W] = Q
+        x[o + 4 * Wb:o + 4 * Wb + W] = 1.0
+        x[-1] = 1.0 if attachment_known else 0.0
+        f, i = feasibility_flat(arm, att_fin, att_ok, x, scene, config=config)
+        return _FeasibilityOut(np.asarray(f), np.asarray(i), nq), None
     if Wb == W:
         pp, qq, mm = np.asarray(P, dt), np.asarray(Q, dt), np.ones(W, bool)
     else:
@@ -1156,17 +1173,11 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
         qq[:, 0] = 1.0
         mm = np.zeros(Wb, bool)
         pp[:W], qq[:W], mm[:W] = P, Q, True
-    arm, att_fin, att_ok = query_arm(v, config)
-    scene = feas.declared_scene(dtype=dt) if scene is None else scene
-    if not with_path:
-        f, i = feasibility_packed(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
-                                   scene, config=config)
-        return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq), None
     f, i, qp, pm = _feasibility_path(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
                                      scene, config=config)
     idx = np.flatnonzero(np.asarray(pm))
-    return _FeasibilityOut(np.asarray(f), np.asarray(i), v.chain.nq), (np.asarray(qp, float)[idx],
-                                                                        idx // config.max_samples)
+    return _FeasibilityOut(np.asarray(f), np.asarray(i), nq), (np.asarray(qp, float)[idx],
+                                                                idx // config.max_samples)
 
 
 _FEAS_INTS = ("status", "reason", "endpoint_reachable", "path_feasible", "stage", "fail_segment", "fail_sample",
@@ -1195,6 +1206,21 @@ def feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_
     packed into one float and one int array: reading 19 result leaves to the
     host costs about a millisecond, two cost ~60 us."""
     r = feas.check_path_arm(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, config=config,
+                            with_path=False, scene=scene)
+    return _pack(r)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def feasibility_flat(arm, att_fin, att_ok, x, scene, config: feas.FeasibilityConfig):
+    """``feasibility_packed`` with the per-call inputs packed into one array
+    x = [q0 (nq), p_base (Wb*3), quat_base (Wb*4), mask (Wb; 1 = valid),
+    attachment_known (1)] (one host-to-device transfer instead of five):
+    the same core, the same verdicts."""
+    nq = arm.nq
+    Wb = (x.shape[0] - nq - 1) // 8
+    o = nq + 3 * Wb
+    r = feas.check_path_arm(arm, att_fin, att_ok, x[:nq], x[-1] > 0.5, x[nq:o].reshape(Wb, 3),
+                            x[o:o + 4 * Wb].reshape(Wb, 4), x[o + 4 * Wb:o + 5 * Wb] > 0.5, config=config,
                             with_path=False, scene=scene)
     return _pack(r)
 
@@ -1253,14 +1279,31 @@ class CertifiedPath:
         return self.q[self.segment == k]
 
 
+_SCENES: dict[tuple, tuple] = {}
+
+
+def _scene_entry(b: _Bound) -> tuple:
+    """(scene on the device, declared planes, declared boxes) of the
+    context's declared scene (``QueryContext.scene``) in the view's dtype,
+    converted once per scene object (a ``DeclaredScene`` is immutable)."""
+    sc = getattr(b.ctx, "scene", None)
+    dt = np.dtype(b.view.dtype)
+    key = (id(sc), str(dt))
+    e = _SCENES.get(key)
+    if e is None or e[0] is not sc:
+        src = feas.declared_scene(dtype=dt) if sc is None else sc
+        dev = jax.device_put(jax.tree_util.tree_map(lambda x: x if x.dtype == np.bool_ else np.asarray(x, dt), src))
+        e = (sc, dev, int(np.sum(np.asarray(src.plane_mask))), int(np.sum(np.asarray(src.box_mask))))
+        if len(_SCENES) > 32:
+            _SCENES.clear()
+        _SCENES[key] = e
+    return e[1:]
+
+
 def _scene_of(b: _Bound):
     """The declared scene of the context (``QueryContext.scene``) in the
     view's dtype."""
-    sc = getattr(b.ctx, "scene", None)
-    dt = np.dtype(b.view.dtype)
-    if sc is None:
-        return feas.declared_scene(dtype=dt)
-    return jax.tree_util.tree_map(lambda x: x if x.dtype == np.bool_ else np.asarray(x, dt), sc)
+    return _scene_entry(b)[0]
 
 
 def _outside_workspace(P: np.ndarray, config: feas.FeasibilityConfig) -> str | None:
@@ -1302,38 +1345,39 @@ def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath
     attached = [a for a in (getattr(st, "attachments", ()) if st is not None else ())
                 if getattr(a.status, "value", a.status) != "released"]
     P2, Q2, owner = _subdivide(tel["p_base_flange"], tel["quat_t"], P, Q, cfg, counts)
-    scene = _scene_of(b)
-    n_declared = int(np.sum(np.asarray(scene.plane_mask))) + int(np.sum(np.asarray(scene.box_mask)))
+    scene, n_planes, n_boxes = _scene_entry(b)
+    n_declared = n_planes + n_boxes
     res, path = check_one_path(v, tel["q"], P2, Q2, not attached, cfg, scene, with_path)
-    g = lambda x: np.asarray(x)  # noqa: E731
-    status, reason = int(g(res.status)), int(g(res.reason))
+    status, reason = res.status, res.reason
     support = {"chain": v.versions["C"], "joint_state_observation": b.obs.observation_id,
                "attachment_revisions": [a.revision_id for a in attached],
                "workspace_box_m": [list(cfg.workspace_lo), list(cfg.workspace_hi)],
                "sample_spacing": {"translation_m": cfg.max_translation, "rotation_rad": cfg.max_rotation},
-               "declared_scene": {"planes": int(np.sum(np.asarray(scene.plane_mask))),
-                                  "boxes": int(np.sum(np.asarray(scene.box_mask))),
-                                  "margin_m": cfg.scene_margin}}
+               "declared_scene": {"planes": n_planes, "boxes": n_boxes, "margin_m": cfg.scene_margin}}
     if status == Status.INVALID:
         return _invalid(b.ctx, b.qtype, b.req, f"{describe(feas.Reason, reason)} (feasibility reason {reason})"), None
     if status != Status.SUPPORTED:
         return b.out("unknown", component_versions=cv, support=support,
                      limitations=[describe(feas.Reason, reason)], **common), None
-    fin = lambda x: None if not math.isfinite(float(x)) else _f(x)  # noqa: E731
-    feasible = bool(g(res.path_feasible))
-    result = {"endpoint_reachable": bool(g(res.endpoint_reachable)), "path_feasible": feasible,
-              "first_failed_stage": describe(feas.Stage, int(g(res.stage))),
-              "fail_segment": owner[int(g(res.fail_segment))] if int(g(res.fail_segment)) >= 0 else -1,
-              "fail_piece": int(g(res.fail_segment)), "fail_sample": int(g(res.fail_sample)),
-              "n_pieces": len(owner), "n_samples": int(g(res.n_samples)),
+    fin = lambda x: _f(x) if math.isfinite(x) else None  # noqa: E731
+    rnd = lambda row: [_f(x) for x in row]  # noqa: E731  (as _lst: rounded, non-finite raises)
+    feasible = bool(res.path_feasible)
+    fseg = res.fail_segment
+    result = {"endpoint_reachable": bool(res.endpoint_reachable), "path_feasible": feasible,
+              "first_failed_stage": describe(feas.Stage, res.stage),
+              "fail_segment": owner[fseg] if fseg >= 0 else -1,
+              "fail_piece": fseg, "fail_sample": res.fail_sample,
+              "n_pieces": len(owner), "n_samples": res.n_samples,
               "scene_clearance": "unknown",
-              "declared_scene_clearance": Status(int(g(res.scene_clearance_status))).word,
-              "attachment_clearance": Status(int(g(res.attachment_clearance_status))).word,
-              "min_collision_distance_m": fin(g(res.min_collision_distance)),
-              "max_joint_step_rad": fin(g(res.max_joint_step)), "q_end": _lst(g(res.q_end)),
-              "waypoints_flange_base": [{"position_m": _lst(pp), "quaternion_wxyz": _lst(qq)} for pp, qq in zip(P, Q)]}
-    error = {"end_position_error_m": fin(g(res.end_pos_err)), "end_rotation_error_rad": fin(g(res.end_rot_err)),
-             "worst_position_error_m": fin(g(res.worst_pos_err)), "worst_rotation_error_rad": fin(g(res.worst_rot_err))}
+              "declared_scene_clearance": Status(res.scene_clearance_status).word,
+              "attachment_clearance": Status(res.attachment_clearance_status).word,
+              "min_collision_distance_m": fin(res.min_collision_distance),
+              "max_joint_step_rad": fin(res.max_joint_step), "q_end": rnd(res.q_end.tolist()),
+              "waypoints_flange_base": [{"position_m": rnd(pp), "quaternion_wxyz": rnd(qq)}
+                                        for pp, qq in zip(np.asarray(P, float).tolist(),
+                                                          np.asarray(Q, float).tolist())]}
+    error = {"end_position_error_m": fin(res.end_pos_err), "end_rotation_error_rad": fin(res.end_rot_err),
+             "worst_position_error_m": fin(res.worst_pos_err), "worst_rotation_error_rad": fin(res.worst_rot_err)}
     if n_declared:
         lim += [f"scene clearance: checked against the {n_declared} declared scene surface(s) with a "
                 f"{cfg.scene_margin * 1000:.0f} mm margin; undeclared geometry (objects) is not measured (unknown)"]

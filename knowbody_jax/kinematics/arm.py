@@ -36,11 +36,15 @@ def tip_pose(chain: kin.Chain, q, R_flange_tip, p_flange_tip, site: str = "flang
 
 
 def _mm(A, B):
-    return jnp.matmul(A, B, precision=HIGHEST)
+    """A @ B for (3, 3) blocks as a broadcast product and sum: XLA fuses it
+    with its neighbours, where a dot is one more kernel call (each ~1 us
+    on the CPU, and the kinematics has dozens)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
 
 
 def _mv(A, x):
-    return jnp.matmul(A, x, precision=HIGHEST)
+    """A @ x as a broadcast product and sum (see ``_mm``)."""
+    return jnp.sum(A * x[..., None, :], axis=-1)
 
 
 @pytree_dataclass

@@ -29,16 +29,18 @@ __all__ = ["pose_error", "residual", "cholesky_solve", "bound_eps", "lm_step", "
 
 
 def _mm(A, B):
-    return jnp.matmul(A, B, precision=HIGHEST)
+    """A @ B as a broadcast product and sum: fused by XLA with its
+    neighbours (a dot is a kernel call of its own on the CPU)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
 
 
 def _mv(A, x):
-    return jnp.matmul(A, x, precision=HIGHEST)
+    return jnp.sum(A * x[..., None, :], axis=-1)
 
 
 def pose_error(R_t, p_t, R, p):
     """6D error (position, world-frame rotation vector so3_log(R_t R^T))."""
-    e_r = geo.so3_log(jnp.matmul(R_t, R.T, precision=HIGHEST))
+    e_r = geo.so3_log(_mm(R_t, R.T))
     return jnp.concatenate([p_t - p, e_r])
 
 
@@ -90,7 +92,7 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg):
     """
     eps = bound_eps(q.dtype)
     e = pose_error(R_t, p_t, R, p)
-    g = jnp.matmul(J.T, e, precision=HIGHEST)  # steepest-descent direction
+    g = _mv(J.T, e)  # steepest-descent direction
     pinned = outward
     Jm = jnp.where(pinned[None, :], jnp.zeros_like(J), J)
     lam = cfg.damping + 0.5 * jnp.sum(e * e)
