@@ -168,6 +168,25 @@ class FeasibilityConfig:
       scan (None = on accelerators only). Default False: on one H100 the
       unrolled scan was not faster (1.08e7 vs 1.18e7 sample-solves/s at
       10240 paths), and on the CPU it only lengthens the compile.
+    escalate: solve the failures again, harder (``escalated_config``,
+      ``cold_solve_escalated``): a cold target that no seed reached, and a
+      path whose tracking failed, unless the target lies beyond the arm's
+      reach (``beyond_reach``). Only failures pay for it; what passed the
+      first time is returned as it was.
+    escalation_seeds / escalation_iterations: a failed cold target is solved
+      again from its best first-round solution and ``escalation_seeds`` new
+      Halton seeds (the sequence continued), ``escalation_iterations`` LM
+      iterations each.
+    escalation_path_iterations / escalation_null_gain: a failed path is
+      tracked again with this many LM iterations a sample and the
+      joint-centring null-space term of ``kinematics.lm_step`` (gain), so
+      that the self-motion of the redundant arm stays off the limit margins
+      (branch-consistent continuation).
+    escalation_share: batches re-solve their failures in chunks of
+      max(1, P // escalation_share) lanes, as many chunks as there are
+      failures (a while loop: none when nothing failed).
+    path_null_gain: null-space gain of the per-sample path solve (0 = plain
+      LM; ``escalated_config`` sets it).
     """
 
     max_translation: float = 0.02
@@ -192,6 +211,13 @@ class FeasibilityConfig:
     classify_flips: bool = True
     site: str = "flange"
     unroll_path_iterations: bool | None = False
+    escalate: bool = True
+    escalation_seeds: int = 16
+    escalation_iterations: int = 48
+    escalation_path_iterations: int = 8
+    escalation_null_gain: float = 0.05
+    escalation_share: int = 64
+    path_null_gain: float = 0.0
 
     def __post_init__(self):
         for name in ("max_translation", "max_rotation", "tol_pos", "tol_rot", "damping",
@@ -199,7 +225,8 @@ class FeasibilityConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"FeasibilityConfig.{name} must be a finite positive number, got {v!r}")
-        for name in ("max_samples", "ik_iterations", "path_iterations", "n_seeds"):
+        for name in ("max_samples", "ik_iterations", "path_iterations", "n_seeds", "escalation_seeds",
+                     "escalation_iterations", "escalation_path_iterations", "escalation_share"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"FeasibilityConfig.{name} must be an int >= 1, got {v!r}")
@@ -211,7 +238,7 @@ class FeasibilityConfig:
             raise ValueError("FeasibilityConfig.workspace_lo must be below workspace_hi on every axis")
         if self.joint_limit_margin < 0 or self.collision_margin < -1:
             raise ValueError("joint_limit_margin must be >= 0")
-        for name in ("scene_margin", "finger_scene_depth"):
+        for name in ("scene_margin", "finger_scene_depth", "escalation_null_gain", "path_null_gain"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"FeasibilityConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -516,6 +543,125 @@ def cold_solve(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig, scene: Declar
     return ok[k], q[k], pe[k], re[k]
 
 
+def escalated_config(cfg: FeasibilityConfig) -> FeasibilityConfig:
+    """The settings a failed path is tracked again with: more LM iterations
+    a sample and the joint-centring null-space term (``escalate`` off, so
+    the escalation is not escalated again)."""
+    return dataclasses.replace(cfg, path_iterations=max(cfg.path_iterations, cfg.escalation_path_iterations),
+                               path_null_gain=cfg.escalation_null_gain, escalate=False)
+
+
+def reach_bound(arm: kin.Arm):
+    """(o_base (3,), L): the anchor of the first joint that moves the tip
+    (fixed in the world) and an upper bound on the distance from it to the
+    anchor of the tip frame's joint: the triangle inequality over the
+    ancestor joints, each anchor-to-anchor offset a constant length
+    |p_loc_i - anchor_parent + R_loc_i anchor_i| in the parent frame."""
+    anc = list(arm.tip_ancestors)
+    f0 = anc[0] - 1
+    o_base = arm.p_loc[f0] + _mv(arm.R_loc[f0], arm.anchor[f0])
+    L = jnp.zeros((), arm.p_loc.dtype)
+    for f in anc[1:]:
+        i, j = f - 1, arm.parent_frame[f - 1] - 1
+        L = L + geo.safe_norm(arm.p_loc[i] - arm.anchor[j] + _mv(arm.R_loc[i], arm.anchor[i]))
+    return o_base, L
+
+
+def beyond_reach(arm: kin.Arm, R_t, p_t, cfg: FeasibilityConfig):
+    """True when no joint configuration can bring the tip within the
+    tolerances of the target (R_t (3, 3), p_t (3,)), whatever the limits: the
+    target fixes the tip frame's joint anchor o = p_t + R_t R_tip^T
+    (anchor - p_tip), and o must lie within ``reach_bound`` of the first
+    joint's anchor (slack: tol_pos, plus tol_rot times the anchor's lever
+    arm, plus 1e-4 m of rounding). A cheap certificate of unreachability
+    (never True for a reachable target); False says nothing."""
+    o_base, L = reach_bound(arm)
+    T = arm.tip_frame - 1
+    lever = arm.anchor[T] - arm.p_tip
+    o = p_t + _mv(_mm(R_t, arm.R_tip.T), lever)
+    slack = cfg.tol_pos + cfg.tol_rot * geo.safe_norm(lever) + 1e-4
+    return geo.safe_norm(o - o_base) > L + slack
+
+
+def cold_solve_escalated(arm: kin.Arm, q0, R_t, p_t, q_best, cfg: FeasibilityConfig,
+                         scene: DeclaredScene | None = None, new_seeds: bool = True):
+    """The escalated cold solve of one target a first ``cold_solve`` missed:
+    its best solution q_best continued, then (``new_seeds``)
+    ``escalation_seeds`` Halton seeds that continue the first round's
+    sequence (never the same seeds), ``escalation_iterations`` LM iterations
+    each; the same checks and the same choice of the best as
+    ``cold_solve``. Returns (valid, q, pos_err, rot_err). The endpoint
+    solves of path checks use the continuation alone (as
+    ``cold_solve_seeded`` does), so that one path and a batch agree."""
+    del q0  # the seeds are q_best and the continued Halton sequence
+    m = cfg.joint_limit_margin
+    lo, hi = arm.q_min + m, arm.q_max - m
+    seeds = jnp.clip(q_best, lo, hi)[None, :]
+    if new_seeds:
+        n1, E = cfg.n_seeds - 1, cfg.escalation_seeds
+        h = jnp.asarray(kin.halton(n1 + E, q_best.shape[0])[n1:], q_best.dtype)
+        seeds = jnp.concatenate([seeds, lo[None, :] + h * (hi - lo)[None, :]], axis=0)
+    scene = _scene_or_empty(scene, q_best.dtype)
+
+    def one(qs, checks=_sample_checks):
+        q = kin.lm_iterations(arm, qs, R_t, p_t, lo, hi, cfg.escalation_iterations, cfg)
+        conv, _, in_lim, in_ws, dist, pe, re, clear = checks(arm, q, R_t, p_t, lo, hi, cfg, scene)
+        ok = conv & in_lim & in_ws & (dist >= cfg.collision_margin) & clear
+        return ok, q, pe, re
+
+    if not new_seeds:  # one seed: no vmap, small buffers (the latency core runs it)
+        return one(seeds[0], _sample_checks_small)
+    ok, q, pe, re = jax.vmap(one)(seeds)
+    score = jnp.maximum(pe / cfg.tol_pos, re / cfg.tol_rot)
+    score = jnp.where(jnp.isfinite(score), score, jnp.full_like(score, jnp.inf))
+    score = jnp.where(ok, score, score + jnp.asarray(1e6, score.dtype))
+    k = jnp.argmin(score)
+    return ok[k], q[k], pe[k], re[k]
+
+
+def _better_solve(new, old, cfg=None):
+    """Take an escalated cold solve (valid, q, pos_err, rot_err) when it is
+    valid, or (``cfg`` given) when its normalised residual is smaller, as
+    ``cold_solve_seeded`` keeps its best seed."""
+    if cfg is None:
+        return new[0]
+    score = lambda r: jnp.maximum(r[2] / cfg.tol_pos, r[3] / cfg.tol_rot)  # noqa: E731
+    return new[0] | (~old[0] & (score(new) < score(old)))
+
+
+def escalate_lanes(need, current, solve, better, share: int):
+    """Re-solve only the lanes of a batch that need it, in chunks.
+
+    need (B,) bool; current: pytree of (B, ...) results; solve(idx) -> the
+    same pytree for the lanes idx (K,) (gathered by the caller);
+    better(new, old) (K,) bool: take the new result over the old one. Chunks of K = max(1, B // share) lanes
+    run in a ``while_loop`` until every needing lane is done (none when
+    nothing needs it), so the cost follows the number of failures, not B.
+    """
+    B = need.shape[0]
+    K = max(1, B // max(1, share))
+    n_need = jnp.sum(need, dtype=jnp.int32)
+    idx_all = jnp.nonzero(need, size=B, fill_value=B)[0].astype(jnp.int32)
+    pad = (-B) % K
+    if pad:
+        idx_all = jnp.concatenate([idx_all, jnp.full((pad,), B, jnp.int32)])
+
+    def cond(c):
+        return c[0] * K < n_need
+
+    def body(c):
+        i, cur = c
+        idx = jax.lax.dynamic_slice(idx_all, (i * K,), (K,))
+        safe = jnp.minimum(idx, B - 1)
+        new = solve(safe)
+        old = jax.tree_util.tree_map(lambda a: a[safe], cur)
+        tgt = jnp.where((idx < B) & better(new, old), idx, B)
+        cur = jax.tree_util.tree_map(lambda a, b: a.at[tgt].set(b, mode="drop"), cur, new)
+        return i + 1, cur
+
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), current))[1]
+
+
 # --------------------------------------------------------------- path inputs
 def _quat_angle(qa, qb):
     """Shortest-arc angle (rad) between unit quaternions: 2 atan2(|v|, |w|) of
@@ -676,7 +822,7 @@ def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConf
     """Solve one path sample from the previous sample's joints q and check
     it: (q_new, Stage code, pos_err, rot_err, min capsule distance, |dq|).
     ``small``: checks through ``_sample_checks_small``."""
-    qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll)
+    qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
     checks = _sample_checks_small if small else _sample_checks
     conv, at_bound, in_lim, in_ws, dist, pe, re, clear = checks(arm, qn_, R_t, p_t, lo, hi, cfg, scene)
     dq = jnp.max(jnp.abs(qn_ - q_prev))
@@ -823,8 +969,20 @@ def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, 
     verdict. The branch is taken once for the whole batch (``lax.cond``
     outside the vmap), so an all-feasible batch skips the cold solves."""
     q_axis = 0 if q0.ndim == 2 else None
-    inter = jax.vmap(_scan_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None, None))(
-        arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg, scene)
+    scan = jax.vmap(_scan_one, in_axes=(None, None, None, q_axis, None, 0, 0, 0, None, None))
+    inter = scan(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg, scene)
+    beyond = jax.vmap(beyond_reach, in_axes=(None, 0, 0, None))
+    end_far = beyond(arm, inter["tgt_R"][:, 0], inter["tgt_p"][:, 0], cfg)
+    if cfg.escalate:
+        # failed paths (endpoint not certainly out of reach) tracked again
+        q0b = jnp.broadcast_to(q0, (p_wp.shape[0], q0.shape[-1]))
+
+        def track(idx):
+            return scan(arm, att_fin, att_ok, q0b[idx], known, p_wp[idx], quat_wp[idx], mask[idx],
+                        escalated_config(cfg), scene)
+
+        inter = escalate_lanes(~inter["invalid"] & inter["any_fail"] & ~end_far, inter, track,
+                               lambda new, old: ~new["any_fail"], cfg.escalation_share)
     need = ~inter["invalid"] & inter["any_fail"]
     cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None, None)),
                       in_axes=(None, 0, 0, 0, None, None))
@@ -838,25 +996,43 @@ def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, 
         return jnp.zeros(K, bool), jnp.zeros((*K, arm.nq), z.dtype), z, z
 
     ok_c, q_c, pe_c, re_c = jax.lax.cond(jnp.any(need), run, skip, None)
+    if cfg.escalate:
+        # endpoint solves no seed passed: the best seed continued (as in
+        # ``cold_solve_seeded``)
+        end = (ok_c[:, 0], q_c[:, 0], pe_c[:, 0], re_c[:, 0])
+
+        def cont(idx):
+            return jax.vmap(cold_solve_escalated, in_axes=(None, 0, 0, 0, 0, None, None, None))(
+                arm, inter["q0_s"][idx], inter["tgt_R"][idx, 0], inter["tgt_p"][idx, 0], end[1][idx], cfg, scene,
+                False)
+
+        end = escalate_lanes(need & ~end[0] & ~end_far, end, cont, functools.partial(_better_solve, cfg=cfg),
+                             cfg.escalation_share)
+        ok_c, q_c, pe_c, re_c = (x.at[:, 0].set(y) for x, y in zip((ok_c, q_c, pe_c, re_c), end))
     return jax.vmap(_finish_one, in_axes=(0, 0, 0, 0, 0, None))(inter, ok_c, q_c, pe_c, re_c, cfg)
 
 
 
-def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig, scene: DeclaredScene | None = None):
+def cold_solve_seeded(arm: kin.Arm, q0, R_t, p_t, cfg: FeasibilityConfig, scene: DeclaredScene | None = None,
+                      far=None):
     """``cold_solve`` for one target with the seeds tried one at a time, q0
     first, stopping at the first valid one: the Halton restarts run only when
     q0 (and the restarts before them) fail. Same ``valid`` verdict as
     ``cold_solve`` (valid iff some seed is valid); the solution returned is
     the first valid seed's, or, when none is valid, the smallest-score seed's
     as in ``cold_solve``. Sequential and unbatched: for one latency-bound
-    query (``_check_one_sequential``); batches use ``cold_solve``."""
+    query (``_check_one_sequential``); batches use ``cold_solve``.
+
+    ``far`` (bool scalar, e.g. ``beyond_reach``): only the q0 seed is tried
+    (the target cannot be valid; its residual is still reported)."""
     m = cfg.joint_limit_margin
     lo, hi = arm.q_min + m, arm.q_max - m
     dt = q0.dtype
     scene = _scene_or_empty(scene, dt)
+    n_end = jnp.int32(cfg.n_seeds) if far is None else jnp.where(far, jnp.int32(1), jnp.int32(cfg.n_seeds))
 
     def cond(c):
-        return (c["k"] < cfg.n_seeds) & ~c["ok"]
+        return (c["k"] < n_end) & ~c["ok"]
 
     def body(c):
         k = c["k"]
@@ -917,19 +1093,22 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
     def cond(c):
         return (c["j"] < n_run) & ~c["fail"]
 
-    def body(c):
-        j = c["j"]
-        w, s = locate(j)
-        R_t, p_t = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w, s)
-        qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg, unroll, scene,
-                                                   True)
-        fail = code != Stage.NONE
-        out = dict(j=j + 1, q=qn_, q_prev=qn_, fail=fail, k=w * S + s, code=code, pe=pe, re=re,
-                   worst_pe=jnp.maximum(c["worst_pe"], pe), worst_re=jnp.maximum(c["worst_re"], re),
-                   min_d=jnp.minimum(c["min_d"], dist), max_dq=jnp.maximum(c["max_dq"], dq), R_f=R_t, p_f=p_t)
-        if with_path:
-            out["q_path"] = jax.lax.dynamic_update_slice(c["q_path"], qn_[None, :], (w * S + s, jnp.int32(0)))
-        return out
+    def track(cfg_t):
+        def body(c):
+            j = c["j"]
+            w, s = locate(j)
+            R_t, p_t = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w, s)
+            qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg_t, unroll,
+                                                       scene, True)
+            fail = code != Stage.NONE
+            out = dict(j=j + 1, q=qn_, q_prev=qn_, fail=fail, k=w * S + s, code=code, pe=pe, re=re,
+                       worst_pe=jnp.maximum(c["worst_pe"], pe), worst_re=jnp.maximum(c["worst_re"], re),
+                       min_d=jnp.minimum(c["min_d"], dist), max_dq=jnp.maximum(c["max_dq"], dq), R_f=R_t, p_f=p_t)
+            if with_path:
+                out["q_path"] = jax.lax.dynamic_update_slice(c["q_path"], qn_[None, :], (w * S + s, jnp.int32(0)))
+            return out
+
+        return jax.lax.while_loop(cond, body, c0)
 
     # as in the scan: the first sample starts from q0 saturated into the margin
     # limits, and its |dq| is measured against the measured q0
@@ -938,25 +1117,44 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
               R_f=jnp.eye(3, dtype=dt), p_f=jnp.zeros(3, dt))
     if with_path:
         c0["q_path"] = jnp.full((L, nq), nan)
-    c = jax.lax.while_loop(cond, body, c0)
+    c = track(cfg)
+    w_last = jnp.max(jnp.where(n_int > 0, jnp.arange(W, dtype=jnp.int32), jnp.int32(0)))
+    R_e, p_e = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w_last, n_int[w_last] - 1)
+    end_far = beyond_reach(arm, R_e, p_e, cfg)
+    if cfg.escalate:
+        # a failed path whose endpoint is not certainly out of reach is
+        # tracked again (``escalated_config``); its result replaces the
+        # first only where it passes
+        c2 = jax.lax.cond(~invalid & c["fail"] & ~end_far, lambda: track(escalated_config(cfg)), lambda: c)
+        c = jax.tree_util.tree_map(lambda a, b: jnp.where(c2["fail"], a, b), c, c2)
     any_fail = c["fail"]
     k_fail = jnp.where(any_fail, c["k"], jnp.int32(L))
     stage = jnp.where(any_fail, c["code"], jnp.int32(Stage.NONE))
 
-    # ---- cold solves, only where the verdict needs them
+    # ---- cold solves, only where the verdict needs them (a target beyond
+    # reach tries the q0 seed alone: it cannot be valid)
     need_end = ~invalid & any_fail
-    w_last = jnp.max(jnp.where(n_int > 0, jnp.arange(W, dtype=jnp.int32), jnp.int32(0)))
 
     def end_solve():
-        R_e, p_e = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w_last, n_int[w_last] - 1)
-        return cold_solve_seeded(arm, q0_s, R_e, p_e, cfg, scene)
+        r = cold_solve_seeded(arm, q0_s, R_e, p_e, cfg, scene, far=end_far)
+        if not cfg.escalate:
+            return r
+        # no seed passed: the best one continued (``cold_solve_escalated``
+        # without new seeds, as the batch does)
+        r2 = jax.lax.cond(~r[0] & ~end_far,
+                          lambda: cold_solve_escalated(arm, q0_s, R_e, p_e, r[1], cfg, scene, new_seeds=False),
+                          lambda: r)
+        take = _better_solve(r2, r, cfg)
+        return tuple(jnp.where(take, a, b) for a, b in zip(r2, r))
 
     zq = jnp.zeros(nq, dt)
     ok_e, q_e, pe_e, re_e = jax.lax.cond(need_end, end_solve, lambda: (jnp.asarray(False), zq, nan, nan))
     if cfg.classify_flips:
         need_flip = need_end & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
-        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(arm, q0_s, c["R_f"], c["p_f"], cfg, scene)[0],
-                            lambda: jnp.asarray(False))
+        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(
+            arm, q0_s, c["R_f"], c["p_f"], dataclasses.replace(cfg, escalate=False), scene,
+            far=beyond_reach(arm, c["R_f"], c["p_f"], cfg))[0],
+            lambda: jnp.asarray(False))
         stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
 
     path_ok = ~invalid & ~any_fail
@@ -1094,11 +1292,23 @@ def solve_ik_batch(chain: kin.Chain, q0, R_t, p_t, R_flange_tip, p_flange_tip,
     """Cold multi-seed IK of a batch of tip targets: q0 (nq,) or (B, nq),
     R_t (B, 3, 3), p_t (B, 3). Returns (valid (B,), q (B, nq), pos_err (B,),
     rot_err (B,)); valid = converged, in limits, in workspace, collision-free
-    and clear of the declared ``scene``."""
+    and clear of the declared ``scene``. With ``config.escalate`` the
+    targets no seed reached (and not ``beyond_reach``) are solved again by
+    ``cold_solve_escalated`` (``escalate_lanes``: only they pay for it)."""
     arm = kin.arm_from_chain(chain, jnp.asarray(R_flange_tip, chain.dtype), jnp.asarray(p_flange_tip, chain.dtype),
                          config.site)
     q_axis = 0 if jnp.ndim(q0) == 2 else None
-    return jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None, None))(arm, q0, R_t, p_t, config, scene)
+    first = jax.vmap(cold_solve, in_axes=(None, q_axis, 0, 0, None, None))(arm, q0, R_t, p_t, config, scene)
+    if not config.escalate:
+        return first
+    q0b = jnp.broadcast_to(jnp.asarray(q0, chain.dtype), (p_t.shape[0], chain.nq))
+    need = ~first[0] & ~jax.vmap(beyond_reach, in_axes=(None, 0, 0, None))(arm, R_t, p_t, config)
+
+    def solve(idx):
+        return jax.vmap(cold_solve_escalated, in_axes=(None, 0, 0, 0, 0, None, None))(
+            arm, q0b[idx], R_t[idx], p_t[idx], first[1][idx], config, scene)
+
+    return escalate_lanes(need, first, solve, _better_solve, config.escalation_share)
 
 
 # ------------------------------------------------------------ Python entry

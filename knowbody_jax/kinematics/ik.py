@@ -83,12 +83,20 @@ def bound_eps(dtype) -> float:
     return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
 
 
-def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg):
+def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
     """One saturated LM step. Returns (q_new, outward_new).
 
     Joints at a bound whose previous step pushed outward are pinned (their
     Jacobian column removed); the step is capped to ``max_iteration_step``
     and then scaled by the largest alpha in [0, 1] keeping q in [lo, hi].
+
+    ``null_gain`` > 0 (static) adds a joint-centring term in the null space
+    of the damped task: dq = J^T A^-1 e + (I - J^T A^-1 J) z with
+    z = -null_gain (q - mid) / half^2 (mid, half: centre and half-width of
+    [lo, hi]), the gradient step of sum ((q - mid) / half)^2 / 2; it keeps
+    a redundant arm's self-motion off its joint limits without changing the
+    tip's first-order motion (the tracker's branch-consistent continuation).
+    0 (default) is the plain LM step, bit for bit.
     """
     eps = bound_eps(q.dtype)
     e = pose_error(R_t, p_t, R, p)
@@ -96,9 +104,18 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg):
     pinned = outward
     Jm = jnp.where(pinned[None, :], jnp.zeros_like(J), J)
     lam = cfg.damping + 0.5 * jnp.sum(e * e)
-    A = _mm(Jm, Jm.T) + lam * jnp.eye(6, dtype=q.dtype)
-    dq = _mv(Jm.T, jnp.stack(cholesky_solve([[A[i, j] for j in range(6)] for i in range(6)],
-                                             [e[i] for i in range(6)])))
+    # J J^T as a sum of column outer products: no (6, nq, 6) intermediate
+    A = lam * jnp.eye(6, dtype=q.dtype)
+    for k in range(Jm.shape[1]):
+        A = A + Jm[:, k, None] * Jm[None, :, k]
+    A_l = [[A[i, j] for j in range(6)] for i in range(6)]
+    dq = _mv(Jm.T, jnp.stack(cholesky_solve(A_l, [e[i] for i in range(6)])))
+    if null_gain:
+        mid, half = 0.5 * (lo + hi), jnp.maximum(0.5 * (hi - lo), 1e-6)
+        z = -null_gain * (q - mid) / (half * half)
+        z = jnp.where(pinned, jnp.zeros_like(z), z)
+        Jz = _mv(Jm, z)
+        dq = dq + z - _mv(Jm.T, jnp.stack(cholesky_solve(A_l, [Jz[i] for i in range(6)])))
     big = jnp.max(jnp.abs(dq))
     dq = dq * jnp.minimum(1.0, cfg.max_iteration_step / jnp.maximum(big, 1e-30))
     # saturation: largest alpha in [0, 1] with lo <= q + alpha dq <= hi
@@ -116,14 +133,16 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg):
     return q_new, (at_hi & out_hi) | (at_lo & out_lo)
 
 
-def lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg, unroll: bool = False):
+def lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg, unroll: bool = False,
+                  null_gain: float = 0.0):
     """``iters`` saturated LM iterations from q_init (kinematics evaluated at
-    the top of each iteration, so the loop body holds one copy); returns q."""
+    the top of each iteration, so the loop body holds one copy); returns q.
+    ``null_gain``: the joint-centring null-space term of ``lm_step``."""
 
     def body(_, c):
         q, outward = c
         R, p, J = arm_tip_jacobian(arm, q)
-        return lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg)
+        return lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain)
 
     q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)), unroll=bool(unroll))
     return q
