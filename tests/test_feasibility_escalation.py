@@ -101,7 +101,9 @@ def test_escalation_accepts_every_hard_reachable_target(chain, hard):
 
 def test_unreachable_targets_stay_rejected_and_the_reach_bound_is_sound(chain, arm, hard):
     R, p = hard
-    far = p + np.array([1.0, 0.0, 0.3])  # beyond the arm's reach, every one of them
+    o_base = np.asarray(F.reach_bound(arm)[0])
+    u = (p - o_base) / np.linalg.norm(p - o_base, axis=1, keepdims=True)
+    far = o_base + 1.2 * u  # 1.2 m from the shoulder: beyond the arm's reach, every one of them
     below = p.copy()
     below[:, 2] = -0.5  # under the workspace floor: within reach of nothing valid
     ok_far = solve(chain, R, far, ESCALATED)[0]
@@ -110,16 +112,21 @@ def test_unreachable_targets_stay_rejected_and_the_reach_bound_is_sound(chain, a
     beyond = jax.vmap(F.beyond_reach, in_axes=(None, 0, 0, None))
     assert np.asarray(beyond(arm, jnp.asarray(R), jnp.asarray(far), ESCALATED)).all()
     # sound: never fires on a reachable target (hard set, and random in-limit poses)
-    qs = np.asarray(kin.random_configurations(jax.random.key(3), chain, 512, 0.0))
+    qs = np.array(kin.random_configurations(jax.random.key(3), chain, 512, 0.0))
     Rr, pr = jax.vmap(lambda q: kin.arm_tip(arm, q))(jnp.asarray(qs))
     assert not np.asarray(beyond(arm, jnp.asarray(R), jnp.asarray(p), ESCALATED)).any()
     assert not np.asarray(beyond(arm, Rr, pr, ESCALATED)).any()
-    # and it is not vacuous: the stretched arm's tip is within a few cm of the bound
-    o_base, L = F.reach_bound(arm)
+    # and it is not vacuous: with the elbow stretched to its limit the wrist
+    # anchor comes within 10 cm of the bound (the triangle inequality over
+    # the link offsets ignores the right angle between 0.316 m and 0.0825 m)
+    _, L = F.reach_bound(arm)
     T = arm.tip_frame - 1
-    o = np.asarray(pr) + np.einsum("nij,j->ni", np.asarray(Rr) @ np.asarray(arm.R_tip).T,
+    qs[:, 3] = float(chain.q_max[3])
+    Rs, ps = jax.vmap(lambda q: kin.arm_tip(arm, q))(jnp.asarray(qs))
+    o = np.asarray(ps) + np.einsum("nij,j->ni", np.asarray(Rs) @ np.asarray(arm.R_tip).T,
                                    np.asarray(arm.anchor[T] - arm.p_tip))
-    assert float(L) - np.max(np.linalg.norm(o - np.asarray(o_base), axis=1)) < 0.05
+    d = np.linalg.norm(o - o_base, axis=1)
+    assert d.max() <= float(L) and float(L) - d.max() < 0.1
 
 
 def joint_walks(chain, n, seed, W=4):
