@@ -24,6 +24,21 @@ over looped paths/s. For cold IK a second baseline: the same algorithm
 MuJoCo's C kinematics (mj_kinematics + mj_jacSite) and NumPy
 (cold_baseline_ratio).
 
+Escalation (``FeasibilityConfig.escalate``, issue #18): every batch is run
+twice in the same process on the same inputs, first round only ("before")
+and with the failures escalated ("after"); the figures carry both
+throughputs, the cost (1 - after / before) and the acceptance rates with
+95 % Clopper-Pearson and Wilson intervals: random reachable targets, the
+feasible-by-construction paths, and unreachable targets (1.2 m from the
+shoulder, every one beyond reach: must stay 0 %).
+
+Peer: where ``torch`` and ``pytorch_kinematics`` are installed, its batched
+``PseudoInverseIK`` solves the same cold targets (same seed count, the same
+tolerances; every returned solution then checked by this module's own
+post-solve checks: limits with margin, workspace, self-collision) and the
+figures carry its solves/s, acceptance and our/peer ratio; otherwise the
+peer is reported as skipped with the reason (neither is a dependency).
+
 PyRoki's published figure is printed for scale only: it was measured on a
 different GPU (RTX 4090) with a different recipe.
 
@@ -245,6 +260,116 @@ class MujocoDLS:
         return best[0], best[2]
 
 
+# ------------------------------------------------------------ acceptance
+def rate(ok) -> dict:
+    """Acceptance of a boolean array: k / n with 95 % Clopper-Pearson and
+    Wilson intervals."""
+    from knowbody_jax.studies.calibration_sweep import clopper_pearson, wilson
+
+    ok = np.asarray(ok, bool).reshape(-1)
+    k, n = int(ok.sum()), int(ok.size)
+    return {"accepted": k, "n": n, "rate": k / n if n else None, "clopper_pearson_95": list(clopper_pearson(k, n)),
+            "wilson_95": list(wilson(k, n))}
+
+
+def unreachable_targets(arm, R_t, p_t):
+    """The targets' orientations at 1.2 m from the first joint's anchor along
+    the same direction: beyond the arm's reach (``feasibility.reach_bound``
+    is below 0.9 m for the FR3), so none may be accepted."""
+    from knowbody_jax import feasibility as F
+
+    o = np.asarray(F.reach_bound(arm)[0], float)
+    u = np.asarray(p_t, float) - o
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return R_t, (o + 1.2 * u).astype(np.asarray(p_t).dtype)
+
+
+def _interleaved(calls: dict, repeats: int = 5) -> tuple[dict, dict]:
+    """Best-of-``repeats`` wall time of each (compiled, args) in ``calls``,
+    the calls interleaved round by round (a shared machine's load then
+    falls on both sides alike), after one warm-up call each; returns
+    ({name: seconds}, {name: last output})."""
+    out = {k: _block(c(*a)) for k, (c, a) in calls.items()}
+    best = {k: np.inf for k in calls}
+    for _ in range(repeats):
+        for k, (c, a) in calls.items():
+            t0 = time.perf_counter()
+            out[k] = _block(c(*a))
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best, out
+
+
+# ------------------------------------------------------------------ the peer
+def peer_pytorch_kinematics(chain, arm, R_t, p_t, cfg, q0) -> dict:
+    """``pytorch_kinematics.PseudoInverseIK`` on the same flange targets
+    (n_seeds retries, ik_iterations x 4 iterations, the same tolerances),
+    its solutions checked by our post-solve checks (margin limits,
+    workspace, self-collision). Skipped (with the reason) when torch or
+    pytorch_kinematics is not installed; a failure inside it is reported,
+    never raised."""
+    try:
+        import pytorch_kinematics as pk
+        import torch
+    except ImportError as exc:
+        return {"status": "skipped", "reason": f"not installed: {exc.name or exc}"}
+    try:
+        from knowbody_jax import geometry as geo
+        from knowbody_jax import kinematics as kin
+        from knowbody_jax.sim.assets import asset_path
+
+        dev = "cuda" if torch.cuda.is_available() else "cpu"
+        tip_q = arm.q_index[arm.tip_frame - 1]
+        tip_body = next(chain.body_names[k] for k in range(len(chain.body_names)) if chain.body_q[k] == tip_q)
+        with open(asset_path("fr3.xml"), "rb") as f:
+            serial = pk.build_serial_chain_from_mjcf(f.read(), tip_body).to(device=dev, dtype=torch.float32)
+        m = cfg.joint_limit_margin
+        lim = torch.tensor(np.stack([np.asarray(chain.q_min) + m, np.asarray(chain.q_max) - m], 1), device=dev,
+                           dtype=torch.float32)
+        # flange-site targets -> the tip body's frame
+        R_b = np.einsum("nij,kj->nik", np.asarray(R_t, float), np.asarray(arm.R_tip, float))
+        p_b = np.asarray(p_t, float) - np.einsum("nij,j->ni", R_b, np.asarray(arm.p_tip, float))
+        quat = np.asarray(jax.vmap(geo.mat_to_quat)(jnp.asarray(R_b)))
+        goal = pk.Transform3d(pos=torch.tensor(p_b, device=dev, dtype=torch.float32),
+                              rot=torch.tensor(quat, device=dev, dtype=torch.float32), device=dev)
+        ik = pk.PseudoInverseIK(serial, max_iterations=4 * cfg.ik_iterations, num_retries=cfg.n_seeds,
+                                joint_limits=lim,
+                                early_stopping_any_converged=True, pos_tolerance=cfg.tol_pos,
+                                rot_tolerance=cfg.tol_rot, debug=False, lr=0.2)
+        ik.solve(goal)  # warm-up (allocations, kernels)
+        if dev == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        sol = ik.solve(goal)
+        if dev == "cuda":
+            torch.cuda.synchronize()
+        dt_run = time.perf_counter() - t0
+        qs = sol.solutions.detach().cpu().numpy().astype(float)  # (B, retries, nq)
+        B, K = qs.shape[:2]
+        lo, hi = np.asarray(chain.q_min) + m, np.asarray(chain.q_max) - m
+
+        @jax.jit
+        def checks(q, R, p):
+            Rq, pq, d = kin.tip_and_distance(arm, q)
+            pe, re = kin.residual(R, p, Rq, pq)
+            return pe, re, d, pq
+
+        rows = jnp.asarray(qs.reshape(-1, chain.nq), chain.dtype)
+        Rr = jnp.repeat(jnp.asarray(R_t, chain.dtype), K, axis=0)
+        pr = jnp.repeat(jnp.asarray(p_t, chain.dtype), K, axis=0)
+        pe, re, d, pq = (np.asarray(x) for x in jax.vmap(checks)(rows, Rr, pr))
+        wlo, whi = np.asarray(cfg.workspace_lo), np.asarray(cfg.workspace_hi)
+        q2 = qs.reshape(-1, chain.nq)
+        valid = ((pe <= cfg.tol_pos) & (re <= cfg.tol_rot) & (d >= cfg.collision_margin)
+                 & np.all((q2 >= lo - 1e-6) & (q2 <= hi + 1e-6), axis=1) & np.all((pq >= wlo) & (pq <= whi), axis=1))
+        ok = valid.reshape(B, K).any(axis=1)
+        del q0
+        return {"status": "measured", "package": f"pytorch_kinematics {getattr(pk, '__version__', '?')}",
+                "device": dev, "solves_per_s": B / dt_run, "acceptance": rate(ok),
+                "recipe": f"PseudoInverseIK, {cfg.n_seeds} retries x {4 * cfg.ik_iterations} iterations, lr 0.2"}
+    except Exception as exc:  # the peer never breaks the benchmark
+        return {"status": "failed", "reason": f"{type(exc).__name__}: {exc}"[:300]}
+
+
 # ---------------------------------------------------------------- command line
 def build_parser():
     p = argparse.ArgumentParser(
@@ -271,6 +396,7 @@ def build_parser():
                    help="time path batches made only of paths found feasible in a first pass (so the batch-level "
                         "cond skips the cold solves: isolates the sequential path solve)")
     p.add_argument("--only", choices=("cold", "paths"), help="run one half only (its baseline too)")
+    p.add_argument("--no-peer", action="store_true", help="skip the pytorch_kinematics peer even where installed")
     C.add_seed(p)
     C.add_output(p, NAME)
     return p
@@ -296,6 +422,7 @@ class Config:
     feasible_only: bool = False
     only: str | None = None  # "cold" or "paths"
     seed: int = 0
+    no_peer: bool = False  # skip the pytorch_kinematics peer
 
 
 def run(config: Config = Config(), progress=None) -> C.StudyResult:
@@ -324,10 +451,14 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
                                    path_iterations=args.path_iterations, max_translation=0.005,
                                    max_rotation=0.03, max_samples=32,
                                    unroll_path_iterations={"auto": None, "on": True, "off": False}[args.unroll])
+    # the same settings without the escalation: the "before" of every batch
+    before_cfg = dataclasses.replace(cold_cfg, escalate=False)
+    path_before = dataclasses.replace(path_cfg, escalate=False)
     eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
     arm = kin.arm_from_chain(chain, eye, zero)
     q_ready = jnp.asarray(kin.FR3_READY, dt)
-    figures: dict = {"device": device, "dtype": dtype_name, "cold": [], "paths": []}
+    figures: dict = {"device": device, "machine": C.machine(), "dtype": dtype_name, "cold": [], "paths": [],
+                     "peer": {"status": "skipped", "reason": "--no-peer" if args.no_peer else "cold half not run"}}
 
     cold_base = best_cold = None
     if cold_sizes:
@@ -335,18 +466,36 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
         for B in cold_sizes:
             R_t, p_t = reachable_targets(chain, arm, B, args.seed + B, cold_cfg)
             R_t, p_t = jnp.asarray(R_t, dt), jnp.asarray(p_t, dt)
-            t0 = time.perf_counter()
-            comp = F.solve_ik_batch.lower(chain, q_ready, R_t, p_t, eye, zero, config=cold_cfg).compile()
-            t_compile = time.perf_counter() - t0
-            _block(comp(chain, q_ready, R_t, p_t, eye, zero))
-            t0 = time.perf_counter()
-            ok, q, pe, re = _block(comp(chain, q_ready, R_t, p_t, eye, zero))
-            dt_run = time.perf_counter() - t0
-            ok, pe, re = np.asarray(ok), np.asarray(pe), np.asarray(re)
-            row = {"batch": B, "compile_s": t_compile, "solves_per_s": B / dt_run, "success_rate": float(ok.mean()),
-                   "pos_err_p50_m": float(np.percentile(pe, 50)), "pos_err_p99_m": float(np.percentile(pe, 99)),
-                   "rot_err_p50_rad": float(np.percentile(re, 50)), "rot_err_p99_rad": float(np.percentile(re, 99))}
+            row = {"batch": B}
+            comps, t_comp = {}, {}
+            for tag, cfg in (("before", before_cfg), ("after", cold_cfg)):
+                t0 = time.perf_counter()
+                comps[tag] = (F.solve_ik_batch.lower(chain, q_ready, R_t, p_t, eye, zero, config=cfg).compile(),
+                              (chain, q_ready, R_t, p_t, eye, zero))
+                t_comp[tag] = time.perf_counter() - t0
+            times, outs = _interleaved(comps, 3 if B > 4096 else 5)
+            for tag in ("before", "after"):
+                comp, t_compile, dt_run = comps[tag][0], t_comp[tag], times[tag]
+                ok, q, pe, re = (np.asarray(x) for x in outs[tag])
+                row[tag] = {"compile_s": t_compile, "solves_per_s": B / dt_run, "success_rate": float(ok.mean()),
+                            "acceptance": rate(ok), "pos_err_p50_m": float(np.percentile(pe, 50)),
+                            "pos_err_p99_m": float(np.percentile(pe, 99)),
+                            "rot_err_p50_rad": float(np.percentile(re, 50)),
+                            "rot_err_p99_rad": float(np.percentile(re, 99))}
+                if tag == "after":
+                    R_u, p_u = unreachable_targets(arm, R_t, p_t)
+                    row["unreachable"] = rate(np.asarray(comp(chain, q_ready, R_u, p_u, eye, zero)[0]))
+                    # within reach of the bound but under the workspace floor: escalated, still rejected
+                    p_f = p_t.at[:, 2].set(-0.3)
+                    row["unreachable_below_floor"] = rate(np.asarray(comp(chain, q_ready, R_t, p_f, eye, zero)[0]))
+            row.update({k: row["after"][k] for k in ("compile_s", "solves_per_s", "success_rate", "pos_err_p50_m",
+                                                      "pos_err_p99_m", "rot_err_p50_rad", "rot_err_p99_rad")})
+            row["escalation_cost"] = 1.0 - row["after"]["solves_per_s"] / row["before"]["solves_per_s"]
             figures["cold"].append(row)
+            if B == cold_sizes[-1] and not args.no_peer:
+                figures["peer"] = peer_pytorch_kinematics(chain, arm, np.asarray(R_t), np.asarray(p_t), cold_cfg,
+                                                          q_ready)
+                figures["peer"]["batch"] = B
 
         # MuJoCo + NumPy baseline, same algorithm
         base = MujocoDLS(chain, cold_cfg)
@@ -368,25 +517,35 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
             q0, p, quat = smooth_paths(chain, arm, B, args.seed + 3 * B, args.waypoints, args.per_segment, path_cfg)
             cargs = (chain, jnp.asarray(q0, dt), eye, zero, False, jnp.asarray(p, dt), jnp.asarray(quat, dt),
                      jnp.ones(p.shape[:2], bool))
-            t0 = time.perf_counter()
-            comp = F.check_paths_core.lower(*cargs, config=path_cfg).compile()
-            t_compile = time.perf_counter() - t0
-            res = _block(comp(*cargs))
-            if args.feasible_only:
-                keep = np.flatnonzero(np.asarray(res.path_feasible))
-                take = np.resize(keep, B)
-                cargs = (chain, cargs[1][take], eye, zero, False, cargs[5][take], cargs[6][take], cargs[7])
-                _block(comp(*cargs))
-            t0 = time.perf_counter()
-            res = _block(comp(*cargs))
-            dt_run = time.perf_counter() - t0
-            ns = np.asarray(res.n_samples)
-            valid = np.asarray(res.status) != 2
-            row = {"batch": B, "compile_s": t_compile, "samples_per_path": float(ns[valid].mean()),
-                   "sample_solves_per_s": float(ns[valid].sum() / dt_run), "paths_per_s": B / dt_run,
-                   "padded_slots_per_s": B * args.waypoints * path_cfg.max_samples / dt_run,
-                   "feasible_rate": float(np.asarray(res.path_feasible).mean()),
-                   "invalid_rate": float(1 - valid.mean())}
+            row = {"batch": B}
+            comps, t_comp = {}, {}
+            for tag, cfg in (("before", path_before), ("after", path_cfg)):
+                t0 = time.perf_counter()
+                comp = F.check_paths_core.lower(*cargs, config=cfg).compile()
+                t_comp[tag] = time.perf_counter() - t0
+                run_args = cargs
+                if args.feasible_only:
+                    res = _block(comp(*cargs))
+                    keep = np.flatnonzero(np.asarray(res.path_feasible))
+                    take = np.resize(keep, B)
+                    run_args = (chain, cargs[1][take], eye, zero, False, cargs[5][take], cargs[6][take], cargs[7])
+                comps[tag] = (comp, run_args)
+            times, outs = _interleaved(comps, 3)
+            for tag, cfg in (("before", path_before), ("after", path_cfg)):
+                t_compile, dt_run, res = t_comp[tag], times[tag], outs[tag]
+                ns = np.asarray(res.n_samples)
+                valid = np.asarray(res.status) != 2
+                row[tag] = {"compile_s": t_compile, "samples_per_path": float(ns[valid].mean()),
+                            "sample_solves_per_s": float(ns[valid].sum() / dt_run), "paths_per_s": B / dt_run,
+                            "padded_slots_per_s": B * args.waypoints * cfg.max_samples / dt_run,
+                            "feasible_rate": float(np.asarray(res.path_feasible).mean()),
+                            "acceptance": rate(np.asarray(res.path_feasible)),
+                            "endpoint_acceptance": rate(np.asarray(res.endpoint_reachable)),
+                            "invalid_rate": float(1 - valid.mean())}
+            row.update({k: row["after"][k] for k in ("compile_s", "samples_per_path", "sample_solves_per_s",
+                                                      "paths_per_s", "padded_slots_per_s", "feasible_rate",
+                                                      "invalid_rate")})
+            row["escalation_cost"] = 1.0 - row["after"]["paths_per_s"] / row["before"]["paths_per_s"]
             figures["paths"].append(row)
 
         # per-path loop over the same jitted single-path function
@@ -417,7 +576,15 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
             "cold_baseline_solves_per_s": cold_base,
             "cold_baseline_success_rate": float(np.mean(okb)),
             "cold_baseline_ratio": best_cold / cold_base,
+            "cold_acceptance": best_cold_row["after"]["acceptance"],
+            "cold_acceptance_before": best_cold_row["before"]["acceptance"],
+            "cold_escalation_cost": best_cold_row["escalation_cost"],
+            "unreachable_acceptance": best_cold_row["unreachable"],
+            "unreachable_below_floor_acceptance": best_cold_row["unreachable_below_floor"],
         })
+        peer = figures.get("peer")
+        if peer and peer.get("status") == "measured":
+            peer["ours_over_peer"] = best_cold_row["solves_per_s"] / peer["solves_per_s"]
     if path_sizes:
         best_path_row = max(figures["paths"], key=lambda r: r["paths_per_s"])
         figures.update({
@@ -427,6 +594,9 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
             "baseline": "per-path Python loop over the jitted single-path check_path (same config, same machine)",
             "baseline_paths_per_s": loop_paths,
             "baseline_ratio": ratio,
+            "path_acceptance": best_path_row["after"]["acceptance"],
+            "path_acceptance_before": best_path_row["before"]["acceptance"],
+            "path_escalation_cost": best_path_row["escalation_cost"],
         })
     figures.update({
         "config": {"seeds": args.seeds, "ik_iterations": args.ik_iterations, "path_iterations": args.path_iterations,
@@ -475,6 +645,23 @@ def print_report(summary: dict, con=None) -> None:
         con.print(table)
         con.print(f"path baseline: {s['baseline_paths_per_s']:.3g} paths/s (Python loop over jitted check_path, "
                   f"{nb} paths); batched/looped = {s['baseline_ratio']:.3g}x")
+    ci = lambda a: (f"{a['accepted']}/{a['n']} = {a['rate']:.4%} (CP95 [{a['clopper_pearson_95'][0]:.4%}, "  # noqa: E731
+                    f"{a['clopper_pearson_95'][1]:.4%}])")
+    for row in s["cold"]:
+        con.print(f"cold batch {row['batch']}: accepted before {ci(row['before']['acceptance'])}, after "
+                  f"{ci(row['after']['acceptance'])}; unreachable accepted {ci(row['unreachable'])}; escalation "
+                  f"cost {row['escalation_cost']:+.1%} ({row['before']['solves_per_s']:.3g} -> "
+                  f"{row['after']['solves_per_s']:.3g} solves/s)")
+    for row in s["paths"]:
+        con.print(f"paths batch {row['batch']}: feasible before {ci(row['before']['acceptance'])}, after "
+                  f"{ci(row['after']['acceptance'])}; escalation cost {row['escalation_cost']:+.1%} "
+                  f"({row['before']['paths_per_s']:.3g} -> {row['after']['paths_per_s']:.3g} paths/s)")
+    peer = s.get("peer") or {}
+    if peer.get("status") == "measured":
+        con.print(f"peer {peer['package']} on {peer['device']}: {peer['solves_per_s']:.3g} solves/s, accepted "
+                  f"{ci(peer['acceptance'])}; ours/peer = {peer.get('ours_over_peer', float('nan')):.3g}x")
+    else:
+        con.print(f"peer (pytorch_kinematics): {peer.get('status')} ({peer.get('reason')})")
     con.print(f"[dim]for scale only (another GPU, another recipe): {s['pyroki_context']}[/]")
 
 
@@ -517,7 +704,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
         path_sizes=tuple(args.path_sizes) if args.path_sizes else None, baseline_n=args.baseline_n,
         seeds=args.seeds, ik_iterations=args.ik_iterations, path_iterations=args.path_iterations,
         waypoints=args.waypoints, per_segment=args.per_segment, unroll=args.unroll, float64=args.float64,
-        feasible_only=args.feasible_only, only=args.only, seed=args.seed)
+        feasible_only=args.feasible_only, only=args.only, seed=args.seed, no_peer=args.no_peer)
 
 
 def main(argv: list[str] | None = None) -> int:
