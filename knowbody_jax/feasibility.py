@@ -35,6 +35,20 @@ never assumed clear. ``attachment_clearance_status`` is ``UNKNOWN`` unless the
 caller asserts ``attachment_known`` (the held tool, if any, is covered by the
 chain's capsules), and never reported clear for an invalid path.
 
+Only the failures are escalated (``FeasibilityConfig.escalate``): a path
+whose tracking failed is tracked again with more LM iterations a sample and
+a joint-centring null-space term (``escalated_config``;
+``kinematics.lm_step``), so that the redundant arm's self-motion stays off
+the limit margins (branch-consistent continuation); an endpoint solve no
+seed passed continues its best seed; a cold target of ``solve_ik_batch``
+no seed reached gets ``escalation_seeds`` new Halton seeds too
+(``cold_solve_escalated``). Batches re-solve only the failed lanes, in
+chunks (``escalate_lanes``), so the cost follows the failures. A target that
+``beyond_reach`` certifies unreachable (the tip frame's joint anchor, fixed
+by the target pose, farther from the first joint than the sum of the link
+offsets) is never escalated, and its cold solves try one seed: an
+unreachable request stays cheap.
+
 The cold solves (endpoint, flip classification) run after the path scans,
 behind one ``lax.cond`` for the whole batch: a batch whose paths are all
 feasible (the executor's usual single check) or invalid skips them.
@@ -187,6 +201,8 @@ class FeasibilityConfig:
       failures (a while loop: none when nothing failed).
     path_null_gain: null-space gain of the per-sample path solve (0 = plain
       LM; ``escalated_config`` sets it).
+    path_substeps: the per-sample solve reaches its target from the previous
+      solution's tip pose in this many equal steps (1 = directly).
     """
 
     max_translation: float = 0.02
@@ -218,6 +234,7 @@ class FeasibilityConfig:
     escalation_null_gain: float = 0.05
     escalation_share: int = 64
     path_null_gain: float = 0.0
+    path_substeps: int = 1
 
     def __post_init__(self):
         for name in ("max_translation", "max_rotation", "tol_pos", "tol_rot", "damping",
@@ -226,7 +243,7 @@ class FeasibilityConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"FeasibilityConfig.{name} must be a finite positive number, got {v!r}")
         for name in ("max_samples", "ik_iterations", "path_iterations", "n_seeds", "escalation_seeds",
-                     "escalation_iterations", "escalation_path_iterations", "escalation_share"):
+                     "escalation_iterations", "escalation_path_iterations", "escalation_share", "path_substeps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"FeasibilityConfig.{name} must be an int >= 1, got {v!r}")
@@ -822,7 +839,19 @@ def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConf
     """Solve one path sample from the previous sample's joints q and check
     it: (q_new, Stage code, pos_err, rot_err, min capsule distance, |dq|).
     ``small``: checks through ``_sample_checks_small``."""
-    qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
+    if cfg.path_substeps > 1:
+        # continuation: from the tip pose of q toward the sample's target in
+        # path_substeps equal steps (lerp / slerp), each solved from the last
+        R0, p0 = kin.arm_tip(arm, q)
+        qa, qb = geo.mat_to_quat(R0), geo.mat_to_quat(R_t)
+        qn_ = q
+        for i in range(1, cfg.path_substeps):
+            t = i / cfg.path_substeps
+            qn_ = kin.lm_iterations(arm, qn_, geo.quat_to_mat(geo.slerp(qa, qb, t)), p0 + t * (p_t - p0), lo, hi,
+                                    cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
+        qn_ = kin.lm_iterations(arm, qn_, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
+    else:
+        qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
     checks = _sample_checks_small if small else _sample_checks
     conv, at_bound, in_lim, in_ws, dist, pe, re, clear = checks(arm, qn_, R_t, p_t, lo, hi, cfg, scene)
     dq = jnp.max(jnp.abs(qn_ - q_prev))
@@ -977,9 +1006,11 @@ def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, 
         # failed paths (endpoint not certainly out of reach) tracked again
         q0b = jnp.broadcast_to(q0, (p_wp.shape[0], q0.shape[-1]))
 
+        scan_e = jax.vmap(_scan_one, in_axes=(None, None, None, 0, None, 0, 0, 0, None, None))
+
         def track(idx):
-            return scan(arm, att_fin, att_ok, q0b[idx], known, p_wp[idx], quat_wp[idx], mask[idx],
-                        escalated_config(cfg), scene)
+            return scan_e(arm, att_fin, att_ok, q0b[idx], known, p_wp[idx], quat_wp[idx], mask[idx],
+                          escalated_config(cfg), scene)
 
         inter = escalate_lanes(~inter["invalid"] & inter["any_fail"] & ~end_far, inter, track,
                                lambda new, old: ~new["any_fail"], cfg.escalation_share)

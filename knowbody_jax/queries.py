@@ -1307,12 +1307,33 @@ def _scene_of(b: _Bound):
 
 
 def _outside_workspace(P: np.ndarray, config: feas.FeasibilityConfig) -> str | None:
-    lo, hi = np.asarray(config.workspace_lo, float), np.asarray(config.workspace_hi, float)
-    for k, p in enumerate(P):
-        if not (np.all(p >= lo) and np.all(p <= hi)):
+    lo, hi = config.workspace_lo, config.workspace_hi
+    for k, p in enumerate(np.asarray(P, float).tolist()):
+        if not all(a <= x <= b for a, x, b in zip(lo, p, hi)):
             return (f"segments[{k}]: flange waypoint {_lst(p, 4)} m is beyond the declared workspace "
                     f"{[list(config.workspace_lo), list(config.workspace_hi)]} m")
     return None
+
+
+_TELEMETRY: dict[str, dict] = {}
+
+
+def _feasibility_telemetry(b: _Bound) -> tuple[dict | None, str | None]:
+    """The measured state the relation needs (``_Bound.telemetry`` of q, the
+    flange pose and the opening, plus the flange quaternion ``quat_t``),
+    parsed once per observation record (E's records are immutable); callers
+    get their own copy of the dict."""
+    rid = b.obs.record_id
+    tel = _TELEMETRY.get(rid)
+    if tel is None:
+        tel, why = b.telemetry("q", "R_base_flange", "p_base_flange", "opening")
+        if why:
+            return None, why
+        tel["quat_t"] = _mat_to_quat(tel["R_base_flange"])
+        if len(_TELEMETRY) > 64:
+            _TELEMETRY.clear()
+        _TELEMETRY[rid] = tel
+    return dict(tel), None
 
 
 def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath | None]:
@@ -1320,10 +1341,9 @@ def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath
     v = b.view
     cv = {k: v.versions[k] for k in ("C", "D")}
     common = dict(frame="base", unit="m, rad")
-    tel, why = b.telemetry("q", "R_base_flange", "p_base_flange", "opening")
+    tel, why = _feasibility_telemetry(b)
     if why:
         return b.out("unknown", component_versions=cv, limitations=[why], **common), None
-    tel["quat_t"] = _mat_to_quat(tel["R_base_flange"])
     P, Q, why, uses_tip, lim = _waypoints(b, tel)
     if why:
         if "quaternion" in why:
@@ -1392,7 +1412,7 @@ def _motion_feasibility(b: _Bound, with_path: bool) -> tuple[dict, CertifiedPath
     if with_path and feasible and path is not None:
         qs, piece = path
         seg_of = np.asarray(owner, np.int64)[piece]
-        cert = CertifiedPath(q_start=np.asarray(tel["q"], float), q=qs, segment=seg_of, q_end=qs[-1].copy(),
+        cert = CertifiedPath(q_start=np.array(tel["q"], float), q=qs, segment=seg_of, q_end=qs[-1].copy(),
                              n_pieces=len(owner), observation_id=b.obs.observation_id, body_id=b.req["body_id"],
                              joint_names=tuple(v.chain.joint_names))
     return out, cert

@@ -92,10 +92,13 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
 
     ``null_gain`` > 0 (static) adds a joint-centring term in the null space
     of the damped task: dq = J^T A^-1 e + (I - J^T A^-1 J) z with
-    z = -null_gain (q - mid) / half^2 (mid, half: centre and half-width of
-    [lo, hi]), the gradient step of sum ((q - mid) / half)^2 / 2; it keeps
-    a redundant arm's self-motion off its joint limits without changing the
-    tip's first-order motion (the tracker's branch-consistent continuation).
+    z = null_gain (4 push - (q - mid) / half^2) (mid, half: centre and
+    half-width of [lo, hi]; push in [-1, 1] grows linearly inside a band of
+    min(0.3 rad, half / 2) from either bound, pointing inward): a weak pull to
+    the middle and a strong one off the bounds. It keeps a redundant arm's
+    self-motion off its joint limits without changing the tip's first-order
+    motion (the tracker's branch-consistent continuation); a pinned joint
+    may be moved inward, never outward.
     0 (default) is the plain LM step, bit for bit.
     """
     eps = bound_eps(q.dtype)
@@ -112,8 +115,11 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
     dq = _mv(Jm.T, jnp.stack(cholesky_solve(A_l, [e[i] for i in range(6)])))
     if null_gain:
         mid, half = 0.5 * (lo + hi), jnp.maximum(0.5 * (hi - lo), 1e-6)
-        z = -null_gain * (q - mid) / (half * half)
-        z = jnp.where(pinned, jnp.zeros_like(z), z)
+        band = jnp.minimum(0.3, 0.5 * half)
+        push = (jnp.maximum(band - (q - lo), 0.0) - jnp.maximum(band - (hi - q), 0.0)) / band
+        z = null_gain * (4.0 * push - (q - mid) / (half * half))
+        # a pinned joint may still be moved inward (off its bound), never out
+        z = jnp.where(pinned & ((z > 0) == (q >= mid)), jnp.zeros_like(z), z)
         Jz = _mv(Jm, z)
         dq = dq + z - _mv(Jm.T, jnp.stack(cholesky_solve(A_l, [Jz[i] for i in range(6)])))
     big = jnp.max(jnp.abs(dq))
