@@ -232,7 +232,7 @@ class FeasibilityConfig:
     escalation_iterations: int = 48
     escalation_path_iterations: int = 8
     escalation_null_gain: float = 0.05
-    escalation_share: int = 64
+    escalation_share: int = 128
     path_null_gain: float = 0.0
     path_substeps: int = 1
 
