@@ -600,6 +600,22 @@ def beyond_reach(arm: kin.Arm, R_t, p_t, cfg: FeasibilityConfig):
     return geo.safe_norm(o - o_base) > L + slack
 
 
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def beyond_reach_quat(arm: kin.Arm, quat, p_t, cfg: FeasibilityConfig):
+    """``beyond_reach`` of a target given as a unit wxyz quaternion (4,) and
+    a position (3,) (jitted: a host-side check before escalating)."""
+    return beyond_reach(arm, geo.quat_to_mat(jnp.asarray(quat, p_t.dtype)), p_t, cfg)
+
+
+def rerun_config(cfg: FeasibilityConfig) -> FeasibilityConfig:
+    """The settings of a host-level escalation of one failed path: the
+    escalated tracking (``escalated_config``) with the cold solves cut to
+    one seed, one iteration and no flip classification. Its result is used
+    only where the path then passes (the endpoint is then the tracked
+    path's last sample), so its cold solves never decide a verdict."""
+    return dataclasses.replace(escalated_config(cfg), n_seeds=1, ik_iterations=1, classify_flips=False)
+
+
 def cold_solve_escalated(arm: kin.Arm, q0, R_t, p_t, q_best, cfg: FeasibilityConfig,
                          scene: DeclaredScene | None = None, new_seeds: bool = True):
     """The escalated cold solve of one target a first ``cold_solve`` missed:
@@ -1150,43 +1166,51 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
         c0["q_path"] = jnp.full((L, nq), nan)
     c = track(cfg)
     w_last = jnp.max(jnp.where(n_int > 0, jnp.arange(W, dtype=jnp.int32), jnp.int32(0)))
-    R_e, p_e = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w_last, n_int[w_last] - 1)
-    end_far = beyond_reach(arm, R_e, p_e, cfg)
-    if cfg.escalate:
-        # a failed path whose endpoint is not certainly out of reach is
-        # tracked again (``escalated_config``); its result replaces the
-        # first only where it passes
-        c2 = jax.lax.cond(~invalid & c["fail"] & ~end_far, lambda: track(escalated_config(cfg)), lambda: c)
-        c = jax.tree_util.tree_map(lambda a, b: jnp.where(c2["fail"], a, b), c, c2)
+    zq = jnp.zeros(nq, dt)
+
+    def failed():
+        """Everything a failed path needs, behind one ``cond`` (a feasible
+        path runs none of it): the escalated tracking, then the cold solves
+        (a target beyond reach tries the q0 seed alone: it cannot be valid)."""
+        R_e, p_e = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w_last, n_int[w_last] - 1)
+        end_far = beyond_reach(arm, R_e, p_e, cfg)
+        cc = c
+        if cfg.escalate:
+            # tracked again (``escalated_config``) unless the endpoint is
+            # certainly out of reach; replaces the first only where it passes
+            c2 = jax.lax.cond(end_far, lambda: c, lambda: track(escalated_config(cfg)))
+            cc = jax.tree_util.tree_map(lambda x, y: jnp.where(c2["fail"], x, y), c, c2)
+        fail = cc["fail"]
+        stage = jnp.where(fail, cc["code"], jnp.int32(Stage.NONE))
+
+        def end_solve():
+            r = cold_solve_seeded(arm, q0_s, R_e, p_e, cfg, scene, far=end_far)
+            if not cfg.escalate:
+                return r
+            # no seed passed: the best one continued (``cold_solve_escalated``
+            # without new seeds, as the batch does)
+            r2 = jax.lax.cond(~r[0] & ~end_far,
+                              lambda: cold_solve_escalated(arm, q0_s, R_e, p_e, r[1], cfg, scene, new_seeds=False),
+                              lambda: r)
+            take = _better_solve(r2, r, cfg)
+            return tuple(jnp.where(take, x, y) for x, y in zip(r2, r))
+
+        ok_e, q_e, pe_e, re_e = jax.lax.cond(fail, end_solve, lambda: (jnp.asarray(False), zq, nan, nan))
+        if cfg.classify_flips:
+            need_flip = fail & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
+            flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(
+                arm, q0_s, cc["R_f"], cc["p_f"], dataclasses.replace(cfg, escalate=False), scene,
+                far=beyond_reach(arm, cc["R_f"], cc["p_f"], cfg))[0],
+                lambda: jnp.asarray(False))
+            stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
+        return cc, stage, ok_e, q_e, pe_e, re_e
+
+    def passed():
+        return c, jnp.int32(Stage.NONE), jnp.asarray(False), zq, nan, nan
+
+    c, stage, ok_e, q_e, pe_e, re_e = jax.lax.cond(~invalid & c["fail"], failed, passed)
     any_fail = c["fail"]
     k_fail = jnp.where(any_fail, c["k"], jnp.int32(L))
-    stage = jnp.where(any_fail, c["code"], jnp.int32(Stage.NONE))
-
-    # ---- cold solves, only where the verdict needs them (a target beyond
-    # reach tries the q0 seed alone: it cannot be valid)
-    need_end = ~invalid & any_fail
-
-    def end_solve():
-        r = cold_solve_seeded(arm, q0_s, R_e, p_e, cfg, scene, far=end_far)
-        if not cfg.escalate:
-            return r
-        # no seed passed: the best one continued (``cold_solve_escalated``
-        # without new seeds, as the batch does)
-        r2 = jax.lax.cond(~r[0] & ~end_far,
-                          lambda: cold_solve_escalated(arm, q0_s, R_e, p_e, r[1], cfg, scene, new_seeds=False),
-                          lambda: r)
-        take = _better_solve(r2, r, cfg)
-        return tuple(jnp.where(take, a, b) for a, b in zip(r2, r))
-
-    zq = jnp.zeros(nq, dt)
-    ok_e, q_e, pe_e, re_e = jax.lax.cond(need_end, end_solve, lambda: (jnp.asarray(False), zq, nan, nan))
-    if cfg.classify_flips:
-        need_flip = need_end & ((stage == Stage.IK) | (stage == Stage.JOINT_LIMIT))
-        flip = jax.lax.cond(need_flip, lambda: cold_solve_seeded(
-            arm, q0_s, c["R_f"], c["p_f"], dataclasses.replace(cfg, escalate=False), scene,
-            far=beyond_reach(arm, c["R_f"], c["p_f"], cfg))[0],
-            lambda: jnp.asarray(False))
-        stage = jnp.where(flip, jnp.int32(Stage.DISCONTINUITY), stage)
 
     path_ok = ~invalid & ~any_fail
     endpoint_ok = ~invalid & (ok_e | path_ok)

@@ -1153,6 +1153,20 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
     arm, att_fin, att_ok = query_arm(v, config)
     scene = feas.declared_scene(dtype=dt) if scene is None else scene
     nq = v.chain.nq
+    if config.escalate:
+        # escalate only the failures, from the host: the first call runs
+        # the plain core (its program stays small and fast); a failed path
+        # whose endpoint is not certainly out of reach is tracked again
+        # with the escalated settings, and that result is taken only where
+        # the path then passes (``feasibility.rerun_config``)
+        first = check_one_path(v, q0, P, Q, attachment_known, dataclasses.replace(config, escalate=False), scene,
+                               with_path)
+        r = first[0]
+        if r.status != Status.SUPPORTED or r.path_feasible or bool(feas.beyond_reach_quat(
+                arm, np.asarray(Q[-1], dt), np.asarray(P[-1], dt), config)):
+            return first
+        again = check_one_path(v, q0, P, Q, attachment_known, feas.rerun_config(config), scene, with_path)
+        return again if again[0].path_feasible else first
     if not with_path:
         x = np.zeros(nq + 8 * Wb + 1, dt)
         x[:nq] = q0
