@@ -1159,8 +1159,7 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
         # whose endpoint is not certainly out of reach is tracked again
         # with the escalated settings, and that result is taken only where
         # the path then passes (``feasibility.rerun_config``)
-        first = check_one_path(v, q0, P, Q, attachment_known, dataclasses.replace(config, escalate=False), scene,
-                               with_path)
+        first = check_one_path(v, q0, P, Q, attachment_known, _plain_config(config), scene, with_path)
         r = first[0]
         if r.status != Status.SUPPORTED or r.path_feasible or bool(feas.beyond_reach_quat(
                 arm, np.asarray(Q[-1], dt), np.asarray(P[-1], dt), config)):
@@ -1192,6 +1191,12 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
     idx = np.flatnonzero(np.asarray(pm))
     return _FeasibilityOut(np.asarray(f), np.asarray(i), nq), (np.asarray(qp, float)[idx],
                                                                 idx // config.max_samples)
+
+
+@functools.lru_cache(maxsize=32)
+def _plain_config(config: feas.FeasibilityConfig) -> feas.FeasibilityConfig:
+    """``config`` without the escalation (built once per config)."""
+    return dataclasses.replace(config, escalate=False)
 
 
 _FEAS_INTS = ("status", "reason", "endpoint_reachable", "path_feasible", "stage", "fail_segment", "fail_sample",
