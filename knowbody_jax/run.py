@@ -231,6 +231,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-images", action="store_true", help="do not attach images to the planner context")
     p.add_argument("--no-strips", action="store_true", help="do not write the per-trial image strips")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    # episodes in parallel (knowbody_jax.parallel): shards of the trial plan, one store each
+    p.add_argument("--workers", type=int, default=1,
+                   help="shard the trials over N local processes (one store each under OUT/shards/<i>; paired "
+                        "trials in one shard; B0 from the B0 cache; merged summary and OUT/index.json)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the shards as Ray tasks on the cluster at ADDRESS (auto, ray://host:port) or a local "
+                        "Ray (local); needs pip install 'knowbody-jax[ray]'")
+    ep.add_argument("--max-concurrency", type=int, default=None,
+                    help="requests in flight to the endpoint at most, across all workers (default unlimited)")
+    p.add_argument("--shard", default=None, help=argparse.SUPPRESS)  # I/N: a worker's part of the plan
+    p.add_argument("--endpoint-slots", type=Path, default=None, help=argparse.SUPPRESS)  # the limit's lock dir
     from knowbody_jax.studies.common import add_cache_dir
 
     add_cache_dir(p)
@@ -250,10 +261,24 @@ class TrialPlan:
                          [VARIANT_LABELS[v] for v in (getattr(args, "variant", None) or VARIANT_CHOICES)])
         self.protocol, self.seed = args.protocol, args.seed
         self.trials, self.max_attempts = args.trials, args.max_attempts
+        shard = getattr(args, "shard", None)  # "I/N": shard I of N (parallel.shard_units), paired trials together
+        self.shard = None if shard is None else tuple(int(x) for x in str(shard).split("/"))
 
     def __len__(self) -> int:
+        if self.shard is not None:
+            return sum(1 for _ in self)
         per_task = self.trials * len(self.planners) if self.protocol == "fixed" else self.max_attempts
         return len(self.tasks) * per_task
+
+    def __iter__(self):
+        if self.shard is None:
+            yield from self.all()
+            return
+        from knowbody_jax.parallel import shard_units
+
+        i, n = self.shard
+        units = set(shard_units(self.all(), n)[i])
+        yield from (p for p in self.all() if (p["task"], p["trial"]) in units)
 
     def groups(self) -> list[list[str]]:
         """The planners in the order their episodes run: those that pin B0
@@ -262,7 +287,8 @@ class TrialPlan:
         first = [pl for pl in self.planners if pl != "oracle"]
         return [g for g in (first, [pl for pl in self.planners if pl == "oracle"]) if g]
 
-    def __iter__(self):
+    def all(self):
+        """Every trial of the run (a shard's plan is its part of these)."""
         if self.protocol == "fixed":  # paired: the same layout seed for every planner of a (task, trial)
             for group in self.groups():
                 for task, ti in self.tasks:
@@ -407,7 +433,7 @@ def _planner(kind: str, task: str, args, *, transcript=None, replay=None):
         from knowbody_jax.harness.assistant import EvidenceAssistant
 
         assistant = EvidenceAssistant(args.model, base_url=args.base_url, timeout_s=args.timeout)
-    opts = dict(timeout_s=args.timeout, retry=RetryPolicy(max_tries=1 + args.max_retries),
+    opts = dict(timeout_s=args.timeout, retry=RetryPolicy(max_tries=1 + args.max_retries, jitter=0.25),
                 max_attempts=args.max_decision_attempts, max_tool_rounds=args.max_tool_rounds,
                 max_tool_calls=args.max_tool_calls, response_format=args.response_format,
                 temperature=args.temperature, max_consecutive_failures=args.max_consecutive_failures,
@@ -416,7 +442,13 @@ def _planner(kind: str, task: str, args, *, transcript=None, replay=None):
         from knowbody_jax.harness.transcript import ReplayPlanner
 
         return ReplayPlanner(replay, args.model, **opts)
-    return OpenAIPlanner.from_env(model=args.model, base_url=args.base_url, transcript=transcript, **opts)
+    planner = OpenAIPlanner.from_env(model=args.model, base_url=args.base_url, transcript=transcript, **opts)
+    if getattr(args, "max_concurrency", None):  # at most N requests in flight to this endpoint, across workers
+        from knowbody_jax.parallel import EndpointSlots, limited_client
+
+        slots = EndpointSlots(args.endpoint_slots or args.out / "endpoint-slots", args.base_url, args.max_concurrency)
+        planner.client = limited_client(planner.client, slots)
+    return planner
 
 
 def _verifier(robot, args, contract=None):
@@ -590,10 +622,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     apply_quick(args)
     store_dir = args.store or (args.out / "store")
-    why = args_problem(args) or store_dir_problem(store_dir, args)
+    from knowbody_jax import parallel
+
+    why = (args_problem(args) or parallel.sharding_problem(args)
+           or (None if args.shard else store_dir_problem(store_dir, args)))  # a shard's store: its parent's checks
     if why:
         print(f"knowbody run: error: {why}", file=sys.stderr)
         return 2
+    if args.shard is None and (args.workers > 1 or args.ray is not None):
+        return parallel.run_sharded(args, list(sys.argv[1:] if argv is None else argv))
     rc, _ = _execute(args, store_dir)
     return rc
 

@@ -567,15 +567,22 @@ def _safe_has(tools: ToolBox, eid: str) -> bool:
 class RetryPolicy:
     """Exponential backoff for 429, 5xx, timeouts and connection errors:
     delay_k = min(max_delay_s, base_delay_s * factor**k), at least the
-    server's Retry-After (capped); ``max_tries`` HTTP tries per request."""
+    server's Retry-After (capped); ``max_tries`` HTTP tries per request.
+    ``jitter``: the exponential part is stretched by a uniform factor in
+    [1, 1 + jitter) (still capped), so that workers throttled together do
+    not retry together."""
 
     max_tries: int = 3
     base_delay_s: float = 0.5
     factor: float = 2.0
     max_delay_s: float = 20.0
+    jitter: float = 0.0
 
     def delay(self, k: int, retry_after: float | None = None) -> float:
-        d = min(self.max_delay_s, self.base_delay_s * self.factor ** k)
+        import random
+
+        d = self.base_delay_s * self.factor ** k
+        d = min(self.max_delay_s, d * (1.0 + self.jitter * random.random()) if self.jitter > 0 else d)
         if retry_after is not None and math.isfinite(retry_after) and retry_after > 0:
             d = max(d, min(retry_after, self.max_delay_s))
         return d
