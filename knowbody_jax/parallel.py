@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["RAY_MISSING", "ray_module", "map_jobs", "EndpointSlots", "limited_client", "shard_units", "ShardJob",
-           "run_shard", "merge_summaries", "run_sharded", "sharding_problem", "MAX_WORKERS"]
+           "run_shard", "jax_settings", "merge_summaries", "run_sharded", "sharding_problem", "MAX_WORKERS"]
 
 MAX_WORKERS = 256
 RAY_MISSING = "--ray needs Ray, an optional extra: pip install 'knowbody-jax[ray]'"
@@ -256,16 +256,32 @@ class ShardJob:
     index: int
     argv: tuple[str, ...]
     out_dir: str
+    jax_settings: tuple[tuple[str, object], ...] = ()  # the parent's numerics (a spawned process starts fresh)
+
+
+def jax_settings() -> tuple[tuple[str, object], ...]:
+    """This process's JAX numerics settings (``studies.ablation.JAX_SETTINGS``),
+    for the workers to run with."""
+    import jax
+
+    from knowbody_jax.studies.ablation import JAX_SETTINGS
+
+    return tuple((name, getattr(jax.config, name)) for name in JAX_SETTINGS)
 
 
 def run_shard(job: ShardJob) -> dict:
     """Run one shard (``run.main`` on its command line; its output in
     ``OUT/shards/<i>/run.log``) and return its summary with its
     ``exit_status`` (``RuntimeError`` when it wrote none)."""
+    import jax
+
+    for name, value in job.jax_settings:
+        jax.config.update(name, value)
     from knowbody_jax.run import main
 
     path = Path(job.out_dir) / "summary.json"
     path.parent.mkdir(parents=True, exist_ok=True)
+    path.unlink(missing_ok=True)  # never read an earlier run's summary as this one's
     with open(path.parent / "run.log", "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         rc = main(list(job.argv))  # the shard's table and messages go to OUT/shards/<i>/run.log
     if not path.is_file():
@@ -386,7 +402,8 @@ def run_sharded(args, argv: Sequence[str]) -> int:
     if args.body == "b0":
         _prepare_b0(args, hardware, dirs, console)
     slots_dir = out / "endpoint-slots"
-    jobs = [ShardJob(i, _shard_argv(argv, d, i, n, resume=r, slots_dir=slots_dir), str(d))
+    settings = jax_settings()
+    jobs = [ShardJob(i, _shard_argv(argv, d, i, n, resume=r, slots_dir=slots_dir), str(d), settings)
             for i, (d, r) in enumerate(zip(dirs, resume))]
     done = map_jobs(run_shard, jobs, workers=min(max(args.workers, 1), n), ray=args.ray,
                     on_done=lambda i, s: console.print(f"shard {i}: {len(s['episodes'])} episode(s), "

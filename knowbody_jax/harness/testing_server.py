@@ -116,6 +116,8 @@ class ScriptedServer:
     Use as a context manager; ``base_url`` is ``http://127.0.0.1:PORT/v1``.
     ``requests``: list of ``{"path", "headers", "body"}`` (body parsed JSON,
     or ``{"_raw": text}`` when not JSON). ``served``: script entries used.
+    ``max_in_flight``: the most completion requests it answered at once
+    (a client-side concurrency limit's check).
     """
 
     def __init__(self, script: Iterable[ScriptedReply | Callable[[dict], ScriptedReply]] = (), *, lifetime_s: float = 60.0,
@@ -124,6 +126,7 @@ class ScriptedServer:
         self.default = default
         self.requests: list[dict] = []
         self.served = 0
+        self.in_flight = self.max_in_flight = 0  # completion requests answered concurrently (now / at most)
         self.model = model
         self.lifetime_s = float(lifetime_s)
         self._lock = threading.Lock()
@@ -186,9 +189,16 @@ class ScriptedServer:
                     return
                 if callable(entry):
                     entry = entry(body)
-                if entry.delay_s > 0 and server._stop.wait(entry.delay_s):
-                    return
-                self._send(entry.status, entry.body, entry.headers, entry.raw)
+                with server._lock:  # completion requests being answered now (``max_in_flight``)
+                    server.in_flight += 1
+                    server.max_in_flight = max(server.max_in_flight, server.in_flight)
+                try:
+                    if entry.delay_s > 0 and server._stop.wait(entry.delay_s):
+                        return
+                    self._send(entry.status, entry.body, entry.headers, entry.raw)
+                finally:
+                    with server._lock:
+                        server.in_flight -= 1
 
         self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True

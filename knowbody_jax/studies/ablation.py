@@ -32,6 +32,9 @@ hardware digest and its evidence / registry heads (``knowbody evidence
 verify OUT/robots/<shard>/store --summary OUT/robots/<shard>/summary.json``
 checks one). A scripted run gives the same per-episode results with 1 and N
 workers (the workers run with the parent's JAX numerics settings).
+``--ray ADDRESS``: the same jobs as Ray tasks (``parallel.map_jobs``) on
+the cluster at ADDRESS, or a local Ray (``local``); Ray is the optional
+extra ``pip install 'knowbody-jax[ray]'``.
 ``--resume``: shards with a ``summary.json`` of the same job are reused,
 a shard with a store but no summary is resumed (``knowbody run
 --resume``).
@@ -254,6 +257,7 @@ class Config:
     hardware_seed: int = 0  # instance (level, k): sample_hardware(level, hardware_seed + k)
     body: str | None = None  # b0 (default) or declared (quick)
     workers: int = 1
+    ray: str | None = None  # a Ray cluster address (or "local"): the instances as Ray tasks
     out: str = "out/ablation"
     continual_attempts: int | None = None  # continual part on one typical instance (default 8, quick 2; 0 = off)
     resamples: int = 2000
@@ -289,6 +293,13 @@ def config_problem(cfg: Config) -> str | None:
         return f"--trials must be in [1, 1000] (layout seeds seed + k stay below the next task's), got {cfg.trials}"
     if not 1 <= cfg.workers <= 256:
         return f"--workers must be in [1, 256], got {cfg.workers}"
+    if cfg.ray is not None:
+        from knowbody_jax.parallel import ray_module
+
+        try:
+            ray_module()
+        except RuntimeError as e:
+            return str(e)
     if not 0 <= cfg.continual_attempts <= MAX_TRIALS:
         return f"--continual-attempts must be in [0, {MAX_TRIALS}], got {cfg.continual_attempts}"
     if not (0 <= cfg.seed <= MAX_SEED - 1000 and 0 <= cfg.hardware_seed <= MAX_SEED - cfg.trials):
@@ -335,9 +346,13 @@ def shards_problem(jobs: list[InstanceJob]) -> str | None:
     return None
 
 
-def _run_jobs(jobs: list[InstanceJob], workers: int, progress) -> list[dict]:
+def _run_jobs(jobs: list[InstanceJob], workers: int, progress, ray: str | None = None) -> list[dict]:
     prog = progress or C.NullProgress()
     bar = prog.add_task(f"robot instances ({workers} worker{'s' if workers > 1 else ''})", total=len(jobs))
+    if ray is not None:  # Ray tasks (knowbody_jax.parallel.map_jobs)
+        from knowbody_jax.parallel import map_jobs
+
+        return map_jobs(run_job, jobs, workers=workers, ray=ray, on_done=lambda i, s: prog.advance(bar))
     if workers == 1:
         shards = []
         for job in jobs:
@@ -392,7 +407,7 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     why = shards_problem(jobs)
     if why:
         raise ValueError(why)
-    shards = _run_jobs(jobs, cfg.workers, progress)
+    shards = _run_jobs(jobs, cfg.workers, progress, ray=cfg.ray)
     fixed = [s for s in shards if s["protocol"] == "fixed"]
     episodes = [r for s in fixed for r in s["episodes"]]
     agg = aggregate(episodes, tasks=cfg.tasks, levels=cfg.levels, planners=cfg.planners, seed=cfg.seed,
@@ -409,7 +424,7 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     ran = [s for s in shards if not s["reused"]]
     n_eps = sum(len(s["episodes"]) for s in ran)  # run by this invocation (a resume reuses finished shards)
     figures = {"device": C.device_line(), "wall_s": wall, "config": _config_json(cfg),
-               "throughput": {"workers": cfg.workers, "episodes": n_eps, "robot_instances": len(ran),
+               "throughput": {"workers": cfg.workers, "ray": cfg.ray, "episodes": n_eps, "robot_instances": len(ran),
                               "reused_instances": len(shards) - len(ran),
                               "episodes_per_hour": 3600.0 * n_eps / wall if wall > 0 else None,
                               "instance_wall_s": C.stats([s["wall_s"] for s in ran]),
@@ -568,6 +583,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="b0: B0 recorded on each robot instance (~1 min each); declared: the datasheet body "
                         "(default b0; quick declared)")
     p.add_argument("--workers", type=int, default=1, help="local processes over robot instances")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the robot instances as Ray tasks on the cluster at ADDRESS (auto, ray://host:port) or a "
+                        "local Ray (local); needs pip install 'knowbody-jax[ray]'")
     p.add_argument("--continual-attempts", type=int, default=None,
                    help="continual protocol attempts per task on one typical instance (default 8; quick 2; 0 off)")
     p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
@@ -584,7 +602,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return Config(quick=args.quick, tasks=tuple(args.tasks) if args.tasks else None,
                   levels=tuple(args.levels) if args.levels else None, planners=tuple(dict.fromkeys(args.planners)),
                   trials=args.trials, seed=args.seed, hardware_seed=args.hardware_seed, body=args.body,
-                  workers=args.workers, out=args.out, continual_attempts=args.continual_attempts,
+                  workers=args.workers, ray=args.ray, out=args.out, continual_attempts=args.continual_attempts,
                   resamples=args.resamples, images=not args.no_images, cache_dir=args.cache_dir or None,
                   overwrite=args.overwrite, resume=args.resume)
 
