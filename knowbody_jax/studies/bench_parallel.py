@@ -16,7 +16,8 @@ calls through the real ``openai`` client wrapped by the run's endpoint limit
 small); ``episodes`` of them run on 1, 2, 4, 8 worker processes
 (``parallel.map_jobs``, spawn). Reported: wall time, episodes per hour,
 speed-up vs 1 worker and the ideal (``ceil(episodes / W)`` waves); the wall
-time includes the workers' process start-up. Physics and rendering are not
+time includes the workers' process start-up (and ``span_s``, from the first
+worker ready to the last episode done, leaves it out). Physics and rendering are not
 in (b): it isolates the latency-bound part that parallel workers overlap.
 """
 
@@ -104,18 +105,22 @@ def _vlm(cfg: Config, prog) -> dict:
                     for k in share if k]
             srv.max_in_flight = 0
             t0 = time.perf_counter()
-            map_jobs(endpoint_episode, jobs, workers=w)
+            spans = map_jobs(endpoint_episode, jobs, workers=w)
             wall = time.perf_counter() - t0
             ideal = math.ceil(cfg.episodes / w) * cfg.rounds * cfg.latency_s
+            span = max(x["end"] for x in spans) - min(x["start"] for x in spans)  # workers up (imports done)
             rows.append({"workers": w, "wall_s": wall, "episodes_per_hour": 3600.0 * cfg.episodes / wall,
-                         "max_in_flight": srv.max_in_flight, "ideal_wall_s": ideal})
+                         "span_s": span, "startup_s": wall - span, "max_in_flight": srv.max_in_flight,
+                         "ideal_wall_s": ideal})
             prog.advance(bar)
     base = rows[0]["wall_s"]
     for r in rows:
         r["speedup"] = base / r["wall_s"]
+        r["speedup_after_startup"] = rows[0]["span_s"] / r["span_s"]
         r["ideal_speedup"] = rows[0]["ideal_wall_s"] / r["ideal_wall_s"]
     return {"latency_s": cfg.latency_s, "episodes": cfg.episodes, "rounds": cfg.rounds, "cpu_ms": cfg.cpu_ms,
-            "rows": rows, "note": "wall time includes spawning the worker processes; max_in_flight is what the "
+            "rows": rows, "note": "wall time includes spawning the worker processes and their imports (startup_s); "
+                                  "span_s: first worker ready to last episode done; max_in_flight is what the "
                                   "server saw (the endpoint limit is the worker count)"}
 
 
@@ -170,11 +175,13 @@ def print_report(summary: dict, con) -> None:
     v = summary["vlm"]
     tb = Table(title=f"(b) fake VLM, {v['latency_s']:g} s per call, one process per worker: {v['episodes']} episodes x {v['rounds']} "
                      f"rounds ({summary['device']})")
-    for c in ("workers", "wall s", "episodes / h", "speed-up", "ideal", "max in flight"):
+    for c in ("workers", "wall s", "episodes / h", "speed-up", "span s", "speed-up after start-up", "ideal",
+              "max in flight"):
         tb.add_column(c)
     for r in v["rows"]:
         tb.add_row(str(r["workers"]), f"{r['wall_s']:.1f}", f"{r['episodes_per_hour']:.0f}", f"{r['speedup']:.2f}",
-                   f"{r['ideal_speedup']:.2f}", str(r["max_in_flight"]))
+                   f"{r['span_s']:.1f}", f"{r['speedup_after_startup']:.2f}", f"{r['ideal_speedup']:.2f}",
+                   str(r["max_in_flight"]))
     con.print(tb)
     a = summary.get("ablation")
     if a:
