@@ -102,6 +102,7 @@ def test_missing_ray_says_how_to_install(monkeypatch):
     assert "pip install 'knowbody-jax[ray]'" in P.sharding_problem(args)
 
 
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # ray.init starts its daemons (fork + exec)
 def test_ray_local_cluster_runs_two_shards_and_merges_them(single_run, tmp_path):
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'knowbody-jax[ray]')")
     from knowbody_jax.run import main
