@@ -8,6 +8,8 @@ as ``ray.remote`` tasks (one CPU each) on an existing cluster
 (``ray.init(address=ADDRESS)``, e.g. ``auto`` or ``ray://host:10001``) or,
 with ``ray="local"``, on a local Ray started here (``ray.init(num_cpus=
 workers)``); a Ray already initialized by the caller is used as it is.
+On a multi-node cluster the output directory must be on a filesystem that
+every node shares (each task writes its shard's store there).
 Ray is an optional extra (``pip install 'knowbody-jax[ray]'``). The jobs
 are plain picklable data and a top-level function; no scheduler of our own.
 
@@ -26,7 +28,8 @@ per-episode results with 1 and N workers. The parent merges the shard
 summaries (``merge_summaries``: episodes in trial-plan order, the table
 recomputed) into ``OUT/summary.json`` and writes ``OUT/index.json``
 naming every shard, its store, summary and evidence / registry heads
-(check one with ``knowbody evidence verify <store> --summary <summary>``).
+(check one with ``knowbody evidence verify <store> --summary <summary>``;
+the merged summary has no single chain head of its own).
 
 Endpoint limit (``EndpointSlots``): at most ``limit`` requests in flight
 to one base URL across all processes of a run: ``limit`` lock files under

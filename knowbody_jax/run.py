@@ -82,6 +82,16 @@ with the stored run manifest is refused, naming both, unless
 ``--override-stored-endpoint`` is given (recorded as an ``endpoint_override``
 record).
 
+``--workers N`` / ``--ray ADDRESS`` (``parallel.run_sharded``; fixed
+protocol): the trial plan in shards of paired trials (every planner of a
+(task, trial) in one shard) on N local processes or Ray tasks, one store
+each under ``OUT/shards/<i>/store`` (B0 from the B0 cache, the same for all
+shards), the merged ``summary.json`` and ``OUT/index.json`` naming every
+shard and its heads (verify each shard's store against its own summary).
+``--max-concurrency N``: at most N planner requests in flight to the
+endpoint across all workers (``parallel.EndpointSlots``); 429s back off
+(Retry-After, exponential with jitter, ``--max-retries``).
+
 ``run`` deletes nothing it did not make: an existing store (a directory with
 the ``STORE.json`` marker) is refused unless ``--overwrite`` is given, and
 then only the store's own files go; a directory without the marker is never

@@ -173,8 +173,8 @@ def print_report(summary: dict, con) -> None:
     from rich.table import Table
 
     v = summary["vlm"]
-    tb = Table(title=f"(b) fake VLM, {v['latency_s']:g} s per call, one process per worker: {v['episodes']} episodes x {v['rounds']} "
-                     f"rounds ({summary['device']})")
+    tb = Table(title=f"(b) fake VLM, {v['latency_s']:g} s per call, one process per worker: {v['episodes']} "
+                     f"episodes x {v['rounds']} rounds ({summary['device']})")
     for c in ("workers", "wall s", "episodes / h", "speed-up", "span s", "speed-up after start-up", "ideal",
               "max in flight"):
         tb.add_column(c)
