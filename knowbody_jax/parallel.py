@@ -446,4 +446,11 @@ def run_sharded(args, argv: Sequence[str]) -> int:
         _print_merged(merged["summary"], Console())
     console.print(f"summary: {out / 'summary.json'}   index: {out / 'index.json'} ({n} shards, "
                   f"{n_eps} episodes, {wall:.0f} s)")
+    for s in done:
+        if s.get("stopped"):
+            print(f"knowbody run: shard {s['shard_index']}: planner unavailable, shard stopped: {s['stopped']}",
+                  file=sys.stderr)
+        elif s["exit_status"] != 0:
+            print(f"knowbody run: shard {s['shard_index']} exited with status {s['exit_status']} (its output: "
+                  f"{dirs[s['shard_index']] / 'run.log'})", file=sys.stderr)
     return max([s["exit_status"] for s in done] or [0])

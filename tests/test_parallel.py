@@ -179,3 +179,19 @@ def test_endpoint_limit_holds_across_worker_processes(limit, tmp_path):
     else:
         overlap = max(s["start"] for s in spans) < min(s["end"] for s in spans)
         assert peak >= 2 or not overlap  # the limit is what held them apart, not the scheduling
+
+
+def test_a_sharded_vlm_run_keeps_the_endpoint_limit_and_stops_on_an_unavailable_planner(tmp_path, capsys):
+    from knowbody_jax.run import main
+
+    # every request waits 0.5 s, then 401 (the planner is unavailable: each shard's episode ends at its first call)
+    with ScriptedServer([], default=reply_error(401, "scripted 401").delayed(0.5), lifetime_s=300) as srv:
+        out = tmp_path / "vlm"
+        rc = main(["--planner", "openai", "--model", "scripted-model", "--base-url", srv.base_url, "--variant",
+                   "knowbody", "--tasks", "duck_box", "--trials", "2", "--body", "declared", "--no-strips",
+                   "--quiet", "--out", str(out), "--workers", "2", "--max-concurrency", "1"])
+        n, peak = len(srv.requests), srv.max_in_flight
+    assert rc == 1 and n == 2 and peak == 1  # two shards, one slot: never both requests in flight
+    merged = json.loads((out / "summary.json").read_text())
+    assert merged["stopped"] and "HTTP 401" in merged["stopped"]
+    assert [len(sh["episode_ids"]) for sh in _check_index(out, 2)["shards"]] == [1, 1]
