@@ -56,7 +56,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["RAY_MISSING", "ray_module", "map_jobs", "EndpointSlots", "limited_client", "shard_units", "ShardJob",
-           "run_shard", "jax_settings", "merge_summaries", "run_sharded", "sharding_problem", "MAX_WORKERS"]
+           "run_shard", "jax_settings", "merge_summaries", "prepare_b0", "run_sharded", "sharding_problem", "MAX_WORKERS"]
 
 MAX_WORKERS = 256
 RAY_MISSING = "--ray needs Ray, an optional extra: pip install 'knowbody-jax[ray]'"
@@ -306,8 +306,16 @@ def merge_summaries(shards: Sequence[dict], plan: Iterable[dict], protocol: str)
             "judge_verifier": judge_verifier_agreement(episodes)}
 
 
-def _prepare_b0(args, hardware, shard_dirs: list[Path], console) -> None:
-    """B0 into every new shard store from the B0 cache (one recording)."""
+def prepare_b0(hardware, shard_dirs: Sequence[Path], *, cache_dir=None, log: Callable[[str], None] = print,
+               init_fn: Callable | None = None) -> list[tuple[str, bool]]:
+    """B0 into every new shard store (``shard_dirs[i] / "store"``) from the
+    B0 cache (``body.cache.get_or_init`` keyed by ``hardware``): the first
+    records it on the robot instance when the cache has none, the others
+    get verified copies, so every shard pins the same B0. A shard that
+    already has a store (a resume) is left alone. ``init_fn(store,
+    config)``: default ``body.init.initialize_body`` on the instance's
+    model with its encoder offsets. Returns (body id, cache hit) per
+    prepared shard."""
     from knowbody_jax.body.cache import get_or_init
     from knowbody_jax.body.init import InitConfig, initialize_body
     from knowbody_jax.run import instance_model
@@ -320,12 +328,15 @@ def _prepare_b0(args, hardware, shard_dirs: list[Path], console) -> None:
             model["m"] = instance_model(hardware)
         return initialize_body(store, config, model=model["m"], joint_offsets=hardware.joint_offsets_rad)
 
+    out = []
     for d in shard_dirs:
-        if is_store(d / "store"):
+        if is_store(Path(d) / "store"):
             continue  # resumed
-        res, hit = get_or_init(d / "store", hardware, InitConfig(), init, cache_dir=getattr(args, "b0_cache", None),
-                               on_refuse=lambda why: console.print(f"B0 cache entry refused: {why}"))
-        console.print(f"{d.name}: B0 {res.body_id} ({'cache hit' if hit else 'recorded and cached'})")
+        res, hit = get_or_init(Path(d) / "store", hardware, InitConfig(), init_fn or init, cache_dir=cache_dir,
+                               on_refuse=lambda why: log(f"B0 cache entry refused: {why}"))
+        log(f"shard {Path(d).name}: B0 {res.body_id} ({'cache hit' if hit else 'recorded and cached'})")
+        out.append((res.body_id, hit))
+    return out
 
 
 def _store_has_manifest(store_dir: Path) -> bool:
@@ -403,7 +414,7 @@ def run_sharded(args, argv: Sequence[str]) -> int:
     where = f"Ray at {args.ray}" if args.ray is not None else f"{min(args.workers, n)} local process(es)"
     console.print(f"knowbody run: {len(plan)} trials in {n} shard(s) on {where}; paired trials stay in one shard")
     if args.body == "b0":
-        _prepare_b0(args, hardware, dirs, console)
+        prepare_b0(hardware, dirs, cache_dir=getattr(args, "b0_cache", None), log=console.print)
     slots_dir = out / "endpoint-slots"
     settings = jax_settings()
     jobs = [ShardJob(i, _shard_argv(argv, d, i, n, resume=r, slots_dir=slots_dir), str(d), settings)

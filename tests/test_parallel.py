@@ -84,6 +84,30 @@ def test_sharding_refusals(tmp_path, capsys):
     assert "--max-concurrency goes with --planner openai" in capsys.readouterr().err
 
 
+def test_shards_get_one_recorded_b0_from_the_cache(tmp_path):
+    from knowbody_jax.body.init import InitResult, declared_body
+    from knowbody_jax.sim.hardware import sample_hardware
+    from knowbody_jax.store import Knowledge, verify_store
+
+    calls = []
+
+    def fake_init(store, config):  # stands in for the ~1 min recording: one evidence record and a publication
+        calls.append(1)
+        store.evidence.append("observation", {"note": "stand-in for tau_0"})
+        body = declared_body()
+        bid = store.registry.publish(body, Knowledge(), note="B0 stand-in")
+        return InitResult(bid, store.registry.head()[1], body, {}, {}, {}, {}, (), ())
+
+    hw = sample_hardware("typical", 3)
+    dirs = [tmp_path / "shards" / str(i) for i in range(3)]
+    got = P.prepare_b0(hw, dirs, cache_dir=tmp_path / "b0cache", log=lambda s: None, init_fn=fake_init)
+    assert len(calls) == 1 and [hit for _, hit in got] == [False, True, True]  # recorded once, copied twice
+    assert len({bid for bid, _ in got}) == 1
+    heads = {verify_store(d / "store").evidence_head for d in dirs}
+    assert len(heads) == 1 and all(verify_store(d / "store").ok for d in dirs)  # the same chain in every shard
+    assert P.prepare_b0(hw, dirs, cache_dir=tmp_path / "b0cache", init_fn=fake_init) == []  # existing: untouched
+
+
 def test_missing_ray_says_how_to_install(monkeypatch):
     import builtins
 
