@@ -81,6 +81,7 @@ import hashlib
 import json
 import math
 import os
+import random
 import re
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -579,8 +580,6 @@ class RetryPolicy:
     jitter: float = 0.0
 
     def delay(self, k: int, retry_after: float | None = None) -> float:
-        import random
-
         d = self.base_delay_s * self.factor ** k
         d = min(self.max_delay_s, d * (1.0 + self.jitter * random.random()) if self.jitter > 0 else d)
         if retry_after is not None and math.isfinite(retry_after) and retry_after > 0:
