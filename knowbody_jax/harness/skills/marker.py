@@ -236,6 +236,14 @@ class MarkerSkill(StatefulSkill):
             self._ink_before = int(feedback.sensed.get("ink_points", 0) or 0)
         return out
 
+    def _stopped_on_something(self, fb: Feedback) -> bool:
+        """The pads stopped short of closed and of open (sensed opening,
+        ``flange.opening_m``; unknown counts as stopped: the lift checks)."""
+        op = (fb.sensed.get("flange") or {}).get("opening_m")
+        if op is None or not math.isfinite(float(op)):
+            return True
+        return 0.004 < float(op) < self._body.stroke_open_m - 0.01
+
     # ------------------------------------------------------------ geometry
     def _paper_xyz(self, xy, height: float) -> tuple[float, float, float]:
         """Paper-frame (x right, y up, m) point -> base frame at ``height``
@@ -293,8 +301,13 @@ class MarkerSkill(StatefulSkill):
             ), milestone="grasp", rationale="descend around the marker and close the gripper",
                 expected_observation="fingers stopped on the marker (blocked short of closed)")
         if st == "lift":
-            if failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False:
-                marker = (fb.sensed.get("objects") or {}).get("marker") or {}
+            marker = (fb.sensed.get("objects") or {}).get("marker") or {}
+            # the closed gripper can hide the marker from every view (its visible band between the holder
+            # walls and the pads is ~1 cm): an unseen marker is unknown, not fallen; with the pads stopped on
+            # something the lift round checks the grasp (its milestone needs the marker seen risen)
+            occluded = (not failed and "top" not in marker and fb.sensed.get("held") is not False
+                        and self._stopped_on_something(fb))
+            if not occluded and (failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False):
                 upright = "top" in marker and float(marker["top"][2]) > self._marker_top_z - c.upright_tolerance_m
                 if self._grasp_tries < c.max_grasp_tries and upright:  # open, back up, grasp where it is now
                     self._marker_xy = np.asarray(marker["p"], float)[:2]
@@ -304,9 +317,11 @@ class MarkerSkill(StatefulSkill):
                               "the marker is not between the pads" + ("" if upright else " and no longer upright"))
             self._state = "transfer"
             p = (*self._marker_xy, self._marker_top_z - c.grasp_below_top_m + c.lift_m)
+            why = ("the marker is hidden by the closed gripper and the pads stopped on something: lift it "
+                   "straight out of its holder and look" if occluded else "lift the marker straight out of its holder")
             return Round("motion", (Step("lift", p, self._quat, None, "marker lifted clear of the holder",
                                          functional_part="fingertip_center"),),
-                         milestone="lift", rationale="lift the marker straight out of its holder",
+                         milestone="lift", rationale=why,
                          expected_observation="marker held, its tip above the holder")
         if st == "transfer":
             if failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False:
