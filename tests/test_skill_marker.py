@@ -286,8 +286,9 @@ def test_marker_hidden_by_the_closed_gripper_is_lifted_to_check_not_given_up():
     (hardware ``marker_grasp_depth_m`` -6.3 mm, typical seed 0) the closed
     gripper hides the marker from every view after the grasp; the verifier
     says "unclear: not seen" and the skill used to read the unseen marker as
-    fallen and give up. Pads stopped on something: lift and let the lift
-    milestone check; pads closed on nothing: still a failed grasp."""
+    fallen and give up. Pads stopped on something: lift and re-check the
+    grasp milestone (the marker then hangs below the pads, in view; a PASS
+    records its tip in M); pads closed on nothing: still a failed grasp."""
     scene = _fake_scene("7")
     unseen = {"objects": {"paper": scene["objects"]["paper"]}, "unknown": ["marker"], "held": None}
     for opening, lifts in ((0.0123, True), (0.0, False)):
@@ -297,9 +298,9 @@ def test_marker_hidden_by_the_closed_gripper_is_lifted_to_check_not_given_up():
         assert skill.next_round(Feedback("ok", None, scene)).milestone == "grasp"
         out = skill.next_round(Feedback("ok", "NEEDS_WORK", unseen | {"flange": {"opening_m": opening}}))
         if lifts:
-            assert isinstance(out, Round) and out.milestone == "lift" and out.steps[0].phase == "lift"
+            assert isinstance(out, Round) and out.milestone == "grasp" and out.steps[0].phase == "lift"
             assert out.steps[0].position_m[2] > scene["objects"]["marker"]["top"][2]  # straight up, clear
-            # the lift's own verdict decides: not seen risen -> the marker is not held
+            # the grasp re-checked with the marker lifted decides: not at the fingertips -> not held
             end = skill.next_round(Feedback("ok", "NEEDS_WORK", unseen | {"flange": {"opening_m": opening}}))
             assert isinstance(end, GiveUp) and "lift failed" in end.blocker
         else:

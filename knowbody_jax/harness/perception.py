@@ -36,7 +36,8 @@ between two observations and the fingers are not fully closed; finger
 opening alone never proves a grasp), ``ink_px`` / ``ink_extent_m``
 (marker: dark pixels on the paper region in the wrist view, their change
 vs the previous observation), ``water_in_target`` (pour: blue water pixels
-inside the target bottle region, as a count of sphere-equivalent areas).
+inside the target bottle's inner box, as sphere equivalents of the volume
+under the seen water surface, ``water_count``; the best view counts).
 
 ``skill_scene(task, estimates)`` turns estimates into the object fields the
 task skills read (the same names the task skills always used:
@@ -59,7 +60,7 @@ from knowbody_jax.body import declared
 from knowbody_jax.harness.task_contracts import OBJECT_APPEARANCE, TASK_STATE_APPEARANCE
 
 __all__ = ["CameraView", "ObjectEstimate", "Percept", "views_from_observation", "segment", "estimate_object",
-           "wrist_pixel", "WRIST_TARGETS",
+           "wrist_pixel", "WRIST_TARGETS", "water_count",
            "perceive", "skill_scene", "sense_task_state", "grasp_evidence", "DEPTH_NOISE_M", "MIN_ERROR_M",
            "SensingRobot"]
 
@@ -504,6 +505,25 @@ def _ink(views, paper: ObjectEstimate | None, prev: Percept | None) -> dict:
             "ink_reason": "dark pixels on the paper region in the wrist view"}
 
 
+def water_count(view: CameraView, hsv, box_c, box_R, box_half, radius_m: float, floor_z: float) -> float:
+    """Water spheres (sphere equivalents) in a bottle's inner box from one
+    RGB-D view: the volume under the seen water surface, sum over the water
+    pixels in the box of (height above the inner floor) x (pixel footprint
+    (z/fx)(z/fy)), ``floor_z`` the inner floor's height (base z, m), over the volume a sphere puts under its seen surface
+    (pi r^2 x 5/3 r: a disc whose mean seen height is r + 2/3 r above the
+    floor; a column of k stacked spheres gives (2k - 1/3) pi r^3, within
+    10 % of k times it). Spheres hidden under others are counted by the
+    height of those above them, which a count of seen areas misses (a pile
+    seen from above shows its top layer only)."""
+    P, z = _region_pixels(view, hsv, box_c, box_R, box_half)
+    if not len(z):
+        return 0.0
+    h = np.clip(P[:, 2] - float(floor_z), 0.0, None)
+    z = np.asarray(z, float)
+    area = (z / view.f[0]) * (z / view.f[1])
+    return float(np.sum(h * area) / (math.pi * radius_m ** 3 * 5.0 / 3.0))
+
+
 def _water(views, dst: ObjectEstimate | None, src: ObjectEstimate | None) -> dict:
     app = TASK_STATE_APPEARANCE["pour"]["water"]
     r = float(app["radius_m"])
@@ -514,15 +534,22 @@ def _water(views, dst: ObjectEstimate | None, src: ObjectEstimate | None) -> dic
             continue
         geo = OBJECT_APPEARANCE["pour"][geo_name]["geometry"]
         half = np.asarray(geo["inner_half_size"], float) + np.array([0.004, 0.004, 0.004])
-        base_z = 0.0 if geo_name == "bottle_dst" else float(e.p_base[2]) - 0.0
+        # the inner box's floor sits inner_centre_z - inner_half_z above the bottle's base (the footprint's
+        # reference is the table, the upright's p its base); the box turns with the bottle's sensed yaw
+        base_z = 0.0 if geo_name == "bottle_dst" else float(e.p_base[2])
         c = np.array([e.p_base[0], e.p_base[1], base_z + float(geo["inner_centre_z"])])
+        R = _rz(e.yaw or 0.0)
         best = 0.0
-        for v in views.values():
-            _, z = _region_pixels(v, app["hsv"], c, np.eye(3), half)
-            if len(z):
-                area_px = math.pi * (v.f[0] * r / np.asarray(z, float)) ** 2
-                best = max(best, float(np.sum(1.0 / area_px)))
-        out[key] = int(round(best))
+        if geo_name == "bottle_dst":
+            floor = float(c[2]) - float(geo["inner_half_size"][2])
+            best = max((water_count(v, app["hsv"], c, R, half, r, floor) for v in views.values()), default=0.0)
+        else:  # the source's own blue walls share the water's hue: a volume under them would count the walls
+            for v in views.values():
+                _, z = _region_pixels(v, app["hsv"], c, np.eye(3), half)
+                if len(z):
+                    area_px = math.pi * (v.f[0] * r / np.asarray(z, float)) ** 2
+                    best = max(best, float(np.sum(1.0 / area_px)))
+        out[key] = int(min(round(best), int(app["n"])))
     return out
 
 

@@ -304,7 +304,7 @@ class MarkerSkill(StatefulSkill):
             marker = (fb.sensed.get("objects") or {}).get("marker") or {}
             # the closed gripper can hide the marker from every view (its visible band between the holder
             # walls and the pads is ~1 cm): an unseen marker is unknown, not fallen; with the pads stopped on
-            # something the lift round checks the grasp (its milestone needs the marker seen risen)
+            # something the lift round checks the grasp (the grasp milestone again, the marker now in view)
             occluded = (not failed and "top" not in marker and fb.sensed.get("held") is not False
                         and self._stopped_on_something(fb))
             if not occluded and (failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False):
@@ -317,11 +317,14 @@ class MarkerSkill(StatefulSkill):
                               "the marker is not between the pads" + ("" if upright else " and no longer upright"))
             self._state = "transfer"
             p = (*self._marker_xy, self._marker_top_z - c.grasp_below_top_m + c.lift_m)
+            # hidden: the grasp is re-checked once the marker hangs below the pads in view (a PASS there also
+            # records the held marker's tip in M, which the harness does for a verified grasp only)
             why = ("the marker is hidden by the closed gripper and the pads stopped on something: lift it "
-                   "straight out of its holder and look" if occluded else "lift the marker straight out of its holder")
+                   "straight out of its holder and check the grasp" if occluded
+                   else "lift the marker straight out of its holder")
             return Round("motion", (Step("lift", p, self._quat, None, "marker lifted clear of the holder",
                                          functional_part="fingertip_center"),),
-                         milestone="lift", rationale=why,
+                         milestone="grasp" if occluded else "lift", rationale=why,
                          expected_observation="marker held, its tip above the holder")
         if st == "transfer":
             if failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False:

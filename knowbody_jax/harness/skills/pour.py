@@ -104,6 +104,7 @@ class PourConfig:
     slow_speed_m_s: float = 0.08  # moves with the water in the bottle near the target
     lift_speed_m_s: float = 0.15
     place_distance_m: float = 0.13  # put the bottle down this far from the target's centre, behind the spout
+    look_height_m: float = 0.22  # wrist camera above the target's rim when counting the water in it
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -137,14 +138,14 @@ class PourSkill(StatefulSkill):
     (``phase`` is the phase)."""
 
     task = "pour"
-    STATE_VERSION = 3  # 2: blind_rounds; 3: the planner's body (_body)
+    STATE_VERSION = 4  # 2: blind_rounds; 3: the planner's body (_body); 4: the look into the target
     #: consecutive observations without both bottles before the skill gives up
     MAX_BLIND_ROUNDS = 3
     STATE_FIELDS = ("knowledge", "_learned", "phase", "grasp_tries", "rounds", "tilt", "flow_seen", "n_water",
                     "src_start", "last_R", "last_p", "T_cb", "spout_b", "pour_plan", "known_mode", "history",
                     "reach_rad", "_plan", "_last_kind", "_start_p", "_start_R", "_known_done", "_fallback",
                     "prev_ok", "variant", "_snap", "_rejected_goal", "_goal", "grasp_yaw", "grasp_p", "grasp_R",
-                    "pour_result", "blind_rounds", "_body")
+                    "pour_result", "blind_rounds", "_body", "_looked", "_claimed_done")
     PHASE_FIELD = "phase"
 
     def __init__(self, config: PourConfig | None = None):
@@ -190,6 +191,8 @@ class PourSkill(StatefulSkill):
         self.grasp_yaw = None  # hand yaw of the grasp (set by the approach)
         self.grasp_p = self.grasp_R = None  # commanded grasp pose
         self.pour_result = None  # water counts when the tilting ended
+        self._looked = False  # the wrist camera looked into the target (phase "look")
+        self._claimed_done = False  # Done was returned once (a NEEDS_WORK completion review then ends it)
 
     def _tip_now(self, fb: Feedback) -> np.ndarray:
         """Where the fingertip centre is now: the measured flange pose
@@ -592,17 +595,42 @@ class PourSkill(StatefulSkill):
 
     def _phase_retreat(self, fb, objs):
         c = self.config
-        self.phase = "done"
+        self.phase = "look"
         up = self.last_p + np.array([0.0, 0.0, c.approach_clearance_m + c.grasp_below_rim_m])
         st = self._step("retreat", up, self.last_R, speed=c.fast_speed_m_s, effect="gripper clear of the bottle")
         return Round("motion", (st,), rationale="move the open gripper up and away",
                      expected_observation="gripper clear above the bottle")
 
+    def _phase_look(self, fb, objs):
+        """Put the wrist camera above the target's mouth, looking down, and
+        observe: while pouring the source bottle hides the mouth, and from
+        beside the put-down bottle the target is out of the wrist view, so
+        the water in the target is counted from here (``water_in_target``
+        of the next observation; the completion review reads the same one)."""
+        c = self.config
+        self.phase = "done"
+        self._looked = True
+        R = self._body.grip_R(self.grasp_yaw or 0.0)  # tool axis (and the camera's view) down
+        mouth = np.array(objs["bottle_dst"]["inner"]["p"], float)
+        mouth[2] += float(objs["bottle_dst"]["inner"]["half_size"][2])  # the target's rim
+        cam = mouth + np.array([0.0, 0.0, c.look_height_m])
+        flange = cam - R @ np.asarray(self._body.p_flange_cam, float)
+        tip = self._body.tip_base(R, flange, self._body.stroke_open_m)
+        st = self._step("look", tip, R, speed=c.fast_speed_m_s, observe=True,
+                        effect="wrist camera above the target's mouth, looking in")
+        return Round("motion", (st,), rationale="look into the target bottle from above and count the water",
+                     expected_observation="the water in the target seen from above")
+
     def _phase_done(self, fb, objs):
         n = self.n_water or 0
+        if self._claimed_done and fb.verdict in ("NEEDS_WORK", "BLOCKED"):  # the completion review disagrees
+            tgt = self._sensed(fb, "water_in_target", None)
+            return GiveUp(f"the completion review does not see the water in the target (seen {tgt}/{n})",
+                          "the pour is over (the bottle is put back); pouring again is not possible")
         tgt = self._sensed(fb, "water_in_target", (getattr(self, "pour_result", None) or {}).get("in_target"))
         spilled = self._sensed(fb, "water_spilled", None)
         if tgt is not None and n and tgt < 0.5 * n:
             return GiveUp(f"only {tgt}/{n} of the water reached the target ({spilled} spilled)",
                           "the spilled water cannot be recovered")
+        self._claimed_done = True
         return Done(f"poured: {tgt}/{n} of the water in the target, {spilled} spilled; bottle put back")
