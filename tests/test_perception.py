@@ -10,6 +10,7 @@ import knowbody_jax  # noqa: F401
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -229,3 +230,65 @@ def test_judge_reviewer_disagreement_is_counted_in_the_summary(tmp_path):
     assert agg["disagreements"] == 2 and agg["disagreement_episode_ids"] == ["gullible", "miss"]
     assert agg["verifier_pass_judge_fail"] == ["gullible"] and agg["judge_pass_verifier_not"] == ["miss"]
     assert agg["episodes_judged"] == 3 and math.isfinite(len(rows))
+
+
+def _camera_above(m, d, target, R_flange, iters=1000):
+    """Arm joints (in place) putting the wrist camera at ``target`` with the
+    flange at ``R_flange`` (damped least squares on the C model)."""
+    cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "wrist")
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "flange")
+    joints = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"joint{k}") for k in range(1, 8)]
+    dof, qa = [m.jnt_dofadr[j] for j in joints], [m.jnt_qposadr[j] for j in joints]
+    for _ in range(iters):
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_camlight(m, d)
+        Re = R_flange @ d.site_xmat[sid].reshape(3, 3).T
+        e = np.concatenate([target - d.cam_xpos[cid], 0.5 * np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0],
+                                                                      Re[1, 0] - Re[0, 1]])])
+        if np.linalg.norm(e) < 1e-6:
+            break
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jac(m, d, jp, None, d.cam_xpos[cid], m.cam_bodyid[cid])
+        mujoco.mj_jacSite(m, d, None, jr, sid)
+        J = np.vstack([jp[:, dof], jr[:, dof]])
+        dq = J.T @ np.linalg.solve(J @ J.T + 1e-3 * np.eye(6), e)
+        dq *= min(1.0, 0.1 / max(float(np.linalg.norm(dq)), 1e-9))
+        d.qpos[qa] += dq
+    return qa, d.qpos[qa].copy(), float(np.linalg.norm(e))
+
+
+@pytest.mark.parametrize("n_in", [0, 20, 28])
+def test_water_in_the_target_is_counted_from_the_wrist_view_above_it(n_in):
+    """Regression (issue #15): the count of sphere-equivalent AREAS in an
+    unrotated box read 10 of 20 spheres (0 from where the skill looked), so
+    the verifier never saw a pour complete. Now: the volume under the seen
+    water surface in the target's (yaw-turned) inner box, from the wrist
+    view above its mouth (where the pour skill looks), is within 20 % (and
+    at most 3 above) of the true count, and an empty target reads ~0."""
+    from knowbody_jax.harness.skills.base import SkillBody
+    from knowbody_jax.sim.tasks import set_free_pose
+
+    with MujocoRobot("pour", 0) as r:
+        m, d = r.model, r.data
+        dst = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "bottle_dst")].copy()
+        rng = np.random.default_rng(0)
+        for i in range(n_in):  # dropped in one by one: they settle on the floor and on each other
+            set_free_pose(m, d, f"water{i:02d}", dst + np.r_[rng.uniform(-0.02, 0.02, 2), 0.1 + 0.014 * i],
+                          [1, 0, 0, 0])
+        qa, q, err = _camera_above(m, d, dst + np.array([0.0, 0.0, 0.31]), SkillBody.datasheet().grip_R(0.0))
+        assert err < 1e-4
+        for _ in range(1500):  # the arm held still while the water settles
+            d.qpos[qa], d.qvel[[m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"joint{k}")]
+                                for k in range(1, 8)]] = q, 0.0
+            mujoco.mj_step(m, d)
+        d.qpos[qa] = q
+        mujoco.mj_forward(m, d)
+        truth = r.privileged()["objects"]["water"]["in_target"]
+        state = perception.perceive(r.observe(), "pour", "o").state
+    assert truth >= n_in - 2
+    n = state["water_in_target"]
+    if n_in == 0:
+        assert n <= 1
+    else:
+        assert 0.8 * truth <= n <= truth + 3, (n, truth)

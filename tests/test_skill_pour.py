@@ -331,3 +331,30 @@ def test_rejected_plans_are_replanned_with_variants():
     assert first.steps[-1].phase == again.steps[-1].phase == "descend" and skill.phase == "grasp"
     assert yaw0 == pytest.approx(0.1) and abs(abs(skill.grasp_yaw - yaw0) - 0.5 * math.pi) < 1e-9
     assert first.steps[-1].position_m == again.steps[-1].position_m
+
+
+def test_the_water_is_counted_from_above_the_target_and_a_rejected_completion_ends_the_episode():
+    """Regression (issue #15): after the put-down the target was out of the
+    wrist view (and hidden by the held source while pouring), so the water
+    in it was never seen; the skill re-claimed Done after every NEEDS_WORK
+    completion review until the 100-round budget. Now the last motion puts
+    the wrist camera above the target's mouth, looking down, and a rejected
+    completion ends the episode."""
+    from knowbody_jax.harness.skills.base import SkillBody, quat_to_mat
+
+    skill, out, kinds, _ = _fake_world(onset_deg=75.0, empty_deg=95.0)
+    assert isinstance(out, Done), out
+    assert skill.history[-3:] == ["look", "done", "done"]  # phases after retreat, look, Done
+    body = SkillBody.datasheet()
+    R = skill.last_R
+    flange = body.flange_for(skill.last_p, R, body.stroke_open_m)
+    cam = np.asarray(flange) + R @ np.asarray(body.p_flange_cam)
+    np.testing.assert_allclose(cam[:2], [0.5, 0.15], atol=1e-6)  # above the target's inner centre
+    assert cam[2] == pytest.approx(0.048 + 0.042 + skill.config.look_height_m)
+    assert (R @ np.asarray(body.R_flange_cam))[:, 2] @ [0.0, 0.0, -1.0] > 0.95  # looking down into it
+    objs = {"bottle_src": {"p": [0.45, -0.15, 0.0], "yaw": 0.0, "R": np.eye(3).tolist(),
+                           "outer_half_size": [0.032, 0.032, 0.055]},
+            "bottle_dst": {"p": [0.5, 0.15, 0.0], "inner": {"p": [0.5, 0.15, 0.048], "half_size": [0.035, 0.035, 0.042]}},
+            "water": {"n": 30}}
+    end = skill.next_round(Feedback(execution=None, verdict="NEEDS_WORK", sensed={"objects": objs, "water_in_target": 9}))
+    assert isinstance(end, GiveUp) and "9/30" in end.blocker
