@@ -258,7 +258,7 @@ def _camera_above(m, d, target, R_flange, iters=1000):
     return qa, d.qpos[qa].copy(), float(np.linalg.norm(e))
 
 
-@pytest.mark.parametrize("n_in", [0, 20, 28])
+@pytest.mark.parametrize("n_in", [0, 20, 30])
 def test_water_in_the_target_is_counted_from_the_wrist_view_above_it(n_in):
     """Regression (issue #15): the count of sphere-equivalent AREAS in an
     unrotated box read 10 of 20 spheres (0 from where the skill looked), so

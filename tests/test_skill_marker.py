@@ -305,3 +305,30 @@ def test_marker_hidden_by_the_closed_gripper_is_lifted_to_check_not_given_up():
             assert isinstance(end, GiveUp) and "lift failed" in end.blocker
         else:
             assert isinstance(out, GiveUp) and "grasp failed" in out.blocker
+
+
+def test_a_missed_grasp_is_retried_when_the_marker_estimates_differ_less_than_their_errors():
+    """Regression (issue #15, native planner, typical seed 0): the first
+    estimate of the marker (error bound 0.30 m: the wrist view disagreed)
+    put its top 10 mm higher than the next one (error 22 mm); the skill read
+    the 10 mm as "fallen" and gave up instead of grasping where the marker
+    is now seen. A drop is a drop only beyond the tolerance plus both error
+    bounds; a marker seen lying on the table is still not retried."""
+    scene = _fake_scene("7")
+    first = {**scene, "objects": {**scene["objects"], "marker": {"p": [0.29, -0.22, 0.062], "top": [0.29, -0.22, 0.127],
+                                                                 "tip": [0.29, -0.22, -0.003], "error_m": 0.30}}}
+    for top_z, err, retried in ((0.117, 0.022, True), (0.112, 0.0, False), (0.016, 0.004, False)):
+        now = {"objects": {"paper": scene["objects"]["paper"],
+                           "marker": {"p": [0.52, -0.24, top_z - 0.065], "top": [0.52, -0.24, top_z], "error_m": err}},
+               "held": False, "flange": {"opening_m": 0.0}}
+        skill = MarkerSkill()
+        skill.reset(first if err else {**first, "objects": {**first["objects"], "marker": {
+            **first["objects"]["marker"], "error_m": 0.0}}}, {})
+        skill.next_round(Feedback(sensed=first))
+        skill.next_round(Feedback("ok", None, first))
+        out = skill.next_round(Feedback("ok", "NEEDS_WORK", now))
+        if retried:
+            assert isinstance(out, Round) and out.steps[0].phase == "approach"
+            np.testing.assert_allclose(out.steps[0].position_m[:2], [0.52, -0.24])  # where it is seen now
+        else:
+            assert isinstance(out, GiveUp) and "no longer upright" in out.why_unresolvable

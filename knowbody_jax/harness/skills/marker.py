@@ -134,9 +134,10 @@ class MarkerSkill(StatefulSkill):
     ``_state`` is the phase)."""
 
     task = "marker_write"
-    STATE_VERSION = 2
+    STATE_VERSION = 3  # 3: _marker_top_err
     STATE_FIELDS = ("_body", "_marker_len",
-                    "digit", "_marker_xy", "_marker_top_z", "_paper_p", "_top_z", "_right", "_up", "_known",
+                    "digit", "_marker_xy", "_marker_top_z", "_marker_top_err", "_paper_p", "_top_z", "_right", "_up",
+                    "_known",
                     "_press", "_strokes", "_chunks", "_chunk", "_restrokes", "_failures", "_probe_z",
                     "_ink_before", "_expected_ink", "_yaw_index", "_grasp_tries", "_rejections", "_snapshot",
                     "_state", "stats")
@@ -161,6 +162,7 @@ class MarkerSkill(StatefulSkill):
         self.digit = _digit_from(scene)
         self._marker_xy = np.asarray(objs["marker"]["p"], float)[:2]
         self._marker_top_z = float(np.asarray(objs["marker"]["top"], float)[2])
+        self._marker_top_err = float(objs["marker"].get("error_m") or 0.0)  # the estimate's error bound (m)
         tip = objs["marker"].get("tip")  # the declared marker's writing end (None: not sensed)
         self._marker_len = None if tip is None else float(self._marker_top_z - np.asarray(tip, float)[2])
         paper = objs["paper"]
@@ -308,7 +310,12 @@ class MarkerSkill(StatefulSkill):
             occluded = (not failed and "top" not in marker and fb.sensed.get("held") is not False
                         and self._stopped_on_something(fb))
             if not occluded and (failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False):
-                upright = "top" in marker and float(marker["top"][2]) > self._marker_top_z - c.upright_tolerance_m
+                # lower by more than the tolerance plus both estimates' error bounds: fallen or tilted (two
+                # estimates closer than their errors say nothing about a drop)
+                drop = c.upright_tolerance_m + self._marker_top_err + float(marker.get("error_m") or 0.0)
+                upright = "top" in marker and float(marker["top"][2]) > self._marker_top_z - drop
+                if upright and self._marker_len is not None:  # a lying marker's top is about its radius high
+                    upright = float(marker["top"][2]) > 0.5 * self._marker_len
                 if self._grasp_tries < c.max_grasp_tries and upright:  # open, back up, grasp where it is now
                     self._marker_xy = np.asarray(marker["p"], float)[:2]
                     self._state = "approach"
