@@ -176,3 +176,41 @@ def test_task_milestones_pour_and_marker_from_images():
         assert ScriptedVerifier(m).verify("milestone:write").s == "BLOCKED"  # no digit to read
     finally:
         m.close()
+
+
+def test_stroke_ink_is_ink_not_seen_before_occlusion_is_not_removal(monkeypatch):
+    """Regression (issue #15): after a write chunk the hand over the paper
+    hides part of the trace from the wrist view; the stroke check compared
+    pixel COUNTS (13 then 4: "seen -9") and said NEEDS_WORK while the judge
+    read the digit. New ink is now ink points not seen before (base frame),
+    so a partly hidden old trace plus a new stroke passes, and a view that
+    only hides ink, or shows the same ink again, does not."""
+    import dataclasses
+
+    from knowbody_jax.harness import perception
+
+    m = MujocoRobot("marker_write", 0)
+    try:
+        base = perception.perceive(m.observe(), "marker_write", "o0")
+        v = ScriptedVerifier(m, digit="7")
+        seq = iter(range(100))
+
+        def seen(pts):
+            P = np.asarray(pts, float).reshape(-1, 2)
+            st = dict(base.state) | {"ink_px": len(P), "ink_points_base": P.tolist()}
+            return dataclasses.replace(base, observation_id=f"o{next(seq) + 1}", state=st)
+
+        dot = [[0.55 + 0.0007 * k, 0.0] for k in range(13)]  # the contact dot and the first mm of the stroke
+        stroke = [[0.565, -0.001 * k] for k in range(1, 21)]  # 20 mm of new trace, clear of the dot
+        for pts, event, want in ((dot, "milestone:contact", "PASS"),
+                                 (dot[:4] + stroke[:6], "milestone:stroke", "PASS"),  # fewer px, 6 new
+                                 (dot[:4], "milestone:stroke", "NEEDS_WORK"),  # only hidden: nothing new
+                                 (stroke[:6], "milestone:stroke", "NEEDS_WORK")):  # the same ink seen again
+            monkeypatch.setattr(v, "_observe", lambda pts=pts: seen(pts))
+            out = v.verify(event)
+            assert out.s == want, (event, out.r)
+        sd = v.state_dict()
+        json.dumps(sd)
+        assert len(sd["ink_seen"]) == 13 + 6
+    finally:
+        m.close()

@@ -68,6 +68,7 @@ REACH_M = 0.80
 #: their shared camera biases cancel (used for "inside" / "over" decisions).
 RELATIVE_ERROR_M = 0.01
 POUR_FRACTION = 0.5
+INK_NEW_M = 0.002  # an ink point this far from every ink point seen before is new ink (m)
 _MANIPULATED = {"duck_box": "duck", "push_apple": "apple", "marker_write": "marker", "pour": "bottle_src"}
 _GOAL = {"duck_box": "paper_box", "push_apple": "paper_region", "marker_write": "paper", "pour": "bottle_dst"}
 
@@ -155,7 +156,7 @@ class ScriptedVerifier:
     """
 
     name = "scripted"
-    STATE_VERSION = 2
+    STATE_VERSION = 3  # 3: ink_seen
 
     def __init__(self, robot, *, task: str | None = None, contract=None, digit: str | None = None,
                  lift_min_m: float = 0.015, reach_m: float = REACH_M, off_table_m: float = 0.05,
@@ -186,6 +187,8 @@ class ScriptedVerifier:
                 if k == self.object:  # the first contact check compares with where it was seen at the start
                     self._contact_ref[k] = [float(x) for x in e.p_base]
         self._ink_ref = int(p.state.get("ink_px") or 0)
+        self._ink_seen = np.zeros((0, 2))  # every ink point seen so far (base xy, m): the union over the checks
+        self._see_ink(p)
         self._progress_ref = self._progress(p)
 
     # -------------------------------------------------------------- resume
@@ -195,6 +198,7 @@ class ScriptedVerifier:
         return {"verifier": type(self).__name__, "version": self.STATE_VERSION, "task": self.task,
                 "n": self._n, "n_obj": self._n_obj, "rest_z": dict(self._rest_z),
                 "contact_ref": {k: list(v) for k, v in self._contact_ref.items()}, "ink_ref": int(self._ink_ref),
+                "ink_seen": self._ink_seen.tolist(),
                 "progress_ref": self._progress_ref, "objections": {k: dict(v) for k, v in self._objections.items()}}
 
     def load_state_dict(self, d) -> None:
@@ -208,6 +212,7 @@ class ScriptedVerifier:
         self._rest_z = {str(k): float(v) for k, v in d["rest_z"].items()}
         self._contact_ref = {str(k): [float(x) for x in v] for k, v in d["contact_ref"].items()}
         self._ink_ref = int(d["ink_ref"])
+        self._ink_seen = np.asarray(d["ink_seen"], float).reshape(-1, 2)
         self._progress_ref = None if d["progress_ref"] is None else float(d["progress_ref"])
         self._objections = {str(k): dict(v) for k, v in d["objections"].items()}
 
@@ -393,12 +398,30 @@ class ScriptedVerifier:
         if n is None:
             return self._finish("ink", "NEEDS_WORK", p, q, cited, f"unclear: {p.state.get('ink_reason')}",
                                 ("the paper seen in the top view",), {})
-        new, self._ink_ref = int(n) - self._ink_ref, int(n)
+        new_pts = self._see_ink(p)
+        new, self._ink_ref = (int(n) - self._ink_ref if new_pts is None else new_pts), int(n)
         d = {"ink_px": int(n), "new_ink_px": new, "min_new_ink": need}
         if new >= need:
             return self._finish("ink", "PASS", p, q, cited, f"{new} new ink pixels on the paper ({n} in all)", [], d)
         m = [f"at least {need} new ink pixels on the paper (seen {new})"]
         return self._finish("ink", "NEEDS_WORK", p, q, cited, m[0], m, d)
+
+    def _see_ink(self, p: Percept) -> int | None:
+        """Ink points of this observation (``ink_points_base``) farther than
+        ``INK_NEW_M`` from every ink point seen before, added to the seen set
+        (None: no ink points sensed). New ink is ink not seen before: the
+        hand over the paper hides part of the trace from the wrist view, so
+        a drop of the seen count is occlusion, not ink removed."""
+        pts = p.state.get("ink_points_base")
+        if pts is None:
+            return None
+        P = np.asarray(pts, float).reshape(-1, 2)
+        if len(self._ink_seen) and len(P):
+            d2 = np.min(np.sum((P[:, None, :] - self._ink_seen[None, :, :]) ** 2, axis=-1), axis=1)
+            P = P[d2 > INK_NEW_M ** 2]
+        if len(P):
+            self._ink_seen = np.concatenate([self._ink_seen, P])
+        return int(len(P))
 
     def _write(self, p: Percept, q: str, cited, key: str) -> Review:
         if self.digit is None:
@@ -409,6 +432,7 @@ class ScriptedVerifier:
             return self._finish(key, "NEEDS_WORK", p, q, cited, f"unclear: no ink trace seen on the paper "
                                 f"({p.state.get('ink_reason')})", ("an ink trace seen on the paper",), {})
         self._ink_ref = int(n)
+        self._see_ink(p)
         H = float(TASK_STATE_APPEARANCE["marker_write"]["ink"]["digit_height_m"])
         width, height = sorted(ext)  # paper-frame extents (the digit's up axis is the longer one)
         m = []
