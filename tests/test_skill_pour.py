@@ -340,7 +340,7 @@ def test_the_water_is_counted_from_above_the_target_and_a_rejected_completion_en
     completion review until the 100-round budget. Now the last motion puts
     the wrist camera above the target's mouth, looking down, and a rejected
     completion ends the episode."""
-    from knowbody_jax.harness.skills.base import SkillBody, quat_to_mat
+    from knowbody_jax.harness.skills.base import SkillBody
 
     skill, out, kinds, _ = _fake_world(onset_deg=75.0, empty_deg=95.0)
     assert isinstance(out, Done), out
@@ -354,7 +354,9 @@ def test_the_water_is_counted_from_above_the_target_and_a_rejected_completion_en
     assert (R @ np.asarray(body.R_flange_cam))[:, 2] @ [0.0, 0.0, -1.0] > 0.95  # looking down into it
     objs = {"bottle_src": {"p": [0.45, -0.15, 0.0], "yaw": 0.0, "R": np.eye(3).tolist(),
                            "outer_half_size": [0.032, 0.032, 0.055]},
-            "bottle_dst": {"p": [0.5, 0.15, 0.0], "inner": {"p": [0.5, 0.15, 0.048], "half_size": [0.035, 0.035, 0.042]}},
+            "bottle_dst": {"p": [0.5, 0.15, 0.0],
+                           "inner": {"p": [0.5, 0.15, 0.048], "half_size": [0.035, 0.035, 0.042]}},
             "water": {"n": 30}}
-    end = skill.next_round(Feedback(execution=None, verdict="NEEDS_WORK", sensed={"objects": objs, "water_in_target": 9}))
+    end = skill.next_round(Feedback(execution=None, verdict="NEEDS_WORK",
+                                    sensed={"objects": objs, "water_in_target": 9}))
     assert isinstance(end, GiveUp) and "9/30" in end.blocker

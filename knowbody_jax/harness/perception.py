@@ -509,7 +509,8 @@ def water_count(view: CameraView, hsv, box_c, box_R, box_half, radius_m: float, 
     """Water spheres (sphere equivalents) in a bottle's inner box from one
     RGB-D view: the volume under the seen water surface, sum over the water
     pixels in the box of (height above the inner floor) x (pixel footprint
-    (z/fx)(z/fy)), ``floor_z`` the inner floor's height (base z, m), over the volume a sphere puts under its seen surface
+    (z/fx)(z/fy)), ``floor_z`` the inner floor's height (base z, m), over
+    the volume a sphere puts under its seen surface
     (pi r^2 x 5/3 r: a disc whose mean seen height is r + 2/3 r above the
     floor; a column of k stacked spheres gives (2k - 1/3) pi r^3, within
     10 % of k times it). Spheres hidden under others are counted by the
