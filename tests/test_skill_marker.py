@@ -279,3 +279,56 @@ def test_rejected_plan_is_replanned_with_another_wrist_yaw():
     skill.next_round(Feedback(sensed=priv))
     outs = [skill.next_round(Feedback(sensed=priv, execution="rejected: ik")) for _ in range(3)]
     assert isinstance(outs[-1], GiveUp) and all(isinstance(o, Round) for o in outs[:-1])
+
+
+def test_marker_hidden_by_the_closed_gripper_is_lifted_to_check_not_given_up():
+    """Regression (issue #15): on a robot whose marker stands 6 mm lower
+    (hardware ``marker_grasp_depth_m`` -6.3 mm, typical seed 0) the closed
+    gripper hides the marker from every view after the grasp; the verifier
+    says "unclear: not seen" and the skill used to read the unseen marker as
+    fallen and give up. Pads stopped on something: lift and re-check the
+    grasp milestone (the marker then hangs below the pads, in view; a PASS
+    records its tip in M); pads closed on nothing: still a failed grasp."""
+    scene = _fake_scene("7")
+    unseen = {"objects": {"paper": scene["objects"]["paper"]}, "unknown": ["marker"], "held": None}
+    for opening, lifts in ((0.0123, True), (0.0, False)):
+        skill = MarkerSkill()
+        skill.reset(scene, {})
+        assert skill.next_round(Feedback(sensed=scene)).steps[0].phase == "approach"
+        assert skill.next_round(Feedback("ok", None, scene)).milestone == "grasp"
+        out = skill.next_round(Feedback("ok", "NEEDS_WORK", unseen | {"flange": {"opening_m": opening}}))
+        if lifts:
+            assert isinstance(out, Round) and out.milestone == "grasp" and out.steps[0].phase == "lift"
+            assert out.steps[0].position_m[2] > scene["objects"]["marker"]["top"][2]  # straight up, clear
+            # the grasp re-checked with the marker lifted decides: not at the fingertips -> not held
+            end = skill.next_round(Feedback("ok", "NEEDS_WORK", unseen | {"flange": {"opening_m": opening}}))
+            assert isinstance(end, GiveUp) and "lift failed" in end.blocker
+        else:
+            assert isinstance(out, GiveUp) and "grasp failed" in out.blocker
+
+
+def test_a_missed_grasp_is_retried_when_the_marker_estimates_differ_less_than_their_errors():
+    """Regression (issue #15, native planner, typical seed 0): the first
+    estimate of the marker (error bound 0.30 m: the wrist view disagreed)
+    put its top 10 mm higher than the next one (error 22 mm); the skill read
+    the 10 mm as "fallen" and gave up instead of grasping where the marker
+    is now seen. A drop is a drop only beyond the tolerance plus both error
+    bounds; a marker seen lying on the table is still not retried."""
+    scene = _fake_scene("7")
+    first = {**scene, "objects": {**scene["objects"], "marker": {"p": [0.29, -0.22, 0.062], "top": [0.29, -0.22, 0.127],
+                                                                 "tip": [0.29, -0.22, -0.003], "error_m": 0.30}}}
+    for top_z, err, retried in ((0.117, 0.022, True), (0.112, 0.0, False), (0.016, 0.004, False)):
+        now = {"objects": {"paper": scene["objects"]["paper"],
+                           "marker": {"p": [0.52, -0.24, top_z - 0.065], "top": [0.52, -0.24, top_z], "error_m": err}},
+               "held": False, "flange": {"opening_m": 0.0}}
+        skill = MarkerSkill()
+        skill.reset(first if err else {**first, "objects": {**first["objects"], "marker": {
+            **first["objects"]["marker"], "error_m": 0.0}}}, {})
+        skill.next_round(Feedback(sensed=first))
+        skill.next_round(Feedback("ok", None, first))
+        out = skill.next_round(Feedback("ok", "NEEDS_WORK", now))
+        if retried:
+            assert isinstance(out, Round) and out.steps[0].phase == "approach"
+            np.testing.assert_allclose(out.steps[0].position_m[:2], [0.52, -0.24])  # where it is seen now
+        else:
+            assert isinstance(out, GiveUp) and "no longer upright" in out.why_unresolvable
