@@ -739,6 +739,23 @@ def _path_samples(p_start, quat_start, p_wp, quat_wp, mask, cfg: FeasibilityConf
     return p.reshape(W * S, 3), qs.reshape(W * S, 4), valid.reshape(W * S), n
 
 
+def path_sample_targets(arm: kin.Arm, q0, p_wp, quat_wp, mask, cfg: FeasibilityConfig):
+    """The sample targets the path checker solves for one path from the start
+    configuration q0 (the same arithmetic: ``_segments`` / ``_path_samples``).
+    Returns R (W*S, 3, 3), p (W*S, 3), valid (W*S,), n (W,) samples a segment."""
+    R0, p0 = kin.arm_tip(arm, q0)
+    p_s, quat_s, valid, n = _path_samples(p0, geo.mat_to_quat(R0), p_wp, quat_wp, mask, cfg)
+    return jax.vmap(geo.quat_to_mat)(quat_s), p_s, valid, n
+
+
+def sample_checks(arm: kin.Arm, q, R_t, p_t, cfg: FeasibilityConfig, scene: DeclaredScene | None = None):
+    """The checks the path checker applies at a solved sample q against the
+    target (R_t, p_t), with the config's margin limits: (converged, at_bound,
+    in_limits, in_ws, min capsule distance, pos_err, rot_err, scene_ok)."""
+    m = cfg.joint_limit_margin
+    return _sample_checks(arm, q, R_t, p_t, arm.q_min + m, arm.q_max - m, cfg, _scene_or_empty(scene, q.dtype))
+
+
 def _sample_target(p_a, q_a, p_wp, quat_wp, n_cap, w, s):
     """Target (R (3, 3), p (3,)) of sample s of segment w: the arithmetic of
     ``_path_samples`` for one sample (so both give the same targets)."""

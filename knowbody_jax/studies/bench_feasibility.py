@@ -93,7 +93,7 @@ def reachable_targets(chain, arm, n, seed, cfg):
     return R[idx], p[idx]
 
 
-def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640):
+def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640, stats=None):
     """n paths of W waypoints on smooth in-limit joint random walks (FK),
     with the waypoints placed so that every straight segment needs at most
     ``per_segment`` samples at the config's spacing (about W * per_segment
@@ -103,7 +103,7 @@ def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640):
     from knowbody_jax import kinematics as kin
 
     if n > 8192:  # big batches repeat 8192 distinct paths (the work per lane is the same)
-        q0, p, quat = smooth_paths(chain, arm, 8192, seed, W, per_segment, cfg, n_dense)
+        q0, p, quat = smooth_paths(chain, arm, 8192, seed, W, per_segment, cfg, n_dense, stats)
         reps = -(-n // 8192)
         return tuple(np.concatenate([x] * reps)[:n] for x in (q0, p, quat))
     rng = np.random.default_rng(seed)
@@ -143,12 +143,70 @@ def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640):
     ok = count == W  # the walk was long enough for W segments
     wlo, whi = np.array(cfg.workspace_lo) + 0.02, np.array(cfg.workspace_hi) - 0.02
     ok &= np.all(d >= cfg.collision_margin + 0.02, axis=1) & np.all((p >= wlo) & (p <= whi), axis=(1, 2))
-    idx = np.flatnonzero(ok)[:n]
+    cand = np.flatnonzero(ok)
+    rows_c = np.arange(len(cand))[:, None]
+    p_wp, quat_wp = p[cand][rows_c, knots[cand]], quat[cand][rows_c, knots[cand]]
+    # the checker samples straight chords between the knots, which are not
+    # the FK of the walk: keep only the paths with a witness (below)
+    wit = path_witness(chain, arm, dense[cand], knots[cand], p_wp, quat_wp, cfg)
+    if stats is not None:
+        stats.update({"candidates": int(len(cand)), "witnessed": int(wit.sum()),
+                      "witness_rejected": int(len(cand) - wit.sum())})
+    idx = np.flatnonzero(wit)[:n]
     if len(idx) < n:  # pragma: no cover
         idx = np.resize(idx, n)
-    take = knots[idx]
-    rows = np.arange(len(idx))[:, None]
-    return dense[idx, 0], p[idx][rows, take], quat[idx][rows, take]
+    return dense[cand[idx], 0], p_wp[idx], quat_wp[idx]
+
+
+WITNESS_ITERATIONS = 32
+WITNESS_MAX_STEP = None  # rad; None: the checker's own max_joint_step
+
+
+def path_witness(chain, arm, dense, knots, p_wp, quat_wp, cfg, chunk=256):
+    """Which paths are feasible by construction: for every sample target the
+    checker solves (``feasibility.path_sample_targets`` from the walk's first
+    configuration, chords between the knots), a joint configuration solved
+    from the walk's configuration at the same fraction of the segment
+    (``WITNESS_ITERATIONS`` LM steps, an independent seed: not the checker's
+    sample-to-sample tracking) that passes the checker's own sample checks
+    (converged, inside the margin limits, in the workspace, capsule distance
+    >= margin), each within the checker's ``max_joint_step`` of the previous
+    sample's (the start's for the first). dense (m, n_dense, nq) walks, knots (m, W) dense
+    indices of the waypoints; returns (m,) bool."""
+    from knowbody_jax import feasibility as F
+    from knowbody_jax import kinematics as kin
+
+    W, S = p_wp.shape[1], cfg.max_samples
+    max_step = cfg.max_joint_step if WITNESS_MAX_STEP is None else WITNESS_MAX_STEP
+    m_ = cfg.joint_limit_margin
+    lo, hi = arm.q_min + m_, arm.q_max - m_
+    kk = jnp.arange(W * S)
+    w_of, s_of = kk // S, kk % S
+
+    def one(walk, kn, pw, qw):
+        R_s, p_s, valid, n = F.path_sample_targets(arm, walk[0], pw, qw, jnp.ones(W, bool), cfg)
+        a = jnp.where(w_of == 0, 0, kn[jnp.maximum(w_of - 1, 0)])
+        b = kn[w_of]
+        t = jnp.clip((s_of + 1.0) / jnp.maximum(n[w_of], 1.0), 0.0, 1.0)
+        seeds = walk[jnp.round(a + t * (b - a)).astype(jnp.int32)]
+        q = jax.vmap(lambda q_i, R, p: kin.lm_iterations(arm, q_i, R, p, lo, hi, WITNESS_ITERATIONS, cfg))(
+            seeds, R_s, p_s)
+        conv, _, in_lim, in_ws, dist, _, _, _ = jax.vmap(lambda x, R, p: F.sample_checks(arm, x, R, p, cfg))(
+            q, R_s, p_s)
+        good = conv & in_lim & in_ws & (dist >= cfg.collision_margin)
+        last = jax.lax.cummax(jnp.where(valid, kk, -1))
+        prev = jnp.concatenate([jnp.full((1,), -1, last.dtype), last[:-1]])
+        q_prev = jnp.where((prev >= 0)[:, None], q[jnp.maximum(prev, 0)], walk[0][None, :])
+        dq = jnp.max(jnp.abs(q - q_prev), axis=-1)
+        return jnp.all(jnp.where(valid, good & (dq <= max_step), True)) & jnp.all(n <= S)
+
+    f = jax.jit(jax.vmap(one))
+    out = []
+    for i in range(0, len(dense), chunk):
+        sl = slice(i, i + chunk)
+        out.append(np.asarray(f(*(jnp.asarray(x[sl], chain.dtype) if x.dtype.kind == "f" else jnp.asarray(x[sl])
+                                  for x in (dense, knots, p_wp, quat_wp)))))
+    return np.concatenate(out) if out else np.zeros(0, bool)
 
 
 # ------------------------------------------------------------ NumPy baseline
