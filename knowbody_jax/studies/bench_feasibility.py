@@ -10,7 +10,15 @@ the second call.
 
 Path feasibility: smooth joint paths (FK of smooth in-limit joint random
 walks; 8 waypoints placed so each segment needs <= 25 samples at 5 mm /
-0.03 rad, about 200 samples a path; padded to 8 x 32 sample slots);
+0.03 rad, about 200 samples a path; padded to 8 x 32 sample slots). The
+checker samples straight chords (lerp / slerp) between the waypoints, which
+are not the FK of the walk, so a walk is kept as "feasible by construction"
+only with a witness: a joint configuration for every sample target the
+checker solves that passes the checker's own checks (margin limits,
+workspace, self-collision, joint step), found by solves seeded from the
+walk (``path_witness``) or, failing that, by a much stronger tracker
+(``witness_config``); the rest (no witness found) are dropped and counted
+(``construction``);
 ``check_paths_core`` over the whole batch: every sample solved from the
 previous one (``path_iterations`` LM steps) and checked for convergence,
 limits, workspace, self-collision and continuity, plus the multi-seed
@@ -148,14 +156,42 @@ def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640, stats=No
     p_wp, quat_wp = p[cand][rows_c, knots[cand]], quat[cand][rows_c, knots[cand]]
     # the checker samples straight chords between the knots, which are not
     # the FK of the walk: keep only the paths with a witness (below)
-    wit = path_witness(chain, arm, dense[cand], knots[cand], p_wp, quat_wp, cfg)
+    walk = path_witness(chain, arm, dense[cand], knots[cand], p_wp, quat_wp, cfg)
+    wit = walk | tracked_witness(chain, dense[cand, 0], p_wp, quat_wp, ~walk, cfg)
     if stats is not None:
-        stats.update({"candidates": int(len(cand)), "witnessed": int(wit.sum()),
-                      "witness_rejected": int(len(cand) - wit.sum())})
+        stats.update({"candidates": int(len(cand)), "walk_witnessed": int(walk.sum()),
+                      "tracker_witnessed": int((wit & ~walk).sum()), "witnessed": int(wit.sum()),
+                      "no_witness": int(len(cand) - wit.sum())})
     idx = np.flatnonzero(wit)[:n]
     if len(idx) < n:  # pragma: no cover
         idx = np.resize(idx, n)
     return dense[cand[idx], 0], p_wp[idx], quat_wp[idx]
+
+
+def witness_config(cfg):
+    """A much stronger tracker than the benchmarked one (4 continuation
+    substeps of 8 LM steps a sample, escalation on): a path it passes has a
+    joint path through every sample that passed the checker's checks."""
+    return dataclasses.replace(cfg, path_iterations=8, path_substeps=4, escalate=True)
+
+
+def tracked_witness(chain, q0, p_wp, quat_wp, need, cfg):
+    """``witness_config``'s verdict on the paths flagged ``need`` (others
+    False), in one batch padded to a power of two."""
+    from knowbody_jax import feasibility as F
+
+    out = np.zeros(len(q0), bool)
+    idx = np.flatnonzero(need)
+    if not len(idx):
+        return out
+    take = np.resize(idx, 1 << int(np.ceil(np.log2(len(idx)))))
+    dt = chain.dtype
+    eye, zero = jnp.eye(3, dtype=dt), jnp.zeros(3, dt)
+    res = F.check_paths_core(chain, jnp.asarray(q0[take], dt), eye, zero, False, jnp.asarray(p_wp[take], dt),
+                             jnp.asarray(quat_wp[take], dt), jnp.ones(p_wp[take].shape[:2], bool),
+                             config=witness_config(cfg))
+    out[idx] = np.asarray(res.path_feasible)[:len(idx)]
+    return out
 
 
 WITNESS_ITERATIONS = 32
@@ -572,10 +608,12 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     if path_sizes:
         # ------------------------------------------------------------ paths
         for B in path_sizes:
-            q0, p, quat = smooth_paths(chain, arm, B, args.seed + 3 * B, args.waypoints, args.per_segment, path_cfg)
+            built: dict = {}
+            q0, p, quat = smooth_paths(chain, arm, B, args.seed + 3 * B, args.waypoints, args.per_segment, path_cfg,
+                                       stats=built)
             cargs = (chain, jnp.asarray(q0, dt), eye, zero, False, jnp.asarray(p, dt), jnp.asarray(quat, dt),
                      jnp.ones(p.shape[:2], bool))
-            row = {"batch": B}
+            row = {"batch": B, "construction": built}
             comps, t_comp = {}, {}
             for tag, cfg in (("before", path_before), ("after", path_cfg)):
                 t0 = time.perf_counter()
