@@ -231,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-images", action="store_true", help="do not attach images to the planner context")
     p.add_argument("--no-strips", action="store_true", help="do not write the per-trial image strips")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_wiring_args(p)
     from knowbody_jax.studies.common import add_cache_dir
 
     add_cache_dir(p)
@@ -280,6 +281,51 @@ class TrialPlan:
 
 def _trial_plan(args) -> TrialPlan:
     return TrialPlan(args)
+
+
+WARMUP_CHOICES = ("auto", "on", "off")
+
+
+def add_wiring_args(p: argparse.ArgumentParser) -> None:
+    """The report, B0-cache and warm-up options of ``knowbody run``."""
+    g = p.add_argument_group("report, B0 cache, warm-up")
+    g.add_argument("--no-report", action="store_true",
+                   help="do not write the HTML report (OUT/report/index.html, `knowbody report OUT`) at the end")
+    g.add_argument("--report-videos", choices=("on", "off"), default="on",
+                   help="the report's episode videos (off: the pages without videos)")
+    g.add_argument("--no-b0-cache", action="store_true",
+                   help="--body b0: record and fit B0 afresh instead of reusing a cached B0 of the same robot "
+                        "instance, config and code (the cache is neither read nor written)")
+    g.add_argument("--b0-cache-dir", default=None, metavar="DIR",
+                   help="B0 cache directory (default $KNOWBODY_B0_CACHE, else ~/.cache/knowbody-jax/b0)")
+    g.add_argument("--warmup", choices=WARMUP_CHOICES, default="auto",
+                   help="compile every query and gate shape before the first episode (harness.warmup; startup "
+                        "time printed and in the summary); auto: on for --planner openai / replay (a compile "
+                        "inside a tool round would delay the model), off for the scripted planner (its rounds "
+                        "wait on no model; compiles are paid inside the first episodes instead)")
+
+
+def warmup_on(args) -> bool:
+    """``--warmup``: on / off, or auto (on for the openai and replay planners)."""
+    mode = getattr(args, "warmup", "auto")
+    return mode == "on" or (mode == "auto" and args.planner in ("openai", "replay"))
+
+
+def overhead_summary(rows: list[dict]) -> dict:
+    """Per-round harness overhead (paper table ``tab:clocks``' wall clock,
+    issue #18): per episode, its wall time minus the time spent inside the
+    robot (physics, rendering, simulator reads; ``studies.bench_harness.
+    RobotClock``), divided by its rounds; over the run, the total harness
+    time over the total rounds and the median of the episodes' figures."""
+    per = [r["harness_per_round_ms"] for r in rows if r.get("harness_per_round_ms") is not None]
+    rounds = sum(int(r["rounds"]) for r in rows)
+    harness = sum(float(r["harness_s"]) for r in rows)
+    return {"episodes": rows, "rounds": rounds, "harness_s": harness,
+            "robot_s": sum(float(r["robot_s"]) for r in rows),
+            "harness_per_round_ms": 1e3 * harness / rounds if rounds else None,
+            "median_episode_harness_per_round_ms": float(np.median(per)) if per else None,
+            "note": "episode wall time minus time inside the robot (physics, rendering, simulator reads), per "
+                    "round: planner, queries, gates, perception, verifier, context and evidence writes"}
 
 
 def args_problem(args) -> str | None:
@@ -594,14 +640,37 @@ def main(argv: list[str] | None = None) -> int:
     if why:
         print(f"knowbody run: error: {why}", file=sys.stderr)
         return 2
-    rc, _ = _execute(args, store_dir)
+    rc, out = _execute(args, store_dir)
+    if out is not None and not args.no_report:
+        idx = run_report(args, show=not args.quiet)
+        if idx is None:
+            return max(rc, 1)
     return rc
+
+
+def run_report(args, *, show: bool = True) -> Path | None:
+    """The HTML report of the run at ``args.out`` (``report.write_report``),
+    written after the summary and the closed store; prints its path and
+    time. None (said on stderr) when it cannot be written."""
+    from knowbody_jax.report import ReportError, write_report
+
+    t0 = time.perf_counter()
+    try:
+        idx = write_report(args.out, videos=getattr(args, "report_videos", "on") == "on")
+    except ReportError as e:
+        print(f"knowbody run: report: {e}", file=sys.stderr)
+        return None
+    if show:
+        print(f"report: {idx} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    return idx
 
 
 def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_PLANNERS, trials: int = 2,
                  seed: int = 0, protocol: str = "fixed", quiet: bool = True, body: str = "b0",
                  max_attempts: int = 8, episodes_per_task: int = 1, images: bool = True, strips: bool = False,
-                 overwrite: bool = False, resume: bool = False, cache_dir: str | None = None) -> dict:
+                 overwrite: bool = False, resume: bool = False, cache_dir: str | None = None,
+                 report: bool = False, b0_cache: bool = True, b0_cache_dir: str | None = None,
+                 warmup: str = "off") -> dict:
     """One robot instance = one evidence store under ``out_dir`` (``store/``,
     ``summary.json``, optional ``strips/``): the scripted comparison of
     ``planners`` on ``tasks`` x ``trials`` paired trials (layout seeds
@@ -611,6 +680,9 @@ def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_
     (``body="declared"``). The library form of ``knowbody run`` (same
     checks, same store, same summary); returns the summary dict (``episodes``
     holds the per-episode results). ``quiet``: no progress, no table.
+    ``report``: write ``out_dir/report`` (its index path in the returned
+    ``report``); ``b0_cache`` / ``b0_cache_dir``: the B0 cache
+    (``body.cache``); ``warmup``: ``--warmup``.
     Raises ``ValueError`` for arguments ``knowbody run`` would refuse
     (exit 2) and ``RuntimeError`` when the run stops early."""
     from knowbody_jax.harness.task_contracts import EVAL_TASKS
@@ -624,6 +696,8 @@ def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_
                                    ("--overwrite", overwrite), ("--resume", resume)) if on]
     if cache_dir is not None:
         argv += ["--cache-dir", str(cache_dir)]
+    argv += ["--warmup", warmup] + (["--no-b0-cache"] if not b0_cache else [])
+    argv += ["--b0-cache-dir", str(b0_cache_dir)] if b0_cache_dir is not None else []
     try:
         args = build_parser().parse_args(argv)
     except SystemExit:  # argparse already said why on stderr
@@ -637,6 +711,9 @@ def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_
     if rc != 0 or out is None:
         raise RuntimeError(f"run_instance {out_dir}: the run stopped with status {rc}"
                            + ("" if out is None else f" ({out.get('stopped')})"))
+    if report:
+        idx = run_report(args, show=not quiet)
+        out["report"] = None if idx is None else str(idx)
     return out
 
 
@@ -736,6 +813,62 @@ def _oracle_body(store, hardware, model_cache: dict):
     return oracle_body(b0, true_body_facts(model_cache["model"], hardware))
 
 
+def _b0_from_cache(store_dir: Path, hardware, args, console, model_cache: dict) -> dict:
+    """B0 into the new store ``store_dir`` through the B0 cache
+    (``body.cache.lookup``): a verified copy of the cached store of this
+    robot instance, ``InitConfig()`` and code (hit), else recorded and fitted
+    on the sampled robot exactly as without the cache (``initialize_body``
+    with the instance's model and encoder offsets) and cached (miss).
+    Returns the summary's ``b0_cache`` record."""
+    from knowbody_jax.body import cache as body_cache
+    from knowbody_jax.body import init as body_init
+
+    def init_fn(store, config):
+        console.print("[bold]B0[/]: not cached for this robot instance: recording the off-task trajectory (bread "
+                      "into basket) on this robot and fitting ...")
+        model_cache["model"] = instance_model(hardware)
+        return body_init.initialize_body(store, config, model=model_cache["model"],
+                                         joint_offsets=hardware.joint_offsets_rad)  # the driver reports encoder q
+
+    def refused(why: str) -> None:
+        console.print(f"B0 cache: entry refused, rebuilding: {why}")
+
+    r = body_cache.lookup(store_dir, hardware, body_init.InitConfig(), init_fn, cache_dir=args.b0_cache_dir,
+                          on_refuse=refused)
+    console.print(f"B0 cache {'hit' if r.hit else 'miss'} (key {r.key[:12]}, {r.seconds:.1f} s): "
+                  f"{'copied' if r.hit else 'published and cached'} B0 {r.result.body_id}")
+    return {"used": True, "hit": r.hit, "key": r.key, "seconds": r.seconds, "entry": str(r.entry),
+            "refused": r.refused, "body_id": r.result.body_id}
+
+
+def _warm_new_body(store, args, startup: dict) -> None:
+    """``warm_body`` for a body published during the run (oracle, a
+    boundary's refit), when the warm-up is on."""
+    if warmup_on(args):
+        from knowbody_jax.harness.warmup import warm_body
+
+        startup["warm_bodies"].append(warm_body(store))
+
+
+def _overhead_row(episode_id: str, rounds: int, wall_s: float, clock, compiles) -> dict:
+    """One episode's harness time (wall minus robot) and its compile events."""
+    harness = max(wall_s - clock.seconds, 0.0)
+    return {"episode_id": episode_id, "rounds": int(rounds), "wall_s": wall_s, "robot_s": clock.seconds,
+            "robot_calls": clock.calls, "harness_s": harness,
+            "harness_per_round_ms": 1e3 * harness / rounds if rounds else None,
+            "compile_events": compiles.to_json()}
+
+
+def _overhead_line(overhead: dict) -> str:
+    ms = overhead["harness_per_round_ms"]
+    med = overhead["median_episode_harness_per_round_ms"]
+    if ms is None:
+        return "harness overhead per round: - (no rounds)"
+    return (f"harness overhead per round (excluding physics and rendering): {ms:.0f} ms over {overhead['rounds']} "
+            f"rounds (episode median {med:.0f} ms); robot {overhead['robot_s']:.1f} s, harness "
+            f"{overhead['harness_s']:.1f} s")
+
+
 def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tuple[int, dict | None]:
     """The run itself (``main`` after the argument checks; ``run_instance``).
     Returns (exit status, summary or None)."""
@@ -780,9 +913,14 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
     from knowbody_jax.store import is_store, remove_store
     from knowbody_jax.store.cli_support import STORE_ERRORS
 
+    b0_cache = None
+    model_cache: dict = {}
     try:
         if args.overwrite and is_store(store_dir):
             remove_store(store_dir)  # only the store's own files; checked above that it carries the marker
+        if not args.resume and args.body == "b0" and not args.no_b0_cache:  # B0 from the cache, or recorded
+            hardware = hardware if hardware is not None else sample_hardware(args.deviation, args.hardware_seed)
+            b0_cache = _b0_from_cache(store_dir, hardware, args, console, model_cache)
         store = Store.open(store_dir, create=True)
     except STORE_ERRORS as e:  # a foreign, damaged or other-version store: one line, no trace
         print(f"knowbody run: {e}", file=sys.stderr)
@@ -822,7 +960,6 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                                       "note": "knowbody run configuration; 'hardware' is the simulated robot "
                                               "instance (simulator side, in no planner context)"})
         console.print(hardware_line(hardware))
-        model_cache: dict = {}
         if store.registry.head() is None:
             if args.body == "declared":
                 from knowbody_jax.body.init import declared_body
@@ -833,15 +970,31 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
             else:
                 console.print("[bold]B0[/]: recording the off-task trajectory (bread into basket) on this robot "
                               "and fitting ...")
+                t_b0 = time.perf_counter()
                 model_cache["model"] = instance_model(hardware)
                 r0 = initialize_body(store, InitConfig(), model=model_cache["model"],
                                      joint_offsets=hardware.joint_offsets_rad)  # the driver reports encoder q
-                console.print(f"published B0 {r0.body_id}")
+                console.print(f"published B0 {r0.body_id} ({time.perf_counter() - t_b0:.1f} s)")
+                if args.no_b0_cache:
+                    b0_cache = {"used": False, "hit": False, "key": None, "seconds": time.perf_counter() - t_b0,
+                                "note": "--no-b0-cache: recorded and fitted afresh, not cached"}
         plan = _trial_plan(args)
         know = planners_know(plan.planners, args.body)
         for pl, what in know.items():
             console.print(f"[bold]{pl}[/] knows: {what}")
         console.print(KNOW_OBJECTS)
+        startup = {"warmup": "on" if warmup_on(args) else "off", "mode": getattr(args, "warmup", "auto")}
+        if warmup_on(args):
+            from knowbody_jax.harness.warmup import warm_start
+
+            startup |= warm_start(store, args.tasks)
+            console.print(f"startup: warm-up {startup['startup_s']:.1f} s ({len(startup['compiled'])} programs, "
+                          f"{len(startup['already_compiled'])} already compiled)")
+        startup["to_first_episode_s"] = time.perf_counter() - t_start
+        console.print(f"startup: {startup['to_first_episode_s']:.1f} s to the first episode (warm-up "
+                      f"{startup['warmup']})")
+        startup["warm_bodies"] = []
+        overhead_rows: list[dict] = []
         transcript = None
         if args.transcript is not None:
             from knowbody_jax.harness.transcript import TranscriptWriter
@@ -872,6 +1025,7 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                         store.registry.publish(ob, note=f"oracle body: the true sampled body (hardware digest "
                                                         f"{hardware.digest()}), for the oracle planner")
                         console.print(f"published the oracle body {ob.body_id}")
+                        _warm_new_body(store, args, startup)
                 budget = None
                 rows: list[dict] = []
                 for j in range(args.episodes_per_task):
@@ -883,7 +1037,11 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                             budget = Budget.from_json(last[-1].content["budget"])
                         rows.append(dict(done[eid]) | {"sensed_at_start": sensed_at_start(E, eid)})
                     else:
-                        robot = MujocoRobot(task, seed, hardware=hardware)
+                        from knowbody_jax.harness.warmup import CompileCounter
+                        from knowbody_jax.studies.bench_harness import RobotClock
+
+                        clock = RobotClock()  # time inside the robot: physics, rendering, simulator reads
+                        robot = clock.wrap(MujocoRobot(task, seed, hardware=hardware))
                         resume = None
                         if open_pin is not None and open_pin.episode_id == eid:
                             resume = last_checkpoint(E, eid)  # None: killed in its first round
@@ -898,12 +1056,16 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                             budget.new_episode()  # a new evidence group of the same task contract
                         prog.update(bar, description=eid)
                         planner = _planner(p["planner"], task, args, transcript=transcript, replay=replay)
+                        t_ep = time.perf_counter()
                         try:
-                            res = run_episode(store, robot, planner, _verifier(robot, args, contract), contract,
-                                              episode_id=eid, budget=budget, task_params=task_params,
-                                              task_param_ids=tuple(kids), attach_tools=ATTACH_TOOLS.get(task),
-                                              rng=np.random.default_rng(seed), resume=resume,
-                                              with_images=not args.no_images, record_experience=True)
+                            with CompileCounter() as compiles:
+                                res = run_episode(store, robot, planner, _verifier(robot, args, contract), contract,
+                                                  episode_id=eid, budget=budget, task_params=task_params,
+                                                  task_param_ids=tuple(kids), attach_tools=ATTACH_TOOLS.get(task),
+                                                  rng=np.random.default_rng(seed), resume=resume,
+                                                  with_images=not args.no_images, record_experience=True)
+                            overhead_rows.append(_overhead_row(eid, res.rounds, time.perf_counter() - t_ep, clock,
+                                                               compiles))
                         except ResumeError as e:  # the checkpoint cannot be continued exactly: say so, change nothing
                             print(f"knowbody run: --resume: episode {eid}: {e}", file=sys.stderr)
                             return 2, None
@@ -922,8 +1084,11 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                             unavailable = f"{eid}: {res.reason}"
                             break
                     if args.protocol == "continual" and eid not in learned_after:
+                        body_before = store.registry.head()[0]
                         rep = after_episode(store, eid)
                         learned_after.add(eid)
+                        if store.registry.head()[0] != body_before:  # a refit body published: its caches now
+                            _warm_new_body(store, args, startup)
                         learning_log.append({"episode_id": eid, "learning": {k: rep[k] for k in (
                             "registered", "validated", "revalidated", "published", "head")} | {
                             "body": (rep.get("body") or {}).get("candidate_body_id")}})
@@ -943,7 +1108,9 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                 if unavailable is not None:  # stop the run
                     break
         summary = summarize(results, args.protocol)
+        overhead = overhead_summary(overhead_rows)
         _print_table(summary, table_console, args.protocol)
+        table_console.print(_overhead_line(overhead))
         agreement = judge_verifier_agreement(results)
         table_console.print(f"judge / reviewer disagreements: {agreement['disagreements']} of "
                             f"{agreement['episodes_judged']} episodes"
@@ -964,6 +1131,7 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                "learning": learning_log,
                "published": store.registry.publications(),
                "wall_s": time.perf_counter() - t_start,
+               "b0_cache": b0_cache, "startup": startup, "harness_overhead": overhead,
                "stopped": unavailable,
                "note": ("simulated FR3 tasks on one robot instance (the hardware sample); scripted planners and the "
                         "reviewer read only sensed object estimates (perception from the RGB-D views); success is "
