@@ -82,6 +82,23 @@ with the stored run manifest is refused, naming both, unless
 ``--override-stored-endpoint`` is given (recorded as an ``endpoint_override``
 record).
 
+At the end (after ``summary.json`` and the closed store) the run writes
+its HTML report (``report.write_report``: ``OUT/report/index.html``, the
+path printed; ``--no-report`` skips it, ``--report-videos off`` leaves out
+the episode videos). ``--body b0`` takes B0 from the B0 cache
+(``body.cache``, keyed by the sample's physical parameters, ``InitConfig``,
+assets and code; ``--b0-cache-dir``, default ``$KNOWBODY_B0_CACHE``): a
+hit is a verified copy of the recorded store, a miss records B0 on the
+sampled robot as before and caches it; ``--no-b0-cache`` records afresh
+(summary ``b0_cache``: hit, key, seconds). ``--warmup auto|on|off``
+(``harness.warmup``; auto: on for the openai and replay planners, off for
+the scripted one, whose rounds wait on no model): ``warm_start`` before
+the first episode, ``warm_body`` after a body is published during the run
+(summary ``startup``). Every episode's harness time (wall time minus the
+time inside the robot: physics, rendering, simulator reads;
+``studies.bench_harness.RobotClock``) per round and its compile events are
+in the summary (``harness_overhead``) and the table's footer.
+
 ``run`` deletes nothing it did not make: an existing store (a directory with
 the ``STORE.json`` marker) is refused unless ``--overwrite`` is given, and
 then only the store's own files go; a directory without the marker is never
@@ -108,7 +125,8 @@ __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summ
            "store_dir_problem", "MAX_TRIALS", "MAX_SEED", "endpoint_args_problem", "resume_endpoint_problem",
            "ENDPOINT_ARGS", "MAX_EPISODES_PER_TASK", "run_instance", "apply_quick", "instance_model",
            "hardware_record", "sensed_at_start", "DEFAULT_PLANNERS", "PLANNER_CHOICES", "DEVIATION_LEVELS",
-           "DEFAULT_DEVIATION", "judge_verifier_agreement", "plot_summary"]
+           "DEFAULT_DEVIATION", "judge_verifier_agreement", "plot_summary", "run_report", "warmup_on",
+           "overhead_summary", "b0_hardware_key", "add_wiring_args", "WARMUP_CHOICES"]
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
@@ -833,12 +851,20 @@ def _b0_from_cache(store_dir: Path, hardware, args, console, model_cache: dict) 
     def refused(why: str) -> None:
         console.print(f"B0 cache: entry refused, rebuilding: {why}")
 
-    r = body_cache.lookup(store_dir, hardware, body_init.InitConfig(), init_fn, cache_dir=args.b0_cache_dir,
-                          on_refuse=refused)
+    r = body_cache.lookup(store_dir, b0_hardware_key(hardware), body_init.InitConfig(), init_fn,
+                          cache_dir=args.b0_cache_dir, on_refuse=refused)
     console.print(f"B0 cache {'hit' if r.hit else 'miss'} (key {r.key[:12]}, {r.seconds:.1f} s): "
                   f"{'copied' if r.hit else 'published and cached'} B0 {r.result.body_id}")
     return {"used": True, "hit": r.hit, "key": r.key, "seconds": r.seconds, "entry": str(r.entry),
             "refused": r.refused, "body_id": r.result.body_id}
+
+
+def b0_hardware_key(hardware) -> dict:
+    """The robot instance as the B0 cache keys it: the sample's physical
+    parameters (``HardwareSample.to_json`` without its ``level`` and
+    ``seed`` labels), so that two samples that build the same robot (every
+    level-``none`` sample is the datasheet robot) share one B0."""
+    return {k: v for k, v in hardware.to_json().items() if k not in ("level", "seed")}
 
 
 def _warm_new_body(store, args, startup: dict) -> None:

@@ -20,7 +20,7 @@ import pytest
 
 from knowbody_jax import run as R
 from knowbody_jax.body import init as body_init
-from knowbody_jax.body.declared import declared_body
+from knowbody_jax.body.init import declared_body
 from knowbody_jax.body.init import InitResult
 from knowbody_jax.sim.hardware import sample_hardware
 from knowbody_jax.store import Knowledge, verify_store
@@ -154,3 +154,14 @@ def test_b0_cache_reused_by_a_second_run(tmp_path, monkeypatch, quick_run):
     assert R.main([*common, "--no-b0-cache", "--out", str(tmp_path / "third")]) == 0
     third = json.loads((tmp_path / "third" / "summary.json").read_text())
     assert len(init.calls) == 2 and third["b0_cache"]["used"] is False and third["b0_cache"]["hit"] is False
+
+
+def test_b0_key_is_the_physical_robot():
+    """Level-none samples (the datasheet robot, any seed) share one B0; a deviating sample does not."""
+    from knowbody_jax.body.cache import b0_key
+
+    cfg = body_init.InitConfig()
+    none0, none1 = (b0_key(R.b0_hardware_key(sample_hardware("none", k)), cfg) for k in (0, 1))
+    assert none0 == none1 != b0_key(R.b0_hardware_key(sample_hardware("typical", 0)), cfg)
+    assert b0_key(R.b0_hardware_key(sample_hardware("typical", 0)), cfg) != b0_key(
+        R.b0_hardware_key(sample_hardware("typical", 1)), cfg)

@@ -32,6 +32,12 @@ hardware digest and its evidence / registry heads (``knowbody evidence
 verify OUT/robots/<shard>/store --summary OUT/robots/<shard>/summary.json``
 checks one). A scripted run gives the same per-episode results with 1 and N
 workers (the workers run with the parent's JAX numerics settings).
+Each shard writes its HTML report (``report.write_report``,
+``OUT/robots/<shard>/report/index.html``, its path in the shard's entry of
+``index.json``; ``--no-report`` skips them). B0 comes from the B0 cache
+(``body.cache``, keyed by the hardware sample, ``InitConfig``, assets and
+code): a rerun of the study, and the level-``none`` instances (one
+datasheet sample), reuse a recorded B0 instead of recording it again.
 ``--resume``: shards with a ``summary.json`` of the same job are reused,
 a shard with a store but no summary is resumed (``knowbody run
 --resume``).
@@ -183,6 +189,7 @@ class InstanceJob:
     overwrite: bool = False
     resume: bool = False
     jax_settings: tuple[tuple[str, object], ...] = ()
+    report: bool = True  # the shard's HTML report (OUT/robots/<shard>/report/index.html)
 
     def key(self) -> dict:
         """What a reused shard must match (``--resume``)."""
@@ -220,7 +227,7 @@ def run_job(job: InstanceJob) -> dict:
         out = run_instance(out_dir, hw, tasks=job.tasks, planners=job.planners, trials=1, seed=job.seed,
                            protocol=job.protocol, quiet=True, body=job.body, max_attempts=job.max_attempts,
                            images=job.images, overwrite=job.overwrite and not resume, resume=resume,
-                           cache_dir=job.cache_dir)
+                           cache_dir=job.cache_dir, report=job.report)
         out["study_job"] = job.key()
         from knowbody_jax.wire import jsonable
 
@@ -233,7 +240,10 @@ def run_job(job: InstanceJob) -> dict:
             "evidence_head": out["evidence_head"], "evidence_seq": out["evidence_seq"],
             "registry_head": out["registry_head"], "wall_s": out["wall_s"], "reused": reused, "episodes": episodes,
             "learning": out.get("learning") or [], "published": out.get("published") or [],
-            "run_summary": out.get("summary") or {}}
+            "run_summary": out.get("summary") or {},
+            "report": out.get("report") or (str(out_dir / "report" / "index.html")
+                                            if reused and (out_dir / "report" / "index.html").is_file() else None),
+            "b0_cache": out.get("b0_cache")}
 
 
 # --------------------------------------------------------------------------
@@ -262,6 +272,7 @@ class Config:
         default_factory=lambda: os.environ.get(C.CACHE_ENV, C.DEFAULT_CACHE) or None)
     overwrite: bool = False
     resume: bool = False
+    report: bool = True  # an HTML report per shard (``knowbody report``), linked from index.json
 
     def resolved(self) -> "Config":
         from knowbody_jax.harness.task_contracts import EVAL_TASKS
@@ -308,7 +319,7 @@ def jobs_for(cfg: Config) -> list[InstanceJob]:
     cfg = cfg.resolved()
     root = Path(cfg.out) / "robots"
     common = dict(body=cfg.body, images=cfg.images, cache_dir=cfg.cache_dir, overwrite=cfg.overwrite,
-                  resume=cfg.resume, jax_settings=_jax_settings())
+                  resume=cfg.resume, jax_settings=_jax_settings(), report=cfg.report)
     jobs = [InstanceJob(shard=f"{lv}-{k}", out_dir=str(root / f"{lv}-{k}"), level=lv, k=k,
                         hardware_seed=cfg.hardware_seed + k, tasks=cfg.tasks, planners=cfg.planners,
                         seed=cfg.seed + k, **common)
@@ -399,7 +410,7 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
                     n_resamples=cfg.resamples)
     instances = [{k: s[k] for k in ("shard", "level", "k", "hardware_seed", "hardware_digest", "protocol", "dir",
                                     "store", "summary", "evidence_head", "evidence_seq", "registry_head", "wall_s",
-                                    "reused")}
+                                    "reused", "report", "b0_cache")}
                  for s in shards]
     index = Path(cfg.out) / "index.json"
     C.write_json(str(index), {"study": NAME, "config": _config_json(cfg), "shards": instances,
@@ -575,6 +586,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace the shards' stores from an earlier study")
     p.add_argument("--resume", action="store_true",
                    help="reuse finished shards (same job), resume a shard's store that has no summary yet")
+    p.add_argument("--no-report", action="store_true",
+                   help="do not write each shard's HTML report (OUT/robots/<shard>/report/index.html)")
     C.add_cache_dir(p)
     return p
 
@@ -586,7 +599,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
                   trials=args.trials, seed=args.seed, hardware_seed=args.hardware_seed, body=args.body,
                   workers=args.workers, out=args.out, continual_attempts=args.continual_attempts,
                   resamples=args.resamples, images=not args.no_images, cache_dir=args.cache_dir or None,
-                  overwrite=args.overwrite, resume=args.resume)
+                  overwrite=args.overwrite, resume=args.resume, report=not args.no_report)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -615,6 +628,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     summary = summarize(result)
     print_report(summary, con)
+    reports = [s["report"] for s in result.figures["instances"] if s.get("report")]
+    if reports:
+        con.print(f"reports (one per robot instance, listed in {result.figures['index']}): "
+                  f"{Path(cfg.out) / 'robots' / '*' / 'report' / 'index.html'}")
     if not args.no_plot:
         con.print(f"plot -> {plot(result, args.out)}")
     if args.json:
