@@ -660,7 +660,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rc, out = _execute(args, store_dir)
     if out is not None and not args.no_report:
-        idx = run_report(args, show=not args.quiet)
+        idx = run_report(args)
         if idx is None:
             return max(rc, 1)
     return rc
@@ -907,10 +907,12 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
     from knowbody_jax.harness.learning import after_episode
     from knowbody_jax.harness.robot import MujocoRobot
     from knowbody_jax.harness.task_contracts import contract_for
+    from knowbody_jax.harness.warmup import CompileCounter
     from knowbody_jax.body.init import InitConfig, initialize_body
     from knowbody_jax.sim.hardware import sample_hardware
     from knowbody_jax.store import Store
 
+    from knowbody_jax.studies.bench_harness import RobotClock
     from knowbody_jax.studies.common import setup_cache
 
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
@@ -1063,9 +1065,6 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                             budget = Budget.from_json(last[-1].content["budget"])
                         rows.append(dict(done[eid]) | {"sensed_at_start": sensed_at_start(E, eid)})
                     else:
-                        from knowbody_jax.harness.warmup import CompileCounter
-                        from knowbody_jax.studies.bench_harness import RobotClock
-
                         clock = RobotClock()  # time inside the robot: physics, rendering, simulator reads
                         robot = clock.wrap(MujocoRobot(task, seed, hardware=hardware))
                         resume = None
