@@ -141,7 +141,7 @@ def test_summary_table_matches_summary_json(run_dir, report):
     cells = _summary_cells(_parse(report))
     want = {(pl, task): (d["successes"], d["attempts"]) for pl, per in summary.items() for task, d in per.items()}
     assert want and {k: v for k, v in cells.items() if k[1] != "all"} == want
-    assert set(summary) == {"knowbody", "naive"}
+    assert set(summary) == {"knowbody", "native"}
 
 
 def test_episode_page_shows_each_round(run_dir, report):
