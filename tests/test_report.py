@@ -1,7 +1,7 @@
 """The run report, the episode videos and the body page (``knowbody_jax.report``).
 
 One ``knowbody run --quick --tasks duck_box`` store (two episodes: the
-KnowBody and the naive scripted planner) is made once per module; its report
+KnowBody and the native scripted planner) is made once per module; its report
 is then checked:
 
 - in headless Chromium (Debian's ``chromium``; skipped with the reason when
@@ -213,7 +213,7 @@ def test_report_renders_in_chromium(run_dir, report):
     cells = _summary_cells(_parse_text(dom))
     summary = json.loads((run_dir / "summary.json").read_text())["summary"]
     assert cells[("knowbody", "duck_box")] == (summary["knowbody"]["duck_box"]["successes"], 1)
-    assert cells[("naive", "duck_box")] == (summary["naive"]["duck_box"]["successes"], 1)
+    assert cells[("native", "duck_box")] == (summary["native"]["duck_box"]["successes"], 1)
     shot = report.parent / "screenshot.png"
     proc = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
                            "--window-size=1200,1400", f"--screenshot={shot}", report.as_uri()],
