@@ -29,16 +29,18 @@ __all__ = ["pose_error", "residual", "cholesky_solve", "bound_eps", "lm_step", "
 
 
 def _mm(A, B):
-    return jnp.matmul(A, B, precision=HIGHEST)
+    """A @ B as a broadcast product and sum: fused by XLA with its
+    neighbours (a dot is a kernel call of its own on the CPU)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
 
 
 def _mv(A, x):
-    return jnp.matmul(A, x, precision=HIGHEST)
+    return jnp.sum(A * x[..., None, :], axis=-1)
 
 
 def pose_error(R_t, p_t, R, p):
     """6D error (position, world-frame rotation vector so3_log(R_t R^T))."""
-    e_r = geo.so3_log(jnp.matmul(R_t, R.T, precision=HIGHEST))
+    e_r = geo.so3_log(_mm(R_t, R.T))
     return jnp.concatenate([p_t - p, e_r])
 
 
@@ -81,22 +83,45 @@ def bound_eps(dtype) -> float:
     return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
 
 
-def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg):
+def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
     """One saturated LM step. Returns (q_new, outward_new).
 
     Joints at a bound whose previous step pushed outward are pinned (their
     Jacobian column removed); the step is capped to ``max_iteration_step``
     and then scaled by the largest alpha in [0, 1] keeping q in [lo, hi].
+
+    ``null_gain`` > 0 (static) adds a joint-centring term in the null space
+    of the damped task: dq = J^T A^-1 e + (I - J^T A^-1 J) z with
+    z = null_gain (4 push - (q - mid) / half^2) (mid, half: centre and
+    half-width of [lo, hi]; push in [-1, 1] grows linearly inside a band of
+    min(0.3 rad, half / 2) from either bound, pointing inward): a weak pull to
+    the middle and a strong one off the bounds. It keeps a redundant arm's
+    self-motion off its joint limits without changing the tip's first-order
+    motion (the tracker's branch-consistent continuation); a pinned joint
+    may be moved inward, never outward.
+    0 (default) is the plain LM step, bit for bit.
     """
     eps = bound_eps(q.dtype)
     e = pose_error(R_t, p_t, R, p)
-    g = jnp.matmul(J.T, e, precision=HIGHEST)  # steepest-descent direction
+    g = _mv(J.T, e)  # steepest-descent direction
     pinned = outward
     Jm = jnp.where(pinned[None, :], jnp.zeros_like(J), J)
     lam = cfg.damping + 0.5 * jnp.sum(e * e)
-    A = _mm(Jm, Jm.T) + lam * jnp.eye(6, dtype=q.dtype)
-    dq = _mv(Jm.T, jnp.stack(cholesky_solve([[A[i, j] for j in range(6)] for i in range(6)],
-                                             [e[i] for i in range(6)])))
+    # J J^T as a sum of column outer products: no (6, nq, 6) intermediate
+    A = lam * jnp.eye(6, dtype=q.dtype)
+    for k in range(Jm.shape[1]):
+        A = A + Jm[:, k, None] * Jm[None, :, k]
+    A_l = [[A[i, j] for j in range(6)] for i in range(6)]
+    dq = _mv(Jm.T, jnp.stack(cholesky_solve(A_l, [e[i] for i in range(6)])))
+    if null_gain:
+        mid, half = 0.5 * (lo + hi), jnp.maximum(0.5 * (hi - lo), 1e-6)
+        band = jnp.minimum(0.3, 0.5 * half)
+        push = (jnp.maximum(band - (q - lo), 0.0) - jnp.maximum(band - (hi - q), 0.0)) / band
+        z = null_gain * (4.0 * push - (q - mid) / (half * half))
+        # a pinned joint may still be moved inward (off its bound), never out
+        z = jnp.where(pinned & ((z > 0) == (q >= mid)), jnp.zeros_like(z), z)
+        Jz = _mv(Jm, z)
+        dq = dq + z - _mv(Jm.T, jnp.stack(cholesky_solve(A_l, [Jz[i] for i in range(6)])))
     big = jnp.max(jnp.abs(dq))
     dq = dq * jnp.minimum(1.0, cfg.max_iteration_step / jnp.maximum(big, 1e-30))
     # saturation: largest alpha in [0, 1] with lo <= q + alpha dq <= hi
@@ -114,14 +139,16 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg):
     return q_new, (at_hi & out_hi) | (at_lo & out_lo)
 
 
-def lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg, unroll: bool = False):
+def lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg, unroll: bool = False,
+                  null_gain: float = 0.0):
     """``iters`` saturated LM iterations from q_init (kinematics evaluated at
-    the top of each iteration, so the loop body holds one copy); returns q."""
+    the top of each iteration, so the loop body holds one copy); returns q.
+    ``null_gain``: the joint-centring null-space term of ``lm_step``."""
 
     def body(_, c):
         q, outward = c
         R, p, J = arm_tip_jacobian(arm, q)
-        return lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg)
+        return lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain)
 
     q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)), unroll=bool(unroll))
     return q

@@ -134,8 +134,10 @@ class MarkerSkill(StatefulSkill):
     ``_state`` is the phase)."""
 
     task = "marker_write"
-    STATE_VERSION = 2
-    STATE_FIELDS = ("_body", "_marker_len", "digit", "_marker_xy", "_marker_top_z", "_paper_p", "_top_z", "_right", "_up", "_known",
+    STATE_VERSION = 3  # 3: _marker_top_err
+    STATE_FIELDS = ("_body", "_marker_len",
+                    "digit", "_marker_xy", "_marker_top_z", "_marker_top_err", "_paper_p", "_top_z", "_right", "_up",
+                    "_known",
                     "_press", "_strokes", "_chunks", "_chunk", "_restrokes", "_failures", "_probe_z",
                     "_ink_before", "_expected_ink", "_yaw_index", "_grasp_tries", "_rejections", "_snapshot",
                     "_state", "stats")
@@ -160,6 +162,7 @@ class MarkerSkill(StatefulSkill):
         self.digit = _digit_from(scene)
         self._marker_xy = np.asarray(objs["marker"]["p"], float)[:2]
         self._marker_top_z = float(np.asarray(objs["marker"]["top"], float)[2])
+        self._marker_top_err = float(objs["marker"].get("error_m") or 0.0)  # the estimate's error bound (m)
         tip = objs["marker"].get("tip")  # the declared marker's writing end (None: not sensed)
         self._marker_len = None if tip is None else float(self._marker_top_z - np.asarray(tip, float)[2])
         paper = objs["paper"]
@@ -235,6 +238,14 @@ class MarkerSkill(StatefulSkill):
             self._ink_before = int(feedback.sensed.get("ink_points", 0) or 0)
         return out
 
+    def _stopped_on_something(self, fb: Feedback) -> bool:
+        """The pads stopped short of closed and of open (sensed opening,
+        ``flange.opening_m``; unknown counts as stopped: the lift checks)."""
+        op = (fb.sensed.get("flange") or {}).get("opening_m")
+        if op is None or not math.isfinite(float(op)):
+            return True
+        return 0.004 < float(op) < self._body.stroke_open_m - 0.01
+
     # ------------------------------------------------------------ geometry
     def _paper_xyz(self, xy, height: float) -> tuple[float, float, float]:
         """Paper-frame (x right, y up, m) point -> base frame at ``height``
@@ -273,7 +284,8 @@ class MarkerSkill(StatefulSkill):
             self._state = "grasp"
             self._grasp_tries += 1
             p = (*self._marker_xy, self._marker_top_z + c.approach_clearance_m)
-            return Round("motion", (Step("approach", p, self._quat, self._body.stroke_open_m, "fingers open above the marker",
+            return Round("motion", (Step("approach", p, self._quat, self._body.stroke_open_m,
+                                         "fingers open above the marker",
                                          functional_part="fingertip_center"),),
                          rationale="approach above the marker in its holder (sensed marker estimate)",
                          expected_observation="gripper open, centred above the marker")
@@ -291,9 +303,19 @@ class MarkerSkill(StatefulSkill):
             ), milestone="grasp", rationale="descend around the marker and close the gripper",
                 expected_observation="fingers stopped on the marker (blocked short of closed)")
         if st == "lift":
-            if failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False:
-                marker = (fb.sensed.get("objects") or {}).get("marker") or {}
-                upright = "top" in marker and float(marker["top"][2]) > self._marker_top_z - c.upright_tolerance_m
+            marker = (fb.sensed.get("objects") or {}).get("marker") or {}
+            # the closed gripper can hide the marker from every view (its visible band between the holder
+            # walls and the pads is ~1 cm): an unseen marker is unknown, not fallen; with the pads stopped on
+            # something the lift round checks the grasp (the grasp milestone again, the marker now in view)
+            occluded = (not failed and "top" not in marker and fb.sensed.get("held") is not False
+                        and self._stopped_on_something(fb))
+            if not occluded and (failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False):
+                # lower by more than the tolerance plus both estimates' error bounds: fallen or tilted (two
+                # estimates closer than their errors say nothing about a drop)
+                drop = c.upright_tolerance_m + self._marker_top_err + float(marker.get("error_m") or 0.0)
+                upright = "top" in marker and float(marker["top"][2]) > self._marker_top_z - drop
+                if upright and self._marker_len is not None:  # a lying marker's top is about its radius high
+                    upright = float(marker["top"][2]) > 0.5 * self._marker_len
                 if self._grasp_tries < c.max_grasp_tries and upright:  # open, back up, grasp where it is now
                     self._marker_xy = np.asarray(marker["p"], float)[:2]
                     self._state = "approach"
@@ -302,9 +324,14 @@ class MarkerSkill(StatefulSkill):
                               "the marker is not between the pads" + ("" if upright else " and no longer upright"))
             self._state = "transfer"
             p = (*self._marker_xy, self._marker_top_z - c.grasp_below_top_m + c.lift_m)
+            # hidden: the grasp is re-checked once the marker hangs below the pads in view (a PASS there also
+            # records the held marker's tip in M, which the harness does for a verified grasp only)
+            why = ("the marker is hidden by the closed gripper and the pads stopped on something: lift it "
+                   "straight out of its holder and check the grasp" if occluded
+                   else "lift the marker straight out of its holder")
             return Round("motion", (Step("lift", p, self._quat, None, "marker lifted clear of the holder",
                                          functional_part="fingertip_center"),),
-                         milestone="lift", rationale="lift the marker straight out of its holder",
+                         milestone="grasp" if occluded else "lift", rationale=why,
                          expected_observation="marker held, its tip above the holder")
         if st == "transfer":
             if failed or fb.verdict == "NEEDS_WORK" or fb.sensed.get("held") is False:
