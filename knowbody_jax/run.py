@@ -82,6 +82,22 @@ with the stored run manifest is refused, naming both, unless
 ``--override-stored-endpoint`` is given (recorded as an ``endpoint_override``
 record).
 
+At the end (after ``summary.json`` and the closed store) the run writes
+its HTML report (``report.write_report``: ``OUT/report/index.html``, the
+path printed; ``--no-report`` skips it, ``--report-videos off`` leaves out
+the episode videos). ``--body b0`` takes B0 from the B0 cache
+(``body.cache``, keyed by the sample's physical parameters, ``InitConfig``,
+assets and code; ``--b0-cache-dir``, default ``$KNOWBODY_B0_CACHE``): a
+hit is a verified copy of the recorded store, a miss records B0 on the
+sampled robot as before and caches it; ``--no-b0-cache`` records afresh
+(summary ``b0_cache``: hit, key, seconds). ``--warmup auto|on|off``
+(``harness.warmup``; auto: on for the openai and replay planners, off for
+the scripted one, whose rounds wait on no model): ``warm_start`` before
+the first episode, ``warm_body`` after a body is published during the run
+(summary ``startup``). Every episode's harness time (wall time minus the
+time inside the robot: physics, rendering, simulator reads;
+``studies.bench_harness.RobotClock``) per round and its compile events are
+in the summary (``harness_overhead``) and the table's footer.
 ``--workers N`` / ``--ray ADDRESS`` (``parallel.run_sharded``; fixed
 protocol): the trial plan in shards of paired trials (every planner of a
 (task, trial) in one shard) on N local processes or Ray tasks, one store
@@ -118,7 +134,8 @@ __all__ = ["main", "build_parser", "SKILLS", "ATTACH_TOOLS", "make_skill", "summ
            "store_dir_problem", "MAX_TRIALS", "MAX_SEED", "endpoint_args_problem", "resume_endpoint_problem",
            "ENDPOINT_ARGS", "MAX_EPISODES_PER_TASK", "run_instance", "apply_quick", "instance_model",
            "hardware_record", "sensed_at_start", "DEFAULT_PLANNERS", "PLANNER_CHOICES", "DEVIATION_LEVELS",
-           "DEFAULT_DEVIATION", "judge_verifier_agreement", "plot_summary"]
+           "DEFAULT_DEVIATION", "judge_verifier_agreement", "plot_summary", "run_report", "warmup_on",
+           "overhead_summary", "b0_hardware_key", "add_wiring_args", "WARMUP_CHOICES"]
 
 ATTACH_TOOLS = {"marker_write": {"marker": "marker_tip"}}
 DEFAULT_OUT = Path("out/run")
@@ -252,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="requests in flight to the endpoint at most, across all workers (default unlimited)")
     p.add_argument("--shard", default=None, help=argparse.SUPPRESS)  # I/N: a worker's part of the plan
     p.add_argument("--endpoint-slots", type=Path, default=None, help=argparse.SUPPRESS)  # the limit's lock dir
+    add_wiring_args(p)
     from knowbody_jax.studies.common import add_cache_dir
 
     add_cache_dir(p)
@@ -316,6 +334,51 @@ class TrialPlan:
 
 def _trial_plan(args) -> TrialPlan:
     return TrialPlan(args)
+
+
+WARMUP_CHOICES = ("auto", "on", "off")
+
+
+def add_wiring_args(p: argparse.ArgumentParser) -> None:
+    """The report, B0-cache and warm-up options of ``knowbody run``."""
+    g = p.add_argument_group("report, B0 cache, warm-up")
+    g.add_argument("--no-report", action="store_true",
+                   help="do not write the HTML report (OUT/report/index.html, `knowbody report OUT`) at the end")
+    g.add_argument("--report-videos", choices=("on", "off"), default="on",
+                   help="the report's episode videos (off: the pages without videos)")
+    g.add_argument("--no-b0-cache", action="store_true",
+                   help="--body b0: record and fit B0 afresh instead of reusing a cached B0 of the same robot "
+                        "instance, config and code (the cache is neither read nor written)")
+    g.add_argument("--b0-cache-dir", default=None, metavar="DIR",
+                   help="B0 cache directory (default $KNOWBODY_B0_CACHE, else ~/.cache/knowbody-jax/b0)")
+    g.add_argument("--warmup", choices=WARMUP_CHOICES, default="auto",
+                   help="compile every query and gate shape before the first episode (harness.warmup; startup "
+                        "time printed and in the summary); auto: on for --planner openai / replay (a compile "
+                        "inside a tool round would delay the model), off for the scripted planner (its rounds "
+                        "wait on no model; compiles are paid inside the first episodes instead)")
+
+
+def warmup_on(args) -> bool:
+    """``--warmup``: on / off, or auto (on for the openai and replay planners)."""
+    mode = getattr(args, "warmup", "auto")
+    return mode == "on" or (mode == "auto" and args.planner in ("openai", "replay"))
+
+
+def overhead_summary(rows: list[dict]) -> dict:
+    """Per-round harness overhead (paper table ``tab:clocks``' wall clock,
+    issue #18): per episode, its wall time minus the time spent inside the
+    robot (physics, rendering, simulator reads; ``studies.bench_harness.
+    RobotClock``), divided by its rounds; over the run, the total harness
+    time over the total rounds and the median of the episodes' figures."""
+    per = [r["harness_per_round_ms"] for r in rows if r.get("harness_per_round_ms") is not None]
+    rounds = sum(int(r["rounds"]) for r in rows)
+    harness = sum(float(r["harness_s"]) for r in rows)
+    return {"episodes": rows, "rounds": rounds, "harness_s": harness,
+            "robot_s": sum(float(r["robot_s"]) for r in rows),
+            "harness_per_round_ms": 1e3 * harness / rounds if rounds else None,
+            "median_episode_harness_per_round_ms": float(np.median(per)) if per else None,
+            "note": "episode wall time minus time inside the robot (physics, rendering, simulator reads), per "
+                    "round: planner, queries, gates, perception, verifier, context and evidence writes"}
 
 
 def args_problem(args) -> str | None:
@@ -641,14 +704,37 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.shard is None and (args.workers > 1 or args.ray is not None):
         return parallel.run_sharded(args, list(sys.argv[1:] if argv is None else argv))
-    rc, _ = _execute(args, store_dir)
+    rc, out = _execute(args, store_dir)
+    if out is not None and not args.no_report:
+        idx = run_report(args)
+        if idx is None:
+            return max(rc, 1)
     return rc
+
+
+def run_report(args, *, show: bool = True) -> Path | None:
+    """The HTML report of the run at ``args.out`` (``report.write_report``),
+    written after the summary and the closed store; prints its path and
+    time. None (said on stderr) when it cannot be written."""
+    from knowbody_jax.report import ReportError, write_report
+
+    t0 = time.perf_counter()
+    try:
+        idx = write_report(args.out, videos=getattr(args, "report_videos", "on") == "on")
+    except ReportError as e:
+        print(f"knowbody run: report: {e}", file=sys.stderr)
+        return None
+    if show:
+        print(f"report: {idx} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    return idx
 
 
 def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_PLANNERS, trials: int = 2,
                  seed: int = 0, protocol: str = "fixed", quiet: bool = True, body: str = "b0",
                  max_attempts: int = 8, episodes_per_task: int = 1, images: bool = True, strips: bool = False,
-                 overwrite: bool = False, resume: bool = False, cache_dir: str | None = None) -> dict:
+                 overwrite: bool = False, resume: bool = False, cache_dir: str | None = None,
+                 report: bool = False, b0_cache: bool = True, b0_cache_dir: str | None = None,
+                 warmup: str = "off") -> dict:
     """One robot instance = one evidence store under ``out_dir`` (``store/``,
     ``summary.json``, optional ``strips/``): the scripted comparison of
     ``planners`` on ``tasks`` x ``trials`` paired trials (layout seeds
@@ -658,6 +744,9 @@ def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_
     (``body="declared"``). The library form of ``knowbody run`` (same
     checks, same store, same summary); returns the summary dict (``episodes``
     holds the per-episode results). ``quiet``: no progress, no table.
+    ``report``: write ``out_dir/report`` (its index path in the returned
+    ``report``); ``b0_cache`` / ``b0_cache_dir``: the B0 cache
+    (``body.cache``); ``warmup``: ``--warmup``.
     Raises ``ValueError`` for arguments ``knowbody run`` would refuse
     (exit 2) and ``RuntimeError`` when the run stops early."""
     from knowbody_jax.harness.task_contracts import EVAL_TASKS
@@ -671,6 +760,8 @@ def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_
                                    ("--overwrite", overwrite), ("--resume", resume)) if on]
     if cache_dir is not None:
         argv += ["--cache-dir", str(cache_dir)]
+    argv += ["--warmup", warmup] + (["--no-b0-cache"] if not b0_cache else [])
+    argv += ["--b0-cache-dir", str(b0_cache_dir)] if b0_cache_dir is not None else []
     try:
         args = build_parser().parse_args(argv)
     except SystemExit:  # argparse already said why on stderr
@@ -684,6 +775,9 @@ def run_instance(out_dir: str | Path, hardware, *, tasks=None, planners=DEFAULT_
     if rc != 0 or out is None:
         raise RuntimeError(f"run_instance {out_dir}: the run stopped with status {rc}"
                            + ("" if out is None else f" ({out.get('stopped')})"))
+    if report:
+        idx = run_report(args, show=not quiet)
+        out["report"] = None if idx is None else str(idx)
     return out
 
 
@@ -783,6 +877,70 @@ def _oracle_body(store, hardware, model_cache: dict):
     return oracle_body(b0, true_body_facts(model_cache["model"], hardware))
 
 
+def _b0_from_cache(store_dir: Path, hardware, args, console, model_cache: dict) -> dict:
+    """B0 into the new store ``store_dir`` through the B0 cache
+    (``body.cache.lookup``): a verified copy of the cached store of this
+    robot instance, ``InitConfig()`` and code (hit), else recorded and fitted
+    on the sampled robot exactly as without the cache (``initialize_body``
+    with the instance's model and encoder offsets) and cached (miss).
+    Returns the summary's ``b0_cache`` record."""
+    from knowbody_jax.body import cache as body_cache
+    from knowbody_jax.body import init as body_init
+
+    def init_fn(store, config):
+        console.print("[bold]B0[/]: not cached for this robot instance: recording the off-task trajectory (bread "
+                      "into basket) on this robot and fitting ...")
+        model_cache["model"] = instance_model(hardware)
+        return body_init.initialize_body(store, config, model=model_cache["model"],
+                                         joint_offsets=hardware.joint_offsets_rad)  # the driver reports encoder q
+
+    def refused(why: str) -> None:
+        console.print(f"B0 cache: entry refused, rebuilding: {why}")
+
+    r = body_cache.lookup(store_dir, b0_hardware_key(hardware), body_init.InitConfig(), init_fn,
+                          cache_dir=args.b0_cache_dir, on_refuse=refused)
+    console.print(f"B0 cache {'hit' if r.hit else 'miss'} (key {r.key[:12]}, {r.seconds:.1f} s): "
+                  f"{'copied' if r.hit else 'published and cached'} B0 {r.result.body_id}")
+    return {"used": True, "hit": r.hit, "key": r.key, "seconds": r.seconds, "entry": str(r.entry),
+            "refused": r.refused, "body_id": r.result.body_id}
+
+
+def b0_hardware_key(hardware) -> dict:
+    """The robot instance as the B0 cache keys it: the sample's physical
+    parameters (``HardwareSample.to_json`` without its ``level`` and
+    ``seed`` labels), so that two samples that build the same robot (every
+    level-``none`` sample is the datasheet robot) share one B0."""
+    return {k: v for k, v in hardware.to_json().items() if k not in ("level", "seed")}
+
+
+def _warm_new_body(store, args, startup: dict) -> None:
+    """``warm_body`` for a body published during the run (oracle, a
+    boundary's refit), when the warm-up is on."""
+    if warmup_on(args):
+        from knowbody_jax.harness.warmup import warm_body
+
+        startup["warm_bodies"].append(warm_body(store))
+
+
+def _overhead_row(episode_id: str, rounds: int, wall_s: float, clock, compiles) -> dict:
+    """One episode's harness time (wall minus robot) and its compile events."""
+    harness = max(wall_s - clock.seconds, 0.0)
+    return {"episode_id": episode_id, "rounds": int(rounds), "wall_s": wall_s, "robot_s": clock.seconds,
+            "robot_calls": clock.calls, "harness_s": harness,
+            "harness_per_round_ms": 1e3 * harness / rounds if rounds else None,
+            "compile_events": compiles.to_json()}
+
+
+def _overhead_line(overhead: dict) -> str:
+    ms = overhead["harness_per_round_ms"]
+    med = overhead["median_episode_harness_per_round_ms"]
+    if ms is None:
+        return "harness overhead per round: - (no rounds)"
+    return (f"harness overhead per round (excluding physics and rendering): {ms:.0f} ms over {overhead['rounds']} "
+            f"rounds (episode median {med:.0f} ms); robot {overhead['robot_s']:.1f} s, harness "
+            f"{overhead['harness_s']:.1f} s")
+
+
 def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tuple[int, dict | None]:
     """The run itself (``main`` after the argument checks; ``run_instance``).
     Returns (exit status, summary or None)."""
@@ -795,10 +953,12 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
     from knowbody_jax.harness.learning import after_episode
     from knowbody_jax.harness.robot import MujocoRobot
     from knowbody_jax.harness.task_contracts import contract_for
+    from knowbody_jax.harness.warmup import CompileCounter
     from knowbody_jax.body.init import InitConfig, initialize_body
     from knowbody_jax.sim.hardware import sample_hardware
     from knowbody_jax.store import Store
 
+    from knowbody_jax.studies.bench_harness import RobotClock
     from knowbody_jax.studies.common import setup_cache
 
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process
@@ -827,9 +987,14 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
     from knowbody_jax.store import is_store, remove_store
     from knowbody_jax.store.cli_support import STORE_ERRORS
 
+    b0_cache = None
+    model_cache: dict = {}
     try:
         if args.overwrite and is_store(store_dir):
             remove_store(store_dir)  # only the store's own files; checked above that it carries the marker
+        if not args.resume and args.body == "b0" and not args.no_b0_cache:  # B0 from the cache, or recorded
+            hardware = hardware if hardware is not None else sample_hardware(args.deviation, args.hardware_seed)
+            b0_cache = _b0_from_cache(store_dir, hardware, args, console, model_cache)
         store = Store.open(store_dir, create=True)
     except STORE_ERRORS as e:  # a foreign, damaged or other-version store: one line, no trace
         print(f"knowbody run: {e}", file=sys.stderr)
@@ -869,7 +1034,6 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                                       "note": "knowbody run configuration; 'hardware' is the simulated robot "
                                               "instance (simulator side, in no planner context)"})
         console.print(hardware_line(hardware))
-        model_cache: dict = {}
         if store.registry.head() is None:
             if args.body == "declared":
                 from knowbody_jax.body.init import declared_body
@@ -880,15 +1044,31 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
             else:
                 console.print("[bold]B0[/]: recording the off-task trajectory (bread into basket) on this robot "
                               "and fitting ...")
+                t_b0 = time.perf_counter()
                 model_cache["model"] = instance_model(hardware)
                 r0 = initialize_body(store, InitConfig(), model=model_cache["model"],
                                      joint_offsets=hardware.joint_offsets_rad)  # the driver reports encoder q
-                console.print(f"published B0 {r0.body_id}")
+                console.print(f"published B0 {r0.body_id} ({time.perf_counter() - t_b0:.1f} s)")
+                if args.no_b0_cache:
+                    b0_cache = {"used": False, "hit": False, "key": None, "seconds": time.perf_counter() - t_b0,
+                                "note": "--no-b0-cache: recorded and fitted afresh, not cached"}
         plan = _trial_plan(args)
         know = planners_know(plan.planners, args.body)
         for pl, what in know.items():
             console.print(f"[bold]{pl}[/] knows: {what}")
         console.print(KNOW_OBJECTS)
+        startup = {"warmup": "on" if warmup_on(args) else "off", "mode": getattr(args, "warmup", "auto")}
+        if warmup_on(args):
+            from knowbody_jax.harness.warmup import warm_start
+
+            startup |= warm_start(store, args.tasks)
+            console.print(f"startup: warm-up {startup['startup_s']:.1f} s ({len(startup['compiled'])} programs, "
+                          f"{len(startup['already_compiled'])} already compiled)")
+        startup["to_first_episode_s"] = time.perf_counter() - t_start
+        console.print(f"startup: {startup['to_first_episode_s']:.1f} s to the first episode (warm-up "
+                      f"{startup['warmup']})")
+        startup["warm_bodies"] = []
+        overhead_rows: list[dict] = []
         transcript = None
         if args.transcript is not None:
             from knowbody_jax.harness.transcript import TranscriptWriter
@@ -919,6 +1099,7 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                         store.registry.publish(ob, note=f"oracle body: the true sampled body (hardware digest "
                                                         f"{hardware.digest()}), for the oracle planner")
                         console.print(f"published the oracle body {ob.body_id}")
+                        _warm_new_body(store, args, startup)
                 budget = None
                 rows: list[dict] = []
                 for j in range(args.episodes_per_task):
@@ -930,7 +1111,8 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                             budget = Budget.from_json(last[-1].content["budget"])
                         rows.append(dict(done[eid]) | {"sensed_at_start": sensed_at_start(E, eid)})
                     else:
-                        robot = MujocoRobot(task, seed, hardware=hardware)
+                        clock = RobotClock()  # time inside the robot: physics, rendering, simulator reads
+                        robot = clock.wrap(MujocoRobot(task, seed, hardware=hardware))
                         resume = None
                         if open_pin is not None and open_pin.episode_id == eid:
                             resume = last_checkpoint(E, eid)  # None: killed in its first round
@@ -945,12 +1127,16 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                             budget.new_episode()  # a new evidence group of the same task contract
                         prog.update(bar, description=eid)
                         planner = _planner(p["planner"], task, args, transcript=transcript, replay=replay)
+                        t_ep = time.perf_counter()
                         try:
-                            res = run_episode(store, robot, planner, _verifier(robot, args, contract), contract,
-                                              episode_id=eid, budget=budget, task_params=task_params,
-                                              task_param_ids=tuple(kids), attach_tools=ATTACH_TOOLS.get(task),
-                                              rng=np.random.default_rng(seed), resume=resume,
-                                              with_images=not args.no_images, record_experience=True)
+                            with CompileCounter() as compiles:
+                                res = run_episode(store, robot, planner, _verifier(robot, args, contract), contract,
+                                                  episode_id=eid, budget=budget, task_params=task_params,
+                                                  task_param_ids=tuple(kids), attach_tools=ATTACH_TOOLS.get(task),
+                                                  rng=np.random.default_rng(seed), resume=resume,
+                                                  with_images=not args.no_images, record_experience=True)
+                            overhead_rows.append(_overhead_row(eid, res.rounds, time.perf_counter() - t_ep, clock,
+                                                               compiles))
                         except ResumeError as e:  # the checkpoint cannot be continued exactly: say so, change nothing
                             print(f"knowbody run: --resume: episode {eid}: {e}", file=sys.stderr)
                             return 2, None
@@ -969,8 +1155,11 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                             unavailable = f"{eid}: {res.reason}"
                             break
                     if args.protocol == "continual" and eid not in learned_after:
+                        body_before = store.registry.head()[0]
                         rep = after_episode(store, eid)
                         learned_after.add(eid)
+                        if store.registry.head()[0] != body_before:  # a refit body published: its caches now
+                            _warm_new_body(store, args, startup)
                         learning_log.append({"episode_id": eid, "learning": {k: rep[k] for k in (
                             "registered", "validated", "revalidated", "published", "head")} | {
                             "body": (rep.get("body") or {}).get("candidate_body_id")}})
@@ -990,7 +1179,9 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                 if unavailable is not None:  # stop the run
                     break
         summary = summarize(results, args.protocol)
+        overhead = overhead_summary(overhead_rows)
         _print_table(summary, table_console, args.protocol)
+        table_console.print(_overhead_line(overhead))
         agreement = judge_verifier_agreement(results)
         table_console.print(f"judge / reviewer disagreements: {agreement['disagreements']} of "
                             f"{agreement['episodes_judged']} episodes"
@@ -1011,6 +1202,7 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
                "learning": learning_log,
                "published": store.registry.publications(),
                "wall_s": time.perf_counter() - t_start,
+               "b0_cache": b0_cache, "startup": startup, "harness_overhead": overhead,
                "stopped": unavailable,
                "note": ("simulated FR3 tasks on one robot instance (the hardware sample); scripted planners and the "
                         "reviewer read only sensed object estimates (perception from the RGB-D views); success is "
