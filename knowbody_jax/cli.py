@@ -26,6 +26,8 @@ STUDIES = {
     ("bench", "response"): ("knowbody_jax.studies.bench_response", "response-fit throughput"),
     ("bench", "feasibility"): ("knowbody_jax.studies.bench_feasibility", "path-feasibility throughput"),
     ("bench", "queries"): ("knowbody_jax.studies.bench_queries", "warm body-query latency"),
+    ("bench", "harness"): ("knowbody_jax.studies.bench_harness", "start-up, first-call vs warm tool latency, per-round overhead"),
+    ("bench", "parallel"): ("knowbody_jax.studies.bench_parallel", "episodes in parallel: 1 vs N workers, fake-VLM speed-up"),
     ("body", "init"): ("knowbody_jax.body.init", "record the off-task trajectory and publish B0 into --store DIR"),
     ("body", "show"): ("knowbody_jax.report.body_report", "write the body B of a store as a page and PNGs"),
     ("report", None): ("knowbody_jax.report.run_report", "write a static HTML report of a run (RUN_DIR/report)"),
