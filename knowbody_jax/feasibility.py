@@ -92,7 +92,7 @@ import numpy as np
 
 from knowbody_jax import geometry as geo
 from knowbody_jax import kinematics as kin
-from knowbody_jax._pytree import pytree_dataclass, static_field
+from knowbody_jax._pytree import pytree_dataclass
 from knowbody_jax.status import Status, describe
 
 HIGHEST = jax.lax.Precision.HIGHEST

@@ -75,7 +75,7 @@ from knowbody_jax.harness.planners import (
     CallState, PlannerResult, Rejection, ToolBox, ToolCallRecord, offered_tools, run_tool,
 )
 from knowbody_jax.harness.skills.base import (
-    Done, Feedback, GiveUp, Round, Skill, SkillBody, SkillStateError, Step, check_state_header, decode_state,
+    Done, Feedback, GiveUp, Round, Skill, SkillBody, SkillStateError, check_state_header, decode_state,
     encode_state, quat_to_mat,
 )
 

@@ -83,7 +83,6 @@ def _block(x):
 def reachable_targets(chain, arm, n, seed, cfg):
     """n flange targets (R (n,3,3), p (n,3)) of in-limit, collision-free
     configurations with the tip inside the workspace box."""
-    from knowbody_jax import feasibility as F
     from knowbody_jax import kinematics as kin
 
     @jax.jit
@@ -106,7 +105,6 @@ def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640, stats=No
     with the waypoints placed so that every straight segment needs at most
     ``per_segment`` samples at the config's spacing (about W * per_segment
     samples a path: the chord is a little shorter than the walked arc)."""
-    from knowbody_jax import feasibility as F
     from knowbody_jax import geometry as geo
     from knowbody_jax import kinematics as kin
 
