@@ -44,7 +44,10 @@ def test_no_static_import_of_sim_in_queries_and_harness_and_no_private_cross_imp
         rel = path.relative_to(PKG / "harness").as_posix() if path.parent != PKG else path.name
         for mod, name in _imports(path):
             full = f"{mod}.{name}" if name else mod
-            assert not full.startswith("knowbody_jax.body.init"), (path, full)
+            # the B0 workflow (record / fit / publish) stays out of the harness; `declared_body` (the datasheet
+            # body, H alone: what the native planner holds) is the one name it may take from body.init
+            if full != "knowbody_jax.body.init.declared_body":
+                assert not full.startswith("knowbody_jax.body.init"), (path, full)
             if rel not in SIM_IMPORTERS_ALLOWED:
                 assert not full.startswith("knowbody_jax.sim") and not (mod == "knowbody_jax" and name == "sim"), \
                     (path, full)

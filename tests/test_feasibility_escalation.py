@@ -17,6 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+#: minutes of spawned workers / full warm-up / large solves: run with `pytest -m slow` (not in the default test command)
+pytestmark = pytest.mark.slow
+
 from knowbody_jax import feasibility as F
 from knowbody_jax import geometry as geo
 from knowbody_jax import kinematics as kin

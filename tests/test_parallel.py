@@ -10,6 +10,9 @@ from pathlib import Path
 
 import pytest
 
+#: minutes of spawned workers / full warm-up / large solves: run with `pytest -m slow` (not in the default test command)
+pytestmark = pytest.mark.slow
+
 from knowbody_jax import parallel as P
 from knowbody_jax.harness import OpenAIPlanner, RetryPolicy
 from knowbody_jax.harness.testing_server import ScriptedServer, reply_content, reply_error

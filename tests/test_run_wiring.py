@@ -18,6 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+#: minutes of spawned workers / full warm-up / large solves: run with `pytest -m slow` (not in the default test command)
+pytestmark = pytest.mark.slow
+
 from knowbody_jax import run as R
 from knowbody_jax.body import init as body_init
 from knowbody_jax.body.init import declared_body
