@@ -1167,30 +1167,55 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
         again = check_one_path(v, q0, P, Q, attachment_known, feas.rerun_config(config), scene, with_path)
         return again if again[0].path_feasible else first
     if not with_path:
-        x = np.zeros(nq + 8 * Wb + 1, dt)
-        x[:nq] = q0
-        x[nq:nq + 3 * W] = np.ravel(P)
-        o = nq + 3 * Wb
-        qq = x[o:o + 4 * Wb].reshape(Wb, 4)
-        qq[:, 0] = 1.0
-        qq[:W] = Q
-        x[o + 4 * Wb:o + 4 * Wb + W] = 1.0
-        x[-1] = 1.0 if attachment_known else 0.0
-        f, i = feasibility_flat(arm, att_fin, att_ok, x, scene, config=config)
+        f, i = feasibility_flat(arm, att_fin, att_ok, pack_flat(q0, P, Q, attachment_known, Wb, dt), scene,
+                                config=config)
         return _FeasibilityOut(np.asarray(f), np.asarray(i), nq), None
-    if Wb == W:
-        pp, qq, mm = np.asarray(P, dt), np.asarray(Q, dt), np.ones(W, bool)
-    else:
-        pp = np.zeros((Wb, 3), dt)
-        qq = np.zeros((Wb, 4), dt)
-        qq[:, 0] = 1.0
-        mm = np.zeros(Wb, bool)
-        pp[:W], qq[:W], mm[:W] = P, Q, True
+    pp, qq, mm = pad_waypoints(P, Q, Wb, dt)
     f, i, qp, pm = _feasibility_path(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
                                      scene, config=config)
     idx = np.flatnonzero(np.asarray(pm))
     return _FeasibilityOut(np.asarray(f), np.asarray(i), nq), (np.asarray(qp, float)[idx],
                                                                 idx // config.max_samples)
+
+
+def pack_flat(q0, P, Q, attachment_known: bool, Wb: int, dt) -> np.ndarray:
+    """``feasibility_flat``'s packed input x = [q0 (nq), p_base (Wb*3),
+    quat_base (Wb*4), mask (Wb), attachment_known (1)]: the W waypoints
+    first, the padding identity quaternions with mask 0."""
+    q0 = np.asarray(q0, dt)
+    nq, W = len(q0), len(P)
+    x = np.zeros(nq + 8 * Wb + 1, dt)
+    x[:nq] = q0
+    x[nq:nq + 3 * W] = np.ravel(P)
+    o = nq + 3 * Wb
+    qq = x[o:o + 4 * Wb].reshape(Wb, 4)
+    qq[:, 0] = 1.0
+    qq[:W] = Q
+    x[o + 4 * Wb:o + 4 * Wb + W] = 1.0
+    x[-1] = 1.0 if attachment_known else 0.0
+    return x
+
+
+def pad_waypoints(P, Q, Wb: int, dt):
+    """(p_base (Wb, 3), quat_base (Wb, 4), mask (Wb,)): the W waypoints
+    padded to the bucket (identity quaternions, mask False)."""
+    W = len(P)
+    if Wb == W:
+        return np.asarray(P, dt), np.asarray(Q, dt), np.ones(W, bool)
+    pp = np.zeros((Wb, 3), dt)
+    qq = np.zeros((Wb, 4), dt)
+    qq[:, 0] = 1.0
+    mm = np.zeros(Wb, bool)
+    pp[:W], qq[:W], mm[:W] = P, Q, True
+    return pp, qq, mm
+
+
+def gate_configs(config: feas.FeasibilityConfig) -> tuple[feas.FeasibilityConfig, ...]:
+    """The static configs ``check_one_path`` compiles its programs with: the
+    plain first call and, where ``config.escalate``, the host-level rerun of
+    a failed path (``feasibility.rerun_config``); ``harness.warmup`` compiles
+    each of them."""
+    return (_plain_config(config), feas.rerun_config(config)) if config.escalate else (config,)
 
 
 @functools.lru_cache(maxsize=32)

@@ -5,6 +5,8 @@ lowers and compiles nothing (counted with jax.monitoring events by
 (the counter sees it). Two feasibility buckets keep the test short; the run
 warms all of ``FEASIBILITY_BUCKETS``."""
 
+import jax
+import numpy as np
 import pytest
 
 from knowbody_jax import feasibility as feas
@@ -15,6 +17,10 @@ from knowbody_jax.harness import warmup as WU
 
 @pytest.fixture(scope="module")
 def warmed():
+    # what the counts below assert does not depend on what earlier tests of this process compiled
+    jax.clear_caches()
+    with WU._DONE_LOCK:
+        WU._DONE.clear()
     body = declared_body()
     rep = WU.warm_start(body, ("duck_box", "marker_write"), buckets=(1,), workers=2)
     return body, rep
@@ -29,7 +35,8 @@ def test_buckets_cover_every_request_size():
 def test_report(warmed):
     _, rep = warmed
     assert rep["startup_s"] > 0 and rep["buckets"] == [1] and rep["tasks"] == ["duck_box", "marker_write"]
-    for name in ("motion_feasibility[W=1]", "certify_motion[W=1]", "image_direction_core", "active_part_core"):
+    for name in ("motion_feasibility[W=1]", "certify_motion[W=1]", "motion_feasibility[W=1,rerun]",
+                 "certify_motion[W=1,rerun]", "image_direction_core", "active_part_core"):
         assert name in rep["compiled"] and rep["seconds"][name] > 0
     assert {k.split("#")[0] for k in rep["tools_first_call_ms"]} == set(WU.TOOLS)
     assert rep["compile_events"]["lowerings"] >= len(rep["compiled"])
@@ -49,11 +56,19 @@ def test_first_calls_after_warm_up_do_not_compile(warmed):
                 out = WU.call_tool(ctx, oid, tool, WU.feasibility_request(oid, ctx.body_id, 1))
             assert out["status"] == "supported" and out["result"]["n_pieces"] == 1
             assert c.total() == 0, (tool, c.to_json())
+        # a failed path's rerun (the escalated config) is warmed too: no compile when a path fails in an episode
+        fcfg = feas.FeasibilityConfig()
+        v, tel = ctx.view, WU._telemetry(ctx.view)
+        P, Qw = np.asarray(tel["p_t"])[None], np.array([[1.0, 0.0, 0.0, 0.0]])
+        for with_path in (False, True):
+            with WU.CompileCounter() as c:
+                r, _ = Q.check_one_path(v, tel["q"], P, Qw, True, feas.rerun_config(fcfg), with_path=with_path)
+            assert r.status == 0 and c.total() == 0, (with_path, c.to_json())
         # the baseline: a bucket the warm-up left out (2 pieces) compiles on its first call
         with WU.CompileCounter() as c:
             out = WU.call_tool(ctx, oid, "motion_feasibility", WU.feasibility_request(oid, ctx.body_id, 2))
         assert out["status"] == "supported" and out["result"]["n_pieces"] == 2
-        assert c.lowerings["jit(feasibility_packed)"] == 1 and c.traces["feasibility_packed"] == 1
+        assert c.lowerings["jit(feasibility_flat)"] == 1 and c.traces["feasibility_flat"] == 1
 
 
 def test_bad_input(warmed):

@@ -10,12 +10,16 @@ What a run hits (found by tracing ``knowbody run --quick`` in both
 protocols with ``CompileCounter``; every other jit of an episode is an
 eager op of a few milliseconds):
 
-* ``queries.feasibility_packed`` (``motion_feasibility``) and
+* ``queries.feasibility_flat`` (``motion_feasibility``) and
   ``queries._feasibility_path`` (the executor's ``certify_motion``): one
-  program per waypoint bucket. ``queries.check_one_path`` pads the piece
-  count to ``feasibility.bucket_shape``'s power of two, and a request has
-  at most ``queries.MAX_PATH_PIECES`` pieces, so the buckets are
-  ``FEASIBILITY_BUCKETS`` = 1, 2, 4, ..., 64: 7 shapes x 2 programs. The
+  program per waypoint bucket and static config. ``queries.check_one_path``
+  pads the piece count to ``feasibility.bucket_shape``'s power of two, and a
+  request has at most ``queries.MAX_PATH_PIECES`` pieces, so the buckets
+  are ``FEASIBILITY_BUCKETS`` = 1, 2, 4, ..., 64; with escalation on, a path
+  is checked with the plain config first and a failed one again with the
+  rerun config (``queries.gate_configs``): 7 shapes x 2 programs x 2
+  configs. The arguments are built by the query path's own packing helpers
+  (``queries.pack_flat``, ``queries.pad_waypoints``). The
   attachment enters as a traced bool and the declared scene as a padded
   pytree, so neither adds a shape;
 * ``queries.image_direction_core``, ``queries.active_part_core``,
@@ -286,9 +290,12 @@ def _programs(v: BodySnapshot, fcfg: feas.FeasibilityConfig, ncfg: fn.Functional
     for W in buckets:
         P = np.tile(np.asarray(tel["p_t"], dt), (W, 1))
         Qw = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dt), (W, 1))
-        args = (arm, att_fin, att_ok, q0, True, P, Qw, np.ones(W, bool), sc)
-        out.append((f"motion_feasibility[W={W}]", Q.feasibility_packed, args, {"config": fcfg}))
-        out.append((f"certify_motion[W={W}]", Q.feasibility_path, args, {"config": fcfg}))
+        flat = (arm, att_fin, att_ok, Q.pack_flat(q0, P, Qw, True, W, dt), sc)
+        path = (arm, att_fin, att_ok, q0, True, *Q.pad_waypoints(P, Qw, W, dt), sc)
+        for k, cfg in enumerate(Q.gate_configs(fcfg)):  # the first call, then a failed path's rerun
+            tag = "" if k == 0 else ",rerun"
+            out.append((f"motion_feasibility[W={W}{tag}]", Q.feasibility_flat, flat, {"config": cfg}))
+            out.append((f"certify_motion[W={W}{tag}]", Q.feasibility_path, path, {"config": cfg}))
     if v.response is not None:
         W_, H_ = v.response_config.image_size
         out.append(("image_direction_core", Q.image_direction_core,
