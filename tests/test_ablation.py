@@ -178,6 +178,7 @@ def test_paired_trials_share_layouts_and_hardware_samples(quick):
     assert digests["none"] != digests["typical"] and first_wrist["none"] != first_wrist["typical"]  # ... another robot
 
 
+@pytest.mark.slow  # spawned workers (tests/test_parallel.py, also slow, covers the same property)
 def test_one_and_two_workers_give_the_same_episodes(quick, tmp_path):
     s, _ = quick
     cfg = A.Config(quick=True, tasks=TASKS, planners=TEST_PLANNERS, workers=2, continual_attempts=0,

@@ -370,3 +370,14 @@ def test_a_transcript_replays_to_the_same_decisions_and_store(tmp_path, capsys, 
     rc = cli.main(["replay", str(bad), "--out", str(tmp_path / "replay_bad"), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 1 and "replay mismatch" in err and "o999" in err
+
+
+def test_a_replay_keeps_the_recorded_warm_up_and_report_settings(tmp_path):
+    from knowbody_jax.harness.transcript import replay_argv
+
+    argv = replay_argv({"tasks": ["duck_box"], "trials": 1, "warmup": "off", "no_report": True,
+                        "report_videos": "off"}, tmp_path / "tr", tmp_path / "out")
+    assert argv[argv.index("--warmup") + 1] == "off" and "--no-report" in argv
+    assert argv[argv.index("--report-videos") + 1] == "off"
+    plain = replay_argv({"tasks": ["duck_box"], "trials": 1}, tmp_path / "tr", tmp_path / "out")
+    assert "--warmup" not in plain and "--no-report" not in plain  # a run's defaults stay the replay's defaults

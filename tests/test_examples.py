@@ -43,6 +43,7 @@ def test_example_02_certifies_the_good_path_and_rejects_the_table(tmp_path):
     assert not bad["path_feasible"] and bad["stage"] == "scene contact"
 
 
+@pytest.mark.slow  # a whole episode in a subprocess (tests/test_harness_loop.py covers episodes in the default set)
 def test_example_03_runs_one_episode_and_records_it(tmp_path):
     f = _run("03_run_episode.py", tmp_path)
     assert f["success"] is True and f["verifier_success"] is True and f["chain_intact"] is True

@@ -34,6 +34,7 @@ def _run(n_dev, path, cache):
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+@pytest.mark.slow  # two study subprocesses (tests/test_sharding.py checks sharding in the default set)
 def test_response_study_same_figures_on_one_and_two_devices(tmp_path):
     cache = os.path.join(tempfile.gettempdir(), "knowbody_jax_test_response_sharding_cache")
     paths = {n: tmp_path / f"dev{n}.json" for n in (1, 2)}

@@ -52,6 +52,7 @@ def test_tcp_about_015_m_and_fingertip_depends_on_opening(model):
     assert tips[0][1][2] - tips[1][1][2] == pytest.approx(0.014, abs=1e-3)
 
 
+@pytest.mark.slow  # an MJX batch compile (tests/test_response_sim.py runs MJX in the default set)
 def test_mjx_batch_of_8_holds_ready_pose(model):
     mx = put_model(model)
     d = mujoco.MjData(model)

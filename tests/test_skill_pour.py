@@ -179,6 +179,7 @@ def test_supplied_knowledge_needs_fewer_rounds(episodes):
     assert known["learned"] == {}  # nothing had to be probed
 
 
+@pytest.mark.slow  # a third pour episode (the marker and duck bias tests stay in the default set)
 def test_biased_offset_3mm_is_tolerated(episodes):
     ep = episodes("biased2")
     _assert_clean_success(ep)

@@ -220,8 +220,8 @@ def ReplayPlanner(reader: TranscriptReader, model: str, **kwargs) -> OpenAIPlann
 #: ``knowbody run`` options a replay takes from the recorded arguments.
 _VALUE_OPTS = ("protocol", "max_attempts", "seed", "deviation", "hardware_seed", "body", "model", "timeout",
                "max_retries", "max_tool_calls", "max_tool_rounds", "max_decision_attempts", "temperature",
-               "response_format", "max_consecutive_failures")
-_FLAG_OPTS = ("no_images", "no_strips")
+               "response_format", "max_consecutive_failures", "warmup", "report_videos")
+_FLAG_OPTS = ("no_images", "no_strips", "no_report")
 
 
 def replay_argv(run_args: Mapping[str, Any], transcript: Path, out: Path, *, store: Path | None = None,
