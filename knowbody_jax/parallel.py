@@ -50,6 +50,7 @@ import json
 import multiprocessing
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -309,7 +310,8 @@ def merge_summaries(shards: Sequence[dict], plan: Iterable[dict], protocol: str)
 def prepare_b0(hardware, shard_dirs: Sequence[Path], *, cache_dir=None, log: Callable[[str], None] = print,
                init_fn: Callable | None = None) -> list[tuple[str, bool]]:
     """B0 into every new shard store (``shard_dirs[i] / "store"``) from the
-    B0 cache (``body.cache.get_or_init`` keyed by ``hardware``): the first
+    B0 cache (``body.cache.get_or_init`` keyed by ``run.b0_hardware_key``,
+    the key ``knowbody run`` uses without shards): the first
     records it on the robot instance when the cache has none, the others
     get verified copies, so every shard pins the same B0. A shard that
     already has a store (a resume) is left alone. ``init_fn(store,
@@ -318,7 +320,7 @@ def prepare_b0(hardware, shard_dirs: Sequence[Path], *, cache_dir=None, log: Cal
     prepared shard."""
     from knowbody_jax.body.cache import get_or_init
     from knowbody_jax.body.init import InitConfig, initialize_body
-    from knowbody_jax.run import instance_model
+    from knowbody_jax.run import b0_hardware_key, instance_model
     from knowbody_jax.store import is_store
 
     model = {}
@@ -332,7 +334,8 @@ def prepare_b0(hardware, shard_dirs: Sequence[Path], *, cache_dir=None, log: Cal
     for d in shard_dirs:
         if is_store(Path(d) / "store"):
             continue  # resumed
-        res, hit = get_or_init(Path(d) / "store", hardware, InitConfig(), init_fn or init, cache_dir=cache_dir,
+        res, hit = get_or_init(Path(d) / "store", b0_hardware_key(hardware), InitConfig(), init_fn or init,
+                               cache_dir=cache_dir,
                                on_refuse=lambda why: log(f"B0 cache entry refused: {why}"))
         log(f"shard {Path(d).name}: B0 {res.body_id} ({'cache hit' if hit else 'recorded and cached'})")
         out.append((res.body_id, hit))
@@ -414,7 +417,11 @@ def run_sharded(args, argv: Sequence[str]) -> int:
     where = f"Ray at {args.ray}" if args.ray is not None else f"{min(args.workers, n)} local process(es)"
     console.print(f"knowbody run: {len(plan)} trials in {n} shard(s) on {where}; paired trials stay in one shard")
     if args.body == "b0":
-        prepare_b0(hardware, dirs, cache_dir=getattr(args, "b0_cache", None), log=console.print)
+        if args.no_b0_cache:  # recorded once for every shard, nothing read from or left in the cache
+            with tempfile.TemporaryDirectory(prefix="knowbody-b0-") as tmp:
+                prepare_b0(hardware, dirs, cache_dir=tmp, log=console.print)
+        else:
+            prepare_b0(hardware, dirs, cache_dir=args.b0_cache_dir, log=console.print)
     slots_dir = out / "endpoint-slots"
     settings = jax_settings()
     jobs = [ShardJob(i, _shard_argv(argv, d, i, n, resume=r, slots_dir=slots_dir), str(d), settings)

@@ -992,7 +992,8 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
     try:
         if args.overwrite and is_store(store_dir):
             remove_store(store_dir)  # only the store's own files; checked above that it carries the marker
-        if not args.resume and args.body == "b0" and not args.no_b0_cache:  # B0 from the cache, or recorded
+        if not args.resume and args.body == "b0" and not args.no_b0_cache and not is_store(store_dir):
+            # B0 from the cache, or recorded (a shard's store already holds the B0 its parent prepared)
             hardware = hardware if hardware is not None else sample_hardware(args.deviation, args.hardware_seed)
             b0_cache = _b0_from_cache(store_dir, hardware, args, console, model_cache)
         store = Store.open(store_dir, create=True)
