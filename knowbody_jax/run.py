@@ -1063,8 +1063,8 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
             from knowbody_jax.harness.warmup import warm_start
 
             startup |= warm_start(store, args.tasks)
-            console.print(f"startup: warm-up {startup['startup_s']:.1f} s ({len(startup['compiled'])} programs, "
-                          f"{len(startup['already_compiled'])} already compiled)")
+            console.print(f"startup: warm-up {startup['startup_s']:.1f} s ({len(startup['compiled'])} programs "
+                          f"compiled, {len(startup['already_compiled'])} already compiled)")
         startup["to_first_episode_s"] = time.perf_counter() - t_start
         console.print(f"startup: {startup['to_first_episode_s']:.1f} s to the first episode (warm-up "
                       f"{startup['warmup']})")

@@ -266,7 +266,7 @@ def test_knowbody_run_with_the_openai_planner_against_a_local_server(tmp_path, m
         rc = main(["--planner", "openai", "--base-url", srv.base_url, "--model", "scripted-model", "--tasks",
                    "duck_box", "--trials", "1", "--variant", "knowbody", "--body", "declared", "--out",
                    str(tmp_path / "o"), "--quiet",
-                   "--json", str(tmp_path / "s.json"), "--no-strips"])
+                   "--json", str(tmp_path / "s.json"), "--no-strips", "--warmup", "off"])
         bodies = srv.bodies()
     assert rc == 0 and len(bodies) == 1
     assert bodies[0]["model"] == "scripted-model"

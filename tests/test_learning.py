@@ -96,7 +96,8 @@ def test_run_clocks_across_two_tasks_of_two_episodes(tmp_path, monkeypatch):
     with ScriptedServer(script) as srv:
         rc = main(["--planner", "openai", "--variant", "knowbody", "--base-url", srv.base_url, "--model", "scripted-model", "--tasks",
                    "duck_box", "push_apple", "--trials", "1", "--episodes-per-task", "2", "--body", "declared",
-                   "--out", str(out), "--quiet", "--no-images", "--no-strips", "--json", str(tmp_path / "s.json")])
+                   "--out", str(out), "--quiet", "--no-images", "--no-strips", "--json", str(tmp_path / "s.json"),
+                   "--warmup", "off"])
         assert srv.served == len(script)
     assert rc == 0
     s = json.loads((tmp_path / "s.json").read_text())
@@ -281,7 +282,7 @@ def test_continual_run_summary_names_the_b_and_k_of_every_episode(tmp_path, monk
     with ScriptedServer(script) as srv:
         rc = main(["--planner", "openai", "--variant", "knowbody", "--base-url", srv.base_url, "--tasks", "duck_box", "--protocol",
                    "continual", "--max-attempts", "2", "--body", "declared", "--out", str(out), "--quiet",
-                   "--no-images", "--no-strips", "--json", str(tmp_path / "s.json")])
+                   "--no-images", "--no-strips", "--json", str(tmp_path / "s.json"), "--warmup", "off"])
     assert rc == 0
     s = json.loads((tmp_path / "s.json").read_text())
     with Store.open(out / "store") as st:

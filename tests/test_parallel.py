@@ -216,7 +216,7 @@ def test_a_sharded_vlm_run_keeps_the_endpoint_limit_and_stops_on_an_unavailable_
         out = tmp_path / "vlm"
         rc = main(["--planner", "openai", "--model", "scripted-model", "--base-url", srv.base_url, "--variant",
                    "knowbody", "--tasks", "duck_box", "--trials", "2", "--body", "declared", "--no-strips",
-                   "--quiet", "--out", str(out), "--workers", "2", "--max-concurrency", "1"])
+                   "--quiet", "--out", str(out), "--workers", "2", "--max-concurrency", "1", "--warmup", "off"])
         n, peak = len(srv.requests), srv.max_in_flight
     assert rc == 1 and n == 2 and peak == 1  # two shards, one slot: never both requests in flight
     merged = json.loads((out / "summary.json").read_text())

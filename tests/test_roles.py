@@ -214,7 +214,7 @@ def _tools(body) -> set[str]:
 def _run(tmp_path, srv, *extra, out="run"):
     argv = ["--planner", "openai", "--base-url", srv.base_url, "--model", "scripted-model", "--tasks", "duck_box",
             "--trials", "1", "--body", "declared", "--no-strips", "--quiet", "--out", str(tmp_path / out),
-            "--max-retries", "0", "--json", str(tmp_path / f"{out}.json"), *extra]
+            "--max-retries", "0", "--json", str(tmp_path / f"{out}.json"), "--warmup", "off", *extra]
     rc = run_mod.main(argv)
     return rc, json.loads((tmp_path / f"{out}.json").read_text())
 

@@ -93,7 +93,8 @@ def test_warmup_on_records_startup_and_episodes_compile_nothing(quick_run):
     s = json.loads((quick_run / "summary.json").read_text())
     st = s["startup"]
     assert st["warmup"] == "on" and st["startup_s"] > 0 and st["to_first_episode_s"] >= st["startup_s"]
-    assert "motion_feasibility[W=64]" in st["compiled"] and "certify_motion[W=1]" in st["compiled"]
+    warmed = st["compiled"] + st["already_compiled"]
+    assert "motion_feasibility[W=64]" in warmed and "certify_motion[W=1]" in warmed
     eps = s["harness_overhead"]["episodes"]
     assert [e["episode_id"] for e in eps] == ["push_apple.knowbody.t00"]
     assert all(e["compile_events"]["lowerings"] == 0 and e["compile_events"]["backend_compiles"] == 0 for e in eps)

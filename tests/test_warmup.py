@@ -81,7 +81,7 @@ def test_bad_input(warmed):
 def test_second_warm_start_and_a_new_body_compile_nothing(warmed):
     body, rep = warmed
     again = WU.warm_start(body, buckets=(1,), tools=False)
-    assert again["already_compiled"] == again["compiled"] == rep["compiled"]
+    assert again["compiled"] == [] and again["already_compiled"] == rep["compiled"]
     assert again["compile_events"]["lowerings"] == 0
     # a refit body (another G envelope: another body id, the same chain) needs its caches, not new programs
     body2 = declared_body(envelope_m=0.003)

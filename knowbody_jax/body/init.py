@@ -823,7 +823,12 @@ def oracle_body(body, facts: Mapping):
     "wrist_camera": {"R_flange_cam" (OpenCV), "p_flange_cam_m"}, ...; frames:
     flange). G's provenance is "oracle_ground_truth" with the facts' sha256
     digest; C, R, D and V are kept (so the configuration and R's binding
-    are B0's). Raises ``ValueError`` on facts that lack a field or carry
+    are B0's). What the oracle therefore does not know: the encoder
+    (joint-offset) errors of the instance (C stays the datasheet chain) and
+    whatever R mis-fits. ``G["hand_mount"]`` records the true
+    ``R_flange_tcp`` as a fact; the snapshot's tcp rotation is derived by
+    ``codec.body_tcp_rotation``.
+    Raises ``ValueError`` on facts that lack a field or carry
     non-finite values / a non-rotation."""
     from knowbody_jax.store import BodyComponent, Provenance
     from knowbody_jax.store.canonical import content_hash

@@ -485,8 +485,10 @@ def planner_body(planner, view, M=None):
     ``skill_body(view, attachments)`` (``ScriptedPlanner``: native the
     datasheet, knowbody / oracle the pinned body with M's attachments); a
     model planner: the datasheet for the native variant, else the pinned
-    body. None when the pinned body cannot give one (perception then uses
-    the observation's driver-reported wrist pose)."""
+    body. None when the pinned body cannot give one (``ValueError``: it has
+    no fingertip table; perception then uses the observation's
+    driver-reported wrist pose). Any other error is a defect and propagates:
+    a knowbody planner must never silently act on the datasheet."""
     from knowbody_jax.harness.skills.base import SkillBody
 
     atts = tuple(getattr(M, "attachments", ()) or ())
@@ -497,7 +499,7 @@ def planner_body(planner, view, M=None):
         if getattr(planner, "variant", "knowbody") == "native":
             return SkillBody.datasheet()
         return SkillBody.from_snapshot(view, attachments=atts)
-    except (ValueError, KeyError, TypeError, AttributeError):
+    except ValueError:
         return None
 
 

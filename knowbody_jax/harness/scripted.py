@@ -29,8 +29,9 @@ the episode runner: ``planner.skill_body(view, attachments)``).
 
 ``ScriptedPlanner(skill, mode="oracle")``
     Exactly the knowbody code path on the true sampled body (the run pins
-    ``body.init.oracle_body(B0, facts)`` before the oracle's episodes): the
-    upper bound.
+    ``body.init.oracle_body(B0, facts)`` before the oracle's episodes): an
+    upper bound on what a better G buys (true fingertip, closing axis,
+    wrist mount; the encoder offsets and C stay as B0 has them).
 
 ``ScriptedPlanner(skill, mode="native")``
     The datasheet body (``SkillBody.datasheet()``: declared TCP and

@@ -178,8 +178,10 @@ def _body_of(body_or_store):
 
 
 def _telemetry(v: BodySnapshot) -> dict:
-    """A measured state of the declared FR3: its ready pose (flange pose by
-    C's forward kinematics), half-open gripper."""
+    """A measured state of the declared FR3 (any valid state serves: the
+    programs depend on shapes, not values): a pose near the ready pose
+    (flange pose by C's forward kinematics; the tool point 0.1034 m along
+    the flange z, the datasheet TCP), half-open gripper."""
     from knowbody_jax.kinematics import chain as kc
 
     q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])
@@ -360,7 +362,7 @@ def warm_start(body_or_store, tasks: Sequence[str] = (), *, workers: int | None 
     same signature: pytree structure, shapes, dtypes, static arguments) is
     not lowered again (``already_compiled``).
 
-    Returns ``{"startup_s", "compiled": [program names], "already_compiled",
+    Returns ``{"startup_s", "compiled": [programs compiled now], "already_compiled": [programs this process had],
     "seconds": {name: lowering + compile s}, "tools_first_call_ms": {tool: ms} (the calls after
     the compiles), "compile_events": CompileCounter.to_json(), "buckets",
     "tasks", "workers", "body_id"}``. Compile errors propagate (a program
@@ -390,7 +392,7 @@ def warm_start(body_or_store, tasks: Sequence[str] = (), *, workers: int | None 
                 _DONE.update(sigs[name] for name, *_ in todo)
             seconds = dict(pc.seconds)
             n_workers = pc.workers
-        compiled = [name for name, *_ in progs]
+        compiled = [name for name, *_ in progs if name in seconds]
         skipped = [name for name, *_ in progs if name not in seconds]
         t_aot = time.perf_counter() - t0
         tools_ms: dict[str, float] = {}

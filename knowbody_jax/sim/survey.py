@@ -299,7 +299,9 @@ class SimRecorder:
         tel: dict[int, dict] = {}  # one telemetry dict per simulator observation (shared by neighbours)
 
         def t_of(o):
-            return tel.setdefault(id(o), self.telemetry(o))
+            if id(o) not in tel:  # (setdefault would evaluate the telemetry every time)
+                tel[id(o)] = self.telemetry(o)
+            return tel[id(o)]
 
         traj = []
         for tr in raw:

@@ -198,7 +198,7 @@ class InstanceJob:
         """What a reused shard must match (``--resume``)."""
         return {"level": self.level, "hardware_seed": self.hardware_seed, "tasks": list(self.tasks),
                 "planners": list(self.planners), "seed": self.seed, "body": self.body, "protocol": self.protocol,
-                "max_attempts": self.max_attempts}
+                "max_attempts": self.max_attempts, "images": self.images}
 
 
 def _jax_settings() -> tuple[tuple[str, object], ...]:

@@ -491,8 +491,11 @@ class SkillBody:
         """From a pinned ``BodySnapshot``: G's fingertip table (valid
         entries), the closing axis (G's ``closing_axis`` estimate when B has
         one, else C's tcp y axis), C's wrist mount and intrinsics as the
-        snapshot carries them, C's stroke and chain; ``attachments``: M's
-        (``WorkingState.attachments``) attached tools with a measured tip."""
+        snapshot carries them, C's stroke; the ready flange pose by the
+        datasheet chain's forward kinematics (C is the datasheet chain for
+        every robot instance: encoder offsets are calibration errors no body
+        models); ``attachments``: M's (``WorkingState.attachments``) attached
+        tools with a measured tip."""
         from knowbody_jax.body import declared
         from knowbody_jax.body.codec import decode_value
 
