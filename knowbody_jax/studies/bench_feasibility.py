@@ -40,12 +40,15 @@ throughputs, the cost (1 - after / before) and the acceptance rates with
 feasible-by-construction paths, and unreachable targets (1.2 m from the
 shoulder, every one beyond reach: must stay 0 %).
 
-Peer: where ``torch`` and ``pytorch_kinematics`` are installed, its batched
-``PseudoInverseIK`` solves the same cold targets (same seed count, the same
-tolerances; every returned solution then checked by this module's own
-post-solve checks: limits with margin, workspace, self-collision) and the
-figures carry its solves/s, acceptance and our/peer ratio; otherwise the
-peer is reported as skipped with the reason (neither is a dependency).
+Peer: where ``torch`` and ``pytorch_kinematics`` are installed (the
+``peer`` extra), its batched ``PseudoInverseIK`` solves the largest cold
+batch's targets on the same FR3 (``peer_chain``: our chain's frames, our
+margin limits) from our own seeds, with our tolerances and dtype; a target
+counts as accepted only by our post-solve checks (``feasibility.sample_checks``
+on any retry: tolerances by our FK, margin limits, workspace,
+self-collision). The figures carry its solves/s, acceptance and the ratio to
+ours at the same batch in the same run (``PEER_RECIPES``); otherwise the peer
+is reported as skipped with the reason (neither is a dependency).
 
 PyRoki's published figure is printed for scale only: it was measured on a
 different GPU (RTX 4090) with a different recipe.
@@ -392,72 +395,170 @@ def _interleaved(calls: dict, repeats: int = 5) -> tuple[dict, dict]:
 
 
 # ------------------------------------------------------------------ the peer
-def peer_pytorch_kinematics(chain, arm, R_t, p_t, cfg, q0) -> dict:
-    """``pytorch_kinematics.PseudoInverseIK`` on the same flange targets
-    (n_seeds retries, ik_iterations x 4 iterations, the same tolerances),
-    its solutions checked by our post-solve checks (margin limits,
-    workspace, self-collision). Skipped (with the reason) when torch or
-    pytorch_kinematics is not installed; a failure inside it is reported,
-    never raised."""
+#: The peer's recipes, all from the same seeds (ours: q0 then Halton,
+#: ``kinematics.seeds``, passed as its ``retry_configs``), the same
+#: tolerances and our margin limits as its chain's limits. "matched": our
+#: first round's budget (``ik_iterations`` steps a seed), its defaults
+#: otherwise (lr 1, LM damping 0.1, limits enforced after the solve by 2 pi
+#: wrapping, clamping and 10 clamped refinement steps); the headline.
+#: "peer_defaults": its default 50 iterations.
+PEER_RECIPES = ("matched", "peer_defaults")
+
+
+def peer_chain(chain, site: str = "flange", dtype=None, device: str = "cpu", limit_margin: float = 0.0):
+    """A ``pytorch_kinematics.SerialChain`` of ``chain`` from its root to the
+    site ``site``: the same body offsets, hinge axes and anchors and site
+    pose that ``Chain.from_mjmodel`` read from our compiled MJCF, with joint
+    limits [q_min + limit_margin, q_max - limit_margin] (the limits its
+    solver enforces). Built from the peer's public frame classes, not its
+    MJCF reader: pytorch_kinematics 0.10.0's reader fails on mujoco 4.x
+    models (its joint-type map is keyed by the mjtJoint enum, which mujoco
+    4 returns as a plain int). dtype: a torch dtype (default: the chain's)."""
+    import pytorch_kinematics as pk
+    import torch
+    from pytorch_kinematics import frame as pkf
+
+    dtype = dtype or {"float32": torch.float32, "float64": torch.float64}[np.dtype(chain.dtype).name]
+    s = chain.site_index(site)
+    lo = np.asarray(chain.q_min, float) + limit_margin
+    hi = np.asarray(chain.q_max, float) - limit_margin
+
+    def tf(pos, quat=None):  # quat wxyz, as MuJoCo's and the peer's
+        return pk.Transform3d(pos=np.asarray(pos, float), rot=None if quat is None else np.asarray(quat, float),
+                              dtype=dtype)
+
+    path, b = [], chain.site_body[s]
+    while b >= 0:
+        path.append(b)
+        b = chain.body_parent[b]
+    root = parent = pkf.Frame("world", link=pkf.Link("world"), joint=pkf.Joint(dtype=dtype))
+    for b in reversed(path):
+        name, k = chain.body_names[b], chain.body_q[b]
+        if k >= 0:
+            joint = pkf.Joint(chain.joint_names[k], offset=tf(chain.jnt_pos[b]), joint_type="revolute",
+                              axis=np.asarray(chain.jnt_axis[b], float), dtype=dtype, limits=(lo[k], hi[k]))
+        else:
+            joint = pkf.Joint(f"{name}_fixed", dtype=dtype)
+        frame = pkf.Frame(name, link=pkf.Link(name, offset=tf(chain.body_pos[b], chain.body_quat[b])), joint=joint)
+        parent.children = parent.children + [frame]
+        parent = frame
+    parent.children = parent.children + [pkf.Frame(site, link=pkf.Link(site, tf(chain.site_pos[s], chain.site_quat[s])),
+                                                   joint=pkf.Joint(f"{site}_fixed", dtype=dtype))]
+    serial = pk.SerialChain(pk.Chain(root, dtype=dtype), site, dtype=dtype)
+    if tuple(serial.get_joint_parameter_names()) != tuple(chain.joint_names):  # pragma: no cover
+        raise ValueError(f"peer joint order {serial.get_joint_parameter_names()} != {chain.joint_names}")
+    return serial.to(device=device)
+
+
+def peer_pytorch_kinematics(chain, arm, R_t, p_t, cfg, q0, repeats: int = 2, recipes=PEER_RECIPES) -> dict:
+    """``pytorch_kinematics.PseudoInverseIK`` (batched over targets and
+    retries) on the same flange targets R_t (B, 3, 3), p_t (B, 3), from our
+    seeds (``kinematics.seeds(q0, ...)``, cfg.n_seeds of them), with our
+    tolerances, in the chain's dtype, on CUDA where torch sees one (else the
+    CPU); ``PEER_RECIPES`` says the budgets. Acceptance is ours, not the
+    peer's: a target is accepted when any of its retries' solutions passes
+    ``feasibility.sample_checks`` (our FK: <= tol_pos and <= tol_rot at the
+    flange, inside the margin limits, in the workspace, capsule distance >=
+    collision_margin), which is ``cold_solve``'s rule. The arm must be the
+    chain's ``cfg.site`` without attachment (the benchmark's). Time: best of
+    ``repeats`` solves after a warm-up; on the CPU the first recipe is timed
+    at torch's thread count and at one thread, and the faster is kept for
+    all (both times reported). Skipped (with the reason) when torch
+    or pytorch_kinematics is not installed; a failure inside it is
+    reported, never raised."""
     try:
         import pytorch_kinematics as pk
         import torch
     except ImportError as exc:
         return {"status": "skipped", "reason": f"not installed: {exc.name or exc}"}
     try:
-        from knowbody_jax import geometry as geo
+        from importlib.metadata import version
+
+        from knowbody_jax import feasibility as F
         from knowbody_jax import kinematics as kin
-        from knowbody_jax.sim.assets import asset_path
 
         dev = "cuda" if torch.cuda.is_available() else "cpu"
-        tip_q = arm.q_index[arm.tip_frame - 1]
-        tip_body = next(chain.body_names[k] for k in range(len(chain.body_names)) if chain.body_q[k] == tip_q)
-        with open(asset_path("fr3.xml"), "rb") as f:
-            serial = pk.build_serial_chain_from_mjcf(f.read(), tip_body).to(device=dev, dtype=torch.float32)
+        serial = peer_chain(chain, cfg.site, device=dev, limit_margin=cfg.joint_limit_margin)
+        tdt = serial.dtype
         m = cfg.joint_limit_margin
-        lim = torch.tensor(np.stack([np.asarray(chain.q_min) + m, np.asarray(chain.q_max) - m], 1), device=dev,
-                           dtype=torch.float32)
-        # flange-site targets -> the tip body's frame
-        R_b = np.einsum("nij,kj->nik", np.asarray(R_t, float), np.asarray(arm.R_tip, float))
-        p_b = np.asarray(p_t, float) - np.einsum("nij,j->ni", R_b, np.asarray(arm.p_tip, float))
-        quat = np.asarray(jax.vmap(geo.mat_to_quat)(jnp.asarray(R_b)))
-        goal = pk.Transform3d(pos=torch.tensor(p_b, device=dev, dtype=torch.float32),
-                              rot=torch.tensor(quat, device=dev, dtype=torch.float32), device=dev)
-        ik = pk.PseudoInverseIK(serial, max_iterations=4 * cfg.ik_iterations, num_retries=cfg.n_seeds,
-                                joint_limits=lim,
-                                early_stopping_any_converged=True, pos_tolerance=cfg.tol_pos,
-                                rot_tolerance=cfg.tol_rot, debug=False, lr=0.2)
-        ik.solve(goal)  # warm-up (allocations, kernels)
-        if dev == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        sol = ik.solve(goal)
-        if dev == "cuda":
-            torch.cuda.synchronize()
-        dt_run = time.perf_counter() - t0
-        qs = sol.solutions.detach().cpu().numpy().astype(float)  # (B, retries, nq)
-        B, K = qs.shape[:2]
-        lo, hi = np.asarray(chain.q_min) + m, np.asarray(chain.q_max) - m
+        seeds = np.asarray(kin.seeds(jnp.asarray(q0, chain.dtype), arm.q_min + m, arm.q_max - m, cfg.n_seeds))
+        R_t, p_t = np.asarray(R_t), np.asarray(p_t)
+        B = len(p_t)
+        H = np.tile(np.eye(4), (B, 1, 1))
+        H[:, :3, :3], H[:, :3, 3] = R_t, p_t
+        goal = pk.Transform3d(matrix=torch.tensor(H, dtype=tdt, device=dev), dtype=tdt, device=dev)
 
         @jax.jit
-        def checks(q, R, p):
-            Rq, pq, d = kin.tip_and_distance(arm, q)
-            pe, re = kin.residual(R, p, Rq, pq)
-            return pe, re, d, pq
+        def ours(q, R, p):  # (B, K, nq) -> accepted (B, K), pos_err, rot_err
+            def one(x, R_, p_):
+                conv, _, in_lim, in_ws, dist, pe, re, clear = F.sample_checks(arm, x, R_, p_, cfg)
+                return conv & in_lim & in_ws & (dist >= cfg.collision_margin) & clear, pe, re
+            return jax.vmap(jax.vmap(one, (0, None, None)))(q, R, p)
 
-        rows = jnp.asarray(qs.reshape(-1, chain.nq), chain.dtype)
-        Rr = jnp.repeat(jnp.asarray(R_t, chain.dtype), K, axis=0)
-        pr = jnp.repeat(jnp.asarray(p_t, chain.dtype), K, axis=0)
-        pe, re, d, pq = (np.asarray(x) for x in jax.vmap(checks)(rows, Rr, pr))
-        wlo, whi = np.asarray(cfg.workspace_lo), np.asarray(cfg.workspace_hi)
-        q2 = qs.reshape(-1, chain.nq)
-        valid = ((pe <= cfg.tol_pos) & (re <= cfg.tol_rot) & (d >= cfg.collision_margin)
-                 & np.all((q2 >= lo - 1e-6) & (q2 <= hi + 1e-6), axis=1) & np.all((pq >= wlo) & (pq <= whi), axis=1))
-        ok = valid.reshape(B, K).any(axis=1)
-        del q0
-        return {"status": "measured", "package": f"pytorch_kinematics {getattr(pk, '__version__', '?')}",
-                "device": dev, "solves_per_s": B / dt_run, "acceptance": rate(ok),
-                "recipe": f"PseudoInverseIK, {cfg.n_seeds} retries x {4 * cfg.ik_iterations} iterations, lr 0.2"}
+        def summary(ik, best, sol):
+            qs = sol.solutions.detach().cpu().numpy()  # (B, K, nq)
+            ok_k, pe, re = (np.asarray(x) for x in ours(jnp.asarray(qs, chain.dtype), jnp.asarray(R_t, chain.dtype),
+                                                         jnp.asarray(p_t, chain.dtype)))
+            ok = ok_k.any(axis=1)
+            # the retry our rule would return: accepted first, then the smallest normalised residual
+            score = np.maximum(pe / cfg.tol_pos, re / cfg.tol_rot) + np.where(ok_k, 0.0, 1e6)
+            k = np.argmin(np.where(np.isfinite(score), score, np.inf), axis=1)
+            pe_b, re_b = pe[np.arange(B), k], re[np.arange(B), k]
+            peer_conv = sol.converged_any.detach().cpu().numpy()
+            return {"max_iterations": ik.max_iterations, "iterations_run": int(sol.iterations),
+                    "solves_per_s": B / best, "seconds": best, "acceptance": rate(ok),
+                    "peer_converged_rate": float(peer_conv.mean()),
+                    "peer_converged_not_accepted": int((peer_conv & ~ok).sum()),
+                    "pos_err_p50_m": float(np.percentile(pe_b, 50)), "pos_err_p99_m": float(np.percentile(pe_b, 99)),
+                    "rot_err_p50_rad": float(np.percentile(re_b, 50)),
+                    "rot_err_p99_rad": float(np.percentile(re_b, 99))}
+
+        budgets = {"matched": {"max_iterations": cfg.ik_iterations}, "peer_defaults": {}}
+
+        def timed(ik):  # (best seconds, last solution); the first solve is the warm-up
+            best = np.inf
+            for i in range(repeats + 1):
+                if dev == "cuda":
+                    torch.cuda.synchronize()
+                t0 = time.perf_counter()
+                sol = ik.solve(goal)
+                if dev == "cuda":
+                    torch.cuda.synchronize()
+                if i:
+                    best = min(best, time.perf_counter() - t0)
+            return best, sol
+
+        # CPU: the headline recipe at torch's own thread count and at one thread (on a loaded
+        # machine OpenMP's barriers can cost more than the second thread gives); the faster is kept
+        threads0 = torch.get_num_threads()
+        by_threads, out = {}, {}
+        try:
+            for name in recipes:
+                ik = pk.PseudoInverseIK(serial, retry_configs=torch.tensor(seeds, dtype=tdt, device=dev),
+                                        pos_tolerance=cfg.tol_pos, rot_tolerance=cfg.tol_rot, **budgets[name])
+                if not by_threads:
+                    for nt in ([threads0] if dev == "cuda" else sorted({threads0, 1}, reverse=True)):
+                        torch.set_num_threads(nt)
+                        by_threads[nt] = timed(ik)
+                    torch.set_num_threads(min(by_threads, key=lambda nt: by_threads[nt][0]))
+                    best, sol = by_threads[torch.get_num_threads()]
+                else:
+                    best, sol = timed(ik)
+                out[name] = summary(ik, best, sol)
+            threads = torch.get_num_threads()
+        finally:
+            torch.set_num_threads(threads0)
+        head = out[recipes[0]]
+        return {"status": "measured", "package": f"pytorch_kinematics {version('pytorch-kinematics')}",
+                "torch": torch.__version__, "device": dev, "torch_threads": threads,
+                "seconds_by_torch_threads": {str(nt): s for nt, (s, _) in by_threads.items()},
+                "dtype": str(tdt).removeprefix("torch."), "seeds": int(len(seeds)), "headline": recipes[0],
+                "solves_per_s": head["solves_per_s"], "acceptance": head["acceptance"],
+                "recipe": (f"PseudoInverseIK from our {len(seeds)} seeds (retry_configs), "
+                           f"{head['max_iterations']} iterations, lr 1, LM damping 0.1, limits = our margin limits "
+                           "(enforced after the solve: wrap, clamp, 10 clamped refinement steps); accepted by our "
+                           "checks on any retry"),
+                "recipes": out}
     except Exception as exc:  # the peer never breaks the benchmark
         return {"status": "failed", "reason": f"{type(exc).__name__}: {exc}"[:300]}
 
@@ -585,9 +686,14 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
             row["escalation_cost"] = 1.0 - row["after"]["solves_per_s"] / row["before"]["solves_per_s"]
             figures["cold"].append(row)
             if B == cold_sizes[-1] and not args.no_peer:
-                figures["peer"] = peer_pytorch_kinematics(chain, arm, np.asarray(R_t), np.asarray(p_t), cold_cfg,
-                                                          q_ready)
-                figures["peer"]["batch"] = B
+                peer = peer_pytorch_kinematics(chain, arm, np.asarray(R_t), np.asarray(p_t), cold_cfg, q_ready)
+                peer["batch"] = B
+                if peer["status"] == "measured":  # ours at the same batch, same targets, same run
+                    peer.update({"ours_solves_per_s": row["after"]["solves_per_s"],
+                                 "ours_acceptance": row["after"]["acceptance"],
+                                 "ours_over_peer": row["after"]["solves_per_s"] / peer["solves_per_s"],
+                                 "ours_before_over_peer": row["before"]["solves_per_s"] / peer["solves_per_s"]})
+                figures["peer"] = peer
 
         # MuJoCo + NumPy baseline, same algorithm
         base = MujocoDLS(chain, cold_cfg)
@@ -676,9 +782,6 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
             "unreachable_acceptance": best_cold_row["unreachable"],
             "unreachable_below_floor_acceptance": best_cold_row["unreachable_below_floor"],
         })
-        peer = figures.get("peer")
-        if peer and peer.get("status") == "measured":
-            peer["ours_over_peer"] = best_cold_row["solves_per_s"] / peer["solves_per_s"]
     if path_sizes:
         best_path_row = max(figures["paths"], key=lambda r: r["paths_per_s"])
         figures.update({
@@ -752,8 +855,13 @@ def print_report(summary: dict, con=None) -> None:
                   f"({row['before']['paths_per_s']:.3g} -> {row['after']['paths_per_s']:.3g} paths/s)")
     peer = s.get("peer") or {}
     if peer.get("status") == "measured":
-        con.print(f"peer {peer['package']} on {peer['device']}: {peer['solves_per_s']:.3g} solves/s, accepted "
-                  f"{ci(peer['acceptance'])}; ours/peer = {peer.get('ours_over_peer', float('nan')):.3g}x")
+        con.print(f"peer {peer['package']} (torch {peer['torch']}, {peer['device']}, {peer['dtype']}) at batch "
+                  f"{peer['batch']}, {peer['recipe']}: {peer['solves_per_s']:.3g} solves/s, accepted "
+                  f"{ci(peer['acceptance'])}; ours {peer['ours_solves_per_s']:.3g} solves/s, accepted "
+                  f"{ci(peer['ours_acceptance'])}; ours/peer = {peer['ours_over_peer']:.3g}x")
+        for name, r in peer["recipes"].items():
+            con.print(f"  peer recipe {name} ({r['max_iterations']} iterations, ran {r['iterations_run']}): "
+                      f"{r['solves_per_s']:.3g} solves/s, accepted {ci(r['acceptance'])}")
     else:
         con.print(f"peer (pytorch_kinematics): {peer.get('status')} ({peer.get('reason')})")
     con.print(f"[dim]for scale only (another GPU, another recipe): {s['pyroki_context']}[/]")
