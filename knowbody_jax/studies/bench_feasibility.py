@@ -403,6 +403,7 @@ def _interleaved(calls: dict, repeats: int = 5) -> tuple[dict, dict]:
 #: wrapping, clamping and 10 clamped refinement steps); the headline.
 #: "peer_defaults": its default 50 iterations.
 PEER_RECIPES = ("matched", "peer_defaults")
+PEER_PROBE = 64  # targets of the CPU thread-count probe
 
 
 def peer_chain(chain, site: str = "flange", dtype=None, device: str = "cpu", limit_margin: float = 0.0):
@@ -461,9 +462,9 @@ def peer_pytorch_kinematics(chain, arm, R_t, p_t, cfg, q0, repeats: int = 2, rec
     flange, inside the margin limits, in the workspace, capsule distance >=
     collision_margin), which is ``cold_solve``'s rule. The arm must be the
     chain's ``cfg.site`` without attachment (the benchmark's). Time: best of
-    ``repeats`` solves after a warm-up; on the CPU the first recipe is timed
-    at torch's thread count and at one thread, and the faster is kept for
-    all (both times reported). Skipped (with the reason) when torch
+    ``repeats`` solves after a warm-up; on the CPU at torch's thread count or
+    at one thread, whichever solved a probe (the first ``PEER_PROBE``
+    targets, first recipe) faster (both probe times reported). Skipped (with the reason) when torch
     or pytorch_kinematics is not installed; a failure inside it is
     reported, never raised."""
     try:
@@ -515,7 +516,7 @@ def peer_pytorch_kinematics(chain, arm, R_t, p_t, cfg, q0, repeats: int = 2, rec
 
         budgets = {"matched": {"max_iterations": cfg.ik_iterations}, "peer_defaults": {}}
 
-        def timed(ik):  # (best seconds, last solution); the first solve is the warm-up
+        def timed(ik, goal, repeats):  # (best seconds, last solution); the first solve is the warm-up
             best = np.inf
             for i in range(repeats + 1):
                 if dev == "cuda":
@@ -528,30 +529,31 @@ def peer_pytorch_kinematics(chain, arm, R_t, p_t, cfg, q0, repeats: int = 2, rec
                     best = min(best, time.perf_counter() - t0)
             return best, sol
 
-        # CPU: the headline recipe at torch's own thread count and at one thread (on a loaded
-        # machine OpenMP's barriers can cost more than the second thread gives); the faster is kept
+        def make(name):
+            return pk.PseudoInverseIK(serial, retry_configs=torch.tensor(seeds, dtype=tdt, device=dev),
+                                      pos_tolerance=cfg.tol_pos, rot_tolerance=cfg.tol_rot, **budgets[name])
+
+        # CPU: torch's own thread count or one thread, whichever solves a probe of the first
+        # PEER_PROBE targets faster (on a loaded machine OpenMP's barriers can cost more than the
+        # second thread gives); that count is kept for every recipe
         threads0 = torch.get_num_threads()
-        by_threads, out = {}, {}
+        probe = {}
         try:
-            for name in recipes:
-                ik = pk.PseudoInverseIK(serial, retry_configs=torch.tensor(seeds, dtype=tdt, device=dev),
-                                        pos_tolerance=cfg.tol_pos, rot_tolerance=cfg.tol_rot, **budgets[name])
-                if not by_threads:
-                    for nt in ([threads0] if dev == "cuda" else sorted({threads0, 1}, reverse=True)):
-                        torch.set_num_threads(nt)
-                        by_threads[nt] = timed(ik)
-                    torch.set_num_threads(min(by_threads, key=lambda nt: by_threads[nt][0]))
-                    best, sol = by_threads[torch.get_num_threads()]
-                else:
-                    best, sol = timed(ik)
-                out[name] = summary(ik, best, sol)
+            if dev != "cuda" and threads0 > 1:
+                n = min(B, PEER_PROBE)
+                goal_p = pk.Transform3d(matrix=torch.tensor(H[:n], dtype=tdt, device=dev), dtype=tdt, device=dev)
+                for nt in (threads0, 1):
+                    torch.set_num_threads(nt)
+                    probe[nt] = timed(make(recipes[0]), goal_p, 1)[0]
+                torch.set_num_threads(min(probe, key=probe.get))
             threads = torch.get_num_threads()
+            out = {name: summary(ik, *timed(ik, goal, repeats)) for name in recipes for ik in (make(name),)}
         finally:
             torch.set_num_threads(threads0)
         head = out[recipes[0]]
         return {"status": "measured", "package": f"pytorch_kinematics {version('pytorch-kinematics')}",
                 "torch": torch.__version__, "device": dev, "torch_threads": threads,
-                "seconds_by_torch_threads": {str(nt): s for nt, (s, _) in by_threads.items()},
+                "probe_seconds_by_torch_threads": {str(nt): s for nt, s in probe.items()},
                 "dtype": str(tdt).removeprefix("torch."), "seeds": int(len(seeds)), "headline": recipes[0],
                 "solves_per_s": head["solves_per_s"], "acceptance": head["acceptance"],
                 "recipe": (f"PseudoInverseIK from our {len(seeds)} seeds (retry_configs), "
@@ -855,7 +857,8 @@ def print_report(summary: dict, con=None) -> None:
                   f"({row['before']['paths_per_s']:.3g} -> {row['after']['paths_per_s']:.3g} paths/s)")
     peer = s.get("peer") or {}
     if peer.get("status") == "measured":
-        con.print(f"peer {peer['package']} (torch {peer['torch']}, {peer['device']}, {peer['dtype']}) at batch "
+        con.print(f"peer {peer['package']} (torch {peer['torch']}, {peer['device']}, {peer['dtype']}, "
+                  f"{peer['torch_threads']} torch threads) at batch "
                   f"{peer['batch']}, {peer['recipe']}: {peer['solves_per_s']:.3g} solves/s, accepted "
                   f"{ci(peer['acceptance'])}; ours {peer['ours_solves_per_s']:.3g} solves/s, accepted "
                   f"{ci(peer['ours_acceptance'])}; ours/peer = {peer['ours_over_peer']:.3g}x")
