@@ -311,3 +311,17 @@ def test_marker_grasp_depth_changes_the_marker_tip_offset_from_the_fingertips():
     diff = outs["deep"]["offset"] - outs["nominal"]["offset"]
     assert diff[2] == pytest.approx(depth, abs=2e-3)  # along the approach axis (flange z)
     assert np.linalg.norm(diff[:2]) < 2e-3
+
+
+def test_the_simulators_nominal_constants_are_the_assets():
+    """``sim.hardware``'s copies of two asset numbers (the nominal marker
+    tip height, the opening tendon's coefficient) equal the compiled assets,
+    so a changed asset cannot give the nominal robot a marker lift or a
+    wrong survey opening without this failing."""
+    m = T.get_task("marker_write").load_model()
+    tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "marker_tip")
+    assert float(m.site_pos[tip, 2]) == pytest.approx(H.MARKER_TIP_Z, abs=1e-12)
+    assert H.marker_lift_m(m) == 0.0
+    t = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, "opening")
+    coef = m.wrap_prm[m.tendon_adr[t]:m.tendon_adr[t] + m.tendon_num[t]]
+    np.testing.assert_allclose(coef, H.FINGER_SLIDE_COS, rtol=1e-9)

@@ -84,6 +84,13 @@ def test_the_wrist_guided_step_uses_the_bodys_fingertip():
     side = R @ np.array([0.010, 0.0, 0.0])
     # the flange moves 10 mm less that way (within 0.5 mm: both pixels are back-projected at the object depth)
     np.testing.assert_allclose(d2 - d0, -side, atol=5e-4)
+    # a wrist image of another size than the body's intrinsics: a reason, not a correction in the wrong pixels
+    W, H = ds.wrist_intrinsics[4:6]
+    odd = {**sensed, "objects": {"duck": {"wrist": {"px": [150.0, 120.0], "depth_m": 0.3, "image_size": [2 * W, H]}}}}
+    why = wrist_centring(odd, "duck", ds, max_step_m=1.0)
+    assert isinstance(why, str) and f"{2 * W}x{H}" in why
+    same = {**sensed, "objects": {"duck": {"wrist": {"px": [150.0, 120.0], "depth_m": 0.3, "image_size": [W, H]}}}}
+    np.testing.assert_allclose(wrist_centring(same, "duck", ds, max_step_m=1.0)[1], d0, atol=0)
 
 
 def test_skills_read_the_closing_axis_from_their_body():

@@ -45,7 +45,6 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
-import math
 import re
 import shutil
 import sys
@@ -56,6 +55,7 @@ from typing import Any
 
 from knowbody_jax.report import html as H
 from knowbody_jax.report.store_view import ReportError, StoreView, open_view
+from knowbody_jax.stats import wilson_interval
 
 __all__ = ["write_report", "locate_run", "main", "build_parser", "wilson_interval", "summary_from_records",
            "REPORT_MARKER", "ReportError"]
@@ -67,17 +67,6 @@ _EP_RE = re.compile(r"^(?P<task>[^.]+)\.(?P<label>.+)\.(?P<trial>[tc]\d+)(?:\.e(
 
 
 # ------------------------------------------------------------- statistics
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float] | None:
-    """Wilson score interval of a success rate (95 % by default); None for n = 0."""
-    if n <= 0:
-        return None
-    p = successes / n
-    d = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / d
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def _label_of(content: Mapping, episode_id: str) -> tuple[str, str, str]:
     """(planner label, task, trial key) of an episode summary: the label is
     the one in the episode id (``task.label.tNN[.eJ]``, as ``knowbody run``

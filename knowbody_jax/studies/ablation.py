@@ -56,7 +56,6 @@ import argparse
 import concurrent.futures
 import dataclasses
 import json
-import math
 import multiprocessing
 import os
 import time
@@ -64,6 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
+from knowbody_jax.stats import wilson_interval  # noqa: F401  (re-exported: the study's interval)
 from knowbody_jax.studies import common as C
 
 NAME = "ablation"
@@ -85,27 +85,6 @@ __all__ = ["Config", "InstanceJob", "run_job", "jobs_for", "run", "summarize", "
 
 # --------------------------------------------------------------------------
 # statistics
-
-
-def wilson_interval(k: int, n: int, conf: float = 0.95) -> tuple[float, float] | None:
-    """The Wilson score interval of k successes in n trials:
-    ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``,
-    ``p = k/n``, ``z`` the two-sided normal quantile of ``conf``; None for
-    n = 0 (no attempts, no interval). The ends are exact at k = 0 and k = n
-    (0 and 1, where the closed form is) and clipped to [0, 1] otherwise."""
-    from scipy import stats
-
-    if n <= 0:
-        return None
-    if not 0 <= k <= n:
-        raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
-    z = float(stats.norm.ppf(0.5 + conf / 2))
-    p = k / n
-    den = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    # at k = 0 (k = n) the closed form's lower (upper) end is exactly 0 (1); say so rather than round
-    return (0.0 if k == 0 else max(0.0, c - h), 1.0 if k == n else min(1.0, c + h))
 
 
 def bootstrap_mean_interval(values, *, seed: int, n_resamples: int = 2000,

@@ -239,16 +239,12 @@ def clopper_pearson(k: int, n: int, conf: float = 0.95):
 
 
 def wilson(k: int, n: int, conf: float = 0.95):
-    from scipy import stats
+    """``stats.wilson_interval`` with (nan, nan) for n = 0 (the sweep's JSON
+    keeps two numbers per rate)."""
+    from knowbody_jax.stats import wilson_interval
 
-    if n == 0:
-        return (float("nan"), float("nan"))
-    z = float(stats.norm.ppf(1 - (1 - conf) / 2))
-    ph = k / n
-    den = 1 + z * z / n
-    c = (ph + z * z / (2 * n)) / den
-    h = z * math.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n)) / den
-    return (c - h, c + h)
+    w = wilson_interval(k, n, conf)
+    return (float("nan"), float("nan")) if w is None else w
 
 
 # --------------------------------------------------------------------------

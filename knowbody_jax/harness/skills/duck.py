@@ -140,6 +140,10 @@ def wrist_centring(sensed: Mapping[str, Any], name: str, body: SkillBody, *, tar
     g = body.stroke_open_m if not math.isfinite(g) else g
     tip = body.tip_base(R_f, p_f, g)
     px, Z = np.asarray(w["px"], float), float(w["depth_m"])
+    size = w.get("image_size")
+    if size is not None and tuple(int(x) for x in size) != tuple(body.wrist_intrinsics[4:6]):
+        return (f"the wrist image is {int(size[0])}x{int(size[1])} px but the body's wrist intrinsics are for "
+                f"{body.wrist_intrinsics[4]}x{body.wrist_intrinsics[5]} px")
     if target_z is None:  # the height the object is seen at, with this body's mount
         R_c, c = body.wrist_pose(R_f, p_f)
         target_z = float((c + R_c @ body.back_project_wrist(px, Z))[2])

@@ -110,6 +110,8 @@ class MarkerConfig:
     max_failures: int = 3
     max_grasp_tries: int = 2
     upright_tolerance_m: float = 0.01  # marker top this much lower: it fell or tilted
+    stopped_above_closed_m: float = 0.004  # pads this far from the body's closed stroke: they stopped on something
+    stopped_below_open_m: float = 0.01  # ... and this far inside its open stroke
     write_speed_m_s: float = 0.06
     min_ink_fraction: float = 0.25  # of the points a fully inked chunk would leave (0.5 mm spacing)
 
@@ -244,7 +246,9 @@ class MarkerSkill(StatefulSkill):
         op = (fb.sensed.get("flange") or {}).get("opening_m")
         if op is None or not math.isfinite(float(op)):
             return True
-        return 0.004 < float(op) < self._body.stroke_open_m - 0.01
+        cfg = self.config
+        return (self._body.stroke_closed_m + cfg.stopped_above_closed_m < float(op)
+                < self._body.stroke_open_m - cfg.stopped_below_open_m)
 
     # ------------------------------------------------------------ geometry
     def _paper_xyz(self, xy, height: float) -> tuple[float, float, float]:
