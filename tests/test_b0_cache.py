@@ -132,3 +132,34 @@ def test_store_dir_must_be_new(tmp_path, init):
     with pytest.raises(ValueError, match="is a file"):
         BC.get_or_init(tmp_path / "afile", "robot-1", InitConfig(), init, cache_dir=cache)
     assert init.calls == 1 and verify_store(tmp_path / "used").ok
+
+
+def test_concurrent_misses_of_one_key_record_b0_once(tmp_path, init):
+    """Four workers ask for the same robot's B0 at once (the ablation's
+    level-none instances): one records it while the others wait on the key's
+    lock, then copy the entry it cached."""
+    import threading
+    import time as _time
+
+    def slow(store, config):
+        _time.sleep(0.5)  # the recording takes a while: without the lock every caller would miss
+        return init(store, config)
+
+    out, errors = {}, []
+
+    def worker(i):
+        try:
+            out[i] = BC.lookup(tmp_path / f"s{i}" / "store", {"robot": "same"}, InitConfig(), slow,
+                               cache_dir=tmp_path / "cache")
+        except Exception as e:  # reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and init.calls == 1
+    assert sorted(r.hit for r in out.values()) == [False, True, True, True]
+    assert len({r.result.body_id for r in out.values()}) == 1
+    assert len({_heads(tmp_path / f"s{i}" / "store") for i in range(4)}) == 1

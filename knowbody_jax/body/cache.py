@@ -34,13 +34,17 @@ recorded body published. Anything else (a truncated copy, an edited
 record, another key's files) is refused with the reason, removed, and B0
 rebuilt and cached again. Entries are written to a temporary directory and
 renamed into place, so a crashed or concurrent writer never leaves a
-half-written entry under a key.
+half-written entry under a key; concurrent lookups of one key (the
+ablation's workers on the level-none instances) wait on a lock file
+(``fcntl.flock``), so B0 is recorded once and the others copy it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
+import fcntl
 import hashlib
 import json
 import os
@@ -253,7 +257,6 @@ def lookup(store_dir: str | os.PathLike, hardware: Any, config=None, init_fn: Ca
            cache_dir: str | os.PathLike | None = None, on_refuse: Callable[[str], None] | None = None) -> CacheLookup:
     """``get_or_init`` with the details (``CacheLookup``)."""
     from knowbody_jax.body.init import InitConfig, initialize_body
-    from knowbody_jax.store import Store
 
     t0 = time.perf_counter()
     config = InitConfig() if config is None else config
@@ -264,6 +267,27 @@ def lookup(store_dir: str | os.PathLike, hardware: Any, config=None, init_fn: Ca
         raise ValueError(why)
     key = b0_key(hardware, config)
     root = cache_root(cache_dir)
+    with _key_lock(root, key):  # concurrent misses of one key (ablation workers): one records, the others copy
+        return _lookup_locked(store_dir, hardware, config, init_fn, key, root, on_refuse, t0)
+
+
+@contextlib.contextmanager
+def _key_lock(root: Path, key: str):
+    """An exclusive advisory lock (``fcntl.flock``) on ``root/.lock-<key>``
+    for the check / record / put of one key; released when the holder
+    exits, also when it crashes."""
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / f".lock-{key[:32]}", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _lookup_locked(store_dir: Path, hardware, config, init_fn, key: str, root: Path, on_refuse, t0: float):
+    from knowbody_jax.store import Store
+
     entry = root / key
     refused = None
     if entry.exists():
