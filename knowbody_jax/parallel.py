@@ -263,12 +263,16 @@ class ShardJob:
     jax_settings: tuple[tuple[str, object], ...] = ()  # the parent's numerics (a spawned process starts fresh)
 
 
-def jax_settings() -> tuple[tuple[str, object], ...]:
-    """This process's JAX numerics settings (``studies.ablation.JAX_SETTINGS``),
-    for the workers to run with."""
-    import jax
+#: The JAX numerics settings a worker process takes from its parent (so a
+#: scripted run gives the same results with 1 and N workers).
+JAX_SETTINGS = ("jax_enable_x64", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion",
+                "jax_default_matmul_precision")
 
-    from knowbody_jax.studies.ablation import JAX_SETTINGS
+
+def jax_settings() -> tuple[tuple[str, object], ...]:
+    """This process's JAX numerics settings (``JAX_SETTINGS``), for the
+    workers to run with."""
+    import jax
 
     return tuple((name, getattr(jax.config, name)) for name in JAX_SETTINGS)
 

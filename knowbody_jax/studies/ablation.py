@@ -25,7 +25,7 @@ B and K versions each episode pinned and the rules / bodies published at
 each boundary.
 
 ``--workers N``: the robot instances run in N local processes
-(``concurrent.futures`` with the ``spawn`` context; each writes its own
+(``parallel.map_jobs``: spawned processes; each writes its own
 store; the job is the plain picklable ``InstanceJob`` -> ``run_job``). The
 study merges their summaries into ``OUT/index.json``: every shard, its
 hardware digest and its evidence / registry heads (``knowbody evidence
@@ -53,16 +53,15 @@ two-attempt continual part: the machinery in about a minute, not figures.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import dataclasses
 import json
-import multiprocessing
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from knowbody_jax.parallel import jax_settings
 from knowbody_jax.stats import wilson_interval  # noqa: F401  (re-exported: the study's interval)
 from knowbody_jax.studies import common as C
 
@@ -72,8 +71,6 @@ PLANNERS = ("knowbody", "native", "oracle")
 QUICK_TASKS = ("duck_box",)
 QUICK_LEVELS = ("none", "typical")
 #: JAX settings a worker process takes from its parent (same numerics in every process).
-JAX_SETTINGS = ("jax_enable_x64", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion",
-                "jax_default_matmul_precision")
 #: Per-episode fields kept in the study's results (the store has the rest).
 EPISODE_FIELDS = ("episode_id", "task", "planner", "trial", "seed", "success", "rounds", "reason",
                   "verifier_success", "body_id", "knowledge_id", "episode_ids", "body_ids", "knowledge_ids")
@@ -178,12 +175,6 @@ class InstanceJob:
         return {"level": self.level, "hardware_seed": self.hardware_seed, "tasks": list(self.tasks),
                 "planners": list(self.planners), "seed": self.seed, "body": self.body, "protocol": self.protocol,
                 "max_attempts": self.max_attempts, "images": self.images}
-
-
-def _jax_settings() -> tuple[tuple[str, object], ...]:
-    import jax
-
-    return tuple((name, getattr(jax.config, name)) for name in JAX_SETTINGS)
 
 
 def run_job(job: InstanceJob) -> dict:
@@ -309,7 +300,7 @@ def jobs_for(cfg: Config) -> list[InstanceJob]:
     cfg = cfg.resolved()
     root = Path(cfg.out) / "robots"
     common = dict(body=cfg.body, images=cfg.images, cache_dir=cfg.cache_dir, overwrite=cfg.overwrite,
-                  resume=cfg.resume, jax_settings=_jax_settings(), report=cfg.report)
+                  resume=cfg.resume, jax_settings=jax_settings(), report=cfg.report)
     jobs = [InstanceJob(shard=f"{lv}-{k}", out_dir=str(root / f"{lv}-{k}"), level=lv, k=k,
                         hardware_seed=cfg.hardware_seed + k, tasks=cfg.tasks, planners=cfg.planners,
                         seed=cfg.seed + k, **common)
@@ -337,27 +328,13 @@ def shards_problem(jobs: list[InstanceJob]) -> str | None:
 
 
 def _run_jobs(jobs: list[InstanceJob], workers: int, progress, ray: str | None = None) -> list[dict]:
+    """The robot instances in this process, ``workers`` spawned processes or
+    as Ray tasks (``parallel.map_jobs``), in job order."""
+    from knowbody_jax.parallel import map_jobs
+
     prog = progress or C.NullProgress()
     bar = prog.add_task(f"robot instances ({workers} worker{'s' if workers > 1 else ''})", total=len(jobs))
-    if ray is not None:  # Ray tasks (knowbody_jax.parallel.map_jobs)
-        from knowbody_jax.parallel import map_jobs
-
-        return map_jobs(run_job, jobs, workers=workers, ray=ray, on_done=lambda i, s: prog.advance(bar))
-    if workers == 1:
-        shards = []
-        for job in jobs:
-            prog.update(bar, description=f"robot instance {job.shard}")
-            shards.append(run_job(job))
-            prog.advance(bar)
-        return shards
-    ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-        futs = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
-        shards: list = [None] * len(jobs)
-        for fut in concurrent.futures.as_completed(futs):
-            shards[futs[fut]] = fut.result()
-            prog.advance(bar)
-    return shards
+    return map_jobs(run_job, jobs, workers=workers, ray=ray, on_done=lambda i, s: prog.advance(bar))
 
 
 def _continual(shard: dict | None) -> dict | None:
