@@ -96,7 +96,7 @@ the scripted one, whose rounds wait on no model): ``warm_start`` before
 the first episode, ``warm_body`` after a body is published during the run
 (summary ``startup``). Every episode's harness time (wall time minus the
 time inside the robot: physics, rendering, simulator reads;
-``studies.bench_harness.RobotClock``) per round and its compile events are
+``harness.clocks.RobotClock``) per round and its compile events are
 in the summary (``harness_overhead``) and the table's footer.
 ``--workers N`` / ``--ray ADDRESS`` (``parallel.run_sharded``; fixed
 protocol): the trial plan in shards of paired trials (every planner of a
@@ -367,7 +367,7 @@ def warmup_on(args) -> bool:
 def overhead_summary(rows: list[dict]) -> dict:
     """Per-round harness overhead (paper table ``tab:clocks``' wall clock,
     issue #18): per episode, its wall time minus the time spent inside the
-    robot (physics, rendering, simulator reads; ``studies.bench_harness.
+    robot (physics, rendering, simulator reads; ``harness.clocks.
     RobotClock``), divided by its rounds; over the run, the total harness
     time over the total rounds and the median of the episodes' figures."""
     per = [r["harness_per_round_ms"] for r in rows if r.get("harness_per_round_ms") is not None]
@@ -958,7 +958,7 @@ def _execute(args, store_dir: Path, *, hardware=None, show: bool = True) -> tupl
     from knowbody_jax.sim.hardware import sample_hardware
     from knowbody_jax.store import Store
 
-    from knowbody_jax.studies.bench_harness import RobotClock
+    from knowbody_jax.harness.clocks import RobotClock
     from knowbody_jax.studies.common import setup_cache
 
     setup_cache(args.cache_dir)  # the query cores compile once per machine, not once per process

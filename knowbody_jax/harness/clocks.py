@@ -36,11 +36,13 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import time
 from collections.abc import Mapping
 
 from knowbody_jax.harness.contracts import TaskContract
 
 __all__ = [
+    "RobotClock",
     "REASONING_ROUND_LIMITS",
     "ROLES",
     "Resource",
@@ -326,3 +328,41 @@ class StampedEvidence:
 
     def __getattr__(self, name):
         return getattr(self._evidence, name)
+
+
+class RobotClock:
+    """Time spent inside a robot's methods (outermost calls only): physics,
+    rendering and simulator reads. ``wrap(robot)`` times every public
+    method of that robot object (its class is swapped for a timed
+    subclass); ``seconds``, ``calls``. Episode wall time minus ``seconds``
+    is the harness's own time (planner, queries, gates, perception,
+    verifier, context, evidence writes)."""
+
+    def __init__(self):
+        self.seconds, self.calls, self._depth = 0.0, 0, 0
+
+    def wrap(self, robot):
+        clock = self
+
+        class Timed(type(robot)):
+            pass
+
+        for name in dir(type(robot)):
+            attr = getattr(type(robot), name)
+            if name.startswith("_") or not callable(attr) or isinstance(attr, type):
+                continue
+
+            def timed(self, *a, __f=attr, **k):
+                clock._depth += 1
+                t0 = time.perf_counter()
+                try:
+                    return __f(self, *a, **k)
+                finally:
+                    clock._depth -= 1
+                    if clock._depth == 0:
+                        clock.seconds += time.perf_counter() - t0
+                        clock.calls += 1
+
+            setattr(Timed, name, timed)
+        robot.__class__ = Timed
+        return robot

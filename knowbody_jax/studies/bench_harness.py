@@ -42,6 +42,7 @@ import time
 
 import numpy as np
 
+from knowbody_jax.harness.clocks import RobotClock
 from knowbody_jax.studies import common as C
 
 NAME = "bench_harness"
@@ -123,44 +124,6 @@ def _first_and_warm(ctx, oid, calls, reps: int) -> dict:
                        "warm_median_ms": float(np.median(ts)), "warm_p90_ms": float(np.percentile(ts, 90)),
                        "compile_events": c.to_json()}
     return rows
-
-
-class RobotClock:
-    """Time spent inside a robot's methods (outermost calls only): physics,
-    rendering and simulator reads. ``wrap(robot)`` times every public
-    method of that robot object (its class is swapped for a timed
-    subclass); ``seconds``, ``calls``. Episode wall time minus ``seconds``
-    is the harness's own time (planner, queries, gates, perception,
-    verifier, context, evidence writes)."""
-
-    def __init__(self):
-        self.seconds, self.calls, self._depth = 0.0, 0, 0
-
-    def wrap(self, robot):
-        clock = self
-
-        class Timed(type(robot)):
-            pass
-
-        for name in dir(type(robot)):
-            attr = getattr(type(robot), name)
-            if name.startswith("_") or not callable(attr) or isinstance(attr, type):
-                continue
-
-            def timed(self, *a, __f=attr, **k):
-                clock._depth += 1
-                t0 = time.perf_counter()
-                try:
-                    return __f(self, *a, **k)
-                finally:
-                    clock._depth -= 1
-                    if clock._depth == 0:
-                        clock.seconds += time.perf_counter() - t0
-                        clock.calls += 1
-
-            setattr(Timed, name, timed)
-        robot.__class__ = Timed
-        return robot
 
 
 def _episodes(store, tasks, seed: int) -> dict:
