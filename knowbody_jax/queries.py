@@ -113,7 +113,8 @@ one compile per process and dtype serves every query; motion feasibility is
 arm built once per body and cached) inlined in a module-level jit with the
 waypoints padded to ``feasibility.bucket_shape``'s power-of-two buckets (one
 compile per bucket). Every core returns its outputs packed into one float
-and one int array (reading many small result leaves to the host costs ~30 us
+and one int array, the feasibility core into one array (reading many small
+result leaves to the host costs ~30 us
 each). ``trace_counts`` reports how often the two small cores were traced.
 
 Response checking: every response passes ``_fast_response_errors`` (the
@@ -394,6 +395,9 @@ def _fast_functional_contract_ok(fc) -> bool:
 
 
 _RESULT_REQUIRED = {q: (s["required"], s["properties"]) for q, s in _RESULT_SCHEMAS.items()}
+# ``json.dumps(x, allow_nan=False)`` builds an encoder per call; one built once
+# encodes the same text (no circular-reference bookkeeping: responses are trees)
+_STRICT_JSON = json.JSONEncoder(allow_nan=False, check_circular=False)
 
 
 def _fast_response_errors(resp: Any) -> list[str]:
@@ -441,7 +445,7 @@ def _fast_response_errors(resp: Any) -> list[str]:
                 if k in res and sch.get("type") == "array" and not _vecn(res[k], sch["minItems"]):
                     errs.append(f"result.{k} must be {sch['minItems']} finite numbers")
     try:
-        json.dumps(resp, allow_nan=False)
+        _STRICT_JSON.encode(resp)
     except (TypeError, ValueError) as exc:
         errs.append(f"not strict JSON: {exc}")
     return errs
@@ -524,6 +528,21 @@ def unpack_active_part(packed) -> dict:
 
 
 # ------------------------------------------------------------ small helpers
+def _all_finite(x) -> bool:
+    """True when ``_finite_tree`` finds nothing (the common case, without
+    building the path strings)."""
+    t = type(x)
+    if t is str or t is bool or x is None or t is int:
+        return True
+    if t is float:
+        return math.isfinite(x)
+    if t is dict:
+        return all(type(k) is str and _all_finite(v) for k, v in x.items())
+    if t is list:
+        return all(_all_finite(v) for v in x)
+    return False  # anything else: ``_finite_tree`` names it
+
+
 def _finite_tree(x, path: str = "$") -> list[str]:
     """Paths of non-finite numbers (and non-JSON leaves) in a request."""
     bad = []
@@ -553,7 +572,10 @@ def _lst(a, nd: int = 6) -> list:
 
 
 def _f(x, nd: int = 6) -> float:
-    return wire.jsonable(float(x), nan="raise", digits=nd)
+    x = float(x)
+    if math.isfinite(x):  # ``wire.jsonable``'s own fast path, without its argument checks
+        return round(x, nd)
+    return wire.jsonable(x, nan="raise", digits=nd)  # raises NonFiniteError
 
 
 
@@ -736,7 +758,7 @@ def _bind(ctx: QueryContext, qtype: str, request: Any) -> tuple[_Bound | None, d
                               f"{type(request).__name__}")
     if not all(isinstance(k, str) for k in request):
         return None, _invalid(ctx, qtype, request, "malformed request: keys must be strings")
-    bad = _finite_tree(dict(request))
+    bad = [] if _all_finite(dict(request)) else _finite_tree(dict(request))
     if bad:
         return None, _invalid(ctx, qtype, request, "non-finite or non-JSON values at " + ", ".join(bad[:6]))
     errs = [] if _fast_request_ok(qtype, request) else sorted(
@@ -1126,7 +1148,7 @@ _ARMS: dict[tuple, tuple] = {}
 def query_arm(v: BodySnapshot, config: feas.FeasibilityConfig):
     """The solver arm of the view's chain (no attachment: the flange is the
     tip), built once per body, dtype and site (``feasibility.prepare_arm``)."""
-    key = (v.body_id, str(np.dtype(v.dtype)), config.site)
+    key = (v.body_id, v.dtype, config.site)
     arm = _ARMS.get(key)
     if arm is None:
         dt = np.dtype(v.dtype)
@@ -1147,35 +1169,42 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
     certified joint samples (q_path (N, nq) in path order, N = the checked
     samples), else None. The per-call inputs (q0, waypoints, mask, the
     attachment flag) travel to the device as one packed array."""
-    W = len(P)
-    Wb = feas.bucket_shape(1, W)[1]
     dt = np.dtype(v.dtype)
-    arm, att_fin, att_ok = query_arm(v, config)
+    arm = query_arm(v, config)
     scene = feas.declared_scene(dtype=dt) if scene is None else scene
+    if not config.escalate:
+        return _run_path(v, arm, q0, P, Q, attachment_known, config, scene, with_path, dt)
+    # escalate only the failures, from the host: the first call runs the
+    # plain core (its program stays small and fast); a failed path whose
+    # endpoint is not certainly out of reach is tracked again with the
+    # escalated settings, and that result is taken only where the path then
+    # passes (``feasibility.rerun_config``)
+    first = _run_path(v, arm, q0, P, Q, attachment_known, _plain_config(config), scene, with_path, dt)
+    r = first[0]
+    if r.status != Status.SUPPORTED or r.path_feasible or bool(feas.beyond_reach_quat(
+            arm[0], np.asarray(Q[-1], dt), np.asarray(P[-1], dt), config)):
+        return first
+    again = _run_path(v, arm, q0, P, Q, attachment_known, feas.rerun_config(config), scene, with_path, dt)
+    return again if again[0].path_feasible else first
+
+
+def _run_path(v: BodySnapshot, arm, q0, P, Q, attachment_known: bool, config: feas.FeasibilityConfig, scene,
+              with_path: bool, dt):
+    """One run of the path core (``config`` not escalated): the verdicts read
+    from the one packed result array, and with ``with_path`` the certified
+    samples."""
+    Wb = feas.bucket_shape(1, len(P))[1]
+    arm, att_fin, att_ok = arm
     nq = v.chain.nq
-    if config.escalate:
-        # escalate only the failures, from the host: the first call runs
-        # the plain core (its program stays small and fast); a failed path
-        # whose endpoint is not certainly out of reach is tracked again
-        # with the escalated settings, and that result is taken only where
-        # the path then passes (``feasibility.rerun_config``)
-        first = check_one_path(v, q0, P, Q, attachment_known, _plain_config(config), scene, with_path)
-        r = first[0]
-        if r.status != Status.SUPPORTED or r.path_feasible or bool(feas.beyond_reach_quat(
-                arm, np.asarray(Q[-1], dt), np.asarray(P[-1], dt), config)):
-            return first
-        again = check_one_path(v, q0, P, Q, attachment_known, feas.rerun_config(config), scene, with_path)
-        return again if again[0].path_feasible else first
     if not with_path:
-        f, i = feasibility_flat(arm, att_fin, att_ok, pack_flat(q0, P, Q, attachment_known, Wb, dt), scene,
-                                config=config)
-        return _FeasibilityOut(np.asarray(f), np.asarray(i), nq), None
+        out = feasibility_flat(arm, att_fin, att_ok, pack_flat(q0, P, Q, attachment_known, Wb, dt), scene,
+                               config=config)
+        return _FeasibilityOut(np.asarray(out), nq), None
     pp, qq, mm = pad_waypoints(P, Q, Wb, dt)
-    f, i, qp, pm = _feasibility_path(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
-                                     scene, config=config)
+    out, qp, pm = _feasibility_path(arm, att_fin, att_ok, np.asarray(q0, dt), bool(attachment_known), pp, qq, mm,
+                                    scene, config=config)
     idx = np.flatnonzero(np.asarray(pm))
-    return _FeasibilityOut(np.asarray(f), np.asarray(i), nq), (np.asarray(qp, float)[idx],
-                                                                idx // config.max_samples)
+    return _FeasibilityOut(np.asarray(out), nq), (np.asarray(qp, float)[idx], idx // config.max_samples)
 
 
 def pack_flat(q0, P, Q, attachment_known: bool, Wb: int, dt) -> np.ndarray:
@@ -1231,24 +1260,25 @@ _FEAS_FLOATS = ("end_pos_err", "end_rot_err", "worst_pos_err", "worst_rot_err", 
 
 
 class _FeasibilityOut:
-    """Named view of ``feasibility_packed``'s two arrays (FeasibilityResult
-    names), as Python ints / floats."""
+    """Named view of ``feasibility_packed``'s one packed array (``_pack``;
+    FeasibilityResult names), as Python ints / floats."""
 
-    def __init__(self, f: np.ndarray, i: np.ndarray, nq: int):
-        iv, fv = i.tolist(), f.tolist()
-        for k, name in enumerate(_FEAS_INTS):
-            setattr(self, name, iv[k])
+    def __init__(self, out: np.ndarray, nq: int):
+        vals = out.tolist()
+        nf = len(_FEAS_FLOATS)
         for k, name in enumerate(_FEAS_FLOATS):
-            setattr(self, name, fv[k])
-        self.q_end = f[len(_FEAS_FLOATS):len(_FEAS_FLOATS) + nq]
+            setattr(self, name, vals[k])
+        self.q_end = out[nf:nf + nq]
+        for k, name in enumerate(_FEAS_INTS):
+            setattr(self, name, int(vals[nf + nq + k]))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def feasibility_packed(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, scene,
                         config: feas.FeasibilityConfig):
     """``feasibility.check_path_arm`` (one path, no q_path) with the verdict
-    packed into one float and one int array: reading 19 result leaves to the
-    host costs about a millisecond, two cost ~60 us."""
+    packed into one array (``_pack``): reading 19 result leaves to the host
+    costs about a millisecond, one a few us."""
     r = feas.check_path_arm(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, config=config,
                             with_path=False, scene=scene)
     return _pack(r)
@@ -1272,23 +1302,25 @@ def feasibility_flat(arm, att_fin, att_ok, x, scene, config: feas.FeasibilityCon
 @functools.partial(jax.jit, static_argnames=("config",))
 def _feasibility_path(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, scene,
                       config: feas.FeasibilityConfig):
-    """``feasibility_packed`` plus the joint samples (q_path, path_mask):
-    the same verdict (the same core), for the executor."""
+    """``feasibility_packed`` plus the joint samples: (packed verdict,
+    q_path, path_mask), the same verdict (the same core), for the executor."""
     r = feas.check_path_arm(arm, att_fin, att_ok, q0, attachment_known, p_base, quat_base, mask, config=config,
                             with_path=True, scene=scene)
-    f, i = _pack(r)
-    return f, i, r.q_path, r.path_mask
+    return _pack(r), r.q_path, r.path_mask
 
 
 feasibility_path = _feasibility_path  # public name of the executor's gate program (harness.warmup)
 
 
 def _pack(r):
-    ints = jnp.stack([jnp.asarray(getattr(r, k), jnp.int32) for k in _FEAS_INTS])
+    """The verdict as one array (one device-to-host read): [the
+    ``_FEAS_FLOATS`` (6), q_end (nq), the ``_FEAS_INTS`` (10)], the ints
+    (codes, booleans, sample indices and counts, all far below 2**24) stored
+    exactly as floats of the result dtype."""
     dt = r.end_pos_err.dtype
-    floats = jnp.concatenate([jnp.stack([jnp.asarray(getattr(r, k), dt) for k in _FEAS_FLOATS]),
-                              jnp.asarray(r.q_end, dt)])
-    return floats, ints
+    ints = jnp.stack([jnp.asarray(getattr(r, k), jnp.int32) for k in _FEAS_INTS])
+    return jnp.concatenate([jnp.stack([jnp.asarray(getattr(r, k), dt) for k in _FEAS_FLOATS]),
+                            jnp.asarray(r.q_end, dt), ints.astype(dt)])
 
 
 def _tip_part(b: _Bound) -> str:
@@ -1335,7 +1367,7 @@ def _scene_entry(b: _Bound) -> tuple:
     converted once per scene object (a ``DeclaredScene`` is immutable)."""
     sc = getattr(b.ctx, "scene", None)
     dt = np.dtype(b.view.dtype)
-    key = (id(sc), str(dt))
+    key = (id(sc), dt)
     e = _SCENES.get(key)
     if e is None or e[0] is not sc:
         src = feas.declared_scene(dtype=dt) if sc is None else sc

@@ -11,8 +11,11 @@ For ``image_direction``, ``active_part_relation`` and ``motion_feasibility``
   unpacking, host arrays in, host arrays out (``queries.image_direction_core``
   / ``active_part_core`` / ``queries.check_one_path``);
 * ``compute``: the jitted core alone on prepared inputs, timed to
-  ``jax.block_until_ready`` (no padding, no unpacking); ``full - compute``
-  is the Python side (request checks, waypoints, response, validation);
+  ``jax.block_until_ready`` (no padding, no unpacking; for
+  ``motion_feasibility`` the program a passing query runs,
+  ``queries.feasibility_flat`` with the first gate config); ``full -
+  compute`` is the Python side (request checks, waypoints, response,
+  validation) plus what a cold cache costs the core inside the full query;
 * ``eager``: the baseline - the same core computation un-jitted
   (``jax.disable_jit()``), measured in the same run on the same inputs;
 * for ``motion_feasibility`` also ``scan_compute``: the previous single-path
@@ -183,11 +186,13 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
     dir_in = (v.response, np.array([0.5 * W, 0.45 * H]), np.array([1.0, 0.3]), R_t)
     part_in = (tab, float(obs["opening"]), float(obs["opening"]), p_t, R_t, x_o, np.full(3, 0.002), n_app, z3, 0.0)
     arm = Q.query_arm(v, fcfg)
-    feas_in = (*arm, np.asarray(q, dt), True, np.asarray(P, dt), np.asarray(Qt, dt), np.ones(1, bool), scene)
+    # the program a passing query runs: the plain (first) gate config on the packed input
+    feas_in = (*arm, Q.pack_flat(q, P, Qt, True, 1, dt), scene)
+    plain = Q.gate_configs(fcfg)[0]
     computes = {
         "image_direction": lambda: jax.block_until_ready(Q.image_direction_core(*dir_in, v.response_config)),
         "active_part_relation": lambda: jax.block_until_ready(Q.active_part_core(*part_in, ctx.functional_config)),
-        "motion_feasibility": lambda: jax.block_until_ready(Q.feasibility_packed(*feas_in, config=fcfg)),
+        "motion_feasibility": lambda: jax.block_until_ready(Q.feasibility_flat(*feas_in, config=plain)),
     }
     # the previous single-path design: the batched scan core on a batch of one
     scan_in = (v.chain, np.asarray(q, dt)[None], np.eye(3, dtype=dt), np.zeros(3, dt), True, np.asarray(P, dt)[None],
