@@ -537,9 +537,15 @@ def _all_finite(x) -> bool:
     if t is float:
         return math.isfinite(x)
     if t is dict:
-        return all(type(k) is str and _all_finite(v) for k, v in x.items())
+        for k, v in x.items():
+            if type(k) is not str or not _all_finite(v):
+                return False
+        return True
     if t is list:
-        return all(_all_finite(v) for v in x)
+        for v in x:
+            if not _all_finite(v):
+                return False
+        return True
     return False  # anything else: ``_finite_tree`` names it
 
 

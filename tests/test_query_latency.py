@@ -145,6 +145,30 @@ def test_responses_equal_the_recorded_ones(current):
         assert current[name] == golden[name], name
 
 
+def test_finite_precheck_never_passes_what_the_full_check_rejects():
+    nan, inf = float("nan"), float("inf")
+    cases = [{"a": [1.0, 2, "x", None, True]}, {"a": {"b": [nan]}}, [inf], {"a": (1.0, 2.0)}, {1: 2.0},
+             {"a": np.float64(1.0)}, {"a": np.float64(nan)}, {"a": object()}, -0.0, 3, "s", None]
+    for c in cases:
+        if Q._all_finite(c):
+            assert Q._finite_tree(c) == [], c
+    assert Q._all_finite({"segments": [{"target": {"translation_m": [0.0, 1e-3, 2]}}]})
+    assert not Q._all_finite({"x": [nan]}) and Q._finite_tree({"x": [nan]}) == ["$.x[0]"]
+
+
+def test_strict_json_check_rejects_non_finite_and_non_json():
+    ok = Q.response("strictness_probe", "supported", observation_id="o", body_id="b", result={"x": 1.0},
+                    limitations=["fine"])
+    assert Q._fast_response_errors(ok) == []
+    for bad in ({"x": float("nan")}, {"x": float("inf")}, {"x": object()}):
+        r = Q.response("strictness_probe", "supported", observation_id="o", body_id="b", result=bad,
+                       limitations=["bad"])
+        assert any("not strict JSON" in e for e in Q._fast_response_errors(r)), bad
+    assert Q._f(0.1234567) == 0.123457 and Q._f(np.float32(2.5), 2) == 2.5
+    with pytest.raises(ValueError):
+        Q._f(float("nan"))
+
+
 if __name__ == "__main__":
     import tempfile
 

@@ -22,7 +22,9 @@ For ``image_direction``, ``active_part_relation`` and ``motion_feasibility``
   design (``feasibility.check_paths_core`` on a batch of one: a scan over
   every padded sample slot and vmapped cold solves), same inputs, same run;
   and the warm full query of an unreachable target (``unreachable``), where
-  the cold endpoint / flip solves run.
+  the cold endpoint / flip solves run; and ``breakdown``
+  (``_feasibility_breakdown``): the core timed inside the full query, the
+  full query without the core, and the strict ``json.dumps`` of the response.
 
 Each timing block is repeated ``--repeats`` times (the machine is shared):
 figures are the median and p90 over all timed calls, plus the spread of the
@@ -79,6 +81,47 @@ def _repeat(fn, n: int, k: int) -> tuple[np.ndarray, list]:
     """k blocks of n timed calls (one warm-up each): all samples and the blocks."""
     blocks = [_time(fn, n) for _ in range(k)]
     return np.concatenate(blocks), blocks
+
+
+def _feasibility_breakdown(Q, full, n: int, k: int) -> dict:
+    """Where a passing ``motion_feasibility`` query's time goes (medians, us):
+    ``compute_in_query`` - the jitted core (``queries.feasibility_flat``, to
+    ``block_until_ready``) timed inside the full query, where the caches are
+    colder than in the ``compute`` loop; ``python_only`` - the full query
+    with the core answering from its first result (everything but the core:
+    request checks, binding, waypoints, packing, response, validation);
+    ``strict_json`` - ``json.dumps(allow_nan=False)`` of the response (part
+    of the validation). The core is restored afterwards."""
+    import json
+
+    core = Q.feasibility_flat
+    inside: list = []
+
+    def timed(*a, **kw):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(core(*a, **kw))
+        inside.append(time.perf_counter() - t0)
+        return out
+
+    memo: dict = {}
+
+    def answered(*a, **kw):
+        key = kw["config"]
+        if key not in memo:
+            memo[key] = jax.block_until_ready(core(*a, **kw))
+        return memo[key]
+
+    try:
+        Q.feasibility_flat = timed
+        _repeat(full, n, k)
+        Q.feasibility_flat = answered
+        py, py_b = _repeat(full, n, k)
+    finally:
+        Q.feasibility_flat = core
+    resp = full()
+    js, js_b = _repeat(lambda: json.dumps(resp, allow_nan=False), n, k)
+    return {"compute_in_query": _stats(np.asarray(inside) * 1e6), "python_only": _stats(py, py_b),
+            "strict_json": _stats(js, js_b)}
 
 
 def build_parser():
@@ -236,6 +279,7 @@ def run(config: Config = Config(), progress=None) -> C.StudyResult:
             row["unreachable"] = {"status": un["status"], "endpoint_reachable": (un["result"] or {}).get(
                 "endpoint_reachable"), "first_failed_stage": (un["result"] or {}).get("first_failed_stage"),
                 "full": _stats(uf, uf_b)}
+            row["breakdown"] = _feasibility_breakdown(Q, lambda: Q.query(ctx, name, req), n, K)
         fig["queries"][name] = row
         prog.advance(task)
     store.close()
@@ -277,6 +321,11 @@ def print_report(summary: dict, con=None) -> None:
               f"(check_paths_core, batch of one) {mf['scan_compute']['median_us']:.0f} us: "
               f"{mf['scan_over_compute']:.1f}x; unreachable target ({mf['unreachable']['first_failed_stage']}): "
               f"full {mf['unreachable']['full']['median_us']:.0f} us median")
+    bd = mf.get("breakdown")
+    if bd:
+        con.print(f"motion_feasibility breakdown (medians): core inside the query {bd['compute_in_query']['median_us']:.0f}"
+                  f" us, everything else {bd['python_only']['median_us']:.0f} us (of which strict json.dumps "
+                  f"{bd['strict_json']['median_us']:.0f} us)")
     con.print(f"baseline: the same core, eager (jax.disable_jit), same inputs, same run; body: {body_src}")
 
 
