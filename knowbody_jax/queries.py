@@ -1174,7 +1174,8 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
     scene; device arrays are used as they are). ``with_path``: also the
     certified joint samples (q_path (N, nq) in path order, N = the checked
     samples), else None. The per-call inputs (q0, waypoints, mask, the
-    attachment flag) travel to the device as one packed array."""
+    attachment flag) travel to the device as one packed array, and the
+    verdict comes back as one (``_pack``)."""
     dt = np.dtype(v.dtype)
     arm = query_arm(v, config)
     scene = feas.declared_scene(dtype=dt) if scene is None else scene
