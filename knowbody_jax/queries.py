@@ -1191,7 +1191,7 @@ def check_one_path(v: BodySnapshot, q0, P, Q, attachment_known: bool, config: fe
     if r.status != Status.SUPPORTED or r.path_feasible or bool(feas.beyond_reach_quat(
             arm[0], np.asarray(Q[-1], dt), np.asarray(P[-1], dt), config)):
         return first
-    again = _run_path(v, arm, q0, P, Q, attachment_known, feas.rerun_config(config), scene, with_path, dt)
+    again = _run_path(v, arm, q0, P, Q, attachment_known, _rerun_config(config), scene, with_path, dt)
     return again if again[0].path_feasible else first
 
 
@@ -1251,7 +1251,14 @@ def gate_configs(config: feas.FeasibilityConfig) -> tuple[feas.FeasibilityConfig
     plain first call and, where ``config.escalate``, the host-level rerun of
     a failed path (``feasibility.rerun_config``); ``harness.warmup`` compiles
     each of them."""
-    return (_plain_config(config), feas.rerun_config(config)) if config.escalate else (config,)
+    return (_plain_config(config), _rerun_config(config)) if config.escalate else (config,)
+
+
+@functools.lru_cache(maxsize=32)
+def _rerun_config(config: feas.FeasibilityConfig) -> feas.FeasibilityConfig:
+    """``feasibility.rerun_config(config)``, built once per config (a failed
+    path's rerun then hashes a cached static argument)."""
+    return feas.rerun_config(config)
 
 
 @functools.lru_cache(maxsize=32)
