@@ -39,7 +39,12 @@ Only the failures are escalated (``FeasibilityConfig.escalate``): a path
 whose tracking failed is tracked again with more LM iterations a sample and
 a joint-centring null-space term (``escalated_config``;
 ``kinematics.lm_step``), so that the redundant arm's self-motion stays off
-the limit margins (branch-consistent continuation); an endpoint solve no
+the limit margins (branch-consistent continuation); a path that fails that
+too is tracked a third time with the pull going to its start configuration
+instead of the middle of the ranges (``posture_config``: centring can carry
+the self-motion far from the start and onto another joint's margin later);
+each stage replaces the verdict only where the path then passes every
+check, so an infeasible path stays rejected; an endpoint solve no
 seed passed continues its best seed; a cold target of ``solve_ik_batch``
 no seed reached gets ``escalation_seeds`` new Halton seeds too
 (``cold_solve_escalated``). Batches re-solve only the failed lanes, in
@@ -196,6 +201,9 @@ class FeasibilityConfig:
       joint-centring null-space term of ``kinematics.lm_step`` (gain), so
       that the self-motion of the redundant arm stays off the limit margins
       (branch-consistent continuation).
+    escalation_posture: with ``escalate``, a path the escalated tracking
+      still misses is tracked a third time with the posture term
+      (``posture_config``; off: the one-stage escalation of before).
     escalation_share: batches re-solve their failures in chunks of
       max(1, P // escalation_share) lanes, as many chunks as there are
       failures (a while loop: none when nothing failed).
@@ -203,6 +211,16 @@ class FeasibilityConfig:
       LM; ``escalated_config`` sets it).
     path_substeps: the per-sample solve reaches its target from the previous
       solution's tip pose in this many equal steps (1 = directly).
+    path_posture: the null-space term's weak pull goes to the path's start
+      configuration (clipped into the margin limits) instead of the middle
+      of the joint ranges (``kinematics.lm_step``'s ``q_ref``; the push off
+      the bounds is the same): the self-motion stays near the start's
+      branch. ``posture_config`` sets it for the second escalation stage.
+    path_fallback: a path whose tracking failed is tracked once more with
+      ``posture_config`` in the same program, even with ``escalate`` off
+      (``rerun_config`` sets it: the host-level rerun of a failed path runs
+      both escalation stages in one program). With ``escalate`` on the
+      second stage runs where ``escalation_posture`` (default True).
     """
 
     max_translation: float = 0.02
@@ -233,8 +251,11 @@ class FeasibilityConfig:
     escalation_path_iterations: int = 8
     escalation_null_gain: float = 0.05
     escalation_share: int = 128
+    escalation_posture: bool = True
     path_null_gain: float = 0.0
     path_substeps: int = 1
+    path_posture: bool = False
+    path_fallback: bool = False
 
     def __post_init__(self):
         for name in ("max_translation", "max_rotation", "tol_pos", "tol_rot", "damping",
@@ -568,6 +589,23 @@ def escalated_config(cfg: FeasibilityConfig) -> FeasibilityConfig:
                                path_null_gain=cfg.escalation_null_gain, escalate=False)
 
 
+def posture_config(cfg: FeasibilityConfig) -> FeasibilityConfig:
+    """The second escalation stage, for a path the escalated tracking
+    (``escalated_config``) still misses: tracked once more with the posture
+    term (``path_posture``: the null-space pull goes to the start
+    configuration instead of the middle of the ranges). Centring can carry
+    the self-motion of the redundant arm far from where the path started
+    and onto another joint's margin later on; the posture term keeps it on
+    the start's side of the self-motion manifold. Only paths that failed
+    twice pay for it."""
+    return dataclasses.replace(escalated_config(cfg), path_posture=True, path_fallback=False)
+
+
+def _second_stage(cfg: FeasibilityConfig) -> bool:
+    """Whether a failed tracking runs the second stage (``posture_config``)."""
+    return (cfg.escalate and cfg.escalation_posture) or cfg.path_fallback
+
+
 def reach_bound(arm: kin.Arm):
     """(o_base (3,), L): the anchor of the first joint that moves the tip
     (fixed in the world) and an upper bound on the distance from it to the
@@ -609,11 +647,14 @@ def beyond_reach_quat(arm: kin.Arm, quat, p_t, cfg: FeasibilityConfig):
 
 def rerun_config(cfg: FeasibilityConfig) -> FeasibilityConfig:
     """The settings of a host-level escalation of one failed path: the
-    escalated tracking (``escalated_config``) with the cold solves cut to
-    one seed, one iteration and no flip classification. Its result is used
-    only where the path then passes (the endpoint is then the tracked
-    path's last sample), so its cold solves never decide a verdict."""
-    return dataclasses.replace(escalated_config(cfg), n_seeds=1, ik_iterations=1, classify_flips=False)
+    escalated tracking (``escalated_config``), and where that fails the
+    second stage in the same program (``path_fallback``:
+    ``posture_config``), with the cold solves cut to one seed, one
+    iteration and no flip classification. Its result is used only where
+    the path then passes (the endpoint is then the tracked path's last
+    sample), so its cold solves never decide a verdict."""
+    return dataclasses.replace(escalated_config(cfg), n_seeds=1, ik_iterations=1, classify_flips=False,
+                               path_fallback=True)
 
 
 def cold_solve_escalated(arm: kin.Arm, q0, R_t, p_t, q_best, cfg: FeasibilityConfig,
@@ -868,10 +909,12 @@ def _path_inputs(arm: kin.Arm, att_fin, att_ok, q0, p_wp, quat_wp, mask, cfg: Fe
 
 
 def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConfig, unroll: bool, scene,
-                 small: bool = False):
+                 small: bool = False, q_ref=None):
     """Solve one path sample from the previous sample's joints q and check
     it: (q_new, Stage code, pos_err, rot_err, min capsule distance, |dq|).
-    ``small``: checks through ``_sample_checks_small``."""
+    ``small``: checks through ``_sample_checks_small``; ``q_ref``: the
+    path's start (in the margin limits), the posture of ``path_posture``."""
+    q_ref = q_ref if cfg.path_posture else None
     if cfg.path_substeps > 1:
         # continuation: from the tip pose of q toward the sample's target in
         # path_substeps equal steps (lerp / slerp), each solved from the last
@@ -881,10 +924,12 @@ def _sample_code(arm: kin.Arm, q, q_prev, R_t, p_t, lo, hi, cfg: FeasibilityConf
         for i in range(1, cfg.path_substeps):
             t = i / cfg.path_substeps
             qn_ = kin.lm_iterations(arm, qn_, geo.quat_to_mat(geo.slerp(qa, qb, t)), p0 + t * (p_t - p0), lo, hi,
-                                    cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
-        qn_ = kin.lm_iterations(arm, qn_, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
+                                    cfg.path_iterations, cfg, unroll, cfg.path_null_gain, q_ref)
+        qn_ = kin.lm_iterations(arm, qn_, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain,
+                                q_ref)
     else:
-        qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain)
+        qn_ = kin.lm_iterations(arm, q, R_t, p_t, lo, hi, cfg.path_iterations, cfg, unroll, cfg.path_null_gain,
+                                q_ref)
     checks = _sample_checks_small if small else _sample_checks
     conv, at_bound, in_lim, in_ws, dist, pe, re, clear = checks(arm, qn_, R_t, p_t, lo, hi, cfg, scene)
     dq = jnp.max(jnp.abs(qn_ - q_prev))
@@ -925,7 +970,8 @@ def _scan_one(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p_wp, quat_wp
     def step(carry, x):
         q, q_prev = carry
         R_t, p_t, v = x
-        qn_, code, pe, re, dist, dq = _sample_code(arm, q, q_prev, R_t, p_t, lo, hi, cfg, unroll, scene)
+        qn_, code, pe, re, dist, dq = _sample_code(arm, q, q_prev, R_t, p_t, lo, hi, cfg, unroll, scene,
+                                                   q_ref=q_start)
         code = jnp.where(v, code, jnp.int32(Stage.NONE))
         q_keep = jnp.where(v, qn_, q)
         return (q_keep, jnp.where(v, qn_, q_prev)), (qn_, code, pe, re, dist, dq)
@@ -1047,6 +1093,17 @@ def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, 
 
         inter = escalate_lanes(~inter["invalid"] & inter["any_fail"] & ~end_far, inter, track,
                                lambda new, old: ~new["any_fail"], cfg.escalation_share)
+    if _second_stage(cfg):
+        # the second stage (``posture_config``): what still fails, once more
+        q0p = jnp.broadcast_to(q0, (p_wp.shape[0], q0.shape[-1]))
+        scan_p = jax.vmap(_scan_one, in_axes=(None, None, None, 0, None, 0, 0, 0, None, None))
+
+        def track_posture(idx):
+            return scan_p(arm, att_fin, att_ok, q0p[idx], known, p_wp[idx], quat_wp[idx], mask[idx],
+                          posture_config(cfg), scene)
+
+        inter = escalate_lanes(~inter["invalid"] & inter["any_fail"] & ~end_far, inter, track_posture,
+                               lambda new, old: ~new["any_fail"], cfg.escalation_share)
     need = ~inter["invalid"] & inter["any_fail"]
     cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None, None)),
                       in_axes=(None, 0, 0, 0, None, None))
@@ -1163,7 +1220,7 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
             w, s = locate(j)
             R_t, p_t = _sample_target(p_a, quat_a, p_wp_s, quat_wp_s, n_cap, w, s)
             qn_, code, pe, re, dist, dq = _sample_code(arm, c["q"], c["q_prev"], R_t, p_t, lo, hi, cfg_t, unroll,
-                                                       scene, True)
+                                                       scene, True, q_ref)
             fail = code != Stage.NONE
             out = dict(j=j + 1, q=qn_, q_prev=qn_, fail=fail, k=w * S + s, code=code, pe=pe, re=re,
                        worst_pe=jnp.maximum(c["worst_pe"], pe), worst_re=jnp.maximum(c["worst_re"], re),
@@ -1176,7 +1233,8 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
 
     # as in the scan: the first sample starts from q0 saturated into the margin
     # limits, and its |dq| is measured against the measured q0
-    c0 = dict(j=jnp.int32(0), q=jnp.clip(q0_s, lo, hi), q_prev=q0_s, fail=jnp.asarray(False), k=jnp.int32(-1),
+    q_ref = jnp.clip(q0_s, lo, hi)
+    c0 = dict(j=jnp.int32(0), q=q_ref, q_prev=q0_s, fail=jnp.asarray(False), k=jnp.int32(-1),
               code=jnp.int32(Stage.NONE), pe=nan, re=nan, worst_pe=-inf, worst_re=-inf, min_d=inf, max_dq=-inf,
               R_f=jnp.eye(3, dtype=dt), p_f=jnp.zeros(3, dt))
     if with_path:
@@ -1197,6 +1255,10 @@ def _check_one_sequential(arm: kin.Arm, att_fin, att_ok, q0, attachment_known, p
             # certainly out of reach; replaces the first only where it passes
             c2 = jax.lax.cond(end_far, lambda: c, lambda: track(escalated_config(cfg)))
             cc = jax.tree_util.tree_map(lambda x, y: jnp.where(c2["fail"], x, y), c, c2)
+        if _second_stage(cfg):
+            # the second stage (``posture_config``) where that fails too
+            c3 = jax.lax.cond(end_far | ~cc["fail"], lambda: cc, lambda: track(posture_config(cfg)))
+            cc = jax.tree_util.tree_map(lambda x, y: jnp.where(c3["fail"], x, y), cc, c3)
         fail = cc["fail"]
         stage = jnp.where(fail, cc["code"], jnp.int32(Stage.NONE))
 

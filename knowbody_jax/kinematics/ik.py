@@ -83,7 +83,7 @@ def bound_eps(dtype) -> float:
     return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-5
 
 
-def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
+def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0, q_ref=None):
     """One saturated LM step. Returns (q_new, outward_new).
 
     Joints at a bound whose previous step pushed outward are pinned (their
@@ -100,6 +100,11 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
     motion (the tracker's branch-consistent continuation); a pinned joint
     may be moved inward, never outward.
     0 (default) is the plain LM step, bit for bit.
+
+    ``q_ref`` (nq,), optional: the weak pull goes to q_ref instead of the
+    middle (a posture term, - (q - q_ref) / half^2: the self-motion stays
+    near a reference configuration, e.g. the path's start); the push off
+    the bounds is the same.
     """
     eps = bound_eps(q.dtype)
     e = pose_error(R_t, p_t, R, p)
@@ -117,7 +122,8 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
         mid, half = 0.5 * (lo + hi), jnp.maximum(0.5 * (hi - lo), 1e-6)
         band = jnp.minimum(0.3, 0.5 * half)
         push = (jnp.maximum(band - (q - lo), 0.0) - jnp.maximum(band - (hi - q), 0.0)) / band
-        z = null_gain * (4.0 * push - (q - mid) / (half * half))
+        centre = mid if q_ref is None else q_ref
+        z = null_gain * (4.0 * push - (q - centre) / (half * half))
         # a pinned joint may still be moved inward (off its bound), never out
         z = jnp.where(pinned & ((z > 0) == (q >= mid)), jnp.zeros_like(z), z)
         Jz = _mv(Jm, z)
@@ -140,15 +146,16 @@ def lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain: float = 0.0):
 
 
 def lm_iterations(arm: Arm, q_init, R_t, p_t, lo, hi, iters: int, cfg, unroll: bool = False,
-                  null_gain: float = 0.0):
+                  null_gain: float = 0.0, q_ref=None):
     """``iters`` saturated LM iterations from q_init (kinematics evaluated at
     the top of each iteration, so the loop body holds one copy); returns q.
-    ``null_gain``: the joint-centring null-space term of ``lm_step``."""
+    ``null_gain`` / ``q_ref``: the joint-centring (or posture) null-space
+    term of ``lm_step``."""
 
     def body(_, c):
         q, outward = c
         R, p, J = arm_tip_jacobian(arm, q)
-        return lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain)
+        return lm_step(q, outward, R, p, J, R_t, p_t, lo, hi, cfg, null_gain, q_ref)
 
     q, _ = jax.lax.fori_loop(0, iters, body, (q_init, jnp.zeros(q_init.shape, bool)), unroll=bool(unroll))
     return q

@@ -169,8 +169,11 @@ def smooth_paths(chain, arm, n, seed, W, per_segment, cfg, n_dense=640, stats=No
 def witness_config(cfg):
     """A much stronger tracker than the benchmarked one (4 continuation
     substeps of 8 LM steps a sample, escalation on): a path it passes has a
-    joint path through every sample that passed the checker's checks."""
-    return dataclasses.replace(cfg, path_iterations=8, path_substeps=4, escalate=True)
+    joint path through every sample that passed the checker's checks. Its
+    escalation stays the one-stage escalation the set was built with
+    (``escalation_posture`` off), so that the construction set does not
+    depend on the checker's second stage that the benchmark measures."""
+    return dataclasses.replace(cfg, path_iterations=8, path_substeps=4, escalate=True, escalation_posture=False)
 
 
 def tracked_witness(chain, q0, p_wp, quat_wp, need, cfg):
