@@ -2,7 +2,10 @@
 reachable targets and feasible-by-construction paths that a deliberately
 weak first round misses are accepted after escalation; unreachable targets
 stay rejected; the reach certificate never fires on a reachable target; the
-escalated tracker keeps the joints off their limit margins.
+escalated tracker keeps the joints off their limit margins; the second
+stage (``posture_config``) accepts the benchmark's hard constructed paths the
+one-stage escalation misses, and a path that crosses a joint limit stays
+rejected after both stages.
 
 Small batches, one padded shape per core (cold: 32 targets; paths: the
 (8 paths, 4 waypoints) bucket), float64 as the suite runs.
@@ -216,3 +219,126 @@ def test_null_space_term_moves_joints_toward_the_middle_without_moving_the_tip(c
     dq = float(jnp.max(jnp.abs(q_null - q)))
     assert dq > 1e-3
     assert float(jnp.linalg.norm(p2 - p)) < 0.05 * dq  # second order in the step
+
+
+# ------------------------------------------- the second stage (posture_config)
+#: the benchmark's path settings (``knowbody bench feasibility``: 5 mm /
+#: 0.03 rad spacing, 3 LM steps a sample), escalation on
+BENCH_PATH = F.FeasibilityConfig(n_seeds=16, ik_iterations=16, path_iterations=3, max_translation=0.005,
+                                 max_rotation=0.03, max_samples=32)
+ONE_STAGE = dataclasses.replace(BENCH_PATH, escalation_posture=False)
+
+#: feasible-by-construction paths of the benchmark (1024 paths, seed 3072:
+#: witnessed, every sample inside the margins, collision-free, joint steps
+#: <= max_joint_step) that the one-stage escalation misses: its centring
+#: null-space term carries the redundant arm's self-motion away from the
+#: start and onto a joint's margin later on (path 754: q7 onto its lower
+#: margin at segment 3; path 190: the shoulder toward q2 = 0, where the IK
+#: stalls at segment 4). q0 (7,), p (8 waypoints x 3), quat (8 x 4) of each
+#: path in turn, flat; float32 values as the benchmark ran them.
+HARD_PATHS = (
+    # bench path 190 (seed 3072, batch 1024)
+    (
+        1.4150033, 0.24539357, -1.3455048, -0.69276893, -0.014022384, 2.896107, 1.6004598,
+    ), (
+        0.25316492, 0.12539522, 1.1401464, 0.17290357, 0.033400387, 1.1681223, 0.15580472,
+        -0.08978423, 1.1679171, 0.18215379, 0.030024428, 1.1697598, 0.23387693, 0.14056194,
+        1.1452004, 0.29492933, 0.24061115, 1.097606, 0.4050385, 0.25720608, 1.0295465, 0.370423,
+        0.3281069, 1.0080929,
+    ), (
+        0.6688058, -0.33831307, 0.24908236, -0.61335236, 0.73587775, -0.23845337, 0.22365795,
+        -0.5929595, 0.5982652, -0.19926511, 0.2680819, -0.7283574, 0.5962808, -0.2797669, 0.2795629,
+        -0.6985873, 0.57382166, -0.3569319, 0.226463, -0.70145774, 0.5415861, -0.531469, 0.25661597,
+        -0.5986429, 0.44393575, -0.5869714, 0.3088106, -0.60251266, 0.6014502, -0.6265644,
+        0.40292424, -0.28866377,
+    ),
+    # bench path 754 (seed 3072, batch 1024)
+    (
+        -0.044302512, 0.31606323, -1.3678172, -1.3443289, 1.7363553, 3.6937523, -1.9349456,
+    ), (
+        0.008811515, -0.47251666, 0.8678584, -0.105962306, -0.49977952, 0.819378, -0.21976736,
+        -0.44720814, 0.8314039, -0.28282365, -0.4948237, 0.7350288, -0.27876452, -0.5299161,
+        0.6176738, -0.18484557, -0.58563685, 0.56047696, -0.21250087, -0.5950064, 0.43885812,
+        -0.15293637, -0.64928925, 0.53461903,
+    ), (
+        0.8260295, 0.43193755, -0.33568585, 0.13572092, 0.7757232, 0.5156363, -0.3518386,
+        0.09264051, 0.7823779, 0.43659425, -0.4385275, 0.07045577, 0.65635717, 0.5773225,
+        -0.45115894, 0.17986007, 0.56282294, 0.6204948, -0.50001705, 0.21954429, 0.4745091,
+        0.648883, -0.49595693, 0.32835734, 0.3571273, 0.6687763, -0.53904176, 0.36692262, 0.3825119,
+        0.75256824, -0.30511785, 0.4407139,
+    ),
+)
+
+
+def hard_paths():
+    """(q0 (2, 7), p (2, 8, 3), quat (2, 8, 4)) of ``HARD_PATHS`` (flat: q0,
+    p, quat of each path in turn), float32 values in float64."""
+    q0, p, quat = (np.stack([np.asarray(x, np.float32) for x in HARD_PATHS[k::3]]).astype(float) for k in range(3))
+    n = len(q0)
+    return q0, p.reshape(n, -1, 3), quat.reshape(n, -1, 4)
+
+
+def test_second_stage_accepts_the_hard_constructed_paths(chain, arm):
+    """The paths the one-stage escalation misses are accepted with the
+    second stage (batched core and the single-path core the queries run,
+    and the host-level rerun's program), and every accepted joint path
+    passes the checks on its own: each sample's FK within tolerance of the
+    sample's target, inside the margin limits, collision-free, joint steps
+    within max_joint_step."""
+    q0, p, quat = hard_paths()
+    one = jax.device_get(F.check_paths(chain, q0, p, quat, config=ONE_STAGE))
+    two = jax.device_get(F.check_paths(chain, q0, p, quat, config=BENCH_PATH))
+    assert not one.path_feasible.any(), one.stage
+    assert two.path_feasible.all(), two.stage
+    cfg = BENCH_PATH
+    m = cfg.joint_limit_margin
+    lo, hi = np.asarray(chain.q_min) + m, np.asarray(chain.q_max) - m
+    for i in range(len(q0)):
+        R_s, p_s, valid, _ = F.path_sample_targets(arm, jnp.asarray(q0[i]), jnp.asarray(p[i]), jnp.asarray(quat[i]),
+                                                   jnp.ones(p.shape[1], bool), cfg)
+        valid = np.asarray(valid)
+        assert np.array_equal(valid, two.path_mask[i])
+        qp = two.q_path[i][valid]
+        Rq, pq, d = jax.vmap(lambda q: kin.tip_and_distance(arm, q))(jnp.asarray(qp))
+        pe, re = jax.vmap(kin.residual)(R_s[valid], p_s[valid], Rq, pq)
+        assert np.all(np.asarray(pe) <= cfg.tol_pos) and np.all(np.asarray(re) <= cfg.tol_rot)
+        assert np.all(qp >= lo - 1e-9) and np.all(qp <= hi + 1e-9)
+        assert np.all(np.asarray(d) >= cfg.collision_margin)
+        steps = np.abs(np.diff(np.concatenate([q0[i][None], qp]), axis=0)).max(axis=1)
+        assert steps.max() <= cfg.max_joint_step
+    eye, zero = jnp.eye(3), jnp.zeros(3)
+    for i in range(len(q0)):
+        args = (chain, jnp.asarray(q0[i]), eye, zero, False, jnp.asarray(p[i]), jnp.asarray(quat[i]),
+                jnp.ones(p.shape[1], bool))
+        assert bool(F.check_path(*args, config=BENCH_PATH).path_feasible), i
+        # the host-level rerun of a failed query path runs both stages in one program
+        assert bool(F.check_path(*args, config=F.rerun_config(BENCH_PATH)).path_feasible), i
+
+
+def test_a_joint_limit_crossed_on_the_way_stays_rejected_after_both_stages(chain):
+    """Joints 2-7 held within +-0.05 rad of READY and joint 1 within +-0.64
+    rad (a narrowed chain), joint 1 swept from 0.25 to 1.0 (waypoints = FK):
+    no joint path stays inside the range, so both escalation stages fail and
+    the verdict stays JOINT_LIMIT (never a clamp past the limit)."""
+    lo = np.r_[-0.64, READY[1:] - 0.05]
+    hi = np.r_[0.64, READY[1:] + 0.05]
+    narrow = chain.replace(q_min=jnp.asarray(lo), q_max=jnp.asarray(hi))
+    qk = np.tile(READY, (4, 1))
+    qk[:, 0] = np.linspace(0.25, 1.0, 4)
+    R, pk = kin.fk_site_batch(chain, jnp.asarray(qk), "flange")
+    quat = np.asarray(jax.vmap(geo.mat_to_quat)(R))
+    # test_feasibility's settings (escalation on: both stages run)
+    cfg = F.FeasibilityConfig(max_samples=16, n_seeds=4, ik_iterations=16, path_iterations=4, max_translation=0.03,
+                              max_rotation=0.15, workspace_lo=(-1.0, -1.0, 0.0))
+    m = cfg.joint_limit_margin
+    r = jax.device_get(F.check_paths(narrow, READY, np.asarray(pk)[None], quat[None], config=cfg))
+    assert not r.path_feasible[0] and not r.endpoint_reachable[0] and r.stage[0] == F.Stage.JOINT_LIMIT
+    # the second stage alone (posture tracking from the start) rejects it too
+    r2 = jax.device_get(F.check_paths(narrow, READY, np.asarray(pk)[None], quat[None], config=F.posture_config(cfg)))
+    assert not r2.path_feasible[0] and not r2.endpoint_reachable[0]
+    for res in (r, r2):  # the solver never left the range: saturated, not clamped past
+        qp = res.q_path[0][res.path_mask[0]]
+        assert np.all(qp >= lo + m - 1e-9) and np.all(qp <= hi - m + 1e-9)
+    one = jax.device_get(F.check_path(narrow, jnp.asarray(READY), jnp.eye(3), jnp.zeros(3), False, jnp.asarray(pk),
+                                      jnp.asarray(quat), jnp.ones(4, bool), config=cfg))
+    assert not bool(one.path_feasible) and int(one.stage) == F.Stage.JOINT_LIMIT
