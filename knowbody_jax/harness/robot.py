@@ -69,7 +69,7 @@ from knowbody_jax._host import mat_to_quat as mat_to_quat_wxyz, quat_to_mat as q
 from knowbody_jax.sim import control
 from knowbody_jax.sim import tasks as T
 
-__all__ = ["Robot", "MujocoRobot", "MoveResult", "GripperResult", "WaitResult", "MAX_WAIT_S", "MANIPULATED_OBJECT", "fr3_velocity_limits",
+__all__ = ["Robot", "MujocoRobot", "interp_knots", "MoveResult", "GripperResult", "WaitResult", "MAX_WAIT_S", "MANIPULATED_OBJECT", "fr3_velocity_limits",
            "quat_wxyz_to_mat", "mat_to_quat_wxyz"]
 
 DEFAULT_CAMERAS = ("wrist", "left", "right")
@@ -190,6 +190,32 @@ def fr3_velocity_limits(model) -> np.ndarray:
         raise KeyError("model lacks the custom numeric 'fr3_velocity_limits'")
     a, n = int(model.numeric_adr[i]), int(model.numeric_size[i])
     return np.asarray(model.numeric_data[a:a + n], float).copy()
+
+
+def interp_knots(x: float, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """The knots' linear interpolation at ``x``: ``fp`` (M, n) at the
+    strictly increasing ``xp`` (M,) (float64). The same numbers as
+    ``np.array([np.interp(x, xp, fp[:, j]) for j in range(n)])`` (numpy's
+    arithmetic: the knot k with xp[k] <= x < xp[k+1], slope
+    (fp[k+1] - fp[k]) / (xp[k+1] - xp[k]) times (x - xp[k]) plus fp[k]; a
+    knot hit exactly, or x at or past an end, gives that knot's values; a
+    NaN is retried from the right knot), in one vector operation instead of
+    n calls."""
+    k = int(np.searchsorted(xp, x, side="right")) - 1
+    if k < 0:
+        return fp[0].copy()
+    if k >= xp.shape[0] - 1:
+        return fp[-1].copy()
+    if xp[k] == x:
+        return fp[k].copy()
+    slope = (fp[k + 1] - fp[k]) / (xp[k + 1] - xp[k])
+    out = slope * (x - xp[k]) + fp[k]
+    bad = np.isnan(out)
+    if bad.any():  # np.interp's fallback
+        alt = slope * (x - xp[k + 1]) + fp[k + 1]
+        alt = np.where(np.isnan(alt) & (fp[k] == fp[k + 1]), fp[k], alt)
+        out = np.where(bad, alt, out)
+    return out
 
 
 def _finite(x, shape) -> np.ndarray | None:
@@ -338,25 +364,25 @@ class MujocoRobot:
         return self._renderer
 
     def _rgb(self, camera: str) -> np.ndarray:
-        r = self.renderer
         if self.ink is None:
-            return r.rgb(self.data, camera)
-        # draw the ink into the scene before rendering (the plain Renderer.rgb cannot)
-        rr = r._rgb  # noqa: SLF001  (the mujoco.Renderer of sim.render.Renderer)
-        rr.update_scene(self.data, camera=camera)
-        self.ink.draw(self.model, self.data, rr.scene)
-        return rr.render().copy()
+            return self.renderer.rgb(self.data, camera)
+        # the ink is drawn into the scene before rendering
+        return self.renderer.rgb(self.data, camera, decorate=lambda scene: self.ink.draw(self.model, self.data, scene))
 
     def observe(self, cameras: Sequence[str] = DEFAULT_CAMERAS) -> dict:
-        obs = control.observe(self.model, self.data, self.renderer, "wrist")
+        if self.ink is None:
+            obs = control.observe(self.model, self.data, self.renderer, "wrist")
+        else:  # control.observe's wrist RGB-D, the RGB with the ink drawn (one render, not a plain one replaced)
+            obs = control.observe(self.model, self.data, None, "wrist")
+            obs["rgb"] = self._rgb("wrist")
+            obs["depth"] = self.renderer.depth(self.data, "wrist")
+            obs["K"] = self.renderer.intrinsics("wrist").as_matrix()
         if self._declared is not None:  # the driver's belief: measured flange x datasheet mounts
             q = self._q_measured()
             Rf, pf = self._declared.flange(q)
             obs.update(q=q, R_t=Rf, p_t=pf)
             obs["R_ee"], obs["p_ee"] = self._declared.mounted(Rf, pf, "tcp")
             obs["R_cam"], obs["p_cam"] = self._declared.mounted(Rf, pf, "wrist")
-        if self.ink is not None:
-            obs["rgb"] = self._rgb("wrist")
         obs["time_s"] = float(self.data.time)
         obs["views"] = {c: (obs["rgb"] if c == "wrist" else self._rgb(c)) for c in cameras}
         # metric depth Z of every view (perception back-projects the table cameras too)
@@ -427,7 +453,7 @@ class MujocoRobot:
             qp = qp - self._q_offset[None, :]
         for i in range(1, n + 1):
             tau = min(i * dt, float(tt[-1]))
-            sp = np.array([np.interp(tau, tt, qp[:, j]) for j in range(7)])
+            sp = interp_knots(tau, tt, qp)
             d.ctrl[io.act] = sp
             mujoco.mj_step(m, d)
             self._on_step(m, d)

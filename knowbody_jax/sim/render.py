@@ -4,10 +4,19 @@
 Depth is metric optical depth Z along the camera's viewing axis (m).
 Intrinsics follow MuJoCo's pinhole: ``fovy`` is the vertical field of view,
 square pixels, principal point at the image centre, pixel centre = index+0.5.
+
+``Renderer`` keeps, per camera and image kind, the last image and the scene
+(``mujoco.MjvScene``: geoms, lights, GL cameras, flags) it was rendered
+from: when ``update_scene`` gives the same scene again (nothing moved since:
+e.g. the reviewer's observation and the next round's, taken on the same
+simulator state), the image is returned again instead of rendered again.
+``mjr_render`` is a pure function of the scene and the (static) render
+context, so the pixels are the ones a new render gives (bit-identical).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -62,16 +71,40 @@ class Renderer:
                 "(EGL) or libosmesa6 (OSMesa), or set MUJOCO_GL; " + str(exc)
             ) from exc
         self._depth.enable_depth_rendering()
+        self._last: dict[tuple[str, str], tuple[tuple, np.ndarray]] = {}  # (kind, camera) -> (scene, image)
+        #: renders skipped (the scene was the one of the last image of that camera and kind)
+        self.reused = 0
 
-    def rgb(self, data, camera: str) -> np.ndarray:
-        """(H, W, 3) uint8 RGB."""
+    def rgb(self, data, camera: str, decorate=None) -> np.ndarray:
+        """(H, W, 3) uint8 RGB. ``decorate(scene)``: called after
+        ``update_scene`` and before rendering (e.g. to add geoms)."""
         self._rgb.update_scene(data, camera=camera)
-        return self._rgb.render().copy()
+        if decorate is not None:
+            decorate(self._rgb.scene)
+        return self._render(self._rgb, "rgb", camera)
 
     def depth(self, data, camera: str) -> np.ndarray:
         """(H, W) float32 metric depth Z (m)."""
         self._depth.update_scene(data, camera=camera)
-        return self._depth.render().astype(np.float32)
+        return self._render(self._depth, "depth", camera)
+
+    def _render(self, r, kind: str, camera: str) -> np.ndarray:
+        """Render ``r``'s scene, or return a copy of the last image of
+        (``kind``, ``camera``) when its scene is the same (module docstring)."""
+        scene = scene_state(r.scene)
+        if scene is not None:  # the depth's metric conversion reads these model values
+            m = self.model
+            scene += (float(m.stat.extent), float(m.vis.map.znear), float(m.vis.map.zfar))
+        last = self._last.get((kind, camera))
+        if scene is not None and last is not None and last[0] == scene:
+            self.reused += 1
+            return last[1].copy()
+        img = r.render().copy() if kind == "rgb" else r.render().astype(np.float32)
+        if scene is None:
+            self._last.pop((kind, camera), None)
+        else:
+            self._last[(kind, camera)] = (scene, img.copy())
+        return img
 
     def intrinsics(self, camera: str) -> Intrinsics:
         return Intrinsics.from_model(self.model, camera, self.width, self.height)
@@ -88,6 +121,21 @@ class Renderer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def scene_state(scene) -> tuple | None:
+    """Everything of a ``mujoco.MjvScene`` that ``mjr_render`` draws from,
+    as a value comparable with ``==``: the geoms and lights in use (copies
+    of the ``MjvGeom`` / ``MjvLight`` structs, compared field by field), both
+    GL cameras, the render flags, the model transform and the frame. None
+    for a scene with flexes or skins (their buffers are not compared: such
+    a scene is always rendered)."""
+    if scene.nflex or scene.nskin:
+        return None
+    return (int(scene.ngeom), int(scene.nlight), [copy.copy(g) for g in scene.geoms[:scene.ngeom]],
+            [copy.copy(li) for li in scene.lights[:scene.nlight]], [copy.copy(c) for c in scene.camera],
+            scene.flags.tobytes(), int(scene.enabletransform), scene.translate.tobytes(), scene.rotate.tobytes(),
+            float(scene.scale), int(scene.stereo), int(scene.framewidth), scene.framergb.tobytes())
 
 
 def camera_pose(model, data, camera: str) -> tuple[np.ndarray, np.ndarray]:
