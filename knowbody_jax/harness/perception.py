@@ -274,9 +274,15 @@ def _regions(view: CameraView, mask: np.ndarray, app: Mapping) -> list[np.ndarra
     import cv2
 
     n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    # every region's pixels in one pass: the labelled pixels in row-major order, stably grouped by label
+    # (each region's rows / cols as np.nonzero(lab == k) gives them)
+    r_all, c_all = np.nonzero(lab)
+    order = np.argsort(lab[r_all, c_all], kind="stable")
+    ends = np.cumsum(np.bincount(lab[r_all, c_all], minlength=n)[1:])
     cands = []
     for k in range(1, n):
-        rows, cols = np.nonzero(lab == k)
+        sel = order[(ends[k - 2] if k > 1 else 0):ends[k - 1]]
+        rows, cols = r_all[sel], c_all[sel]
         if rows.size < 3:
             continue
         P, _ = view.points(rows, cols)

@@ -114,10 +114,21 @@ def normalize(obj: Any, _path: str = "$") -> Any:
         for k, v in obj.items():
             if not isinstance(k, str):
                 raise CanonicalJSONError(f"{_path}: mapping key {k!r} is not a string")
-            out[k] = normalize(v, f"{_path}.{k}")
+            t = type(v)  # plain scalars inline (what the recursion returns for them), the rest recursively
+            if v is None or t is str or t is bool or t is int or (t is float and math.isfinite(v)):
+                out[k] = v
+            else:
+                out[k] = normalize(v, f"{_path}.{k}")
         return out
     if isinstance(obj, list | tuple):
-        return [normalize(v, f"{_path}[{i}]") for i, v in enumerate(obj)]
+        out_l = []
+        for i, v in enumerate(obj):
+            t = type(v)
+            if v is None or t is str or t is bool or t is int or (t is float and math.isfinite(v)):
+                out_l.append(v)
+            else:
+                out_l.append(normalize(v, f"{_path}[{i}]"))
+        return out_l
     if isinstance(obj, set | frozenset):
         raise CanonicalJSONError(f"{_path}: sets have no canonical order; pass a sorted list")
     if isinstance(obj, np.ndarray) or hasattr(obj, "__array__"):
