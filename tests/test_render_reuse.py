@@ -59,7 +59,9 @@ def test_scene_state_sees_every_struct_field():
         scene = r.scene
         base = scene_state(scene)
         assert base is not None and base == scene_state(scene)
-        for what, item in (("geom", scene.geoms[3]), ("light", scene.lights[0]), ("camera", scene.camera[0])):
+        n = scene.ngeom
+        for what, item in (("geom 0", scene.geoms[0]), ("geom 3", scene.geoms[3]), ("last geom", scene.geoms[n - 1]),
+                           ("light", scene.lights[0]), ("camera", scene.camera[0])):
             names = _fields(item)
             assert len(names) >= 8, (what, names)
             for name in names:

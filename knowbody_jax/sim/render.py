@@ -123,16 +123,35 @@ class Renderer:
         self.close()
 
 
+def _geom_fields(g) -> tuple:
+    return tuple(v.tobytes() if isinstance(v, np.ndarray) else v
+                 for v in (getattr(g, f) for f in dir(g) if not f.startswith("_")))
+
+
 def scene_state(scene) -> tuple | None:
     """Everything of a ``mujoco.MjvScene`` that ``mjr_render`` draws from,
-    as a value comparable with ``==``: the geoms and lights in use (copies
-    of the ``MjvGeom`` / ``MjvLight`` structs, compared field by field), both
-    GL cameras, the render flags, the model transform and the frame. None
-    for a scene with flexes or skins (their buffers are not compared: such
-    a scene is always rendered)."""
-    if scene.nflex or scene.nskin:
+    as a value comparable with ``==``: the geoms in use (the first one field
+    by field, the others as the bytes of their structs: the geom array is
+    contiguous, so the memory from the first geom's ``size`` field to the
+    ``size`` field one past the last geom holds every later geom whole), the
+    lights in use and both GL cameras (copies of the structs, compared field
+    by field), the render flags, the model transform and the frame. None for
+    a scene with flexes or skins (their buffers are not compared) or with
+    every geom slot used: such a scene is always rendered."""
+    import ctypes
+
+    n = int(scene.ngeom)
+    if scene.nflex or scene.nskin or n >= scene.maxgeom:
         return None
-    return (int(scene.ngeom), int(scene.nlight), [copy.copy(g) for g in scene.geoms[:scene.ngeom]],
+    geoms = scene.geoms
+    if n:
+        a0 = geoms[0].size.__array_interface__["data"][0]
+        stride = geoms[1].size.__array_interface__["data"][0] - a0
+        block = ctypes.string_at(a0, n * stride)
+        first = _geom_fields(geoms[0])
+    else:
+        block, first = b"", ()
+    return (n, int(scene.nlight), first, block,
             [copy.copy(li) for li in scene.lights[:scene.nlight]], [copy.copy(c) for c in scene.camera],
             scene.flags.tobytes(), int(scene.enabletransform), scene.translate.tobytes(), scene.rotate.tobytes(),
             float(scene.scale), int(scene.stereo), int(scene.framewidth), scene.framergb.tobytes())
