@@ -1,6 +1,6 @@
 """Same seeded robot instances on two code versions: are the results bit-identical?
 
-``run OUT [K ...]``: the ablation's robot instances (``run.run_instance``:
+``run OUT [K ...]`` (``--quick``: instance 1, pour, knowbody only): the ablation's robot instances (``run.run_instance``:
 level typical, hardware seed K, layout seed K, tasks marker_write + pour,
 the three planners, B0 recorded (no B0 cache), images on), one after the
 other in one process, into ``OUT/typical-K``; prints each instance's wall
@@ -16,16 +16,16 @@ seq, lists of record references compared as sets, other opaque hash
 tokens renamed in order of first appearance (two runs match iff their
 tokens correspond one to one), embedded JSON text parsed; the fields in
 ``TIMING`` and the run manifest's output directory are not compared.
-Exit status 0 iff everything else is identical.
+Exit status 0 iff everything else is identical. ``--json PATH``: the
+figures (per-instance wall / CPU / renders, or the comparison's verdict and
+differences). ``OUT`` must not exist yet (nothing is deleted).
 """
 
 from __future__ import annotations
 
 import json
 import re
-import shutil
 import sqlite3
-import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -41,7 +41,7 @@ TOKEN = re.compile(r"\b(?:[a-z]+_)?[0-9a-f]{16,64}\b")
 REF = re.compile(r"#\d+")
 
 
-def run(out: Path, ks: list[int]) -> None:
+def run(out: Path, ks: list[int], tasks=("marker_write", "pour"), planners=("knowbody", "native", "oracle")) -> dict:
     from knowbody_jax.run import run_instance  # first: the package picks the GL backend before mujoco loads
     from knowbody_jax.sim.hardware import sample_hardware
     from mujoco.rendering.classic import renderer as mjr
@@ -54,18 +54,19 @@ def run(out: Path, ks: list[int]) -> None:
         return render(self, *a, **k)
 
     mjr.Renderer.render = counted
-    shutil.rmtree(out, ignore_errors=True)
+    if out.exists() and any(out.iterdir()):
+        raise SystemExit(f"compare_runs: {out} exists and is not empty: choose a new OUT (nothing is deleted)")
     res = {}
     for k in ks:
         count["render"] = 0
         t, c = time.perf_counter(), time.process_time()
-        run_instance(out / f"typical-{k}", sample_hardware("typical", k), seed=k, tasks=("marker_write", "pour"),
-                     planners=("knowbody", "native", "oracle"), trials=1, quiet=True, body="b0", images=True,
-                     b0_cache=False)
+        run_instance(out / f"typical-{k}", sample_hardware("typical", k), seed=k, tasks=tasks,
+                     planners=planners, trials=1, quiet=True, body="b0", images=True, b0_cache=False)
         res[k] = {"wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c, "renders": count["render"]}
         print(f"instance typical-{k}: wall {res[k]['wall_s']:.1f} s, process CPU {res[k]['cpu_s']:.1f} s, "
               f"mujoco renders {res[k]['renders']}", flush=True)
     (out / "walls.json").write_text(json.dumps(res))
+    return {"instances": {f"typical-{k}": v for k, v in res.items()}}
 
 
 def _norm(x, ids: dict, toks: dict):
@@ -123,8 +124,9 @@ def _load(shard: Path):
     return recs, episodes, summary
 
 
-def compare(a_dir: Path, b_dir: Path) -> bool:
+def compare(a_dir: Path, b_dir: Path, report: dict | None = None) -> bool:
     ok = True
+    report = {} if report is None else report
     for shard in sorted(p.name for p in a_dir.iterdir() if p.is_dir()):
         ra, ea, sa = _load(a_dir / shard)
         rb, eb, sb = _load(b_dir / shard)
@@ -136,6 +138,7 @@ def compare(a_dir: Path, b_dir: Path) -> bool:
         if len(ra) != len(rb):
             paths["(record count)"] += 1
         bad = {p: n for p, n in paths.items() if p not in EXPECTED}
+        report[shard] = {"records": [len(ra), len(rb)], "differences": bad, "episodes_identical": []}
         nblob = sum(len(r["blobs"]) for r in ra)
         print(f"== {shard}: {len(ra)} vs {len(rb)} records, {nblob} blobs; differences: {bad or 'none'}"
               + (f" (expected: {sorted(set(paths) & EXPECTED)})" if set(paths) & EXPECTED else ""))
@@ -143,6 +146,7 @@ def compare(a_dir: Path, b_dir: Path) -> bool:
         for x, y in zip(ea, eb):
             same = all(x.get(k) == y.get(k) for k in EPISODE_KEYS)
             ok &= same
+            report[shard]["episodes_identical"].append([x["episode_id"], same])
             print(f"   {x['episode_id']:26s} success {x['success']!s:5} rounds {x['rounds']:3d} "
                   f"sim {x['sim_s']:7.3f} s  identical: {same}"
                   + ("" if same else f" DIFF {[k for k in EPISODE_KEYS if x.get(k) != y.get(k)]}"))
@@ -151,15 +155,33 @@ def compare(a_dir: Path, b_dir: Path) -> bool:
     return ok
 
 
-def main(argv: list[str]) -> int:
-    if len(argv) >= 2 and argv[0] == "run":
-        run(Path(argv[1]), [int(k) for k in argv[2:]] or [0, 1])
-        return 0
-    if len(argv) == 3 and argv[0] == "compare":
-        return 0 if compare(Path(argv[1]), Path(argv[2])) else 1
-    print(__doc__)
-    return 2
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="compare_runs.py", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run the seeded instances on this checkout into OUT")
+    r.add_argument("out", type=Path)
+    r.add_argument("ks", type=int, nargs="*", help="hardware / layout seeds (default 0 1: a warm-up and a steady one)")
+    r.add_argument("--quick", action="store_true", help="instance 1, task pour, planner knowbody only")
+    r.add_argument("--json", type=Path, default=None, help="write the figures here")
+    c = sub.add_parser("compare", help="compare two runs' records and per-episode results")
+    c.add_argument("a", type=Path)
+    c.add_argument("b", type=Path)
+    c.add_argument("--quick", action="store_true", help="(no effect: a comparison is quick)")
+    c.add_argument("--json", type=Path, default=None, help="write the verdict and differences here")
+    args = p.parse_args(argv)
+    if args.cmd == "run":
+        quick = {"tasks": ("pour",), "planners": ("knowbody",)} if args.quick else {}
+        figures, rc = run(args.out, args.ks or ([1] if args.quick else [0, 1]), **quick), 0
+    else:
+        figures = {"shards": {}}
+        ok = compare(args.a, args.b, figures["shards"])
+        figures["identical"], rc = ok, 0 if ok else 1
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=1, default=str))
+    return rc
 
 
 if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))
+    raise SystemExit(main())
