@@ -3,6 +3,7 @@
 every sample (``Stage.SCENE_CONTACT``); one kinematics package
 (``kinematics.chain`` / ``arm`` / ``ik``) with the MJCF's velocity limits."""
 
+import dataclasses
 import knowbody_jax  # noqa: F401
 
 import jax
@@ -16,8 +17,10 @@ from knowbody_jax import kinematics as kin
 from knowbody_jax.sim.assets import default_chain
 from knowbody_jax.sim.tasks import TASKS
 
+# escalation off (the file is about the scene checks; one compile for every test): the escalated cores are
+# checked against the table in the slow variant of the descent test
 CFG = F.FeasibilityConfig(max_samples=16, n_seeds=4, ik_iterations=16, path_iterations=4, max_translation=0.03,
-                          max_rotation=0.15)
+                          max_rotation=0.15, escalate=False)
 READY = np.asarray(kin.FR3_READY)
 
 
@@ -82,12 +85,17 @@ def test_box_distance_matches_dense_sampling(chain, getkey):
         assert abs(got - want) < 1e-5, (got, want)
 
 
-def test_descending_into_the_table_is_scene_contact_in_both_cores(chain):
+@pytest.mark.parametrize("escalate", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_descending_into_the_table_is_scene_contact_in_both_cores(chain, escalate):
+    """Both cores stop at the first sample within the table's margin; with
+    the escalation on (slow: its two re-tracking stages compile), the
+    re-tracked path is rejected the same way."""
+    cfg = dataclasses.replace(CFG, escalate=escalate)
     P, Q = _down_path(chain, 0.05)
     table = F.table_scene()
-    b = F.check_paths(chain, READY, P, Q, config=CFG, scene=table)
+    b = F.check_paths(chain, READY, P, Q, config=cfg, scene=table)
     assert int(b.stage[0]) == F.Stage.SCENE_CONTACT and not bool(b.path_feasible[0])
-    s = F.check_path(chain, READY, np.eye(3), np.zeros(3), False, P, Q, np.ones(len(P), bool), config=CFG,
+    s = F.check_path(chain, READY, np.eye(3), np.zeros(3), False, P, Q, np.ones(len(P), bool), config=cfg,
                      scene=table)
     assert int(s.stage) == F.Stage.SCENE_CONTACT
     assert (int(s.fail_segment), int(s.fail_sample)) == (int(b.fail_segment[0]), int(b.fail_sample[0]))
@@ -96,12 +104,12 @@ def test_descending_into_the_table_is_scene_contact_in_both_cores(chain):
     idx = np.flatnonzero(np.asarray(b.path_mask[0]))  # checked samples; the last one failed
     q_ok = np.asarray(b.q_path[0, idx[-2]])
     Rs, ps, _, _ = kin.frame_lists(arm, jnp.asarray(q_ok))
-    assert float(F.scene_slack(arm, Rs, ps, table, CFG)) >= 0
+    assert float(F.scene_slack(arm, Rs, ps, table, cfg)) >= 0
     # nothing declared: no contact is checked and the clearance is unknown, never clear
-    n = F.check_paths(chain, READY, P, Q, config=CFG)
+    n = F.check_paths(chain, READY, P, Q, config=cfg)
     assert int(n.stage[0]) != F.Stage.SCENE_CONTACT
-    ok = F.check_paths(chain, READY, *_down_path(chain, 0.25), config=CFG)
-    ok_t = F.check_paths(chain, READY, *_down_path(chain, 0.25), config=CFG, scene=table)
+    ok = F.check_paths(chain, READY, *_down_path(chain, 0.25), config=cfg)
+    ok_t = F.check_paths(chain, READY, *_down_path(chain, 0.25), config=cfg, scene=table)
     assert bool(ok.path_feasible[0]) and bool(ok_t.path_feasible[0])
     assert int(ok.scene_clearance_status[0]) == F.Status.UNKNOWN
     assert int(ok_t.scene_clearance_status[0]) == F.Status.SUPPORTED
