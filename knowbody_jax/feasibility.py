@@ -1081,28 +1081,18 @@ def _check_batch(arm: kin.Arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, 
     inter = scan(arm, att_fin, att_ok, q0, known, p_wp, quat_wp, mask, cfg, scene)
     beyond = jax.vmap(beyond_reach, in_axes=(None, 0, 0, None))
     end_far = beyond(arm, inter["tgt_R"][:, 0], inter["tgt_p"][:, 0], cfg)
-    if cfg.escalate:
-        # failed paths (endpoint not certainly out of reach) tracked again
+    # failed paths (endpoint not certainly out of reach) tracked again: the escalated tracking, then
+    # (``posture_config``) what still fails, once more
+    stages = ([escalated_config(cfg)] if cfg.escalate else []) + ([posture_config(cfg)] if _second_stage(cfg) else [])
+    if stages:
         q0b = jnp.broadcast_to(q0, (p_wp.shape[0], q0.shape[-1]))
-
         scan_e = jax.vmap(_scan_one, in_axes=(None, None, None, 0, None, 0, 0, 0, None, None))
-
-        def track(idx):
-            return scan_e(arm, att_fin, att_ok, q0b[idx], known, p_wp[idx], quat_wp[idx], mask[idx],
-                          escalated_config(cfg), scene)
+    for stage_cfg in stages:
+        def track(idx, stage_cfg=stage_cfg):
+            return scan_e(arm, att_fin, att_ok, q0b[idx], known, p_wp[idx], quat_wp[idx], mask[idx], stage_cfg,
+                          scene)
 
         inter = escalate_lanes(~inter["invalid"] & inter["any_fail"] & ~end_far, inter, track,
-                               lambda new, old: ~new["any_fail"], cfg.escalation_share)
-    if _second_stage(cfg):
-        # the second stage (``posture_config``): what still fails, once more
-        q0p = jnp.broadcast_to(q0, (p_wp.shape[0], q0.shape[-1]))
-        scan_p = jax.vmap(_scan_one, in_axes=(None, None, None, 0, None, 0, 0, 0, None, None))
-
-        def track_posture(idx):
-            return scan_p(arm, att_fin, att_ok, q0p[idx], known, p_wp[idx], quat_wp[idx], mask[idx],
-                          posture_config(cfg), scene)
-
-        inter = escalate_lanes(~inter["invalid"] & inter["any_fail"] & ~end_far, inter, track_posture,
                                lambda new, old: ~new["any_fail"], cfg.escalation_share)
     need = ~inter["invalid"] & inter["any_fail"]
     cold_b = jax.vmap(jax.vmap(cold_solve, in_axes=(None, None, 0, 0, None, None)),
